@@ -1,0 +1,64 @@
+"""The `reach-stack` command line: sub-commands are discovered in `reach_stack.commands`.
+
+Each module in `reach_stack/commands/` exposes `register(subparsers)`, which adds one
+sub-command whose parser sets `func` (called with the parsed args, returns an exit code).
+Errors derived from the packages' exception families are printed without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib
+import pkgutil
+import sys
+from collections.abc import Sequence
+
+import reach_stack.commands as commands_pkg
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """Exception families whose messages are meant for the user (no traceback)."""
+    from hal.errors import HalError
+    from robots.errors import RobotError
+
+    families: list[type[BaseException]] = [RobotError, HalError]
+    for module, name in (("policies.errors", "PolicyError"), ("reach_stack.errors", "ReachError"),
+                         ("calibration.errors", "CalibrationError")):
+        with contextlib.suppress(ImportError, AttributeError):
+            families.append(getattr(importlib.import_module(module), name))
+    return tuple(families)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The top-level parser with every discovered sub-command."""
+    parser = argparse.ArgumentParser(
+        prog="reach-stack",
+        description="Learn to reach from pixels in simulation; deploy to a simulated or CAN arm.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for info in sorted(pkgutil.iter_modules(commands_pkg.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"{commands_pkg.__name__}.{info.name}")
+        module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `reach-stack` console script; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except _user_errors() as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""CLI sub-commands: each module here defines `register(subparsers)`; the CLI finds them all."""
