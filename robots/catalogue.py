@@ -85,7 +85,8 @@ def puma560() -> RobotDescription:
         # documented defaults (Corke has none): ~115 deg/s on the major axes, faster wrist.
         **_rates(_deg([115, 115, 115, 230, 230, 230])),
         # Corke's nominal working pose q_n = (0, 45, 180, 0, 45, 0) deg, with q3 written
-        # inside its limits as -180 deg: tool in front of the arm, wrist pointing down.
+        # inside its limits as -180 deg: wrist 0.6 m in front of the base at 0.66 m height
+        # (shoulder height 0.67 m), tool axis pointing forward, every joint >= 45 deg from a limit.
         home_rad=_deg([0, 45, -180, 0, 45, 0]),
         policy_joints=(0, 1, 2),
         link_radii_m=(0.09, 0.07, 0.06, 0.045, 0.04, 0.03),
@@ -110,6 +111,8 @@ def rv6sl() -> RobotDescription:
         lower_rad=_deg([-170, -92, -129, -160, -120, -360]),
         upper_rad=_deg([170, 135, 166, 160, 120, 360]),
         **_rates(_deg([250, 267, 267, 352, 450, 660])),
+        # flange 0.77 m in front of the base at 0.51 m (shoulder 0.35 m), tool pointing forward
+        # and down; every joint >= 76 deg from a limit.
         home_rad=_deg([0, 30, 90, 0, 0, 0]),
         policy_joints=(0, 1, 2),
         link_radii_m=(0.09, 0.07, 0.06, 0.045, 0.04, 0.03),

@@ -1,0 +1,569 @@
+"""`CanArm`: the CAN-bus backend of `hal.Arm` (python-can; MIT-protocol motors by default).
+
+Only the driver part lives here; checks, clamping and ruckig smoothing are the front's.
+
+Threads (both started by `connect()`, stopped by `close()`):
+
+- receive: `bus.recv(timeout)` in a loop; each frame is routed by (feedback id, motor id in the
+  frame) to its joint and decoded. Frames that are not for us, fail to decode, are older than the
+  newest accepted one of that motor (reordered), older than `max_feedback_age_s` (stale), or
+  jump further than the motor could move (implausible) are dropped and counted in `stats`;
+  they never change the joint state and never stop the loop.
+- control: absolute `time.perf_counter()` deadlines at `ArmConfig.control_rate_hz`. Each period:
+  apply a fault requested by the receive path, run the feedback watchdog (a motor silent for
+  `feedback_timeout_s` -> `fault()` -> stop frames in the same period), then `control_step()`
+  while ACTIVE or braking after `stop()` (-> `_driver_write` sends one command per motor), or the
+  `stop_mode` frames otherwise (MIT drives answer every frame, so feedback keeps flowing while
+  stopped). So `stop()` is a controlled stop: ruckig brakes to rest, then "disable" drops the
+  drives or "hold" holds the measured pose; a `fault()` (lost feedback, drive error, bus
+  failure) sends the stop_mode frames at once.
+
+Send failures (`can.CanError`, e.g. no buffer space) are retried with exponential back-off,
+then the arm faults. Error frames and receive errors in a row beyond a limit fault the arm.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from hal.arm import Arm, ArmConfig
+from hal.camera import Camera
+from hal.can.bus import open_bus
+from hal.can.codec import Codec, MotorCommand, Special, get_codec
+from hal.can.errors import CanConfigError, CanError, FrameError, MotorNotAnsweringError
+from hal.can.joint_map import JointMap
+from hal.types import ArmState, ArmStatus
+from robots.description import RobotDescription
+
+log = logging.getLogger(__name__)
+
+# Position slack of the plausibility check, in quantisation steps of the 16-bit position field.
+_PLAUSIBLE_SLACK_STEPS = 4
+_POSITION_BITS = 16
+# Wake this long after the watchdog deadline so the check sees the feedback as too old [s].
+_WATCHDOG_WAKE_SLACK_S = 1e-5
+
+
+@dataclass(frozen=True)
+class CanArmConfig:
+    """How a CanArm talks to its motors.
+
+    interface / channel / bitrate: python-can bus; None falls back to python-can's config
+        (CAN_INTERFACE/CAN_CHANNEL/CAN_BITRATE, ~/.canrc).
+    codec: codec name (None: the joint map's). joint_map: a JointMap, a calibration file path, or
+        None for `JointMap.default_for(description)` (the mock arm's map).
+    feedback_timeout_s: a motor silent this long faults the arm [s].
+    connect_timeout_s: every motor must answer the enable frame within this time [s].
+    stop_mode: "disable" (drives go limp) or "hold" (hold the measured position with kp/kd).
+    kp [N·m/rad] / kd [N·m·s/rad]: MIT gains of position commands (motor side).
+    send_retries / send_backoff_s: retries of a failed send, the first wait doubling each time [s].
+    max_feedback_age_s: feedback older than this when read is stale and dropped [s].
+    max_bus_errors: error frames / receive errors in a row that fault the arm.
+    recv_poll_s: receive timeout per loop turn (bounds how fast close() stops the thread) [s].
+    """
+
+    interface: str | None = None
+    channel: str | int | None = None
+    bitrate: int | None = None
+    codec: str | None = None
+    joint_map: JointMap | str | Path | None = None
+    feedback_timeout_s: float = 0.05
+    connect_timeout_s: float = 1.0
+    stop_mode: str = "disable"
+    kp: float = 50.0
+    kd: float = 1.0
+    send_retries: int = 3
+    send_backoff_s: float = 0.0002
+    max_feedback_age_s: float = 0.1
+    max_bus_errors: int = 20
+    recv_poll_s: float = 0.02
+
+
+@dataclass
+class CanArmStats:
+    """Counters of the CAN backend (read them any time; they only grow)."""
+
+    frames_received: int = 0
+    feedback_accepted: int = 0
+    ignored_frames: int = 0  # not addressed to us (other ids, remote or extended frames)
+    decode_errors: int = 0  # addressed to a feedback id but not a valid frame of one of our motors
+    stale: int = 0
+    reordered: int = 0
+    implausible: int = 0
+    error_frames: int = 0
+    bus_errors: int = 0
+    send_failures: int = 0
+    commands_sent: int = 0
+    stop_frames_sent: int = 0
+    codec_clamps: int = 0
+    overruns: int = 0
+
+    @property
+    def rejected(self) -> int:
+        """Received frames that did not become joint state."""
+        return (self.ignored_frames + self.decode_errors + self.stale + self.reordered + self.implausible
+                + self.error_frames)
+
+
+@dataclass(frozen=True)
+class CodecClamp:
+    """A command value the codec had to clamp: the joint, the motor id and the clamped fields."""
+
+    joint: str
+    motor_id: int
+    fields: tuple[str, ...]
+
+
+class _SendFailed(CanError):
+    pass
+
+
+@dataclass
+class _Measured:
+    """Motor-side measured state, one entry per joint (guarded by CanArm._state_lock)."""
+
+    n: int
+    position: np.ndarray = field(init=False)
+    velocity: np.ndarray = field(init=False)
+    torque: np.ndarray = field(init=False)
+    temperature: np.ndarray = field(init=False)
+    fresh_s: np.ndarray = field(init=False)  # monotonic time of the last accepted feedback
+    bus_ts: np.ndarray = field(init=False)  # bus timestamp of the last accepted feedback
+
+    def __post_init__(self) -> None:
+        self.position = np.zeros(self.n)
+        self.velocity = np.zeros(self.n)
+        self.torque = np.zeros(self.n)
+        self.temperature = np.full(self.n, np.nan)
+        self.fresh_s = np.full(self.n, -np.inf)
+        self.bus_ts = np.full(self.n, -np.inf)
+
+
+def _resolve_joint_map(source: JointMap | str | Path | None, description: RobotDescription) -> JointMap:
+    if source is None:
+        return JointMap.default_for(description)
+    if isinstance(source, JointMap):
+        return source
+    return JointMap.load(source)
+
+
+class CanArm(Arm):
+    """An arm whose joints are MIT-protocol motors on a python-can bus (real or the mock arm's)."""
+
+    def __init__(self, description: RobotDescription, config: ArmConfig | None = None,
+                 can_config: CanArmConfig | None = None, camera: Camera | None = None) -> None:
+        self.can_config = can_config or CanArmConfig()
+        _validate_config(self.can_config)
+        self.joint_map = _resolve_joint_map(self.can_config.joint_map, description)
+        self.joint_map.check_fits(description)
+        codec_name = self.can_config.codec or self.joint_map.codec
+        self._codecs: list[Codec] = [get_codec(codec_name, j.motor_model) for j in self.joint_map.joints]
+        _check_gains(self.can_config, self.joint_map)
+        self._routes: dict[int, list[tuple[int, int]]] = collections.defaultdict(list)
+        for i, (jm, codec) in enumerate(zip(self.joint_map.joints, self._codecs, strict=True)):
+            self._routes[jm.feedback_id].append((codec.feedback_motor_id(jm.motor_id), i))
+        n = self.joint_map.n_joints
+        self._speed_limit = np.array([j.motor_model.speed_limit_rad_s for j in self.joint_map.joints])
+        self._position_slack = np.array([
+            _PLAUSIBLE_SLACK_STEPS * (j.motor_model.p_max_rad - j.motor_model.p_min_rad) / (2**_POSITION_BITS - 1)
+            for j in self.joint_map.joints])
+        self.stats = CanArmStats()
+        self.last_codec_clamp: CodecClamp | None = None
+        self._warned_clamps: set[tuple[str, tuple[str, ...]]] = set()
+        self._measured = _Measured(n)
+        self._state_lock = threading.Lock()
+        self._fault_lock = threading.Lock()
+        self._pending_fault: str | None = None
+        self._bus: can.BusABC | None = None
+        self._threads: list[threading.Thread] = []
+        self._stopping = threading.Event()
+        self._wake = threading.Event()
+        self._enable_grace_until_s = 0.0
+        self._bus_error_run = 0
+        self.tick_times_s: collections.deque[float] = collections.deque(maxlen=200_000)
+        super().__init__(description, config, camera)
+        self._period_s = 1.0 / self.config.control_rate_hz
+
+    # ------------------------------------------------------------------ public extras
+    @property
+    def bus(self) -> can.BusABC | None:
+        """The open python-can bus (None while disconnected)."""
+        return self._bus
+
+    def motor_temperatures_c(self) -> np.ndarray:
+        """Last reported drive temperatures [°C] per joint (NaN where the family reports none)."""
+        with self._state_lock:
+            return self._measured.temperature.copy()
+
+    # ------------------------------------------------------------------ driver hooks
+    def _driver_connect(self) -> None:
+        cfg = self.can_config
+        self._bus = open_bus(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate)
+        self._measured = _Measured(self.joint_map.n_joints)
+        self._pending_fault = None
+        self._bus_error_run = 0
+        self._stopping.clear()
+        self._wake.clear()
+        self._start_thread(self._receive_loop, "can-arm-rx")
+        try:
+            self._send_special(Special.ENABLE)
+            self._wait_first_feedback(cfg.connect_timeout_s)
+        except BaseException:
+            self._shutdown(send_disable=True)
+            raise
+        self._start_thread(self._control_loop, "can-arm-control")
+
+    def _driver_close(self) -> None:
+        self._shutdown(send_disable=True)
+
+    def _driver_enable(self) -> None:
+        self._send_special(Special.ENABLE)
+        self._enable_grace_until_s = time.monotonic() + max(2 * self._period_s, self.can_config.feedback_timeout_s)
+
+    def _driver_disable(self) -> None:
+        self._send_stop_frames()
+
+    def _driver_write(self, positions_rad: np.ndarray, velocities_rad_s: np.ndarray) -> None:
+        motor_p, motor_v = self.joint_map.to_motor(positions_rad, velocities_rad_s)
+        cfg = self.can_config
+        try:
+            for i, (jm, codec) in enumerate(zip(self.joint_map.joints, self._codecs, strict=True)):
+                encoded = codec.encode_command(MotorCommand(float(motor_p[i]), float(motor_v[i]), cfg.kp, cfg.kd))
+                if encoded.clamped:
+                    self._report_clamp(jm.joint, jm.motor_id, encoded.clamped)
+                self._send(jm.motor_id, encoded.data)
+                self.stats.commands_sent += 1
+        except _SendFailed as exc:
+            self._request_fault(str(exc))
+
+    def _driver_read(self) -> ArmState:
+        with self._state_lock:
+            p, v = self._measured.position.copy(), self._measured.velocity.copy()
+            stamp = float(self._measured.fresh_s.min())
+        q, qd = self.joint_map.to_joint(p, v)
+        return ArmState(positions_rad=q, velocities_rad_s=qd, timestamp_s=stamp)
+
+    def _driver_stop(self) -> None:
+        self._send_stop_frames()
+
+    def _advance(self) -> None:
+        time.sleep(self._period_s)
+
+    # ------------------------------------------------------------------ threads
+    def _start_thread(self, target: Callable[[], None], name: str) -> None:
+        thread = threading.Thread(target=target, name=name, daemon=True)
+        self._threads.append(thread)
+        thread.start()
+
+    def _shutdown(self, send_disable: bool) -> None:
+        self._stopping.set()
+        self._wake.set()
+        current = threading.current_thread()
+        for thread in self._threads:
+            if thread is not current:
+                thread.join(timeout=2.0)
+        self._threads = []
+        if self._bus is not None:
+            if send_disable:
+                self._send_special(Special.DISABLE, quiet=True)
+            self._bus.shutdown()
+            self._bus = None
+
+    def _wait_first_feedback(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._state_lock:
+                missing = ~np.isfinite(self._measured.fresh_s)
+            if not missing.any():
+                return
+            time.sleep(0.002)
+        with self._state_lock:
+            missing = ~np.isfinite(self._measured.fresh_s)
+        names = [f"motor id {j.motor_id} (joint '{j.joint}', feedback id {j.feedback_id})"
+                 for j, m in zip(self.joint_map.joints, missing, strict=True) if m]
+        if names:
+            raise MotorNotAnsweringError(
+                f"{', '.join(names)} never answered the enable frame within {timeout_s} s on "
+                f"{self.can_config.interface}:{self.can_config.channel}; check power, wiring, bitrate and the ids "
+                "in the calibration file")
+
+    def _control_loop(self) -> None:
+        period = self._period_s
+        deadline = time.perf_counter()
+        while not self._stopping.is_set():
+            self.tick_times_s.append(time.perf_counter())
+            try:
+                self._tick()
+            except Exception as exc:  # the loop must survive anything a period throws
+                log.exception("CAN control period failed")
+                self._request_fault(f"control loop error: {exc!r}")
+            deadline += period
+            now = time.perf_counter()
+            if now > deadline:
+                self.stats.overruns += 1
+                deadline += math.ceil((now - deadline) / period) * period
+            deadline = self._wait_until(deadline)
+
+    def _wait_until(self, deadline: float) -> float:
+        """Sleep until `deadline` (perf_counter) and return the next period's start.
+
+        Wakes early for stop() (the next period starts at once) and at the instant the feedback
+        watchdog expires (checked then, so stop frames do not wait for the next period).
+        """
+        while not self._stopping.is_set():
+            now = time.perf_counter()
+            if now >= deadline:
+                break
+            wait = deadline - now
+            remaining = self._watchdog_remaining_s()
+            watchdog_first = remaining is not None and remaining < wait
+            if watchdog_first:
+                wait = max(remaining, 0.0) + _WATCHDOG_WAKE_SLACK_S
+            if self._wake.wait(wait):
+                self._wake.clear()
+                return time.perf_counter()
+            if watchdog_first:
+                with self._lock:
+                    self._fault_if(self._watchdog_reason())
+        return deadline
+
+    def _tick(self) -> None:
+        """One period: requested fault or watchdog -> fault(); else stream (ACTIVE, braking) or stop frames."""
+        with self._lock:  # the front's lock: status cannot change between the decision and the frames
+            if self._fault_if(self._take_pending_fault() or self._watchdog_reason()):
+                return
+            braking = self.status is ArmStatus.FAULT and self._stopped and self.is_moving
+            if self.status is ArmStatus.ACTIVE or braking:
+                self.control_step()
+                self._fault_if(self._take_pending_fault())
+            else:
+                self._send_stop_frames()
+
+    def _watch_armed(self) -> bool:
+        """The feedback watchdog runs while connected, except in a FAULT raised by fault()."""
+        return self.status is not ArmStatus.DISCONNECTED and not (self.status is ArmStatus.FAULT
+                                                                   and not self._stopped)
+
+    def _fault_if(self, reason: str | None) -> bool:
+        """fault(reason) when there is a reason and the watchdog is armed; True if it faulted."""
+        if reason is None or not self._watch_armed():
+            return False
+        self.fault(reason)  # the front calls _driver_stop(): the stop frames leave now
+        return True
+
+    def _watchdog_remaining_s(self) -> float | None:
+        """Seconds until the oldest motor feedback exceeds the timeout (None while not armed)."""
+        if not self._watch_armed():
+            return None
+        with self._state_lock:
+            oldest = float(self._measured.fresh_s.min())
+        return oldest + self.can_config.feedback_timeout_s - time.monotonic()
+
+    def stop(self, reason: str = "stop() called") -> None:
+        """The front's stop() (brake to rest, latch), then wake the control thread so the first braking
+        setpoint leaves now instead of up to one period later. Once at rest, the stop_mode frames follow."""
+        super().stop(reason)
+        self._wake.set()
+
+    def _watchdog_reason(self) -> str | None:
+        if not self._watch_armed():
+            return None
+        with self._state_lock:
+            age = time.monotonic() - self._measured.fresh_s
+        silent = age > self.can_config.feedback_timeout_s
+        if not silent.any():
+            return None
+        ids = [j.motor_id for j, s in zip(self.joint_map.joints, silent, strict=True) if s]
+        return (f"feedback watchdog: no fresh feedback from motor id(s) {ids} for more than "
+                f"{self.can_config.feedback_timeout_s} s; check the bus and the drives, then reset_fault()")
+
+    def _request_fault(self, reason: str) -> None:
+        with self._fault_lock:
+            if self._pending_fault is None:
+                self._pending_fault = reason
+
+    def _take_pending_fault(self) -> str | None:
+        with self._fault_lock:
+            reason, self._pending_fault = self._pending_fault, None
+        return reason
+
+    # ------------------------------------------------------------------ receive path
+    def _receive_loop(self) -> None:
+        bus = self._bus
+        assert bus is not None
+        while not self._stopping.is_set():
+            try:
+                msg = bus.recv(timeout=self.can_config.recv_poll_s)
+            except (can.CanError, OSError) as exc:
+                if self._stopping.is_set():
+                    return
+                self.stats.bus_errors += 1
+                self._count_bus_error(f"receive error: {exc}")
+                time.sleep(self.can_config.recv_poll_s)
+                continue
+            if msg is not None:
+                try:
+                    self._on_frame(msg)
+                except Exception:  # a frame must never stop the receive loop
+                    log.exception("unexpected error handling a CAN frame")
+                    self.stats.decode_errors += 1
+
+    def _count_bus_error(self, what: str) -> None:
+        self._bus_error_run += 1
+        if self._bus_error_run >= self.can_config.max_bus_errors:
+            self._request_fault(f"{self._bus_error_run} bus errors in a row (last: {what}); check wiring, "
+                                "termination and bitrate")
+
+    def _on_frame(self, msg: can.Message) -> None:
+        self.stats.frames_received += 1
+        if msg.is_error_frame:
+            self.stats.error_frames += 1
+            self._count_bus_error("error frame")
+            return
+        self._bus_error_run = 0  # a frame arrived: the bus works
+        routes = self._routes.get(msg.arbitration_id)
+        if msg.is_remote_frame or msg.is_extended_id or routes is None:
+            self.stats.ignored_frames += 1
+            return
+        data = bytes(msg.data)
+        match = None
+        for id_in_frame, joint in routes:
+            try:
+                fb = self._codecs[joint].decode_feedback(data)
+            except FrameError:
+                continue
+            if fb.motor_id == id_in_frame:
+                match = (joint, fb)
+                break
+        if match is None:
+            self.stats.decode_errors += 1
+            return
+        self._accept(msg, *match)
+
+    def _accept(self, msg: can.Message, joint: int, fb) -> None:  # noqa: ANN001 - Feedback
+        bus_ts = msg.timestamp if msg.timestamp > 0 else time.time()
+        jm = self.joint_map.joints[joint]
+        with self._state_lock:
+            m = self._measured
+            if bus_ts <= m.bus_ts[joint]:
+                self.stats.reordered += 1
+                return
+            if time.time() - bus_ts > self.can_config.max_feedback_age_s:
+                self.stats.stale += 1
+                return
+            if np.isfinite(m.bus_ts[joint]):
+                reach = self._speed_limit[joint] * (bus_ts - m.bus_ts[joint]) + self._position_slack[joint]
+                if abs(fb.position_rad - m.position[joint]) > reach:
+                    self.stats.implausible += 1
+                    return
+            m.position[joint], m.velocity[joint], m.torque[joint] = fb.position_rad, fb.velocity_rad_s, fb.torque_nm
+            if fb.temperature_c is not None:
+                m.temperature[joint] = fb.temperature_c
+            m.bus_ts[joint] = bus_ts
+            m.fresh_s[joint] = time.monotonic()
+        self.stats.feedback_accepted += 1
+        if fb.fault is not None:
+            self._request_fault(f"motor id {jm.motor_id} (joint '{jm.joint}') reports {fb.fault}")
+        elif (fb.enabled is False and self.status is ArmStatus.ACTIVE
+              and time.monotonic() > self._enable_grace_until_s):
+            self._request_fault(f"motor id {jm.motor_id} (joint '{jm.joint}') reports it is disabled")
+
+    # ------------------------------------------------------------------ sending
+    def _send(self, arbitration_id: int, data: bytes) -> None:
+        """Send one frame, retrying with exponential back-off. Raises _SendFailed after the last try."""
+        bus = self._bus
+        if bus is None:
+            raise _SendFailed("bus closed")
+        cfg = self.can_config
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        for attempt in range(cfg.send_retries + 1):
+            try:
+                bus.send(msg, timeout=self._period_s)
+                return
+            except (can.CanError, OSError) as exc:
+                self.stats.send_failures += 1
+                last = exc
+                if attempt < cfg.send_retries:
+                    time.sleep(cfg.send_backoff_s * 2**attempt)
+        raise _SendFailed(f"sending to motor id {arbitration_id} failed {cfg.send_retries + 1} times "
+                          f"(last: {last}); the bus may be off or its buffer full")
+
+    def _send_special(self, kind: Special, quiet: bool = False) -> None:
+        for jm, codec in zip(self.joint_map.joints, self._codecs, strict=True):
+            try:
+                self._send(jm.motor_id, codec.special_frame(kind))
+            except _SendFailed as exc:
+                if not quiet:
+                    raise CanError(str(exc)) from None
+                log.warning("%s", exc)
+
+    def _send_stop_frames(self) -> None:
+        """The stop action of `stop_mode` for every motor; never raises (failures are counted)."""
+        if self._bus is None:
+            return
+        _STOP_ACTIONS[self.can_config.stop_mode](self)
+
+    def _stop_disable(self) -> None:
+        for jm, codec in zip(self.joint_map.joints, self._codecs, strict=True):
+            self._send_stop(jm.motor_id, codec.special_frame(Special.DISABLE))
+
+    def _stop_hold(self) -> None:
+        with self._state_lock:
+            held = self._measured.position.copy()
+        cfg = self.can_config
+        for jm, codec, p in zip(self.joint_map.joints, self._codecs, held, strict=True):
+            self._send_stop(jm.motor_id, codec.encode_command(MotorCommand(float(p), 0.0, cfg.kp, cfg.kd)).data)
+
+    def _send_stop(self, motor_id: int, data: bytes) -> None:
+        try:
+            self._send(motor_id, data)
+            self.stats.stop_frames_sent += 1
+        except _SendFailed as exc:
+            log.warning("stop frame not sent: %s", exc)
+
+    def _report_clamp(self, joint: str, motor_id: int, fields: tuple[str, ...]) -> None:
+        self.stats.codec_clamps += 1
+        self.last_codec_clamp = CodecClamp(joint, motor_id, fields)
+        if (joint, fields) not in self._warned_clamps:
+            self._warned_clamps.add((joint, fields))
+            log.warning("joint '%s' (motor id %d): command field(s) %s clamped to the motor model's range",
+                        joint, motor_id, ", ".join(fields))
+
+
+_STOP_ACTIONS: dict[str, Callable[[CanArm], None]] = {
+    "disable": CanArm._stop_disable,
+    "hold": CanArm._stop_hold,
+}
+
+
+def _validate_config(cfg: CanArmConfig) -> None:
+    """Raise CanConfigError naming the bad field."""
+    if cfg.stop_mode not in _STOP_ACTIONS:
+        raise CanConfigError(f"stop_mode '{cfg.stop_mode}' is not valid; choose one of {sorted(_STOP_ACTIONS)}")
+    for name in ("feedback_timeout_s", "connect_timeout_s", "max_feedback_age_s", "recv_poll_s"):
+        value = getattr(cfg, name)
+        if not (math.isfinite(value) and value > 0):
+            raise CanConfigError(f"{name} must be a positive number of seconds, got {value!r}")
+    if cfg.send_retries < 0 or not (math.isfinite(cfg.send_backoff_s) and cfg.send_backoff_s >= 0):
+        raise CanConfigError("send_retries must be >= 0 and send_backoff_s a non-negative number of seconds")
+    if cfg.max_bus_errors < 1:
+        raise CanConfigError(f"max_bus_errors must be >= 1, got {cfg.max_bus_errors}")
+
+
+def _check_gains(cfg: CanArmConfig, jmap: JointMap) -> None:
+    for jm in jmap.joints:
+        for key, value in (("kp", cfg.kp), ("kd", cfg.kd)):
+            lo, hi = jm.motor_model.range_of(key)
+            if not (math.isfinite(value) and lo <= value <= hi):
+                raise CanConfigError(f"{key}={value} is outside motor model '{jm.motor_model.name}' range "
+                                     f"[{lo}, {hi}] (joint '{jm.joint}'); choose a gain inside it")

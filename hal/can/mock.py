@@ -1,0 +1,457 @@
+"""Simulated CAN motors, as library code: they answer on a python-can bus like real drives.
+
+- `MockMotor`: one drive's state (enabled, position, velocity, torque, temperature, error) and
+  first-order tracking of the commanded position under the velocity limit, stepped by `step(dt_s)`
+  so it is deterministic.
+- `MockMotorBus`: a thread on a python-can bus that decodes frames addressed to its motors,
+  advances them on a clock, answers with feedback frames, and injects faults on demand
+  (silence, delay, corrupt frames, over-temperature, bus-off).
+- `MockArm`: one motor per joint of a RobotDescription behind an optional plant
+  (`set_joint_positions(q_rad)`, `render() -> HxWx3 uint8`) that renders a camera from the
+  motors' actual positions.
+
+The `virtual` interface of python-can needs no hardware: use it in tests and for trying things out.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+import threading
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Protocol
+
+import can
+import numpy as np
+
+from hal.can.bus import open_bus
+from hal.can.codec import Codec, Feedback, MotorCommand, Special, get_codec
+from hal.can.errors import CanError, FrameError
+from hal.can.joint_map import JointMap
+from hal.can.mit import OVER_TEMPERATURE_CODE
+from hal.can.motor_models import MotorModel
+from robots.description import RobotDescription
+
+if TYPE_CHECKING:
+    from hal.camera import SimCamera
+
+Clock = Callable[[], float]
+
+
+class Plant(Protocol):
+    """What MockArm needs of a simulated plant (e.g. a pybullet scene of the same robot)."""
+
+    def set_joint_positions(self, q_rad: np.ndarray) -> None: ...
+
+    def render(self) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class MockMotorConfig:
+    """Behaviour of a simulated drive.
+
+    tracking_time_constant_s: first-order time constant of position tracking [s];
+    velocity_limit_rad_s: cap on |velocity| (None: the model's frame range);
+    ambient_temperature_c / over_temperature_c: reported temperatures, healthy and after injection [°C].
+    """
+
+    tracking_time_constant_s: float = 0.02
+    velocity_limit_rad_s: float | None = None
+    ambient_temperature_c: float = 30.0
+    over_temperature_c: float = 110.0
+
+
+class MockMotor:
+    """One simulated MIT-mode drive (motor side units: rad, rad/s, N·m)."""
+
+    def __init__(
+        self,
+        motor_id: int,
+        model: MotorModel,
+        feedback_id: int,
+        codec: str = "mit",
+        position_rad: float = 0.0,
+        config: MockMotorConfig | None = None,
+    ) -> None:
+        self.motor_id = motor_id
+        self.feedback_id = feedback_id
+        self.model = model
+        self.codec: Codec = get_codec(codec, model)
+        self.config = config or MockMotorConfig()
+        limit = model.speed_limit_rad_s
+        if self.config.velocity_limit_rad_s is not None:
+            limit = min(limit, self.config.velocity_limit_rad_s)
+        self.velocity_limit_rad_s = limit
+        self.enabled = False
+        self.position_rad = float(position_rad)
+        self.velocity_rad_s = 0.0
+        self.torque_nm = 0.0
+        self.temperature_c = self.config.ambient_temperature_c
+        self.error_code: int | None = None
+        self.command: MotorCommand | None = None
+        self.commands_received = 0
+
+    @property
+    def fault(self) -> bool:
+        """True after an injected drive error (the drive is then disabled until `clear_error`)."""
+        return self.error_code is not None
+
+    def step(self, dt_s: float) -> None:
+        """Advance `dt_s` seconds: track the commanded position (first order, velocity-limited)."""
+        if dt_s <= 0:
+            return
+        cmd = self.command
+        if not self.enabled or cmd is None or cmd.kp <= 0:
+            self.velocity_rad_s = 0.0
+            self.torque_nm = 0.0
+            return
+        alpha = 1.0 - math.exp(-dt_s / self.config.tracking_time_constant_s)
+        max_step = self.velocity_limit_rad_s * dt_s
+        delta = min(max((cmd.position_rad - self.position_rad) * alpha, -max_step), max_step)
+        self.position_rad += delta
+        self.velocity_rad_s = delta / dt_s
+        torque = cmd.kp * (cmd.position_rad - self.position_rad) + cmd.kd * (
+            cmd.velocity_rad_s - self.velocity_rad_s
+        )
+        self.torque_nm = min(max(torque + cmd.torque_nm, self.model.t_min_nm), self.model.t_max_nm)
+
+    def handle(self, data: bytes) -> None:
+        """Apply one received payload (special frame or motion command). Raises FrameError if invalid."""
+        kind = self.codec.classify(data)
+        if kind is None:
+            command = self.codec.decode_command(data)
+            self.commands_received += 1
+            if self.enabled:
+                self.command = command
+        else:
+            _SPECIAL_ACTIONS[kind](self)
+
+    def _enable(self) -> None:
+        if self.error_code is None:
+            self.enabled = True
+            self.command = None
+
+    def _disable(self) -> None:
+        self.enabled = False
+        self.command = None
+
+    def _set_zero(self) -> None:
+        self.position_rad = 0.0
+
+    def inject_over_temperature(self) -> None:
+        """Raise the temperature past the limit: the drive reports an error and disables itself."""
+        self.temperature_c = self.config.over_temperature_c
+        self.error_code = OVER_TEMPERATURE_CODE.get(self.model.feedback_layout, -1)
+        self._disable()
+
+    def clear_error(self) -> None:
+        """Back to healthy (ambient temperature, no error); enable again to move."""
+        self.temperature_c = self.config.ambient_temperature_c
+        self.error_code = None
+
+    def feedback(self) -> Feedback:
+        """The drive's current feedback (motor side)."""
+        code = self.error_code if self.error_code is not None and self.error_code >= 0 else None
+        return Feedback(
+            motor_id=self.motor_id,
+            position_rad=self.position_rad,
+            velocity_rad_s=self.velocity_rad_s,
+            torque_nm=self.torque_nm,
+            temperature_c=self.temperature_c,
+            rotor_temperature_c=self.temperature_c,
+            error_code=code,
+            enabled=self.enabled,
+        )
+
+    def feedback_payload(self) -> bytes:
+        """Encoded feedback frame payload."""
+        return self.codec.encode_feedback(self.feedback())
+
+
+_SPECIAL_ACTIONS: dict[Special, Callable[[MockMotor], None]] = {
+    Special.ENABLE: MockMotor._enable,
+    Special.DISABLE: MockMotor._disable,
+    Special.SET_ZERO: MockMotor._set_zero,
+}
+
+
+@dataclass
+class MotorFaults:
+    """Faults injected into one motor's answers."""
+
+    silent: bool = False
+    delay_s: float = 0.0
+    corrupt: bool = False
+
+
+@dataclass
+class MockBusStats:
+    """Counters of a MockMotorBus."""
+
+    frames_received: int = 0
+    frames_sent: int = 0
+    invalid_frames: int = 0
+    send_errors: int = 0
+
+
+@dataclass(order=True)
+class _Scheduled:
+    due_s: float
+    seq: int
+    message: can.Message = field(compare=False)
+
+
+class MockMotorBus:
+    """A thread answering on `bus` for `motors`, like drives on a real bus.
+
+    Every valid frame addressed to a motor advances the motors to the clock's time, is applied,
+    and gets one feedback frame back (on the motor's feedback id), unless a fault says otherwise.
+    Call `start()` / `stop()` (or use it as a context manager). Thread-safe fault setters.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        motors: Sequence[MockMotor],
+        clock: Clock = time.monotonic,
+        seed: int = 0,
+        poll_s: float = 0.01,
+    ) -> None:
+        self.bus = bus
+        self.motors = {m.motor_id: m for m in motors}
+        self.clock = clock
+        self.poll_s = poll_s
+        self.stats = MockBusStats()
+        self.faults = {m.motor_id: MotorFaults() for m in motors}
+        self._bus_off = False
+        self._rng = np.random.default_rng(seed)
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._pending: list[_Scheduled] = []
+        self._seq = itertools.count()
+        self._last_step_s = clock()
+
+    # --- lifecycle -----------------------------------------------------------------------------
+    def start(self) -> MockMotorBus:
+        """Start the answering thread (idempotent)."""
+        if self._thread is None or not self._thread.is_alive():
+            self._stop.clear()
+            self._last_step_s = self.clock()
+            self._thread = threading.Thread(target=self._run, name="mock-motor-bus", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the thread (the bus stays open; its owner shuts it down)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+
+    def __enter__(self) -> MockMotorBus:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # --- fault injection -----------------------------------------------------------------------
+    def _fault(self, motor_id: int) -> MotorFaults:
+        if motor_id not in self.faults:
+            raise KeyError(f"no mock motor with id {motor_id}; motors: {sorted(self.faults)}")
+        return self.faults[motor_id]
+
+    def set_silent(self, motor_id: int, silent: bool = True) -> None:
+        """The motor stops (or resumes) answering; it still follows commands."""
+        with self._lock:
+            self._fault(motor_id).silent = silent
+
+    def set_delay(self, motor_id: int, delay_s: float) -> None:
+        """Each answer of the motor leaves `delay_s` seconds after its command."""
+        with self._lock:
+            self._fault(motor_id).delay_s = float(delay_s)
+
+    def set_corrupt(self, motor_id: int, corrupt: bool = True) -> None:
+        """The motor's answers become truncated frames with random content (seeded)."""
+        with self._lock:
+            self._fault(motor_id).corrupt = corrupt
+
+    def inject_over_temperature(self, motor_id: int) -> None:
+        """The motor overheats: reports the family's over-temperature error and disables itself."""
+        with self._lock:
+            self._fault(motor_id)
+            self.motors[motor_id].inject_over_temperature()
+
+    def set_bus_off(self, off: bool = True) -> None:
+        """Bus-off: no motor receives or answers anything until cleared."""
+        with self._lock:
+            self._bus_off = off
+
+    def clear_faults(self) -> None:
+        """Remove every injected fault (motors with an error must be enabled again)."""
+        with self._lock:
+            self._bus_off = False
+            for motor_id, motor in self.motors.items():
+                self.faults[motor_id] = MotorFaults()
+                motor.clear_error()
+
+    # --- simulation ------------------------------------------------------------------------------
+    def advance(self) -> None:
+        """Step every motor to the clock's current time."""
+        with self._lock:
+            now = self.clock()
+            dt = now - self._last_step_s
+            self._last_step_s = now
+            for motor in self.motors.values():
+                motor.step(dt)
+
+    def joint_order_positions(self, ids: Sequence[int]) -> np.ndarray:
+        """Motor positions [rad] for `ids` (advanced to now)."""
+        self.advance()
+        with self._lock:
+            return np.array([self.motors[i].position_rad for i in ids], dtype=np.float64)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._flush_due()
+            try:
+                msg = self.bus.recv(timeout=self._recv_timeout())
+            except can.CanError:
+                if self._stop.is_set():
+                    return
+                continue
+            if msg is not None:
+                self._on_message(msg)
+
+    def _recv_timeout(self) -> float:
+        with self._lock:
+            if not self._pending:
+                return self.poll_s
+            return min(self.poll_s, max(0.0, self._pending[0].due_s - self.clock()))
+
+    def _on_message(self, msg: can.Message) -> None:
+        with self._lock:
+            if self._bus_off or msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+                return
+            motor = self.motors.get(msg.arbitration_id)
+            if motor is None:
+                return
+            self.stats.frames_received += 1
+            self.advance()
+            try:
+                motor.handle(bytes(msg.data))
+            except FrameError:
+                self.stats.invalid_frames += 1
+                return
+            faults = self.faults[motor.motor_id]
+            if faults.silent:
+                return
+            payload = self._corrupted(motor) if faults.corrupt else motor.feedback_payload()
+            reply = can.Message(arbitration_id=motor.feedback_id, data=payload, is_extended_id=False)
+            heapq.heappush(self._pending, _Scheduled(self.clock() + faults.delay_s, next(self._seq), reply))
+        self._flush_due()
+
+    def _corrupted(self, motor: MockMotor) -> bytes:
+        good = motor.feedback_payload()
+        shortest = min(motor.codec.layout.lengths) if hasattr(motor.codec, "layout") else len(good)
+        length = int(self._rng.integers(0, shortest))
+        return bytes(self._rng.integers(0, 256, size=length, dtype=np.uint8).tolist())
+
+    def _flush_due(self) -> None:
+        while True:
+            with self._lock:
+                if not self._pending or self._pending[0].due_s > self.clock() or self._bus_off:
+                    if self._bus_off:
+                        self._pending.clear()
+                    return
+                item = heapq.heappop(self._pending)
+            try:
+                self.bus.send(item.message)
+                self.stats.frames_sent += 1
+            except can.CanError:
+                self.stats.send_errors += 1
+
+
+def unique_channel(prefix: str = "reach-stack-mock") -> str:
+    """A virtual-bus channel name no other bus uses (isolates tests and mock arms)."""
+    return f"{prefix}-{uuid.uuid4().hex[:12]}"
+
+
+class MockArm:
+    """One simulated motor per joint of `description`, answering on a CAN bus.
+
+    Motors start at the home pose. `channel` is where a CanArm connects (same `interface`).
+    With a `plant`, `camera` renders the motors' actual joint positions (hal.camera.SimCamera).
+    `bus` gives direct access to fault injection (MockMotorBus).
+    """
+
+    def __init__(
+        self,
+        description: RobotDescription,
+        joint_map: JointMap | None = None,
+        plant: Plant | None = None,
+        interface: str = "virtual",
+        channel: str | None = None,
+        clock: Clock = time.monotonic,
+        motor_config: MockMotorConfig | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.description = description
+        self.joint_map = joint_map or JointMap.default_for(description)
+        self.joint_map.check_fits(description)
+        self.interface = interface
+        self.channel = channel if channel is not None else unique_channel()
+        self.plant = plant
+        self._plant_lock = threading.Lock()
+        home_motor, _ = self.joint_map.to_motor(description.home, np.zeros(description.n_joints))
+        self.motors = [
+            MockMotor(j.motor_id, j.motor_model, j.feedback_id, self.joint_map.codec, float(p), motor_config)
+            for j, p in zip(self.joint_map.joints, home_motor, strict=True)
+        ]
+        self._can_bus = open_bus(interface=interface, channel=self.channel)
+        self.bus = MockMotorBus(self._can_bus, self.motors, clock=clock, seed=seed)
+        self._camera: SimCamera | None = None
+
+    @property
+    def camera(self) -> SimCamera | None:
+        """A SimCamera rendering the plant at the motors' actual positions (None without a plant)."""
+        if self.plant is not None and self._camera is None:
+            from hal.camera import SimCamera
+
+            self._camera = SimCamera(self.render, name="can-mock")
+        return self._camera
+
+    def start(self) -> MockArm:
+        """Start answering on the bus."""
+        self.bus.start()
+        return self
+
+    def close(self) -> None:
+        """Stop the motors' thread and release the bus (idempotent)."""
+        self.bus.stop()
+        self._can_bus.shutdown()
+
+    def __enter__(self) -> MockArm:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def joint_positions(self) -> np.ndarray:
+        """Actual joint positions [rad] of the motors, through the joint map."""
+        motor = self.bus.joint_order_positions(self.joint_map.motor_ids)
+        q, _ = self.joint_map.to_joint(motor, np.zeros_like(motor))
+        return q
+
+    def render(self) -> np.ndarray:
+        """Push the actual joint positions to the plant and render it (H x W x 3 uint8)."""
+        if self.plant is None:
+            raise CanError("this MockArm has no plant; pass plant=... to render a camera")
+        q = self.joint_positions()
+        with self._plant_lock:
+            self.plant.set_joint_positions(q)
+            return self.plant.render()

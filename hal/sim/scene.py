@@ -1,0 +1,307 @@
+"""The pybullet world of the sim backend: one arm, a floor, target spheres and a fixed camera.
+
+DIRECT mode (no GUI), TinyRenderer, no shadows and no segmentation mask, so an 84x84
+frame of primitive shapes costs about a millisecond. The scene is also the "plant"
+of the mock CAN arm: `set_joint_positions()` + `render()` is all the mock needs.
+Lengths in metres, angles in radians.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from hal.errors import HalError
+from hal.sim.quiet import connect_direct, disconnect, p
+from robots.description import RobotDescription
+from robots.urdf import urdf_file
+from robots.workspace import ee_positions, wrist_centre_reach_m
+
+Vec3 = tuple[float, float, float]
+RGBA = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """A pinhole camera. `eye_m`/`look_at_m` None: framed from the robot's reach."""
+
+    width_px: int = 84
+    height_px: int = 84
+    eye_m: Vec3 | None = None
+    look_at_m: Vec3 | None = None
+    up: Vec3 = (0.0, 0.0, 1.0)
+    fov_deg: float = 45.0
+    near_m: float = 0.05
+    far_m: float = 8.0
+
+
+@dataclass(frozen=True)
+class LightConfig:
+    """TinyRenderer light: direction (towards the light), colour and Phong coefficients."""
+
+    direction: Vec3 = (0.6, -0.8, 1.5)
+    color: Vec3 = (1.0, 1.0, 1.0)
+    ambient: float = 0.55
+    diffuse: float = 0.55
+    specular: float = 0.05
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """What is in the world besides the arm, and how it looks."""
+
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    light: LightConfig = field(default_factory=LightConfig)
+    n_targets: int = 1
+    target_radius_m: float = 0.05
+    target_rgba: RGBA = (1.0, 0.95, 0.2, 1.0)
+    robot_rgba: RGBA | None = (0.25, 0.3, 0.45, 1.0)
+    floor_rgba: RGBA = (0.42, 0.42, 0.42, 1.0)
+    floor_half_extent_m: float = 2.5
+    gravity_m_s2: float = 9.81
+
+
+def default_camera_pose(desc: RobotDescription) -> tuple[Vec3, Vec3]:
+    """Eye and look-at points that frame the arm's working region, scaled by its reach.
+
+    The camera looks at a point between the base axis and the home end-effector position,
+    from the front-right and above, at 1.8 reaches: the policy's target region fills most of
+    an 84x84 frame (about pixels 10..70 on both axes for the catalogue arms) and the oblique
+    view gives depth cues (height over the floor, position relative to the arm).
+    """
+    reach = wrist_centre_reach_m(desc)
+    home_ee = ee_positions(desc, desc.home[None])[0]
+    look_at = np.array([0.75 * home_ee[0], 0.6 * home_ee[1], home_ee[2]])
+    direction = np.array([1.2, -1.0, 1.0]) / np.linalg.norm([1.2, -1.0, 1.0])
+    eye = look_at + 1.8 * reach * direction
+    return tuple(float(x) for x in eye), tuple(float(x) for x in look_at)
+
+
+class SimScene:
+    """A pybullet client holding one arm, a floor, targets and a camera."""
+
+    def __init__(self, description: RobotDescription, config: SceneConfig | None = None) -> None:
+        self.config = config or SceneConfig()
+        self.description = description
+        self._client = connect_direct()
+        if self._client < 0:
+            raise HalError("pybullet could not start a DIRECT client")
+        p.setGravity(0, 0, -self.config.gravity_m_s2, physicsClientId=self._client)
+        self._floor = self._make_floor()
+        self._robot = -1
+        self._load_robot(description)
+        self._targets = [self._make_target() for _ in range(self.config.n_targets)]
+        self._target_positions = np.zeros((self.config.n_targets, 3))
+        self._view: list[float] = []
+        self._projection: list[float] = []
+        self.set_camera(self.config.camera)
+
+    # ------------------------------------------------------------------ building
+    def _make_floor(self) -> int:
+        half = self.config.floor_half_extent_m
+        extents = [half, half, 0.01]
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=extents, physicsClientId=self._client)
+        vis = p.createVisualShape(
+            p.GEOM_BOX, halfExtents=extents, rgbaColor=self.config.floor_rgba, physicsClientId=self._client
+        )
+        return p.createMultiBody(0, col, vis, basePosition=[0, 0, -0.01], physicsClientId=self._client)
+
+    def _make_target(self) -> int:
+        vis = p.createVisualShape(
+            p.GEOM_SPHERE, radius=self.config.target_radius_m, rgbaColor=self.config.target_rgba,
+            physicsClientId=self._client,
+        )
+        # visual only: targets never collide with the arm (the paper's "no collisions")
+        return p.createMultiBody(0, -1, vis, basePosition=[0, 0, -1], physicsClientId=self._client)
+
+    def _load_robot(self, description: RobotDescription) -> None:
+        if self._robot >= 0:
+            p.removeBody(self._robot, physicsClientId=self._client)
+        self.description = description
+        self._robot = p.loadURDF(
+            str(urdf_file(description)), useFixedBase=True, physicsClientId=self._client,
+            flags=p.URDF_USE_INERTIA_FROM_FILE,
+        )
+        names = {}
+        ee_index = -1
+        for j in range(p.getNumJoints(self._robot, physicsClientId=self._client)):
+            info = p.getJointInfo(self._robot, j, physicsClientId=self._client)
+            names[info[1].decode()] = j
+            if info[12].decode() == description.ee_frame:
+                ee_index = j
+        missing = [n for n in description.joint_names if n not in names]
+        if missing or ee_index < 0:
+            raise HalError(
+                f"URDF of '{description.name}' lacks joints {missing} or ee link '{description.ee_frame}'"
+            )
+        self._joint_ids = [names[n] for n in description.joint_names]
+        self._ee_index = ee_index
+        for j in self._joint_ids:  # disable the default velocity motors: we drive explicitly
+            p.setJointMotorControl2(self._robot, j, p.VELOCITY_CONTROL, force=0, physicsClientId=self._client)
+        if self.config.robot_rgba is not None:
+            self.set_robot_color(self.config.robot_rgba)
+        self.set_joint_positions(description.home)
+
+    def rebuild(self, description: RobotDescription) -> None:
+        """Swap in another arm (e.g. a scaled one), keeping floor, targets and camera."""
+        self._load_robot(description)
+        if self.config.camera.eye_m is None:
+            self.set_camera(self.config.camera)
+
+    # ------------------------------------------------------------------ joints
+    def set_joint_positions(self, q_rad: np.ndarray) -> None:
+        """Teleport the joints to `q_rad` with zero velocity (kinematic path)."""
+        for j, q in zip(self._joint_ids, np.asarray(q_rad, dtype=float), strict=True):
+            p.resetJointState(self._robot, j, float(q), 0.0, physicsClientId=self._client)
+
+    def set_position_targets(self, q_rad: np.ndarray, qd_rad_s: np.ndarray, force_n_m: float = 500.0) -> None:
+        """Position-control set-points for the dynamic path (applied at the next `step()`)."""
+        p.setJointMotorControlArray(
+            self._robot, self._joint_ids, p.POSITION_CONTROL,
+            targetPositions=[float(x) for x in q_rad], targetVelocities=[float(x) for x in qd_rad_s],
+            forces=[force_n_m] * len(self._joint_ids), physicsClientId=self._client,
+        )
+
+    def step(self, dt_s: float) -> None:
+        """Advance the physics by `dt_s` seconds."""
+        p.setTimeStep(dt_s, physicsClientId=self._client)
+        p.stepSimulation(physicsClientId=self._client)
+
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Measured joint positions [rad] and velocities [rad/s]."""
+        states = p.getJointStates(self._robot, self._joint_ids, physicsClientId=self._client)
+        return np.array([s[0] for s in states]), np.array([s[1] for s in states])
+
+    # ------------------------------------------------------------------ privileged (sim-only)
+    def ee_position(self) -> np.ndarray:
+        """End-effector position in the world [m] (privileged: the sim knows it exactly)."""
+        state = p.getLinkState(
+            self._robot, self._ee_index, computeForwardKinematics=True, physicsClientId=self._client
+        )
+        return np.array(state[4])
+
+    def set_targets(self, positions_m: np.ndarray) -> None:
+        """Place the target spheres; `positions_m` has shape (n_targets, 3)."""
+        positions = np.asarray(positions_m, dtype=float).reshape(-1, 3)
+        if positions.shape[0] != len(self._targets):
+            raise HalError(f"scene has {len(self._targets)} targets, got {positions.shape[0]} positions")
+        for body, pos in zip(self._targets, positions, strict=True):
+            p.resetBasePositionAndOrientation(body, pos.tolist(), [0, 0, 0, 1], physicsClientId=self._client)
+        self._target_positions = positions.copy()
+
+    @property
+    def target_positions(self) -> np.ndarray:
+        """Target centres [m], shape (n_targets, 3)."""
+        return self._target_positions.copy()
+
+    def distance_to_closest_target(self) -> float:
+        """Euclidean distance from the end effector to the closest target centre [m]."""
+        return float(np.min(np.linalg.norm(self._target_positions - self.ee_position(), axis=1)))
+
+    def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """End-effector position [m] and orientation quaternion (x, y, z, w) in the world (privileged)."""
+        state = p.getLinkState(
+            self._robot, self._ee_index, computeForwardKinematics=True, physicsClientId=self._client
+        )
+        return np.array(state[4]), np.array(state[5])
+
+    # ------------------------------------------------------------------ props (visual-only bodies)
+    def add_textured_quad(self, half_width_m: float, half_height_m: float, texture_path: str) -> int:
+        """A visual-only flat rectangle in its body's x-y plane (normal +z), the whole image
+        `texture_path` stretched over it (u along +x, v along +y). Returns the body id."""
+        hx, hy = float(half_width_m), float(half_height_m)
+        vis = p.createVisualShape(
+            p.GEOM_MESH, vertices=[[-hx, -hy, 0], [hx, -hy, 0], [hx, hy, 0], [-hx, hy, 0]],
+            indices=[0, 1, 2, 0, 2, 3], uvs=[[0, 0], [1, 0], [1, 1], [0, 1]], normals=[[0, 0, 1]] * 4,
+            rgbaColor=[1, 1, 1, 1], physicsClientId=self._client,
+        )
+        body = p.createMultiBody(0, -1, vis, basePosition=[0, 0, -1], physicsClientId=self._client)
+        texture = p.loadTexture(str(texture_path), physicsClientId=self._client)
+        if texture < 0:
+            raise HalError(f"pybullet could not load the texture '{texture_path}' (use a PNG file)")
+        p.changeVisualShape(body, -1, textureUniqueId=texture, physicsClientId=self._client)
+        return body
+
+    def add_visual_sphere(self, radius_m: float, rgba: RGBA) -> int:
+        """A visual-only sphere (no collision); returns the body id."""
+        vis = p.createVisualShape(p.GEOM_SPHERE, radius=float(radius_m), rgbaColor=list(rgba),
+                                  physicsClientId=self._client)
+        return p.createMultiBody(0, -1, vis, basePosition=[0, 0, -1], physicsClientId=self._client)
+
+    def set_body_pose(self, body: int, position_m: np.ndarray,
+                      orientation_xyzw: np.ndarray | tuple[float, ...] = (0.0, 0.0, 0.0, 1.0)) -> None:
+        """Place a body made by `add_*` (position [m], quaternion x, y, z, w)."""
+        p.resetBasePositionAndOrientation(
+            body, [float(x) for x in position_m], [float(x) for x in orientation_xyzw],
+            physicsClientId=self._client,
+        )
+
+    # ------------------------------------------------------------------ camera and looks
+    def set_camera(self, camera: CameraConfig) -> None:
+        """Set the camera (pose derived from the arm's reach where not given)."""
+        eye, look_at = camera.eye_m, camera.look_at_m
+        if eye is None or look_at is None:
+            d_eye, d_look = default_camera_pose(self.description)
+            eye, look_at = eye or d_eye, look_at or d_look
+        self.camera = replace(camera, eye_m=tuple(eye), look_at_m=tuple(look_at))
+        self._view = p.computeViewMatrix(list(eye), list(look_at), list(camera.up), physicsClientId=self._client)
+        self._projection = p.computeProjectionMatrixFOV(
+            camera.fov_deg, camera.width_px / camera.height_px, camera.near_m, camera.far_m,
+            physicsClientId=self._client,
+        )
+
+    def jitter_camera(self, rng: np.random.Generator, eye_std_m: float = 0.02, look_std_m: float = 0.02) -> None:
+        """Randomise the camera pose around the configured one (domain randomisation)."""
+        base_eye, base_look = default_camera_pose(self.description)
+        eye = np.asarray(self.config.camera.eye_m or base_eye) + rng.normal(0, eye_std_m, 3)
+        look = np.asarray(self.config.camera.look_at_m or base_look) + rng.normal(0, look_std_m, 3)
+        self.set_camera(replace(self.config.camera, eye_m=tuple(eye), look_at_m=tuple(look)))
+
+    def set_robot_color(self, rgba: RGBA) -> None:
+        """Colour every link of the arm."""
+        for link in range(-1, p.getNumJoints(self._robot, physicsClientId=self._client)):
+            p.changeVisualShape(self._robot, link, rgbaColor=list(rgba), physicsClientId=self._client)
+
+    def set_target_color(self, rgba: RGBA) -> None:
+        """Colour every target sphere."""
+        for body in self._targets:
+            p.changeVisualShape(body, -1, rgbaColor=list(rgba), physicsClientId=self._client)
+
+    def set_floor_color(self, rgba: RGBA) -> None:
+        """Colour the floor."""
+        p.changeVisualShape(self._floor, -1, rgbaColor=list(rgba), physicsClientId=self._client)
+
+    def set_light(self, light: LightConfig) -> None:
+        """Replace the light used by the next renders."""
+        self.config = replace(self.config, light=light)
+
+    def render(self, width_px: int | None = None, height_px: int | None = None) -> np.ndarray:
+        """What the camera sees: H x W x 3 uint8 RGB (TinyRenderer, no shadow, no mask)."""
+        cam = self.camera
+        w, h = width_px or cam.width_px, height_px or cam.height_px
+        projection = self._projection
+        if (w, h) != (cam.width_px, cam.height_px):
+            projection = p.computeProjectionMatrixFOV(
+                cam.fov_deg, w / h, cam.near_m, cam.far_m, physicsClientId=self._client
+            )
+        light = self.config.light
+        _, _, rgba, _, _ = p.getCameraImage(
+            w, h, self._view, projection, lightDirection=list(light.direction), lightColor=list(light.color),
+            lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse,
+            lightSpecularCoeff=light.specular, shadow=0, renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self._client,
+        )
+        return np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
+
+    # ------------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        """Disconnect the pybullet client (idempotent)."""
+        if self._client >= 0:
+            disconnect(self._client)
+            self._client = -1
+
+    def __del__(self) -> None:  # best effort: pybullet clients are process resources
+        with contextlib.suppress(Exception):  # interpreter shutdown may have torn pybullet down
+            self.close()

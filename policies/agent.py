@@ -1,0 +1,251 @@
+"""`DQNAgent`: online and target Q-networks, replay, Double DQN n-step targets, epsilon-greedy.
+
+One update (`update`): sample a batch, target `y = R + discount * Q_target(s', a*)` with
+`a* = argmax_a Q_online(s', a)` (Double DQN; plain DQN takes the target net's max), Huber loss
+(smooth_l1) on `Q_online(s, a)`, Adam, global gradient-norm clipping; the target net is copied
+every `target_update_interval` updates (or Polyak-averaged after each update when tau < 1).
+
+Cadence (`observe`): once the buffer holds `learning_starts` transitions, every `train_freq`
+env steps owe `gradient_steps` updates; `update_mode="steps"` runs them at once,
+`"episode"` defers them to the next episode end (the paper updates after each episode).
+
+A NaN/inf loss, Q-value or gradient norm raises NonFiniteError *before* the optimizer step, so
+the weights stay those of the last good update.
+
+Speed (2 CPU cores, see `reach-stack bench updates`): channels_last halves the update time of
+DRL1; acting runs under torch.inference_mode.
+"""
+
+from __future__ import annotations
+
+import copy
+import random
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from policies.errors import NonFiniteError, PolicyError
+from policies.networks import QNetwork, get_network
+from policies.observation import check_observation_batch
+from policies.presets import AgentConfig
+from policies.replay import Batch, ReplayBuffer
+
+
+def linear_epsilon(step: int, start: float, end: float, decay_steps: int) -> float:
+    """Epsilon at env `step`: linear from `start` to `end` over `decay_steps`, then `end`."""
+    if decay_steps <= 0 or step >= decay_steps:
+        return end
+    return start + (end - start) * max(step, 0) / decay_steps
+
+
+class DQNAgent:
+    """A DQN agent for `n_actions` discrete actions over `(4, 84, 84)` uint8 observations.
+
+    seed: the one seed of the agent's randomness (network init, exploration, replay sampling).
+    num_envs: replay streams, one per vectorised env (`observe_batch`).
+    Calls torch.set_num_threads(config.num_threads) unless that is None (a process-wide setting).
+    """
+
+    def __init__(self, config: AgentConfig, n_actions: int, *, seed: int = 0, num_envs: int = 1) -> None:
+        self.config = config
+        self.n_actions = n_actions
+        if config.num_threads is not None:
+            torch.set_num_threads(config.num_threads)
+        init_seq, explore_seq, replay_seq = np.random.SeedSequence(seed).spawn(3)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(init_seq.generate_state(1)[0]))
+            self.online: QNetwork = get_network(config.network, n_actions)
+        self._memory_format = torch.channels_last if config.channels_last else torch.contiguous_format
+        self.online.to(memory_format=self._memory_format)
+        self.target: QNetwork = copy.deepcopy(self.online).requires_grad_(False)
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr, eps=config.adam_eps,
+                                          fused=True)
+        self.explore_rng = np.random.default_rng(explore_seq)
+        self.replay = ReplayBuffer(config.replay_capacity, n_step=config.n_step, gamma=config.gamma,
+                                   num_envs=num_envs, rng=np.random.default_rng(replay_seq))
+        self.env_steps = 0
+        self.updates = 0
+        self.episodes = 0
+        self._steps_since_owed = 0
+        self._owed_updates = 0
+
+    # -- acting --------------------------------------------------------------------------------
+
+    def epsilon(self, step: int) -> float:
+        """Exploration probability at env `step` (the config's linear schedule)."""
+        c = self.config
+        return linear_epsilon(step, c.epsilon_start, c.epsilon_end, c.epsilon_decay_steps)
+
+    def q_values(self, obs: np.ndarray) -> np.ndarray:
+        """Online-network Q-values `(B, n_actions)` for `(4, 84, 84)` or `(B, 4, 84, 84)` uint8 obs.
+
+        Raises ObservationError for bad input, NonFiniteError for NaN/inf outputs.
+        """
+        batch = torch.from_numpy(check_observation_batch(obs)).contiguous(memory_format=self._memory_format)
+        with torch.inference_mode():
+            q = self.online(batch)
+        if not torch.isfinite(q).all():
+            raise NonFiniteError(
+                "the policy network produced NaN/inf Q-values; reload the last good checkpoint")
+        return q.numpy()
+
+    def act(self, obs: np.ndarray, step: int, greedy: bool = False) -> int:
+        """An epsilon-greedy action for one `(4, 84, 84)` observation (greedy=True: no exploration)."""
+        return int(self.act_batch(obs[None] if np.ndim(obs) == 3 else obs, step, greedy)[0])
+
+    def act_batch(self, obs: np.ndarray, step: int, greedy: bool = False) -> np.ndarray:
+        """Epsilon-greedy actions int64 `(B,)` for a `(B, 4, 84, 84)` batch, epsilon at env `step`."""
+        n = len(obs)
+        explore = np.zeros(n, bool) if greedy else self.explore_rng.random(n) < self.epsilon(step)
+        random_actions = self.explore_rng.integers(0, self.n_actions, size=n) if explore.any() else None
+        actions = np.empty(n, dtype=np.int64)
+        if not explore.all():
+            actions[~explore] = self.q_values(np.asarray(obs)[~explore]).argmax(axis=1)
+        if random_actions is not None:
+            actions[explore] = random_actions[explore]
+        return actions
+
+    # -- learning ------------------------------------------------------------------------------
+
+    def observe(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray,
+                terminated: bool, truncated: bool, env_index: int = 0) -> list[dict[str, float]]:
+        """Store one env step and run the updates the cadence calls for; returns their stats."""
+        self.replay.add(obs, action, reward, next_obs, terminated, truncated, env_index)
+        ended = bool(terminated or truncated)
+        self._count_step(ended)
+        return self._pay_updates(ended)
+
+    def observe_batch(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
+                      next_obs: np.ndarray, terminated: np.ndarray, truncated: np.ndarray
+                      ) -> list[dict[str, float]]:
+        """`observe` for one step of `num_envs` vectorised envs (row i is env i)."""
+        ended_any = False
+        for i in range(len(obs)):
+            self.replay.add(obs[i], int(actions[i]), float(rewards[i]), next_obs[i],
+                            bool(terminated[i]), bool(truncated[i]), env_index=i)
+            ended = bool(terminated[i] or truncated[i])
+            ended_any |= ended
+            self._count_step(ended)
+        return self._pay_updates(ended_any)
+
+    def _count_step(self, episode_ended: bool) -> None:
+        c = self.config
+        self.env_steps += 1
+        self.episodes += int(episode_ended)
+        if len(self.replay) >= max(c.learning_starts, c.batch_size):
+            self._steps_since_owed += 1
+            if self._steps_since_owed >= c.train_freq:
+                self._steps_since_owed = 0
+                self._owed_updates += c.gradient_steps
+
+    def _pay_updates(self, episode_ended: bool) -> list[dict[str, float]]:
+        if self.config.update_mode == "episode" and not episode_ended:
+            return []
+        stats = []
+        while self._owed_updates > 0:
+            stats.append(self.update())
+            self._owed_updates -= 1
+        return stats
+
+    def update(self) -> dict[str, float]:
+        """One gradient step on a sampled batch; returns loss, q_mean and grad_norm.
+
+        Raises NonFiniteError (weights untouched) for a NaN/inf loss, Q-value or gradient norm,
+        ReplayError when the buffer holds no sampleable transition.
+        """
+        batch = self.replay.sample(self.config.batch_size)
+        loss, q = self._loss(batch)
+        if not (torch.isfinite(loss) and torch.isfinite(q).all()):
+            raise NonFiniteError(
+                f"non-finite loss ({loss.item()}) or Q-values at update {self.updates}; training stopped, "
+                "the last saved checkpoint is the last good one (lower lr or check the rewards)"
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.config.max_grad_norm)
+        if not torch.isfinite(grad_norm):
+            raise NonFiniteError(f"non-finite gradient norm at update {self.updates}; training stopped")
+        self.optimizer.step()
+        self.updates += 1
+        self._update_target()
+        return {"loss": loss.item(), "q_mean": q.mean().item(), "grad_norm": grad_norm.item()}
+
+    def _loss(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Huber loss of Q_online(s, a) against the (Double) DQN n-step target, and Q_online(s)."""
+        fmt, bf16 = self._memory_format, self.config.bf16_autocast
+        obs = batch.obs.contiguous(memory_format=fmt)
+        next_obs = batch.next_obs.contiguous(memory_format=fmt)
+        with torch.no_grad():
+            next_q_target = self.target(next_obs, bf16)
+            if self.config.double_dqn:
+                best = self.online(next_obs, bf16).argmax(dim=1, keepdim=True)
+                next_value = next_q_target.gather(1, best).squeeze(1)
+            else:
+                next_value = next_q_target.max(dim=1).values
+            target = batch.returns + batch.discounts * next_value
+        q = self.online(obs, bf16)
+        q_taken = q.gather(1, batch.actions[:, None]).squeeze(1)
+        return F.smooth_l1_loss(q_taken, target, beta=self.config.huber_delta), q.detach()
+
+    def _update_target(self) -> None:
+        c = self.config
+        if c.tau < 1.0:
+            with torch.no_grad():
+                for t, o in zip(self.target.parameters(), self.online.parameters(), strict=True):
+                    t.lerp_(o, c.tau)
+        elif self.updates % c.target_update_interval == 0:
+            self.sync_target()
+
+    def sync_target(self) -> None:
+        """Copy the online weights into the target network."""
+        self.target.load_state_dict(self.online.state_dict())
+
+    # -- state ---------------------------------------------------------------------------------
+
+    def training_state(self) -> dict[str, Any]:
+        """Everything but the replay data needed to resume bit-identically (tensors, plain types)."""
+        np_global = np.random.get_state(legacy=False)
+        return {
+            "online": self.online.state_dict(),
+            "target": self.target.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "config": self.config.to_dict(),
+            "n_actions": self.n_actions,
+            "counters": {"env_steps": self.env_steps, "updates": self.updates, "episodes": self.episodes,
+                         "steps_since_owed": self._steps_since_owed, "owed_updates": self._owed_updates},
+            "rng": {
+                "explore": self.explore_rng.bit_generator.state,
+                "replay": self.replay.rng.bit_generator.state,
+                "numpy_global": {**np_global, "state": {"key": np_global["state"]["key"].tolist(),
+                                                        "pos": int(np_global["state"]["pos"])}},
+                "python": random.getstate(),
+                "torch": torch.get_rng_state(),
+            },
+        }
+
+    def load_training_state(self, state: dict[str, Any]) -> None:
+        """Restore `training_state()` output. Raises PolicyError if it is for another setup."""
+        if state["n_actions"] != self.n_actions or state["config"] != self.config.to_dict():
+            raise PolicyError(
+                "training state is for another agent setup (config or n_actions differ); "
+                "resume with the run's saved config"
+            )
+        self.online.load_state_dict(state["online"])
+        self.target.load_state_dict(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        counters = state["counters"]
+        self.env_steps, self.updates, self.episodes = (counters["env_steps"], counters["updates"],
+                                                       counters["episodes"])
+        self._steps_since_owed = counters["steps_since_owed"]
+        self._owed_updates = counters["owed_updates"]
+        rng = state["rng"]
+        self.explore_rng.bit_generator.state = rng["explore"]
+        self.replay.rng.bit_generator.state = rng["replay"]
+        np_global = dict(rng["numpy_global"])
+        np_global["state"] = {"key": np.asarray(np_global["state"]["key"], dtype=np.uint32),
+                              "pos": np_global["state"]["pos"]}
+        np.random.set_state(np_global)
+        random.setstate(rng["python"])
+        torch.set_rng_state(rng["torch"])

@@ -1,0 +1,93 @@
+"""The paper's two Q-networks (Table 1, DRL1 and DRL2) and a registry by name.
+
+Both take a stack of 4 grayscale 84x84 frames as uint8 `(B, 4, 84, 84)` and scale it by 1/255
+inside `forward`, so the replay buffer and the camera pipeline never hold float copies.
+
+Layers follow Table 1 of the paper exactly (kernel, stride, filters, ReLU, fc width), except the
+output layer: Table 1 lists 18 ReLU units, which is the Atari action count of the DQN the paper
+builds on, and a ReLU cannot output the negative Q-values that the +-1 reward produces. Here the
+head is one *linear* unit per action of the chosen action set (6 for the paper's set).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import nn
+
+from policies.errors import ConfigError, UnknownNetworkError
+from policies.observation import OBSERVATION_SPEC
+
+PIXEL_SCALE = 1.0 / 255.0
+
+
+class QNetwork(nn.Module):
+    """A conv trunk, one hidden fc layer and a linear output: uint8 `(B, 4, 84, 84)` -> float32 Q.
+
+    `forward(obs, bf16_autocast=True)` runs the trunk and hidden layer under CPU bfloat16 autocast;
+    the output layer always runs in float32, so Q-values keep full precision for argmax and loss.
+    """
+
+    def __init__(self, trunk: nn.Sequential, trunk_features: int, hidden: int, n_actions: int) -> None:
+        super().__init__()
+        if n_actions < 1:
+            raise ConfigError(f"n_actions must be >= 1, got {n_actions}")
+        self.n_actions = n_actions
+        self.trunk = trunk
+        self.hidden = nn.Sequential(nn.Flatten(), nn.Linear(trunk_features, hidden), nn.ReLU())
+        self.out = nn.Linear(hidden, n_actions)  # linear: Q-values may be negative (module docstring)
+
+    def forward(self, obs: torch.Tensor, bf16_autocast: bool = False) -> torch.Tensor:
+        """Q-values `(B, n_actions)` float32 for a batch of uint8 (or float 0..255) observations."""
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16_autocast):
+            features = self.hidden(self.trunk(obs.float() * PIXEL_SCALE))
+        return self.out(features.float())
+
+
+def _drl1(n_actions: int) -> QNetwork:
+    """Table 1, smaller network: conv 8x8/4 32 -> conv 4x4/2 64 -> fc 256 -> n_actions."""
+    channels = OBSERVATION_SPEC.frames
+    trunk = nn.Sequential(
+        nn.Conv2d(channels, 32, kernel_size=8, stride=4), nn.ReLU(),  # 20x20x32
+        nn.Conv2d(32, 64, kernel_size=4, stride=2), nn.ReLU(),  # 9x9x64
+    )
+    return QNetwork(trunk, 9 * 9 * 64, 256, n_actions)
+
+
+def _drl2(n_actions: int) -> QNetwork:
+    """Table 1, larger network: conv 8x8/4 32 -> 4x4/2 64 -> 3x3/1 64 -> fc 512 -> n_actions."""
+    channels = OBSERVATION_SPEC.frames
+    trunk = nn.Sequential(
+        nn.Conv2d(channels, 32, kernel_size=8, stride=4), nn.ReLU(),  # 20x20x32
+        nn.Conv2d(32, 64, kernel_size=4, stride=2), nn.ReLU(),  # 9x9x64
+        nn.Conv2d(64, 64, kernel_size=3, stride=1), nn.ReLU(),  # 7x7x64
+    )
+    return QNetwork(trunk, 7 * 7 * 64, 512, n_actions)
+
+
+_REGISTRY: dict[str, Callable[[int], QNetwork]] = {"drl1": _drl1, "drl2": _drl2}
+
+
+def register_network(name: str, factory: Callable[[int], QNetwork]) -> None:
+    """Add a network factory `factory(n_actions) -> QNetwork` under `name`."""
+    _REGISTRY[name] = factory
+
+
+def list_networks() -> list[str]:
+    """The registered network names, sorted."""
+    return sorted(_REGISTRY)
+
+
+def get_network(name: str, n_actions: int) -> QNetwork:
+    """A freshly initialised network `name` with `n_actions` outputs.
+
+    Raises UnknownNetworkError (listing the valid names) and ConfigError for n_actions < 1.
+    """
+    try:
+        factory = _REGISTRY[name]
+    except KeyError:
+        raise UnknownNetworkError(
+            f"unknown network {name!r}; choose one of: {', '.join(list_networks())}"
+        ) from None
+    return factory(n_actions)

@@ -1,0 +1,125 @@
+"""`AgentConfig` (every DQN hyper-parameter, with units) and the preset registry.
+
+Presets:
+- `paper`: as the paper describes it: epsilon fixed at 0.1, gamma 0.95, the network updated after
+  each (75-step) episode, plain DQN targets. What the paper does not say is taken from the DQN it
+  builds on (Mnih et al. 2015, its ref. [4]) where that fits a short run, and documented on the
+  field: batch 32, replay 100k frames, one gradient step per 4 env steps (deferred to the episode's
+  end here: ~19 per 75-step episode), Huber loss; Adam at lr 2.5e-4 (Mnih's RMSProp rate; Caffe's
+  solver is not stated); target sync every 1000 updates (Mnih: 10k, too slow for short runs);
+  learning starts after 1000 env steps.
+- `fast` (the default): a starting point for wall-clock learning speed on 2 CPU cores: Double
+  DQN, 3-step returns, epsilon 1.0 -> 0.05 over 10k env steps, updates every 4 env steps,
+  target sync every 250 updates (= 1000 env steps), bfloat16 autocast in updates (~30 % faster
+  on this machine's AMX-capable CPU; `reach-stack bench updates`). Tuned later on the real env.
+Override single fields with `dataclasses.replace(get_preset("fast"), lr=1e-4)`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any, Literal
+
+from policies.errors import ConfigError, UnknownPresetError
+from policies.networks import list_networks
+
+UpdateMode = Literal["steps", "episode"]
+UPDATE_MODES: tuple[str, ...] = ("steps", "episode")
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """All DQN hyper-parameters. Counts are env steps unless the name says updates.
+
+    Raises ConfigError (naming the field and its valid range) from the constructor.
+    """
+
+    network: str = "drl1"  # a name from policies.networks.list_networks()
+    gamma: float = 0.95  # discount per env step, in (0, 1]
+    n_step: int = 3  # steps summed in the return before bootstrapping (1 = plain DQN)
+    double_dqn: bool = True  # online net picks the next action, target net values it
+    lr: float = 2.5e-4  # Adam learning rate
+    adam_eps: float = 1e-8  # Adam epsilon
+    batch_size: int = 32  # transitions per gradient step
+    replay_capacity: int = 100_000  # frame slots (~ transitions; one frame of 7 kB each)
+    learning_starts: int = 1000  # transitions in the replay buffer before the first update
+    train_freq: int = 4  # env steps per `gradient_steps` updates
+    gradient_steps: int = 1  # updates per `train_freq` env steps
+    update_mode: UpdateMode = "steps"  # "steps": update as steps accrue; "episode": at each episode end
+    target_update_interval: int = 250  # updates between hard target syncs (tau = 1)
+    tau: float = 1.0  # 1: hard copy every interval; < 1: Polyak average after every update
+    max_grad_norm: float = 10.0  # global L2 gradient-norm clip
+    huber_delta: float = 1.0  # smooth_l1 beta: quadratic below, linear above (in Q units)
+    epsilon_start: float = 1.0  # exploration probability at env step 0
+    epsilon_end: float = 0.05  # exploration probability after the decay
+    epsilon_decay_steps: int = 10_000  # env steps of the linear decay (0: always epsilon_end)
+    num_threads: int | None = 2  # torch.set_num_threads at agent creation (None: leave as is)
+    channels_last: bool = True  # NHWC memory format for convolutions (faster on CPU, see bench)
+    bf16_autocast: bool = False  # updates: bfloat16 autocast of conv trunk + hidden fc (head stays fp32)
+
+    def __post_init__(self) -> None:
+        _check(self.network in list_networks(), "network", self.network,
+               f"one of {', '.join(list_networks())}")
+        _check(0.0 < self.gamma <= 1.0, "gamma", self.gamma, "in (0, 1]")
+        _check(self.lr > 0.0 and self.adam_eps > 0.0, "lr/adam_eps", (self.lr, self.adam_eps), "> 0")
+        for name in ("n_step", "batch_size", "train_freq", "gradient_steps", "target_update_interval"):
+            _check(getattr(self, name) >= 1, name, getattr(self, name), ">= 1")
+        _check(self.learning_starts >= 0, "learning_starts", self.learning_starts, ">= 0")
+        _check(self.replay_capacity > max(self.learning_starts, self.batch_size) + self.n_step + 4,
+               "replay_capacity", self.replay_capacity, "larger than learning_starts and batch_size")
+        _check(self.update_mode in UPDATE_MODES, "update_mode", self.update_mode, f"one of {UPDATE_MODES}")
+        _check(0.0 < self.tau <= 1.0, "tau", self.tau, "in (0, 1]")
+        _check(self.max_grad_norm > 0.0 and self.huber_delta > 0.0, "max_grad_norm/huber_delta",
+               (self.max_grad_norm, self.huber_delta), "> 0")
+        for name in ("epsilon_start", "epsilon_end"):
+            _check(0.0 <= getattr(self, name) <= 1.0, name, getattr(self, name), "in [0, 1]")
+        _check(self.epsilon_decay_steps >= 0, "epsilon_decay_steps", self.epsilon_decay_steps, ">= 0")
+        _check(self.num_threads is None or self.num_threads >= 1, "num_threads", self.num_threads,
+               ">= 1 or None")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-python form (for run folders and checkpoint metadata)."""
+        return asdict(self)
+
+
+def _check(ok: bool, name: str, value: object, valid: str) -> None:
+    if not ok:
+        raise ConfigError(f"AgentConfig.{name} = {value!r} is invalid; it must be {valid}")
+
+
+_PRESETS: dict[str, AgentConfig] = {
+    "paper": AgentConfig(
+        gamma=0.95, n_step=1, double_dqn=False, lr=2.5e-4, batch_size=32, replay_capacity=100_000,
+        learning_starts=1000, train_freq=4, gradient_steps=1, update_mode="episode",
+        target_update_interval=1000, epsilon_start=0.1, epsilon_end=0.1, epsilon_decay_steps=0,
+    ),
+    "fast": AgentConfig(
+        gamma=0.95, n_step=3, double_dqn=True, lr=2.5e-4, batch_size=32, replay_capacity=100_000,
+        learning_starts=1000, train_freq=4, gradient_steps=1, update_mode="steps",
+        target_update_interval=250, epsilon_start=1.0, epsilon_end=0.05, epsilon_decay_steps=10_000,
+        bf16_autocast=True,
+    ),
+}
+DEFAULT_PRESET = "fast"
+
+
+def register_preset(name: str, config: AgentConfig) -> None:
+    """Add (or replace) the preset `name`."""
+    _PRESETS[name] = config
+
+
+def list_presets() -> list[str]:
+    """The registered preset names, sorted."""
+    return sorted(_PRESETS)
+
+
+def get_preset(name: str = DEFAULT_PRESET) -> AgentConfig:
+    """The preset `name` (frozen; derive variants with dataclasses.replace).
+
+    Raises UnknownPresetError listing the valid names.
+    """
+    try:
+        return _PRESETS[name]
+    except KeyError:
+        raise UnknownPresetError(
+            f"unknown preset {name!r}; choose one of: {', '.join(list_presets())}") from None

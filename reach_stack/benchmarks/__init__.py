@@ -1,0 +1,1 @@
+"""Benchmarks behind `reach-stack bench NAME`: each module here defines `register(subparsers)`."""

@@ -1,0 +1,146 @@
+"""`reach-stack bench updates`: DQN forward (act) and update timings per network and option.
+
+For each network, batch size, memory format (NCHW / channels_last) and precision (float32 /
+bfloat16 autocast of trunk + hidden layer) it times, as medians over `--iters` calls:
+`update_ms` (one DQNAgent.update: replay sampling, Double DQN target, backward, Adam),
+`act_ms` (one greedy DQNAgent.act, float32, under torch.inference_mode), and the bare batch-1
+forward under torch.inference_mode vs torch.no_grad (`fwd_inference_ms`, `fwd_no_grad_ms`).
+`--compile` adds torch.compile'd variants.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+
+from policies.agent import DQNAgent
+from policies.networks import list_networks
+from policies.observation import OBSERVATION_SPEC
+from policies.presets import get_preset
+
+EPISODE_STEPS = 75
+WARMUP_CALLS = 5
+FILL_STEPS = 600
+N_ACTIONS = 6
+VARIANTS: dict[str, dict[str, bool]] = {
+    "nchw-fp32": {"channels_last": False, "bf16_autocast": False},
+    "nchw-bf16": {"channels_last": False, "bf16_autocast": True},
+    "cl-fp32": {"channels_last": True, "bf16_autocast": False},
+    "cl-bf16": {"channels_last": True, "bf16_autocast": True},
+}
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `bench updates`."""
+    parser = subparsers.add_parser("updates", help="DQN update and act timings (ms) per network/option",
+                                   description=__doc__.split("\n\n")[1] if __doc__ else None)
+    parser.add_argument("--arch", choices=[*list_networks(), "all"], default="all",
+                        help="network (default all)")
+    parser.add_argument("--batch", type=int, nargs="+", default=[32], help="batch sizes (default 32)")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    parser.add_argument("--iters", type=int, default=30, help="timed calls per figure (default 30)")
+    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
+    parser.add_argument("--compile", action="store_true", help="also time torch.compile'd networks")
+    parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    parser.set_defaults(func=run)
+
+
+def _median_ms(call: Callable[[], object], iters: int) -> float:
+    for _ in range(WARMUP_CALLS):
+        call()
+    times = []
+    for _ in range(iters):
+        start = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times) * 1e3
+
+
+def _filled_agent(arch: str, batch: int, threads: int, options: dict[str, bool], seed: int) -> DQNAgent:
+    """An agent whose replay holds FILL_STEPS random transitions (75-step episodes)."""
+    config = dataclasses.replace(get_preset("fast"), network=arch, batch_size=batch, num_threads=threads,
+                                 replay_capacity=FILL_STEPS + 2 * EPISODE_STEPS, learning_starts=batch,
+                                 **options)
+    agent = DQNAgent(config, N_ACTIONS, seed=seed)
+    rng = np.random.default_rng(seed)
+    frames = rng.integers(0, 256, size=(FILL_STEPS + 1, *OBSERVATION_SPEC.frame_shape), dtype=np.uint8)
+    obs = np.repeat(frames[:1], OBSERVATION_SPEC.frames, axis=0)
+    for t in range(FILL_STEPS):
+        next_obs = np.concatenate([obs[1:], frames[t + 1][None]])
+        last = (t + 1) % EPISODE_STEPS == 0
+        agent.replay.add(obs, int(rng.integers(N_ACTIONS)), float(rng.uniform(-1, 1)), next_obs, False, last)
+        obs = np.repeat(next_obs[-1:], OBSERVATION_SPEC.frames, axis=0) if last else next_obs
+    return agent
+
+
+def _measure(agent: DQNAgent, iters: int) -> dict[str, float]:
+    obs = agent.replay.sample(1).obs[0].numpy()
+    batch = torch.from_numpy(obs[None]).contiguous(memory_format=agent._memory_format)
+
+    def forward(mode: Callable[[], Any]) -> Callable[[], None]:
+        def call() -> None:
+            with mode():
+                agent.online(batch)
+        return call
+
+    return {
+        "update_ms": _median_ms(agent.update, iters),
+        "act_ms": _median_ms(lambda: agent.act(obs, 0, greedy=True), iters),
+        "fwd_inference_ms": _median_ms(forward(torch.inference_mode), iters),
+        "fwd_no_grad_ms": _median_ms(forward(torch.no_grad), iters),
+        "sample_ms": _median_ms(lambda: agent.replay.sample(agent.config.batch_size), iters),
+    }
+
+
+def measure_all(archs: list[str], batches: list[int], threads: int, iters: int, variants: list[str],
+                with_compile: bool = False, seed: int = 0) -> list[dict[str, Any]]:
+    """One record per (network, batch, variant): timings in ms."""
+    records = []
+    for arch in archs:
+        for batch in batches:
+            for name in variants:
+                agent = _filled_agent(arch, batch, threads, VARIANTS[name], seed)
+                records.append({"arch": arch, "batch": batch, "variant": name, "threads": threads,
+                                **_measure(agent, iters)})
+                if with_compile:
+                    records.append(_compiled_record(agent, arch, batch, name, threads, iters))
+    return records
+
+
+def _compiled_record(agent: DQNAgent, arch: str, batch: int, name: str, threads: int,
+                     iters: int) -> dict[str, Any]:
+    record: dict[str, Any] = {"arch": arch, "batch": batch, "variant": f"{name}+compile", "threads": threads}
+    torch._dynamo.config.recompile_limit = 64  # one graph per grad mode and input layout
+    try:
+        agent.online.compile()
+        agent.target.compile()
+        record.update(_measure(agent, iters))
+    except Exception as exc:  # compile needs a C++ toolchain; report instead of failing the bench
+        record["error"] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
+    return record
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of `bench updates`."""
+    archs = list_networks() if args.arch == "all" else [args.arch]
+    records = measure_all(archs, args.batch, args.threads, args.iters, args.variants, args.compile)
+    if args.json:
+        print(json.dumps(records, indent=2))
+        return 0
+    print(f"{'arch':6} {'batch':>5} {'variant':22} {'update ms':>10} {'act ms':>8} {'fwd inference':>13} "
+          f"{'fwd no_grad':>11} {'sample ms':>9}")
+    for r in records:
+        if "error" in r:
+            print(f"{r['arch']:6} {r['batch']:>5} {r['variant']:22} {r['error']}")
+            continue
+        print(f"{r['arch']:6} {r['batch']:>5} {r['variant']:22} {r['update_ms']:10.2f} {r['act_ms']:8.3f} "
+              f"{r['fwd_inference_ms']:13.3f} {r['fwd_no_grad_ms']:11.3f} {r['sample_ms']:9.2f}")
+    return 0

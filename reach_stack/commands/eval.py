@@ -1,0 +1,67 @@
+"""`reach-stack eval`: success rate and final distances of a policy, with an MP4 and a filmstrip."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from reach_stack.cli_args import positive_int
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate a checkpoint (or the shipped policy) on fresh seeds and print the figures."""
+    from hal.arm import ArmConfig
+    from hal.sim.arm import SimArm
+    from reach_stack.env import ReachConfig, ReachEnv
+    from reach_stack.evaluate import evaluate
+    from reach_stack.media import write_filmstrip, write_mp4
+    from reach_stack.policy_files import greedy_policy, load_policy
+    from robots.catalogue import get_robot
+    from robots.description import scaled
+
+    checkpoint = load_policy(args.policy, args.robot)
+    meta = checkpoint.metadata
+    desc = get_robot(args.robot)
+    scale = args.link_scale if args.link_scale is not None else meta.link_scale
+    if scale != 1.0:
+        desc = scaled(desc, scale)
+    env = ReachEnv(arm=SimArm(desc, ArmConfig(motion="direct")),
+                   config=ReachConfig(action_set=meta.action_set, targets=args.targets))
+    try:
+        result = evaluate(greedy_policy(checkpoint), env, args.episodes, seed=args.seed,
+                          record_episodes=min(args.record, args.episodes))
+    finally:
+        env.close()
+    summary = {"policy": args.policy, "robot": args.robot, "targets": args.targets, "seed": args.seed,
+               "link_scale": scale, **result.summary()}
+    out = Path(args.out)
+    if result.videos:
+        frames = [f for video in result.videos for f in video]
+        summary["video"] = str(write_mp4(frames, out / "eval.mp4", fps=8))
+        summary["filmstrip"] = str(write_filmstrip(result.videos[0], out / "filmstrip.png"))
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{args.episodes} episodes, {args.robot}, {args.targets} targets, seed {args.seed}:")
+        print(f"  success rate {summary['success_rate']:.1%} (final distance < 2 cm)")
+        print(f"  final distance: mean {summary['final_distance_cm_mean']:.2f} cm, median "
+              f"{summary['final_distance_cm_median']:.2f} cm, p90 {summary['final_distance_cm_p90']:.2f} cm")
+        if "video" in summary:
+            print(f"  video {summary['video']}, filmstrip {summary['filmstrip']}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `eval`."""
+    parser = subparsers.add_parser("eval", help="evaluate a policy: success rate, final distance, video")
+    parser.add_argument("--policy", default="pretrained", help="checkpoint file, run folder, or 'pretrained'")
+    parser.add_argument("--robot", default="puma560", help="robot name (default puma560)")
+    parser.add_argument("--targets", default="random", help="target mode: fixed, random (default), lattice")
+    parser.add_argument("--episodes", type=positive_int, default=50, help="episodes (default 50)")
+    parser.add_argument("--seed", type=int, default=12345, help="seed of the first episode (default 12345)")
+    parser.add_argument("--link-scale", type=float, default=None, help="link scale of the evaluated arm")
+    parser.add_argument("--record", type=int, default=3, help="episodes recorded to the MP4 (default 3)")
+    parser.add_argument("--out", default="eval_out", help="folder for eval.mp4 and filmstrip.png")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.set_defaults(func=run)

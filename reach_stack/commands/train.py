@@ -1,0 +1,87 @@
+"""`reach-stack train`: learn to reach from pixels in simulation; writes a run folder."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from reach_stack.cli_args import positive_int
+
+
+def run(args: argparse.Namespace) -> int:
+    """Train (or resume) one run and print where its outputs are."""
+    from reach_stack.train import TrainConfig, Trainer
+
+    config = TrainConfig(robot=args.robot, arch=args.arch, preset=args.preset, targets=args.targets,
+                         action_set=args.action_set, reward=args.reward, steps=args.steps, seed=args.seed,
+                         link_scale=args.link_scale, eval_every_steps=args.eval_every,
+                         eval_episodes=args.eval_episodes, checkpoint_every_steps=args.checkpoint_every,
+                         stop_at_success=args.stop_at_success)
+    _validate_names(config)
+    out = Path(args.out or f"runs/{args.robot}-{args.targets}-{args.arch}-{args.preset}-s{args.seed}")
+    trainer = Trainer(config, out, resume=args.resume, progress=not args.no_progress)
+    try:
+        result = trainer.run_training()
+    finally:
+        trainer.close()
+    summary = {"run_dir": str(result.run_dir), "env_steps": result.env_steps, "wall_s": round(result.wall_s, 1),
+               "train_wall_s": round(result.train_wall_s, 1), "best_eval_success": result.best_success,
+               "reached_goal_at_step": result.reached_goal_at_step, "last_eval": result.last_eval,
+               "interrupted": result.interrupted}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"run folder: {result.run_dir}  ({result.env_steps} steps, {result.wall_s:.0f} s)")
+        print(f"  reward curve: {result.run_dir / 'reward_curve.png'}")
+        print(f"  checkpoints:  {result.run_dir / 'checkpoints'} (latest.pt, best.pt)")
+        if result.last_eval:
+            e = result.last_eval
+            print(f"  evaluation:   success {e['success_rate']:.0%}, final distance mean "
+                  f"{e['final_distance_cm_mean']:.2f} cm, median {e['final_distance_cm_median']:.2f} cm")
+        if result.interrupted:
+            print(f"  interrupted: continue with `reach-stack train --out {result.run_dir} --resume`")
+    return 130 if result.interrupted else 0
+
+
+def _validate_names(config) -> None:
+    """Fail before any work when a name is unknown (each error lists the valid names)."""
+    from policies.networks import list_networks
+    from policies.presets import get_preset
+    from reach_stack.env import ReachConfig
+    from reach_stack.errors import unknown
+    from robots.catalogue import get_robot
+
+    get_robot(config.robot)
+    get_preset(config.preset)
+    if config.arch not in list_networks():
+        raise unknown("network", config.arch, list_networks())
+    ReachConfig(action_set=config.resolved_action_set, reward=config.reward, targets=config.targets).validate()
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `train`."""
+    parser = subparsers.add_parser(
+        "train", help="train a pixel DQN in simulation (run folder with checkpoints, metrics, plots)",
+        description="Train a DQN to reach targets from camera pixels in pybullet. Ctrl-C saves the run; "
+                    "`--resume` continues it (also after a crash: from the last checkpoint).")
+    parser.add_argument("--robot", default="puma560", help="robot name (reach-stack robots lists them)")
+    parser.add_argument("--arch", default="drl1", help="network: drl1 (smaller) or drl2 (larger), the paper's")
+    parser.add_argument("--preset", default="fast", help="agent hyper-parameters: fast (default) or paper")
+    parser.add_argument("--targets", default="random", help="target mode: fixed, random or lattice")
+    parser.add_argument("--action-set", default="auto",
+                        help="paper, fine, paper+noop, fine+noop; auto = fine for random targets, else paper")
+    parser.add_argument("--reward", default="distance", help="distance (default) or paper (the sign reward)")
+    parser.add_argument("--steps", type=positive_int, default=30_000, help="env steps in total (default 30000)")
+    parser.add_argument("--seed", type=int, default=0, help="the one seed of the run (default 0)")
+    parser.add_argument("--link-scale", type=float, default=1.0, help="scale all link lengths (default 1.0)")
+    parser.add_argument("--eval-every", type=positive_int, default=2500, help="env steps between evaluations")
+    parser.add_argument("--eval-episodes", type=positive_int, default=20, help="episodes per evaluation")
+    parser.add_argument("--checkpoint-every", type=positive_int, default=2500, help="env steps between saves")
+    parser.add_argument("--stop-at-success", type=float, default=None,
+                        help="stop once greedy evaluation success reaches this fraction (e.g. 1.0)")
+    parser.add_argument("--out", default=None, help="run folder (default runs/ROBOT-TARGETS-ARCH-PRESET-sSEED)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    parser.set_defaults(func=run)

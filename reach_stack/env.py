@@ -1,0 +1,168 @@
+"""`ReachEnv`: the reaching task as a gymnasium environment over any `hal.Arm`.
+
+Observation: 4 stacked 84x84 grayscale uint8 frames from the arm's camera (the
+`policies.observation` pipeline, the same for sim and hardware frames). Actions: a
+discrete set of joint-angle changes of the policy joints (`reach_stack.actions`).
+Reward: `reach_stack.rewards` by name. Episodes last 75 steps (the paper) and end on
+success by default, since the paper's action set has no "stay" action.
+
+The distance to the target comes from the scene: the sim backend (and the mock CAN arm's
+plant) know the end effector exactly. `info` carries distance_m, ee_position_m,
+target_m, success and the applied (clamped) joint delta.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+from hal.arm import Arm, ArmConfig
+from policies.observation import FrameStack, ObservationSpec
+from reach_stack.actions import make_action_set
+from reach_stack.errors import ReachError
+from reach_stack.rewards import get_reward
+from reach_stack.targets import TargetConfig, get_target_sampler
+from robots.catalogue import get_robot
+from robots.description import RobotDescription
+
+
+class Scene(Protocol):
+    """What the env needs from the world: place targets, know where the end effector is."""
+
+    def set_targets(self, positions_m: np.ndarray) -> None: ...
+
+    def ee_position(self) -> np.ndarray: ...
+
+    def render(self, width_px: int | None = None, height_px: int | None = None) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class ReachConfig:
+    """Task settings. Distances in metres."""
+
+    action_set: str = "paper"
+    reward: str = "distance"
+    reward_scale_m: float = 0.05
+    success_bonus: float = 0.0
+    targets: str = "random"
+    target: TargetConfig = field(default_factory=TargetConfig)
+    max_steps: int = 75
+    success_threshold_m: float = 0.02
+    terminate_on_success: bool = True
+    frame_stack: int = 4
+
+    def validate(self) -> None:
+        """Resolve every name once, so a typo fails at construction with the valid choices."""
+        make_action_set(self.action_set)
+        get_reward(self.reward)
+        get_target_sampler(self.targets)
+        if self.max_steps <= 0 or self.success_threshold_m <= 0 or self.reward_scale_m <= 0:
+            raise ReachError("max_steps, success_threshold_m and reward_scale_m must be positive")
+
+
+class ReachEnv(gym.Env):
+    """Reach a target with the end effector, seeing only camera pixels."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        arm: Arm | None = None,
+        robot: str | RobotDescription = "puma560",
+        config: ReachConfig | None = None,
+        scene: Scene | None = None,
+        render_mode: str | None = None,
+        **overrides: Any,
+    ) -> None:
+        base = config or ReachConfig()
+        self.config = ReachConfig(**{**asdict(base), "target": base.target, **overrides})
+        self.config.validate()
+        if arm is None:
+            from hal.sim.arm import SimArm
+
+            description = get_robot(robot) if isinstance(robot, str) else robot
+            arm = SimArm(description, ArmConfig(motion="direct"))
+        self.arm = arm
+        if self.arm.status.value == "disconnected":
+            self.arm.connect()
+        if self.arm.status.value != "active":
+            self.arm.enable()
+        self.scene: Scene = scene if scene is not None else arm.scene  # type: ignore[attr-defined]
+        self.description = arm.description
+        self.action_set = make_action_set(self.config.action_set, len(self.description.policy_joints))
+        self._reward_fn = get_reward(self.config.reward)
+        self._sample_target = get_target_sampler(self.config.targets)
+        self._stack = FrameStack(ObservationSpec(frames=self.config.frame_stack))
+        self.render_mode = render_mode
+        self.action_space = gym.spaces.Discrete(self.action_set.n_actions)
+        self.observation_space = gym.spaces.Box(0, 255, (self.config.frame_stack, 84, 84), dtype=np.uint8)
+        self._target = np.zeros(3)
+        self._distance = 0.0
+        self._steps = 0
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._target = self._sample_target(self.description, self.config.target, self.np_random)
+        self.scene.set_targets(self._target[None])
+        self._go_home()
+        self._steps = 0
+        self._distance = self._measure_distance()
+        obs = self._stack.reset(self._frame())
+        return obs, self._info(applied=np.zeros(len(self.description.policy_joints)))
+
+    def step(self, action):
+        if not self.action_space.contains(action):
+            raise ReachError(f"action {action!r} is not in 0..{self.action_set.n_actions - 1}")
+        delta = np.zeros(self.description.n_joints)
+        joints = list(self.description.policy_joints)
+        delta[joints] = self.action_set.deltas_rad[int(action)]
+        applied = self.arm.send_joint_delta(delta)
+        self.arm.settle()
+        self._steps += 1
+        d_prev, self._distance = self._distance, self._measure_distance()
+        reward = self._reward_fn(d_prev, self._distance, self.config.reward_scale_m)
+        success = self._distance < self.config.success_threshold_m
+        if success:
+            reward += self.config.success_bonus
+        terminated = bool(success and self.config.terminate_on_success)
+        truncated = bool(self._steps >= self.config.max_steps and not terminated)
+        obs = self._stack.push(self._frame())
+        return obs, float(reward), terminated, truncated, self._info(applied=np.asarray(applied)[joints])
+
+    def render(self) -> np.ndarray | None:
+        """A larger RGB view of the scene (render_mode 'rgb_array')."""
+        if self.render_mode != "rgb_array":
+            return None
+        return self.scene.render(320, 320)
+
+    def close(self) -> None:
+        self.arm.close()
+
+    # ------------------------------------------------------------------ helpers
+    def _go_home(self) -> None:
+        teleport = getattr(self.arm, "teleport", None)
+        if teleport is not None:
+            teleport(self.description.home)
+        else:
+            self.arm.send_joint_positions(self.description.home)
+            self.arm.settle(timeout_s=30.0)
+
+    def _frame(self) -> np.ndarray:
+        return self.arm.camera.read().image
+
+    def _measure_distance(self) -> float:
+        return float(np.linalg.norm(self.scene.ee_position() - self._target))
+
+    def _info(self, applied: np.ndarray) -> dict[str, Any]:
+        return {
+            "distance_m": self._distance,
+            "ee_position_m": self.scene.ee_position(),
+            "target_m": self._target.copy(),
+            "success": self._distance < self.config.success_threshold_m,
+            "applied_delta_rad": applied,
+            "steps": self._steps,
+        }

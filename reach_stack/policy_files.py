@@ -1,0 +1,63 @@
+"""Finding and loading policies: a checkpoint path, or `pretrained` (shipped in the package)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from policies.checkpoint import Checkpoint, load_checkpoint
+from policies.errors import NonFiniteError
+from reach_stack.errors import ReachError
+
+PRETRAINED_DIR = Path(__file__).parent / "pretrained"
+
+
+def pretrained_path(robot: str) -> Path:
+    """The shipped policy file of `robot`. Raises ReachError naming the robots that have one."""
+    path = PRETRAINED_DIR / f"{robot}.pt"
+    if not path.is_file():
+        have = sorted(p.stem for p in PRETRAINED_DIR.glob("*.pt"))
+        raise ReachError(f"no pretrained policy for '{robot}' (shipped: {', '.join(have) or 'none'}); "
+                         "train one with `reach-stack train` and pass --policy PATH")
+    return path
+
+
+def resolve_policy(spec: str, robot: str) -> Path:
+    """`spec` is 'pretrained' or a checkpoint path."""
+    if spec == "pretrained":
+        return pretrained_path(robot)
+    path = Path(spec)
+    if path.is_dir():  # a run folder: its best checkpoint, else its latest
+        for name in ("best.pt", "latest.pt"):
+            if (path / "checkpoints" / name).is_file():
+                return path / "checkpoints" / name
+        raise ReachError(f"{path} holds no checkpoints/best.pt or latest.pt; pass a checkpoint file")
+    return path
+
+
+def load_policy(spec: str, robot: str) -> Checkpoint:
+    """Load and verify a policy for `robot` (refused with what differs when it is for another)."""
+    return load_checkpoint(resolve_policy(spec, robot), expect={"robot": robot})
+
+
+def greedy_policy(checkpoint: Checkpoint, threads: int | None = None) -> Callable[[np.ndarray], int]:
+    """obs (4, 84, 84) uint8 -> greedy action; raises NonFiniteError on NaN/inf Q-values."""
+    if threads is not None:
+        torch.set_num_threads(threads)
+    network = checkpoint.build_network()
+
+    def policy(obs: np.ndarray) -> int:
+        return int(q_values(obs).argmax())
+
+    def q_values(obs: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            q = network(torch.from_numpy(np.ascontiguousarray(obs))[None])[0]
+        if not torch.isfinite(q).all():
+            raise NonFiniteError("the policy produced NaN/inf Q-values")
+        return q.numpy()
+
+    policy.q_values = q_values  # type: ignore[attr-defined]
+    return policy

@@ -1,0 +1,41 @@
+"""Reward functions of the reaching task, by name.
+
+- `paper`: +1 when the distance to the target fell, -1 when it rose (0 when unchanged).
+  Exploitable: one large step away and two small steps back earn a net +1, so its
+  return-maximising policy circles the target (see `reach_stack.lattice`).
+- `distance` (default): r = clip((d_prev - d) / scale, -1, 1). Its undiscounted return
+  telescopes to the distance gained, so the optimum ends at the target.
+A success bonus is added by the env when configured, for any reward.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from reach_stack.errors import unknown
+
+RewardFn = Callable[[float, float, float], float]
+"""(previous distance [m], new distance [m], scale [m]) -> reward."""
+
+
+def sign_reward(d_prev_m: float, d_m: float, scale_m: float) -> float:
+    """The paper's +1/-1 reward on the sign of the distance change."""
+    return float(np.sign(d_prev_m - d_m))
+
+
+def distance_change_reward(d_prev_m: float, d_m: float, scale_m: float) -> float:
+    """Distance gained in units of `scale_m`, clipped to [-1, 1]."""
+    return float(np.clip((d_prev_m - d_m) / scale_m, -1.0, 1.0))
+
+
+REWARDS: dict[str, RewardFn] = {"paper": sign_reward, "distance": distance_change_reward}
+
+
+def get_reward(name: str) -> RewardFn:
+    """The reward function called `name`; raises UnknownNameError listing the valid ones."""
+    try:
+        return REWARDS[name]
+    except KeyError:
+        raise unknown("reward", name, list(REWARDS)) from None

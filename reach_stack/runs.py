@@ -1,0 +1,125 @@
+"""Run folders: resolved config, metrics CSVs, checkpoints and plots of one training run.
+
+Layout of a run folder:
+
+    config.json            the resolved training, agent and env config (what --resume reuses)
+    metrics.csv            one row per 500-step epoch (average reward, success, loss, speed)
+    eval.csv               one row per evaluation (success rate, final distances)
+    checkpoints/latest.pt  the newest policy; best.pt the best evaluated one
+    state/                 training state + replay buffer for --resume (written atomically)
+    reward_curve.png       average reward per epoch (the paper's Fig. 1), success rate
+    eval_summary.json      the final evaluation
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from reach_stack.errors import ReachError
+
+
+class RunFolder:
+    """A training run's folder; `create` refuses to reuse one unless resuming."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+
+    @classmethod
+    def create(cls, path: str | os.PathLike[str], resume: bool) -> RunFolder:
+        """Open `path` for a new run (must be new or empty) or for `resume` (must hold a run).
+
+        Raises ReachError with what to do when the folder exists, is not writable, or lacks a run.
+        """
+        run = cls(path)
+        if resume:
+            if not run.config_path.is_file():
+                raise ReachError(f"cannot resume: {run.path} holds no run (no config.json); "
+                                 "drop --resume to start a new run there")
+            return run
+        if run.path.exists() and any(run.path.iterdir()):
+            raise ReachError(f"run folder {run.path} already exists and is not empty; "
+                             "pass --resume to continue it or choose another --out")
+        try:
+            (run.path / "checkpoints").mkdir(parents=True, exist_ok=True)
+            (run.path / "state").mkdir(exist_ok=True)
+        except OSError as exc:
+            raise ReachError(f"cannot create run folder {run.path}: {exc.strerror}; "
+                             "choose a writable --out") from exc
+        if not os.access(run.path, os.W_OK):
+            raise ReachError(f"run folder {run.path} is not writable; choose another --out")
+        return run
+
+    # paths
+    @property
+    def config_path(self) -> Path:
+        return self.path / "config.json"
+
+    @property
+    def latest_checkpoint(self) -> Path:
+        return self.path / "checkpoints" / "latest.pt"
+
+    @property
+    def best_checkpoint(self) -> Path:
+        return self.path / "checkpoints" / "best.pt"
+
+    @property
+    def training_state(self) -> Path:
+        return self.path / "state" / "training.pt"
+
+    @property
+    def replay_state(self) -> Path:
+        return self.path / "state" / "replay.npz"
+
+    # config
+    def write_config(self, config: Mapping[str, Any]) -> None:
+        """Write config.json atomically."""
+        tmp = self.config_path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(config, indent=2, sort_keys=True, default=str))
+        os.replace(tmp, self.config_path)
+
+    def read_config(self) -> dict[str, Any]:
+        """The stored config.json."""
+        return json.loads(self.config_path.read_text())
+
+    def write_json(self, name: str, data: Mapping[str, Any]) -> Path:
+        """Write `name` (e.g. eval_summary.json) atomically."""
+        path = self.path / name
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(data, indent=2, default=str))
+        os.replace(tmp, path)
+        return path
+
+
+class CsvLog:
+    """Append-only CSV with a fixed header; `truncate_after` drops rows past a resumed step."""
+
+    def __init__(self, path: Path, fields: list[str]) -> None:
+        self.path, self.fields = path, fields
+        if not path.exists():
+            with path.open("w", newline="") as f:
+                csv.writer(f).writerow(fields)
+
+    def append(self, row: Mapping[str, Any]) -> None:
+        """Add one row (missing fields empty) and flush it to disk."""
+        with self.path.open("a", newline="") as f:
+            csv.DictWriter(f, self.fields, extrasaction="ignore").writerow(row)
+
+    def rows(self) -> list[dict[str, str]]:
+        """All rows as dicts of strings."""
+        with self.path.open(newline="") as f:
+            return list(csv.DictReader(f))
+
+    def truncate_after(self, step: int) -> None:
+        """Keep only rows with `step` <= step (after a resume from an older checkpoint)."""
+        kept = [r for r in self.rows() if int(float(r["step"])) <= step]
+        tmp = self.path.with_suffix(".csv.tmp")
+        with tmp.open("w", newline="") as f:
+            writer = csv.DictWriter(f, self.fields, extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(kept)
+        os.replace(tmp, self.path)

@@ -1,0 +1,330 @@
+"""Training a pixel DQN in simulation: the loop, evaluation cadence, checkpoints and resume.
+
+Read top to bottom: `TrainConfig` (what a run is), `Trainer.run()` (act -> step ->
+observe -> log -> evaluate -> checkpoint). Checkpoints and the training state are
+written atomically every `checkpoint_every_steps`, so a run killed with SIGKILL resumes
+from the last one; Ctrl-C saves before exiting. A resumed run starts a fresh episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from hal.arm import ArmConfig
+from hal.sim.arm import SimArm
+from policies.agent import DQNAgent
+from policies.checkpoint import (
+    CheckpointMetadata,
+    load_replay,
+    load_training_state,
+    save_checkpoint,
+    save_replay,
+    save_training_state,
+)
+from policies.errors import NonFiniteError
+from policies.presets import AgentConfig, get_preset
+from reach_stack.env import ReachConfig, ReachEnv
+from reach_stack.errors import ReachError
+from reach_stack.evaluate import EvalResult, evaluate
+from reach_stack.plots import plot_reward_curve
+from reach_stack.runs import CsvLog, RunFolder
+from robots.catalogue import get_robot
+from robots.description import RobotDescription, scaled
+
+log = logging.getLogger(__name__)
+
+EPOCH_FIELDS = ["step", "epoch", "episodes", "avg_reward_per_step", "avg_episode_return", "success_rate",
+                "final_distance_cm", "epsilon", "loss", "q_mean", "updates", "wall_s", "steps_per_s"]
+EVAL_FIELDS = ["step", "wall_s", "train_wall_s", "success_rate", "final_distance_cm_mean",
+               "final_distance_cm_median", "final_distance_cm_p90", "mean_return", "mean_episode_length"]
+EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never share seeds with training episodes
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. `action_set` 'auto': 'fine' for random targets, else the paper's."""
+
+    robot: str = "puma560"
+    arch: str = "drl1"
+    preset: str = "fast"
+    targets: str = "random"
+    action_set: str = "auto"
+    reward: str = "distance"
+    steps: int = 30_000
+    seed: int = 0
+    link_scale: float = 1.0
+    epoch_steps: int = 500
+    eval_every_steps: int = 2_500
+    eval_episodes: int = 20
+    checkpoint_every_steps: int = 2_500
+    stop_at_success: float | None = None
+    save_replay: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "epoch_steps", "eval_every_steps", "eval_episodes", "checkpoint_every_steps"):
+            if getattr(self, name) <= 0:
+                raise ReachError(f"--{name.replace('_', '-')} must be a positive integer, "
+                                 f"got {getattr(self, name)}")
+        if not np.isfinite(self.link_scale) or self.link_scale <= 0:
+            raise ReachError(f"link scale must be positive, got {self.link_scale}")
+
+    @property
+    def resolved_action_set(self) -> str:
+        """The action set used: 'auto' picks 'fine' for continuous random targets."""
+        if self.action_set != "auto":
+            return self.action_set
+        return "fine" if self.targets == "random" else "paper"
+
+
+def robot_description(config: TrainConfig) -> RobotDescription:
+    """The (possibly link-scaled) robot of a run."""
+    desc = get_robot(config.robot)
+    return desc if config.link_scale == 1.0 else scaled(desc, config.link_scale)
+
+
+def make_env(config: TrainConfig, description: RobotDescription | None = None) -> ReachEnv:
+    """A sim env (kinematic fast path) configured for the run."""
+    desc = description or robot_description(config)
+    arm = SimArm(desc, ArmConfig(motion="direct"))
+    reach = ReachConfig(action_set=config.resolved_action_set, reward=config.reward, targets=config.targets)
+    return ReachEnv(arm=arm, config=reach)
+
+
+@dataclass
+class TrainResult:
+    """What a run achieved; times in seconds (train_wall_s excludes evaluation)."""
+
+    run_dir: Path
+    env_steps: int
+    wall_s: float
+    train_wall_s: float
+    last_eval: dict[str, Any]
+    best_success: float
+    reached_goal_at_step: int | None
+    interrupted: bool = False
+
+
+class Trainer:
+    """Trains one DQN agent in one sim env and keeps its run folder up to date."""
+
+    def __init__(self, config: TrainConfig, out: str | Path, resume: bool = False,
+                 agent_overrides: dict[str, Any] | None = None, progress: bool = True) -> None:
+        self.run = RunFolder.create(out, resume)
+        if resume:
+            stored = self.run.read_config()
+            config = TrainConfig(**{**stored["train"], "steps": config.steps})
+            agent_config = AgentConfig(**stored["agent"])
+        else:
+            agent_config = dataclasses.replace(get_preset(config.preset), network=config.arch,
+                                               **(agent_overrides or {}))
+        self.config, self.agent_config, self.progress = config, agent_config, progress
+        self.description = robot_description(config)
+        self.env = make_env(config, self.description)
+        self.eval_env = make_env(config, self.description)
+        self.agent = DQNAgent(agent_config, self.env.action_space.n, seed=config.seed)
+        self.metrics = CsvLog(self.run.path / "metrics.csv", EPOCH_FIELDS)
+        self.evals = CsvLog(self.run.path / "eval.csv", EVAL_FIELDS)
+        self.best_success = -1.0
+        self.wall_offset_s = 0.0
+        self.train_wall_offset_s = 0.0
+        if resume:
+            self._restore()
+        else:
+            self.run.write_config({"train": asdict(config), "agent": agent_config.to_dict(),
+                                   "env": asdict(self.env.config),
+                                   "metadata": self._metadata().to_dict()})
+        self._tb = _tensorboard_writer(self.run.path)
+
+    # ------------------------------------------------------------------ state
+    def _metadata(self) -> CheckpointMetadata:
+        return CheckpointMetadata(
+            robot=self.config.robot, action_set=self.env.config.action_set,
+            n_actions=int(self.env.action_space.n), network=self.agent_config.network,
+            preset=self.config.preset, link_scale=self.config.link_scale, env_steps=self.agent.env_steps,
+            extra={"targets": self.config.targets, "reward": self.config.reward, "seed": self.config.seed,
+                   "best_success": self.best_success, "wall_s": self.wall_offset_s,
+                   "train_wall_s": self.train_wall_offset_s},
+        )
+
+    def _restore(self) -> None:
+        if not self.run.training_state.is_file():
+            log.warning("no training state in %s yet: starting from step 0", self.run.path)
+            return
+        if self.run.replay_state.is_file():
+            self.agent.replay = load_replay(self.run.replay_state)
+        meta = load_training_state(self.run.training_state, self.agent,
+                                   expect={"robot": self.config.robot, "network": self.agent_config.network})
+        self.best_success = float(meta.extra.get("best_success", -1.0))
+        self.wall_offset_s = float(meta.extra.get("wall_s", 0.0))
+        self.train_wall_offset_s = float(meta.extra.get("train_wall_s", 0.0))
+        self.metrics.truncate_after(self.agent.env_steps)
+        self.evals.truncate_after(self.agent.env_steps)
+        # transitions of the episode cut by the interruption must not be stitched to the new one
+        self.agent.replay.end_episode(0)
+
+    def save(self, wall_s: float, train_wall_s: float) -> None:
+        """Write latest policy, training state and (optionally) replay, each atomically."""
+        self.wall_offset_s, self.train_wall_offset_s = wall_s, train_wall_s
+        meta = self._metadata()
+        if self.config.save_replay:
+            save_replay(self.run.replay_state, self.agent.replay)
+        save_training_state(self.run.training_state, self.agent, meta)
+        save_checkpoint(self.run.latest_checkpoint, self.agent.online.state_dict(), meta)
+
+    # ------------------------------------------------------------------ loop
+    def run_training(self) -> TrainResult:
+        """Train until `steps` env steps (or the success goal); returns what was achieved."""
+        cfg, agent = self.config, self.agent
+        start = time.perf_counter()
+        eval_time = 0.0
+        obs, _ = self.env.reset(seed=cfg.seed + agent.episodes)
+        epoch = _EpochStats()
+        last_eval: dict[str, Any] = {}
+        reached_at: int | None = None
+        interrupted = False
+        bar = tqdm(total=cfg.steps, initial=agent.env_steps, disable=not self.progress, unit="step",
+                   dynamic_ncols=True, desc=f"train {cfg.robot}/{cfg.targets}")
+        try:
+            while agent.env_steps < cfg.steps:
+                action = agent.act(obs, agent.env_steps)
+                next_obs, reward, terminated, truncated, info = self.env.step(action)
+                stats = agent.observe(obs, action, reward, next_obs, terminated, truncated)
+                epoch.add(reward, stats)
+                obs = next_obs
+                if terminated or truncated:
+                    epoch.end_episode(info)
+                    obs, _ = self.env.reset(seed=cfg.seed + agent.episodes)
+                bar.update(1)
+                step = agent.env_steps
+                wall = self.wall_offset_s + time.perf_counter() - start
+                if step % cfg.epoch_steps == 0:
+                    row = epoch.row(step, cfg.epoch_steps, agent.epsilon(step), agent.updates, wall)
+                    self.metrics.append(row)
+                    self._tb_scalars(row, step)
+                    bar.set_postfix(reward=f"{row['avg_episode_return']:.2f}",
+                                    success=f"{row['success_rate']:.0%}", eps=f"{row['epsilon']:.2f}")
+                    epoch = _EpochStats()
+                if step % cfg.eval_every_steps == 0 or step == cfg.steps:
+                    t0 = time.perf_counter()
+                    last_eval = self._evaluate(step, wall, wall - eval_time)
+                    eval_time += time.perf_counter() - t0
+                    bar.write(f"step {step}: eval success {last_eval['success_rate']:.0%}, final distance "
+                              f"{last_eval['final_distance_cm_mean']:.1f} cm (median "
+                              f"{last_eval['final_distance_cm_median']:.1f})")
+                    goal = cfg.stop_at_success
+                    if goal is not None and last_eval["success_rate"] >= goal and reached_at is None:
+                        reached_at = step
+                        break
+                if step % cfg.checkpoint_every_steps == 0:
+                    wall = self.wall_offset_s + time.perf_counter() - start
+                    self.save(wall, self.train_wall_offset_s + (time.perf_counter() - start) - eval_time)
+        except KeyboardInterrupt:
+            interrupted = True
+            bar.write("interrupted: saving the run so that --resume continues it ...")
+        except NonFiniteError as exc:
+            bar.close()
+            raise ReachError(f"{exc}. The last good checkpoint is {self.run.latest_checkpoint}") from exc
+        finally:
+            bar.close()
+        wall = self.wall_offset_s + time.perf_counter() - start
+        train_wall = self.train_wall_offset_s + (time.perf_counter() - start) - eval_time
+        self.save(wall, train_wall)
+        plot_reward_curve(self.metrics.rows(), self.evals.rows(), self.run.path / "reward_curve.png",
+                          title=f"{cfg.robot} / {cfg.arch} / {cfg.preset} / {cfg.targets} targets")
+        if last_eval:
+            self.run.write_json("eval_summary.json", {**last_eval, "env_steps": agent.env_steps,
+                                                      "wall_s": round(wall, 2),
+                                                      "train_wall_s": round(train_wall, 2)})
+        if self._tb is not None:
+            self._tb.close()
+        return TrainResult(self.run.path, agent.env_steps, wall, train_wall, last_eval,
+                           self.best_success, reached_at, interrupted)
+
+    def _evaluate(self, step: int, wall_s: float, train_wall_s: float) -> dict[str, Any]:
+        result = evaluate(self.greedy_policy, self.eval_env, self.config.eval_episodes,
+                          seed=self.config.seed + EVAL_SEED_OFFSET)
+        summary = result.summary()
+        self.evals.append({"step": step, "wall_s": round(wall_s, 2), "train_wall_s": round(train_wall_s, 2),
+                           **summary})
+        if summary["success_rate"] > self.best_success:
+            self.best_success = summary["success_rate"]
+            save_checkpoint(self.run.best_checkpoint, self.agent.online.state_dict(), self._metadata())
+        return summary
+
+    def greedy_policy(self, obs: np.ndarray) -> int:
+        """The current greedy action for one observation."""
+        return self.agent.act(obs, self.agent.env_steps, greedy=True)
+
+    def _tb_scalars(self, row: dict[str, Any], step: int) -> None:
+        if self._tb is None:
+            return
+        for key in ("avg_episode_return", "success_rate", "final_distance_cm", "loss", "epsilon"):
+            value = row.get(key)
+            if isinstance(value, float) and np.isfinite(value):
+                self._tb.add_scalar(f"train/{key}", value, step)
+
+    def close(self) -> None:
+        """Release both envs."""
+        self.env.close()
+        self.eval_env.close()
+
+
+class _EpochStats:
+    """Accumulates one epoch of training episodes."""
+
+    def __init__(self) -> None:
+        self.rewards: list[float] = []
+        self.returns: list[float] = []
+        self.successes: list[bool] = []
+        self.finals: list[float] = []
+        self.losses: list[float] = []
+        self.q_means: list[float] = []
+        self._episode_return = 0.0
+        self._t0 = time.perf_counter()
+
+    def add(self, reward: float, stats: list[dict[str, float]]) -> None:
+        self.rewards.append(reward)
+        self._episode_return += reward
+        for s in stats:
+            self.losses.append(s["loss"])
+            self.q_means.append(s["q_mean"])
+
+    def end_episode(self, info: dict[str, Any]) -> None:
+        self.returns.append(self._episode_return)
+        self._episode_return = 0.0
+        self.successes.append(bool(info["success"]))
+        self.finals.append(float(info["distance_m"]))
+
+    def row(self, step: int, epoch_steps: int, epsilon: float, updates: int, wall_s: float) -> dict[str, Any]:
+        elapsed = time.perf_counter() - self._t0
+        return {
+            "step": step, "epoch": step // epoch_steps, "episodes": len(self.returns),
+            "avg_reward_per_step": float(np.mean(self.rewards)) if self.rewards else float("nan"),
+            "avg_episode_return": float(np.mean(self.returns)) if self.returns else float("nan"),
+            "success_rate": float(np.mean(self.successes)) if self.successes else float("nan"),
+            "final_distance_cm": 100 * float(np.mean(self.finals)) if self.finals else float("nan"),
+            "epsilon": float(epsilon), "loss": float(np.mean(self.losses)) if self.losses else float("nan"),
+            "q_mean": float(np.mean(self.q_means)) if self.q_means else float("nan"),
+            "updates": updates, "wall_s": round(wall_s, 2),
+            "steps_per_s": round(len(self.rewards) / elapsed, 1) if elapsed > 0 else float("nan"),
+        }
+
+
+def _tensorboard_writer(run_dir: Path):
+    """A SummaryWriter when tensorboard is installed, else None."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(run_dir / "tensorboard"))
+
+
+__all__ = ["TrainConfig", "Trainer", "TrainResult", "make_env", "EvalResult"]

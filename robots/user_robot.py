@@ -1,0 +1,248 @@
+"""A user's own arm: a URDF file plus a small config (TOML or JSON) naming what the policy moves.
+
+Example `my_arm.toml` (paths relative to the config file; per-joint overrides are optional,
+limits and velocity otherwise come from the URDF's <limit> tags)::
+
+    name = "my_arm"                      # default: the config file's stem
+    urdf = "my_arm.urdf"
+    ee_link = "tool0"                    # the end-effector link
+    policy_joints = ["shoulder_pan", "shoulder_lift", "elbow"]
+
+    [joints.elbow]                       # any of the keys in JOINT_OVERRIDE_KEYS
+    lower_deg = -150
+    upper_deg = 150
+    max_velocity_deg_s = 120
+    home_deg = 90
+
+The robot's joints are the revolute joints on the chain from the URDF root to `ee_link`.
+Acceleration and jerk default to the catalogue's documented multiples of the velocity limit;
+home defaults to 0 (or the middle of the range when 0 lies outside it).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robots.catalogue import ACCEL_PER_VELOCITY_1_S, JERK_PER_VELOCITY_1_S2, get_robot, list_robots
+from robots.description import RobotDescription
+from robots.errors import RobotConfigError
+
+CONFIG_KEYS = ("name", "urdf", "ee_link", "policy_joints", "joints")
+JOINT_OVERRIDE_KEYS = {
+    "lower_deg": "lower_rad",
+    "upper_deg": "upper_rad",
+    "max_velocity_deg_s": "max_velocity_rad_s",
+    "max_acceleration_deg_s2": "max_acceleration_rad_s2",
+    "max_jerk_deg_s3": "max_jerk_rad_s3",
+    "home_deg": "home_rad",
+}
+CONFIG_SUFFIXES = (".toml", ".json")
+
+
+def _read_config(path: Path) -> dict[str, Any]:
+    """The config file's table; raises RobotConfigError for a missing or unparsable file."""
+    if not path.is_file():
+        raise RobotConfigError(f"robot config file {path} not found")
+    text = path.read_text(encoding="utf-8")
+    try:
+        if path.suffix == ".json":
+            data = json.loads(text)
+        elif path.suffix == ".toml":
+            import tomllib
+
+            data = tomllib.loads(text)
+        else:
+            raise RobotConfigError(f"robot config {path}: use a {' or '.join(CONFIG_SUFFIXES)} file")
+    except (json.JSONDecodeError, ValueError) as exc:  # tomllib.TOMLDecodeError is a ValueError
+        raise RobotConfigError(f"robot config {path} is not valid {path.suffix[1:].upper()}: {exc}") from None
+    if not isinstance(data, dict):
+        raise RobotConfigError(f"robot config {path}: expected a table of keys {list(CONFIG_KEYS)}")
+    unknown = sorted(set(data) - set(CONFIG_KEYS))
+    if unknown:
+        raise RobotConfigError(
+            f"robot config {path}: unknown keys {unknown}; valid keys: {list(CONFIG_KEYS)}"
+        )
+    for key in ("urdf", "ee_link", "policy_joints"):
+        if key not in data:
+            raise RobotConfigError(f"robot config {path}: missing required key '{key}'")
+    return data
+
+
+def _float_attr(elem: ET.Element, attr: str, where: str) -> float | None:
+    raw = elem.get(attr)
+    if raw is None:
+        return None
+    try:
+        value = float(raw)
+    except ValueError:
+        raise RobotConfigError(f"{where}: {attr}='{raw}' is not a number") from None
+    if not np.isfinite(value):
+        raise RobotConfigError(f"{where}: {attr}='{raw}' must be finite")
+    return value
+
+
+def _parse_urdf(urdf: Path) -> ET.Element:
+    if not urdf.is_file():
+        raise RobotConfigError(f"URDF file {urdf} not found")
+    try:
+        root = ET.parse(urdf).getroot()
+    except ET.ParseError as exc:
+        raise RobotConfigError(f"URDF {urdf} is not well-formed XML: {exc}") from None
+    if root.tag != "robot":
+        raise RobotConfigError(f"URDF {urdf}: root element is <{root.tag}>, expected <robot>")
+    return root
+
+
+def chain_joints(root: ET.Element, urdf: Path, ee_link: str) -> tuple[str, list[ET.Element]]:
+    """(root link, movable joints from the root to `ee_link` in order); raises RobotConfigError."""
+    links = {link.get("name") for link in root.findall("link")}
+    if ee_link not in links:
+        raise RobotConfigError(f"URDF {urdf} has no link '{ee_link}' (ee_link); links: {sorted(links)}")
+    by_child: dict[str, ET.Element] = {}
+    for joint in root.findall("joint"):
+        parent, child = joint.find("parent"), joint.find("child")
+        if parent is None or child is None or not joint.get("name"):
+            raise RobotConfigError(f"URDF {urdf}: every <joint> needs a name, <parent> and <child>")
+        by_child[child.get("link", "")] = joint
+    roots = sorted(links - set(by_child))
+    if len(roots) != 1:
+        raise RobotConfigError(f"URDF {urdf}: expected one root link, found {roots}")
+    chain, link = [], ee_link
+    while link in by_child:
+        joint = by_child[link]
+        chain.append(joint)
+        link = joint.find("parent").get("link", "")
+        if len(chain) > len(by_child):
+            raise RobotConfigError(f"URDF {urdf}: the joints form a loop")
+    movable = [j for j in reversed(chain) if j.get("type") != "fixed"]
+    for joint in movable:
+        if joint.get("type") != "revolute":
+            raise RobotConfigError(
+                f"URDF {urdf}: joint '{joint.get('name')}' is {joint.get('type')}; only revolute joints "
+                "with <limit lower upper velocity> are supported on the arm's chain"
+            )
+    if not movable:
+        raise RobotConfigError(f"URDF {urdf}: no revolute joint between the root and '{ee_link}'")
+    return roots[0], movable
+
+
+def _urdf_limits(joint: ET.Element, urdf: Path) -> dict[str, float | None]:
+    where = f"URDF {urdf}, joint '{joint.get('name')}' <limit>"
+    limit = joint.find("limit")
+    if limit is None:
+        return {"lower_rad": None, "upper_rad": None, "max_velocity_rad_s": None}
+    return {
+        "lower_rad": _float_attr(limit, "lower", where),
+        "upper_rad": _float_attr(limit, "upper", where),
+        "max_velocity_rad_s": _float_attr(limit, "velocity", where),
+    }
+
+
+def _joint_overrides(data: dict[str, Any], names: list[str], path: Path) -> dict[str, dict[str, float]]:
+    table = data.get("joints", {})
+    if not isinstance(table, dict):
+        raise RobotConfigError(f"robot config {path}: 'joints' must be a table of joint-name tables")
+    out: dict[str, dict[str, float]] = {}
+    for name, keys in table.items():
+        if name not in names:
+            raise RobotConfigError(
+                f"robot config {path}: [joints.{name}] is not an arm joint; joints: {names}"
+            )
+        if not isinstance(keys, dict):
+            raise RobotConfigError(f"robot config {path}: [joints.{name}] must be a table")
+        bad = sorted(set(keys) - set(JOINT_OVERRIDE_KEYS))
+        if bad:
+            raise RobotConfigError(
+                f"robot config {path}: [joints.{name}] unknown keys {bad}; valid: {list(JOINT_OVERRIDE_KEYS)}"
+            )
+        try:
+            out[name] = {JOINT_OVERRIDE_KEYS[k]: float(np.deg2rad(float(v))) for k, v in keys.items()}
+        except (TypeError, ValueError):
+            raise RobotConfigError(f"robot config {path}: [joints.{name}] values must be numbers") from None
+    return out
+
+
+def _joint_values(joint: ET.Element, urdf: Path, override: dict[str, float]) -> dict[str, float]:
+    name = joint.get("name")
+    values = {**_urdf_limits(joint, urdf), **override}
+    for key, what in (("lower_rad", "lower_deg"), ("upper_rad", "upper_deg"),
+                      ("max_velocity_rad_s", "max_velocity_deg_s")):
+        if values.get(key) is None or (key == "max_velocity_rad_s" and values[key] <= 0):
+            raise RobotConfigError(
+                f"joint '{name}': URDF {urdf} gives no usable {key.split('_rad')[0].replace('_', ' ')}; "
+                f"add it to the URDF <limit> or set {what} under [joints.{name}]"
+            )
+    velocity = values["max_velocity_rad_s"]
+    values.setdefault("max_acceleration_rad_s2", velocity * ACCEL_PER_VELOCITY_1_S)
+    values.setdefault("max_jerk_rad_s3", velocity * JERK_PER_VELOCITY_1_S2)
+    lo, hi = values["lower_rad"], values["upper_rad"]
+    values.setdefault("home_rad", 0.0 if lo <= 0.0 <= hi else (lo + hi) / 2)
+    return values
+
+
+def load_user_robot(config_path: str | os.PathLike) -> RobotDescription:
+    """A RobotDescription from a user's config file and the URDF it names.
+
+    Raises RobotConfigError naming the file, key or joint that is missing or malformed.
+    """
+    path = Path(config_path).expanduser().resolve()
+    data = _read_config(path)
+    urdf = (path.parent / str(data["urdf"])).resolve()
+    ee_link = str(data["ee_link"])
+    root_link, joints = chain_joints(_parse_urdf(urdf), urdf, ee_link)
+    names = [j.get("name") for j in joints]
+    policy = data["policy_joints"]
+    if not isinstance(policy, list) or not policy or any(p not in names for p in policy):
+        raise RobotConfigError(
+            f"robot config {path}: policy_joints {policy!r} must be a list of joint names from {names}"
+        )
+    overrides = _joint_overrides(data, names, path)
+    per_joint = [_joint_values(j, urdf, overrides.get(j.get("name"), {})) for j in joints]
+
+    def column(key: str) -> tuple[float, ...]:
+        return tuple(float(v[key]) for v in per_joint)
+
+    desc = RobotDescription(
+        name=str(data.get("name", path.stem)),
+        source=f"user URDF {urdf} with config {path}",
+        joint_names=tuple(names),
+        lower_rad=column("lower_rad"),
+        upper_rad=column("upper_rad"),
+        max_velocity_rad_s=column("max_velocity_rad_s"),
+        max_acceleration_rad_s2=column("max_acceleration_rad_s2"),
+        max_jerk_rad_s3=column("max_jerk_rad_s3"),
+        home_rad=column("home_rad"),
+        policy_joints=tuple(names.index(p) for p in policy),
+        ee_frame=ee_link,
+        urdf_path=str(urdf),
+        base_link=root_link,
+    )
+    _check_loads(desc)
+    return desc
+
+
+def _check_loads(desc: RobotDescription) -> None:
+    """Fail now, with the file named, if Pinocchio cannot build the arm."""
+    from robots.kinematics import Kinematics
+
+    Kinematics(desc)
+
+
+def resolve_robot(name_or_path: str | os.PathLike) -> RobotDescription:
+    """A registered robot by name, or a user robot from a .toml/.json config path.
+
+    Raises UnknownRobotError (listing the known names) or RobotConfigError.
+    """
+    text = str(name_or_path)
+    if text in list_robots():
+        return get_robot(text)
+    path = Path(text).expanduser()
+    if path.suffix in CONFIG_SUFFIXES or path.is_file():
+        return load_user_robot(path)
+    return get_robot(text)

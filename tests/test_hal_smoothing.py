@@ -1,0 +1,195 @@
+"""Property tests: every setpoint the ruckig smoother streams respects the robot's limits."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hal.errors import InvalidCommandError
+from hal.smoothing import JointSmoother
+
+# Float error only: ruckig integrates exactly, so the bounds hold up to rounding.
+RTOL = 1e-6
+ATOL = 1e-9
+MAX_STEPS = 20_000
+
+
+@dataclass
+class Limits:
+    dt_s: float
+    lower: np.ndarray
+    upper: np.ndarray
+    vmax: np.ndarray
+    amax: np.ndarray
+    jmax: np.ndarray
+
+    def smoother(self) -> JointSmoother:
+        return JointSmoother(self.dt_s, self.vmax, self.amax, self.jmax, self.lower, self.upper)
+
+
+def _arrays(n: int, lo: float, hi: float) -> st.SearchStrategy[np.ndarray]:
+    return st.lists(st.floats(lo, hi), min_size=n, max_size=n).map(np.array)
+
+
+@st.composite
+def limits(draw: st.DrawFn) -> Limits:
+    n = draw(st.integers(1, 3))
+    lower = draw(_arrays(n, -3.0, 0.0))
+    span = draw(_arrays(n, 0.2, 4.0))
+    return Limits(
+        dt_s=draw(st.sampled_from([0.004, 0.01])),
+        lower=lower,
+        upper=lower + span,
+        vmax=draw(_arrays(n, 0.5, 5.0)),
+        amax=draw(_arrays(n, 1.0, 20.0)),
+        jmax=draw(_arrays(n, 5.0, 300.0)),
+    )
+
+
+# A goal as a fraction of each joint's range: 0 and 1 sit on the limits, outside [0, 1] is clamped.
+fractions = st.one_of(st.sampled_from([-0.3, 0.0, 1.0, 1.3]), st.floats(-0.2, 1.2))
+events = st.lists(
+    st.tuples(
+        st.sampled_from(["goal", "goal", "brake"]),
+        st.lists(fractions, min_size=3, max_size=3),
+        st.integers(1, 250),  # control periods before the next event (re-plans mid-motion)
+    ),
+    min_size=1,
+    max_size=4,
+)
+
+
+class Recorder:
+    """Checks each streamed setpoint against the limits and its predecessor."""
+
+    def __init__(self, lim: Limits, start: np.ndarray, v0: np.ndarray, a0: np.ndarray) -> None:
+        self.lim = lim
+        self.prev = (start.copy(), v0.copy(), a0.copy())
+        self.continuity_violations = 0
+
+    def check(self, sp) -> None:
+        lim, (p0, v0, a0) = self.lim, self.prev
+        assert np.all(sp.position >= lim.lower) and np.all(sp.position <= lim.upper), sp.position
+        assert np.all(np.abs(sp.velocity) <= lim.vmax * (1 + RTOL) + ATOL), sp.velocity
+        assert np.all(np.abs(sp.acceleration) <= lim.amax * (1 + RTOL) + ATOL), sp.acceleration
+        dt = lim.dt_s
+        # Continuity: finite differences within v, a and j limits (a clamp at a limit breaks it).
+        steps = (
+            np.abs(sp.position - p0) / dt <= lim.vmax * (1 + RTOL) + ATOL,
+            np.abs(sp.velocity - v0) / dt <= lim.amax * (1 + RTOL) + ATOL,
+            np.abs(sp.acceleration - a0) / dt <= lim.jmax * (1 + RTOL) + ATOL,
+        )
+        if not all(np.all(ok) for ok in steps):
+            self.continuity_violations += 1
+        self.prev = (sp.position, sp.velocity, sp.acceleration)
+
+
+def _run_until_done(sm: JointSmoother, rec: Recorder) -> None:
+    for _ in range(MAX_STEPS):
+        if sm.done:
+            return
+        rec.check(sm.step())
+    pytest.fail(f"smoother did not come to rest within {MAX_STEPS} periods")
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(lim=limits(), start_frac=st.lists(st.floats(0.0, 1.0), min_size=3, max_size=3), evs=events)
+def test_streamed_setpoints_respect_all_limits_and_reach_the_goal(lim, start_frac, evs):
+    n = lim.lower.size
+    span = lim.upper - lim.lower
+    start = lim.lower + np.array(start_frac[:n]) * span
+    sm = lim.smoother()
+    sm.reset(start)
+    rec = Recorder(lim, start, np.zeros(n), np.zeros(n))
+    for kind, frac, steps in evs:
+        if kind == "goal":
+            goal = sm.set_goal(lim.lower + np.array(frac[:n]) * span)
+            assert np.all(goal >= lim.lower) and np.all(goal <= lim.upper)
+        else:
+            sm.brake()
+        for _ in range(steps):
+            rec.check(sm.step())
+    _run_until_done(sm, rec)
+    assert rec.continuity_violations == 0
+    assert sm.limit_hits == 0, "a plan from a state the smoother produced itself must not need clamping"
+    final = sm.step()
+    np.testing.assert_array_equal(final.velocity, 0.0)
+    np.testing.assert_array_equal(final.acceleration, 0.0)
+    if evs[-1][0] == "goal":
+        np.testing.assert_allclose(final.position, sm.goal, rtol=0, atol=1e-9)
+        expected = np.clip(lim.lower + np.array(evs[-1][1][:n]) * span, lim.lower, lim.upper)
+        np.testing.assert_allclose(sm.goal, expected, rtol=0, atol=1e-12)
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    lim=limits(),
+    start_frac=st.lists(st.floats(0.0, 1.0), min_size=3, max_size=3),
+    v_frac=st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3),
+    a_frac=st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3),
+    brake_first=st.booleans(),
+)
+def test_a_moving_measured_start_never_leaves_the_limits(lim, start_frac, v_frac, a_frac, brake_first):
+    n = lim.lower.size
+    start = lim.lower + np.array(start_frac[:n]) * (lim.upper - lim.lower)
+    v0, a0 = np.array(v_frac[:n]) * lim.vmax, np.array(a_frac[:n]) * lim.amax
+    sm = lim.smoother()
+    sm.reset(start, v0, a0)
+    if not brake_first:
+        sm.set_goal(lim.lower + 0.5 * (lim.upper - lim.lower))
+    # reset() may reduce an acceleration estimate that would overshoot vmax; continue from its state.
+    s0 = sm.state
+    np.testing.assert_array_equal(s0.position, start)
+    assert np.all(np.abs(s0.acceleration) <= np.abs(a0))
+    rec = Recorder(lim, s0.position, s0.velocity, s0.acceleration)
+    _run_until_done(sm, rec)  # positions, |v| and |a| are checked on every step
+    if sm.limit_hits == 0:
+        assert rec.continuity_violations == 0
+
+
+def test_a_start_moving_out_of_a_limit_is_clamped_and_reported(caplog):
+    lim = Limits(0.004, np.array([-1.0]), np.array([1.0]), np.array([2.0]), np.array([4.0]), np.array([40.0]))
+    sm = lim.smoother()
+    sm.reset(np.array([0.999]), velocity=np.array([2.0]))
+    rec = Recorder(lim, np.array([0.999]), np.array([2.0]), np.zeros(1))
+    with caplog.at_level(logging.WARNING, logger="hal.smoothing"):
+        _run_until_done(sm, rec)
+    assert sm.limit_hits >= 1
+    assert "clamped at the position limit" in caplog.text
+    assert sm.state.position[0] <= 1.0
+
+
+def test_brake_mid_motion_stops_short_of_the_goal():
+    lim = Limits(0.004, np.array([-3.0]), np.array([3.0]), np.array([1.0]), np.array([4.0]), np.array([40.0]))
+    sm = lim.smoother()
+    sm.reset(np.array([0.0]))
+    sm.set_goal(np.array([2.5]))
+    for _ in range(250):  # 1 s: cruising at full speed
+        sm.step()
+    assert sm.state.velocity[0] == pytest.approx(1.0)
+    sm.brake()
+    rec = Recorder(lim, sm.state.position, sm.state.velocity, sm.state.acceleration)
+    _run_until_done(sm, rec)
+    assert 1.0 < sm.state.position[0] < 2.0
+    assert rec.continuity_violations == 0
+
+
+def test_reset_refuses_a_start_outside_the_limits():
+    lim = Limits(0.004, np.array([-1.0]), np.array([1.0]), np.array([1.0]), np.array([4.0]), np.array([40.0]))
+    with pytest.raises(InvalidCommandError, match="outside the joint limits"):
+        lim.smoother().reset(np.array([1.5]))
+
+
+@pytest.mark.parametrize("bad", [[np.nan], [np.inf], [0.1, 0.2]])
+def test_set_goal_refuses_non_finite_or_misshapen_goals(bad):
+    lim = Limits(0.004, np.array([-1.0]), np.array([1.0]), np.array([1.0]), np.array([4.0]), np.array([40.0]))
+    sm = lim.smoother()
+    sm.reset(np.array([0.0]))
+    with pytest.raises(InvalidCommandError):
+        sm.set_goal(np.array(bad))
+    assert sm.done

@@ -1,0 +1,216 @@
+"""DQNAgent: targets, cadence, target sync, exploration, non-finite guards, learning a toy task."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from policies.agent import DQNAgent, linear_epsilon
+from policies.errors import NonFiniteError
+from policies.presets import AgentConfig
+
+torch.set_num_threads(1)
+
+TINY = AgentConfig(replay_capacity=400, learning_starts=8, batch_size=8, train_freq=1, n_step=1,
+                   target_update_interval=10, num_threads=1, bf16_autocast=False, lr=1e-3)
+
+
+def random_obs(rng: np.random.Generator) -> np.ndarray:
+    return np.repeat(rng.integers(0, 256, size=(1, 84, 84), dtype=np.uint8), 4, axis=0)
+
+
+def fill(agent: DQNAgent, steps: int, seed: int = 0, episode: int = 5) -> None:
+    """Random transitions straight into the agent's replay (no updates)."""
+    rng = np.random.default_rng(seed)
+    obs = random_obs(rng)
+    for t in range(steps):
+        nxt = np.concatenate([obs[1:], rng.integers(0, 256, size=(1, 84, 84), dtype=np.uint8)])
+        done = (t + 1) % episode == 0
+        agent.replay.add(obs, int(rng.integers(agent.n_actions)), float(rng.uniform(-1, 1)), nxt,
+                         done and t % 2 == 0, done and t % 2 == 1)
+        obs = random_obs(rng) if done else nxt
+
+
+class SideEnv:
+    """One-step toy task: a bright bar on the left (state 0) or right (state 1); reward +1 for
+    the action equal to the state, -1 otherwise; each episode terminates after one step."""
+
+    def __init__(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.state = 0
+
+    def reset(self) -> np.ndarray:
+        self.state = int(self.rng.integers(2))
+        return self.render(self.state)
+
+    @staticmethod
+    def render(state: int) -> np.ndarray:
+        obs = np.zeros((4, 84, 84), np.uint8)
+        obs[:, 20:64, (8 if state == 0 else 56):(28 if state == 0 else 76)] = 255
+        return obs
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool]:
+        return self.render(self.state), (1.0 if action == self.state else -1.0), True
+
+
+def run(agent: DQNAgent, env: SideEnv, steps: int) -> list[int]:
+    actions = []
+    for _ in range(steps):
+        obs = env.reset()
+        action = agent.act(obs, agent.env_steps)
+        nxt, reward, term = env.step(action)
+        agent.observe(obs, action, reward, nxt, term, False)
+        actions.append(action)
+    return actions
+
+
+def test_linear_epsilon_schedule() -> None:
+    assert linear_epsilon(0, 1.0, 0.1, 100) == 1.0
+    assert linear_epsilon(50, 1.0, 0.1, 100) == pytest.approx(0.55)
+    assert linear_epsilon(100, 1.0, 0.1, 100) == linear_epsilon(10**6, 1.0, 0.1, 100) == 0.1
+    assert linear_epsilon(0, 1.0, 0.1, 0) == 0.1
+
+
+def test_agent_learns_toy_task_with_negative_q_values() -> None:
+    config = dataclasses.replace(TINY, epsilon_start=1.0, epsilon_end=0.1, epsilon_decay_steps=100, gamma=0.9)
+    agent = DQNAgent(config, 2, seed=0)
+    run(agent, SideEnv(1), 250)
+    q = agent.q_values(np.stack([SideEnv.render(0), SideEnv.render(1)]))
+    assert list(q.argmax(axis=1)) == [0, 1]
+    assert q[0, 1] < -0.5 and q[1, 0] < -0.5, q  # a ReLU head could not output these
+    assert q[0, 0] > 0.5 and q[1, 1] > 0.5, q
+
+
+@pytest.mark.parametrize("double", [True, False])
+def test_update_loss_is_huber_on_the_dqn_target(double: bool) -> None:
+    agent = DQNAgent(dataclasses.replace(TINY, double_dqn=double, n_step=2, gamma=0.8, huber_delta=0.5), 4,
+                     seed=2)
+    fill(agent, 60)
+    with torch.no_grad():  # make target and online differ so Double DQN matters
+        for p in agent.target.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    rng_state = agent.replay.rng.bit_generator.state
+    batch = agent.replay.sample(TINY.batch_size)
+    agent.replay.rng.bit_generator.state = rng_state
+    with torch.no_grad():
+        q_next_t, q_next_o = agent.target(batch.next_obs), agent.online(batch.next_obs)
+        best = q_next_o.argmax(1) if double else q_next_t.argmax(1)
+        y = batch.returns + batch.discounts * q_next_t[torch.arange(len(best)), best]
+        q = agent.online(batch.obs)[torch.arange(len(best)), batch.actions]
+        expected = F.smooth_l1_loss(q, y, beta=0.5).item()
+    stats = agent.update()
+    assert stats["loss"] == pytest.approx(expected, rel=1e-5)
+    assert set(stats) == {"loss", "q_mean", "grad_norm"}
+
+
+def _equal(a: torch.nn.Module, b: torch.nn.Module) -> bool:
+    return all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True))
+
+
+def test_hard_target_sync_every_k_updates() -> None:
+    agent = DQNAgent(dataclasses.replace(TINY, target_update_interval=3), 3, seed=0)
+    fill(agent, 40)
+    assert _equal(agent.online, agent.target)
+    agent.update()
+    agent.update()
+    assert not _equal(agent.online, agent.target)
+    agent.update()
+    assert _equal(agent.online, agent.target)
+
+
+def test_polyak_target_update() -> None:
+    agent = DQNAgent(dataclasses.replace(TINY, tau=0.25), 3, seed=0)
+    fill(agent, 40)
+    before = {k: v.clone() for k, v in agent.target.state_dict().items()}
+    agent.update()
+    online = agent.online.state_dict()
+    for k, v in agent.target.state_dict().items():
+        torch.testing.assert_close(v, 0.75 * before[k] + 0.25 * online[k])
+
+
+def test_step_cadence_train_freq_gradient_steps_learning_starts() -> None:
+    config = dataclasses.replace(TINY, learning_starts=10, batch_size=4, train_freq=4, gradient_steps=2)
+    agent = DQNAgent(config, 3, seed=0)
+    rng = np.random.default_rng(0)
+    obs, update_steps = random_obs(rng), []
+    for step in range(1, 31):
+        nxt = np.concatenate([obs[1:], rng.integers(0, 256, (1, 84, 84), dtype=np.uint8)])
+        stats = agent.observe(obs, 0, 0.0, nxt, False, False)
+        if stats:
+            update_steps.append((step, len(stats)))
+        obs = nxt
+    assert update_steps == [(13, 2), (17, 2), (21, 2), (25, 2), (29, 2)]  # 10 stored, then every 4th
+    assert agent.updates == 10 and agent.env_steps == 30
+
+
+def test_episode_cadence_defers_updates_to_episode_end() -> None:
+    config = dataclasses.replace(TINY, learning_starts=8, batch_size=4, train_freq=4, update_mode="episode")
+    agent = DQNAgent(config, 3, seed=0)
+    rng = np.random.default_rng(0)
+    returned = []
+    for _ in range(3):  # 3 episodes of 10 steps
+        obs = random_obs(rng)
+        for t in range(10):
+            nxt = np.concatenate([obs[1:], rng.integers(0, 256, (1, 84, 84), dtype=np.uint8)])
+            returned.append(len(agent.observe(obs, 0, 0.0, nxt, False, t == 9)))
+            obs = nxt
+    ends = returned[9::10]
+    assert sum(returned) == sum(ends) == agent.updates  # nothing mid-episode
+    assert ends == [0, 3, 2]  # accrual from the 8th stored transition: steps 8..30 -> 5 updates
+
+
+def test_exploration_is_uniform_at_epsilon_one_and_greedy_is_argmax() -> None:
+    agent = DQNAgent(dataclasses.replace(TINY, epsilon_start=1.0, epsilon_end=1.0), 6, seed=4)
+    obs = random_obs(np.random.default_rng(1))
+    counts = np.bincount([agent.act(obs, 0) for _ in range(1200)], minlength=6) / 1200
+    assert counts.min() > 0.12 and counts.max() < 0.21
+    best = int(agent.q_values(obs).argmax())
+    assert all(agent.act(obs, 0, greedy=True) == best for _ in range(5))
+    batch = np.stack([random_obs(np.random.default_rng(i)) for i in range(3)])
+    np.testing.assert_array_equal(agent.act_batch(batch, 0, greedy=True), agent.q_values(batch).argmax(1))
+
+
+def test_same_seed_same_actions_and_init() -> None:
+    a, b = DQNAgent(TINY, 6, seed=9), DQNAgent(TINY, 6, seed=9)
+    assert _equal(a.online, b.online)
+    obs = random_obs(np.random.default_rng(0))
+    assert [a.act(obs, 0) for _ in range(50)] == [b.act(obs, 0) for _ in range(50)]
+    assert not _equal(a.online, DQNAgent(TINY, 6, seed=10).online)
+
+
+def test_nan_reward_raises_before_the_weights_change() -> None:
+    agent = DQNAgent(dataclasses.replace(TINY, batch_size=64), 3, seed=0)
+    fill(agent, 40)
+    agent.replay._slot["reward"][0, :40] = np.nan
+    before = {k: v.clone() for k, v in agent.online.state_dict().items()}
+    with pytest.raises(NonFiniteError, match="non-finite loss"):
+        agent.update()
+    assert agent.updates == 0
+    assert all(torch.equal(v, before[k]) for k, v in agent.online.state_dict().items())
+
+
+def test_nan_weights_raise_when_acting() -> None:
+    agent = DQNAgent(TINY, 3, seed=0)
+    with torch.no_grad():
+        agent.online.out.bias.fill_(float("nan"))
+    with pytest.raises(NonFiniteError, match="checkpoint"):
+        agent.act(random_obs(np.random.default_rng(0)), 10**6, greedy=True)
+
+
+def test_config_sets_torch_threads() -> None:
+    DQNAgent(dataclasses.replace(TINY, num_threads=1), 2)
+    assert torch.get_num_threads() == 1
+
+
+def test_bf16_autocast_gradients_agree_with_float32() -> None:
+    grads = []
+    for bf16 in (False, True):
+        agent = DQNAgent(dataclasses.replace(TINY, bf16_autocast=bf16, batch_size=16), 6, seed=5)
+        fill(agent, 60)
+        loss, _ = agent._loss(agent.replay.sample(16))
+        loss.backward()
+        grads.append(torch.cat([p.grad.flatten() for p in agent.online.parameters()]))
+    cosine = F.cosine_similarity(grads[0], grads[1], dim=0).item()
+    assert cosine > 0.99, cosine
