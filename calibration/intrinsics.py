@@ -111,13 +111,17 @@ class IntrinsicsConfig:
     """Screening and solver settings.
 
     min_images: usable views needed. min_view_change_px: a view whose corners moved less than this
-    (mean) from an accepted one is a duplicate. max_focal_std_ratio: refuse when std(f)/f exceeds it
-    (views too alike to pin the focal length). distortion: a key of DISTORTION_MODELS.
+    (mean) from an accepted one is a duplicate. min_tilted_views / min_foreshortening: at least that
+    many views must show the board tilted, i.e. opposite board edges differing in image length by
+    that fraction (fronto-parallel views cannot fix the focal length: Zhang's degenerate case).
+    max_focal_std_ratio: refuse when std(f)/f exceeds it. distortion: a key of DISTORTION_MODELS.
     subpix_window_px: half-size of the cornerSubPix search window.
     """
 
     min_images: int = 8
     min_view_change_px: float = 3.0
+    min_tilted_views: int = 2
+    min_foreshortening: float = 0.03
     max_focal_std_ratio: float = 0.01
     distortion: str = "radial"
     subpix_window_px: int = 3
@@ -226,6 +230,18 @@ def _screen(
     return accepted, used, rejected, (int(size[0]), int(size[1]))
 
 
+def foreshortening(corners: np.ndarray, spec: ChessboardSpec) -> float:
+    """How tilted a view is: the largest |log| ratio of opposite board edge lengths in the image."""
+    grid = corners.reshape(spec.inner_rows, spec.inner_cols, 2)
+
+    def length(a: np.ndarray, b: np.ndarray) -> float:
+        return float(np.linalg.norm(a - b))
+
+    top, bottom = length(grid[0, 0], grid[0, -1]), length(grid[-1, 0], grid[-1, -1])
+    left, right = length(grid[0, 0], grid[-1, 0]), length(grid[0, -1], grid[-1, -1])
+    return max(abs(math.log(top / bottom)), abs(math.log(left / right)))
+
+
 def _rejection_text(rejected: Sequence[Rejection]) -> str:
     return "; ".join(f"{r.name}: {r.reason}" for r in rejected) or "none"
 
@@ -259,6 +275,13 @@ def calibrate_intrinsics(
         raise InsufficientDataError(
             f"only {len(corners)} of {len(images)} images usable, {config.min_images} needed; "
             f"rejected: {_rejection_text(rejected)}"
+        )
+    tilted = sum(foreshortening(c, spec) >= config.min_foreshortening for c in corners)
+    if tilted < config.min_tilted_views:
+        raise InsufficientDataError(
+            f"views too alike: only {tilted} of {len(corners)} usable views show the board tilted "
+            f"(opposite edges differing by >= {config.min_foreshortening:.0%}), {config.min_tilted_views} "
+            "needed to determine the focal length: add views with the board tilted in different directions"
         )
     obj = [spec.object_points()] * len(corners)
     flags = DISTORTION_MODELS[config.distortion]

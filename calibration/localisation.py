@@ -286,7 +286,7 @@ class TargetTracker:
         kf = self._kf
         y = z.reshape(3, 1) - kf.H @ kf.x
         s = kf.H @ kf.P @ kf.H.T + kf.R
-        return float(y.T @ np.linalg.solve(s, y)) > self.config.gate_chi2
+        return (y.T @ np.linalg.solve(s, y)).item() > self.config.gate_chi2
 
     def update(self, measurement_m: Sequence[float] | np.ndarray | None) -> TrackState:
         """One tick: predict, then fuse `measurement_m` (3,) [m] unless it is None (a miss) or an outlier.

@@ -23,26 +23,19 @@ import numpy as np
 
 from hal.camera import Camera
 from hal.errors import (
+    ArmConfigError,
     ArmFaultError,
     ArmNotActiveError,
     ArmStoppedError,
-    HalError,
     InvalidCommandError,
     NotConnectedError,
+    SettleTimeoutError,
 )
 from hal.smoothing import JointSmoother
 from hal.types import ArmState, ArmStatus
 from robots.description import RobotDescription
 
 log = logging.getLogger(__name__)
-
-
-class ArmConfigError(HalError, ValueError):
-    """An `ArmConfig` field is out of range or names an unknown option."""
-
-
-class SettleTimeoutError(HalError):
-    """`settle()` ran out of time before the arm reached its goal and came to rest."""
 
 
 # How a new goal reaches the driver: streamed by the smoother, or written at once.
@@ -55,8 +48,9 @@ class ArmConfig:
 
     control_rate_hz: control periods per second (the smoother's dt = 1 / rate).
     max_step_rad: per-command cap on |delta| of each joint in `send_joint_delta`.
-    command_timeout_s: command watchdog; no command for this long while moving -> `stop()`
-        (None: off). Counted in control periods, i.e. arm time.
+    command_timeout_s: command watchdog; no command for this long while the smoother is still
+        moving -> `stop()` (None: off). Counted in control periods, i.e. arm time; `settle()`
+        feeds it. In "direct" mode nothing streams, so there is nothing for it to stop.
     motion: "smooth" (ruckig streams setpoints) or "direct" (the goal is written at once).
     settle_tolerance_rad / settle_velocity_rad_s: `settle()` is done when every joint is this
         close to the goal and this slow.

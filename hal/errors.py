@@ -39,3 +39,11 @@ class CameraTimeoutError(CameraError):
 
 class StaleFrameError(CameraError):
     """The newest frame is older than the allowed maximum age."""
+
+
+class ArmConfigError(HalError, ValueError):
+    """An `ArmConfig` field is out of range or names an unknown option."""
+
+
+class SettleTimeoutError(HalError):
+    """`settle()` ran out of time before the arm reached its goal and came to rest."""

@@ -37,6 +37,8 @@ log = logging.getLogger(__name__)
 
 # Float slack when comparing a planned extremum with a limit [rad]; ruckig's own accuracy.
 _PLAN_SLACK_RAD = 1e-9
+# Relative margin that keeps a sanitised start state strictly inside ruckig's feasible region.
+_BOUNDARY_MARGIN = 1e-9
 
 
 @dataclass(frozen=True)
@@ -125,7 +127,7 @@ class JointSmoother:
     def state(self) -> Setpoint:
         """The last streamed setpoint (the state the next step continues from)."""
         return Setpoint(
-            np.array(self._inp.current_position),
+            self._clipped(self._inp.current_position),
             np.array(self._inp.current_velocity),
             np.array(self._inp.current_acceleration),
         )
@@ -155,11 +157,12 @@ class JointSmoother:
         a = np.zeros(self.n_joints) if acceleration is None else self._vector(acceleration, "acceleration")
         v = np.clip(v, -self.max_velocity, self.max_velocity)
         a = np.clip(a, -self.max_acceleration, self.max_acceleration)
-        # An acceleration that keeps pushing |v| up can only ramp to zero at max jerk: limit it
-        # so the speed it reaches meanwhile, |v| + a²/(2 jmax), stays within max_velocity.
-        pushing = np.sign(a) == np.sign(v)
-        a_room = np.sqrt(2.0 * self.max_jerk * (self.max_velocity - np.abs(v)))
-        a = np.where(pushing, np.clip(a, -a_room, a_room), a)
+        # Ramping a to zero at max jerk changes v by sign(a) a²/(2 jmax): limit |a| so the speed
+        # reached meanwhile stays within max_velocity, strictly inside (ruckig finds no profile
+        # for a state exactly on that boundary).
+        v_room = self.max_velocity * (1.0 - _BOUNDARY_MARGIN) - np.sign(a) * v
+        a_room = np.sqrt(2.0 * self.max_jerk * np.maximum(v_room, 0.0))
+        a = np.clip(a, -a_room, a_room)
         self._inp.current_position = p.tolist()
         self._inp.current_velocity = v.tolist()
         self._inp.current_acceleration = a.tolist()
@@ -201,7 +204,7 @@ class JointSmoother:
         Raises HalError if ruckig rejects the input (should not happen with valid limits).
         """
         if self._mode is _Mode.HOLD:
-            return Setpoint(np.array(self._inp.current_position), np.zeros(self.n_joints), np.zeros(self.n_joints))
+            return Setpoint(self._clipped(self._inp.current_position), np.zeros(self.n_joints), np.zeros(self.n_joints))
         if self._replan:
             self._choose_plan()
             self._replan = False
@@ -214,13 +217,18 @@ class JointSmoother:
                 p = self._goal.copy()
             v[:] = 0.0
             a[:] = 0.0
-            self._goal = p.copy()
+            self._goal = self._clipped(p)
             self._mode = _Mode.HOLD
-        p, v, a = self._clamp_to_limits(p, v, a)
+        elif not self._hit_limit(p):
+            # Hand ruckig its own state back unchanged: any change (even a rounding-level clip)
+            # makes it re-plan silently, bypassing the limit check of _choose_plan().
+            self._out.pass_to_input(self._inp)
+            return Setpoint(self._clipped(p), v, a)
+        p, v, a = self._stop_at_limits(p, v, a)
         self._inp.current_position = p.tolist()
         self._inp.current_velocity = v.tolist()
         self._inp.current_acceleration = a.tolist()
-        return Setpoint(p, v, a)
+        return Setpoint(self._clipped(p), v, a)
 
     # ------------------------------------------------------------------ internals
     def _vector(self, values: np.ndarray, what: str) -> np.ndarray:
@@ -280,12 +288,18 @@ class JointSmoother:
                 "setpoints will be clamped at the limit"
             )
 
-    def _clamp_to_limits(
+    def _clipped(self, p) -> np.ndarray:
+        """Positions clipped into the limits (removes ruckig's rounding-level excursions)."""
+        return np.clip(np.asarray(p, dtype=np.float64), self.lower, self.upper)
+
+    def _hit_limit(self, p: np.ndarray) -> bool:
+        return bool(np.any((p < self.lower - _PLAN_SLACK_RAD) | (p > self.upper + _PLAN_SLACK_RAD)))
+
+    def _stop_at_limits(
         self, p: np.ndarray, v: np.ndarray, a: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        # Rounding-level excursions (ruckig's float error) are clipped silently.
+        """Hard-stop joints that passed a limit (v = a = 0 there), report it, and re-plan."""
         out = (p < self.lower - _PLAN_SLACK_RAD) | (p > self.upper + _PLAN_SLACK_RAD)
-        p = np.clip(p, self.lower, self.upper)
         if not np.any(out):
             return p, v, a
         joints = np.flatnonzero(out).tolist()
@@ -298,6 +312,7 @@ class JointSmoother:
             self.lower[joints].tolist(),
             self.upper[joints].tolist(),
         )
+        p = self._clipped(p)
         v, a = v.copy(), a.copy()
         v[out] = 0.0
         a[out] = 0.0

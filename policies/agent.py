@@ -12,8 +12,9 @@ env steps owe `gradient_steps` updates; `update_mode="steps"` runs them at once,
 A NaN/inf loss, Q-value or gradient norm raises NonFiniteError *before* the optimizer step, so
 the weights stay those of the last good update.
 
-Speed (2 CPU cores, see `reach-stack bench updates`): channels_last halves the update time of
-DRL1; acting runs under torch.inference_mode.
+Speed (2 CPU cores, `reach-stack bench updates`): channels_last and (on CPUs with AMX/AVX512-BF16)
+bfloat16 autocast each cut the update time; fused Adam saves a few ms per update on DRL1's 1.3M
+fc weights; acting runs in float32 under torch.inference_mode.
 """
 
 from __future__ import annotations
@@ -231,6 +232,11 @@ class DQNAgent:
             raise PolicyError(
                 "training state is for another agent setup (config or n_actions differ); "
                 "resume with the run's saved config"
+            )
+        if (self.replay.n_step, self.replay.gamma) != (self.config.n_step, self.config.gamma):
+            raise PolicyError(
+                f"the replay buffer has n_step={self.replay.n_step}, gamma={self.replay.gamma} but the config "
+                f"{self.config.n_step}, {self.config.gamma}; delete the replay file or use the run's config"
             )
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])

@@ -98,7 +98,7 @@ def _digest(obj: Any, h: Any) -> None:
     if isinstance(obj, torch.Tensor):
         t = obj.detach().cpu().contiguous()
         h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
-        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     elif isinstance(obj, Mapping):
         h.update(b"{")
         for key in sorted(obj, key=repr):
@@ -175,7 +175,7 @@ def _torch_load(path: str | os.PathLike[str], expected_format: str) -> dict[str,
     except Exception as exc:  # torch raises RuntimeError, EOFError, UnpicklingError, ... for bad files
         raise CheckpointError(
             f"{path} is not a readable reach-stack checkpoint: truncated, corrupted or not made by "
-            f"reach-stack ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})"
+            f"reach-stack ({type(exc).__name__}: {(str(exc).splitlines() or [''])[0][:200]})"
         ) from exc
     if not isinstance(payload, dict) or payload.get("format") != expected_format:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__

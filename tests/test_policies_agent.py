@@ -214,3 +214,20 @@ def test_bf16_autocast_gradients_agree_with_float32() -> None:
         grads.append(torch.cat([p.grad.flatten() for p in agent.online.parameters()]))
     cosine = F.cosine_similarity(grads[0], grads[1], dim=0).item()
     assert cosine > 0.99, cosine
+
+
+def test_observe_batch_counts_each_env_and_keeps_streams_apart() -> None:
+    config = dataclasses.replace(TINY, learning_starts=8, batch_size=4, train_freq=2)
+    agent = DQNAgent(config, 3, seed=0, num_envs=2)
+    rng = np.random.default_rng(0)
+    obs = np.stack([random_obs(rng), random_obs(rng)])
+    updates = 0
+    for t in range(10):
+        nxt = np.concatenate([obs[:, 1:], rng.integers(0, 256, (2, 1, 84, 84), dtype=np.uint8)], axis=1)
+        actions = agent.act_batch(obs, agent.env_steps)
+        assert actions.shape == (2,)
+        updates += len(agent.observe_batch(obs, actions, np.zeros(2), nxt, np.zeros(2, bool),
+                                           np.array([t == 9, t == 9])))
+        obs = nxt
+    assert agent.env_steps == 20 and agent.episodes == 2 and len(agent.replay) == 20
+    assert updates == agent.updates == (20 - 8 + 1) // 2  # accrual from the 8th stored transition

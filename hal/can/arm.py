@@ -27,6 +27,7 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -39,7 +40,7 @@ import numpy as np
 from hal.arm import Arm, ArmConfig
 from hal.camera import Camera
 from hal.can.bus import open_bus
-from hal.can.codec import Codec, MotorCommand, Special, get_codec
+from hal.can.codec import Codec, Feedback, MotorCommand, Special, get_codec
 from hal.can.errors import CanConfigError, CanError, FrameError, MotorNotAnsweringError
 from hal.can.joint_map import JointMap
 from hal.types import ArmState, ArmStatus
@@ -70,6 +71,9 @@ class CanArmConfig:
     max_feedback_age_s: feedback older than this when read is stale and dropped [s].
     max_bus_errors: error frames / receive errors in a row that fault the arm.
     recv_poll_s: receive timeout per loop turn (bounds how fast close() stops the thread) [s].
+    realtime_priority: SCHED_FIFO priority (1..99) for the control and receive threads, as robot
+        control stacks use (Linux; needs CAP_SYS_NICE or an rtprio limit). None: normal scheduling.
+        If the OS refuses, a WARNING is logged and the threads run normally.
     """
 
     interface: str | None = None
@@ -77,7 +81,7 @@ class CanArmConfig:
     bitrate: int | None = None
     codec: str | None = None
     joint_map: JointMap | str | Path | None = None
-    feedback_timeout_s: float = 0.05
+    feedback_timeout_s: float = 0.1
     connect_timeout_s: float = 1.0
     stop_mode: str = "disable"
     kp: float = 50.0
@@ -87,6 +91,7 @@ class CanArmConfig:
     max_feedback_age_s: float = 0.1
     max_bus_errors: int = 20
     recv_poll_s: float = 0.02
+    realtime_priority: int | None = None
 
 
 @dataclass
@@ -227,6 +232,14 @@ class CanArm(Arm):
         self._shutdown(send_disable=True)
 
     def _driver_enable(self) -> None:
+        with self._state_lock:
+            age = time.monotonic() - self._measured.fresh_s
+        silent = [j.motor_id for j, a in zip(self.joint_map.joints, age, strict=True)
+                  if a > self.can_config.feedback_timeout_s]
+        if silent:
+            raise MotorNotAnsweringError(
+                f"cannot enable: no fresh feedback from motor id(s) {silent} within "
+                f"{self.can_config.feedback_timeout_s} s; check the drives and the bus, then try again")
         self._send_special(Special.ENABLE)
         self._enable_grace_until_s = time.monotonic() + max(2 * self._period_s, self.can_config.feedback_timeout_s)
 
@@ -261,7 +274,14 @@ class CanArm(Arm):
 
     # ------------------------------------------------------------------ threads
     def _start_thread(self, target: Callable[[], None], name: str) -> None:
-        thread = threading.Thread(target=target, name=name, daemon=True)
+        priority = self.can_config.realtime_priority
+
+        def run() -> None:
+            if priority is not None:
+                _set_realtime(priority, name)
+            target()
+
+        thread = threading.Thread(target=run, name=name, daemon=True)
         self._threads.append(thread)
         thread.start()
 
@@ -317,8 +337,8 @@ class CanArm(Arm):
     def _wait_until(self, deadline: float) -> float:
         """Sleep until `deadline` (perf_counter) and return the next period's start.
 
-        Wakes early for stop() (the next period starts at once) and at the instant the feedback
-        watchdog expires (checked then, so stop frames do not wait for the next period).
+        Re-phased by stop() (the next period starts one period after it) and woken at the instant the
+        feedback watchdog expires (checked then, so stop frames do not wait for the next period).
         """
         while not self._stopping.is_set():
             now = time.perf_counter()
@@ -330,8 +350,9 @@ class CanArm(Arm):
             if watchdog_first:
                 wait = max(remaining, 0.0) + _WATCHDOG_WAKE_SLACK_S
             if self._wake.wait(wait):
-                self._wake.clear()
-                return time.perf_counter()
+                self._wake.clear()  # stop() just sent this period's frames: keep whole periods apart
+                deadline = time.perf_counter() + self._period_s
+                continue
             if watchdog_first:
                 with self._lock:
                     self._fault_if(self._watchdog_reason())
@@ -370,10 +391,20 @@ class CanArm(Arm):
         return oldest + self.can_config.feedback_timeout_s - time.monotonic()
 
     def stop(self, reason: str = "stop() called") -> None:
-        """The front's stop() (brake to rest, latch), then wake the control thread so the first braking
-        setpoint leaves now instead of up to one period later. Once at rest, the stop_mode frames follow."""
-        super().stop(reason)
-        self._wake.set()
+        """The front's stop() (brake to rest, latch), and the first period of the stop response sent now,
+        from the caller's thread: the first braking setpoint (or the stop_mode frames when already at
+        rest) leaves before stop() returns instead of up to one period later. Once at rest, the
+        control thread sends the stop_mode frames."""
+        with self._lock:
+            was_running = self.status in (ArmStatus.ACTIVE, ArmStatus.INACTIVE)
+            super().stop(reason)
+            if not (was_running and self._bus is not None):
+                return
+            if self.is_moving:
+                self.control_step()
+            else:
+                self._send_stop_frames()
+            self._wake.set()  # the control thread's next period starts one period from now
 
     def _watchdog_reason(self) -> str | None:
         if not self._watch_armed():
@@ -450,16 +481,16 @@ class CanArm(Arm):
             return
         self._accept(msg, *match)
 
-    def _accept(self, msg: can.Message, joint: int, fb) -> None:  # noqa: ANN001 - Feedback
+    def _accept(self, msg: can.Message, joint: int, fb: Feedback) -> None:
         bus_ts = msg.timestamp if msg.timestamp > 0 else time.time()
         jm = self.joint_map.joints[joint]
         with self._state_lock:
             m = self._measured
-            if bus_ts <= m.bus_ts[joint]:
-                self.stats.reordered += 1
-                return
             if time.time() - bus_ts > self.can_config.max_feedback_age_s:
                 self.stats.stale += 1
+                return
+            if bus_ts <= m.bus_ts[joint]:
+                self.stats.reordered += 1
                 return
             if np.isfinite(m.bus_ts[joint]):
                 reach = self._speed_limit[joint] * (bus_ts - m.bus_ts[joint]) + self._position_slack[joint]
@@ -546,6 +577,15 @@ _STOP_ACTIONS: dict[str, Callable[[CanArm], None]] = {
 }
 
 
+def _set_realtime(priority: int, name: str) -> None:
+    """SCHED_FIFO for the calling thread; logs a WARNING where the OS refuses."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        log.warning("thread %s: real-time priority %d refused (%s); running with normal scheduling "
+                    "(grant CAP_SYS_NICE or an rtprio limit to use it)", name, priority, exc)
+
+
 def _validate_config(cfg: CanArmConfig) -> None:
     """Raise CanConfigError naming the bad field."""
     if cfg.stop_mode not in _STOP_ACTIONS:
@@ -556,6 +596,8 @@ def _validate_config(cfg: CanArmConfig) -> None:
             raise CanConfigError(f"{name} must be a positive number of seconds, got {value!r}")
     if cfg.send_retries < 0 or not (math.isfinite(cfg.send_backoff_s) and cfg.send_backoff_s >= 0):
         raise CanConfigError("send_retries must be >= 0 and send_backoff_s a non-negative number of seconds")
+    if cfg.realtime_priority is not None and not 1 <= cfg.realtime_priority <= 99:
+        raise CanConfigError(f"realtime_priority must be in 1..99 (SCHED_FIFO) or None, got {cfg.realtime_priority}")
     if cfg.max_bus_errors < 1:
         raise CanConfigError(f"max_bus_errors must be >= 1, got {cfg.max_bus_errors}")
 

@@ -22,12 +22,15 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol
+from dataclasses import dataclass, field, replace
+from typing import Protocol
 
 import can
 import numpy as np
 
+from hal.arm import ArmConfig
+from hal.camera import SimCamera
+from hal.can.arm import CanArm, CanArmConfig
 from hal.can.bus import open_bus
 from hal.can.codec import Codec, Feedback, MotorCommand, Special, get_codec
 from hal.can.errors import CanError, FrameError
@@ -35,9 +38,6 @@ from hal.can.joint_map import JointMap
 from hal.can.mit import OVER_TEMPERATURE_CODE
 from hal.can.motor_models import MotorModel
 from robots.description import RobotDescription
-
-if TYPE_CHECKING:
-    from hal.camera import SimCamera
 
 Clock = Callable[[], float]
 
@@ -412,28 +412,36 @@ class MockArm:
             MockMotor(j.motor_id, j.motor_model, j.feedback_id, self.joint_map.codec, float(p), motor_config)
             for j, p in zip(self.joint_map.joints, home_motor, strict=True)
         ]
-        self._can_bus = open_bus(interface=interface, channel=self.channel)
-        self.bus = MockMotorBus(self._can_bus, self.motors, clock=clock, seed=seed)
+        self._clock = clock
+        self._seed = seed
+        self._can_bus: can.BusABC | None = None
+        self.bus = self._open()
         self._camera: SimCamera | None = None
+
+    def _open(self) -> MockMotorBus:
+        self._can_bus = open_bus(interface=self.interface, channel=self.channel)
+        return MockMotorBus(self._can_bus, self.motors, clock=self._clock, seed=self._seed)
 
     @property
     def camera(self) -> SimCamera | None:
         """A SimCamera rendering the plant at the motors' actual positions (None without a plant)."""
         if self.plant is not None and self._camera is None:
-            from hal.camera import SimCamera
-
             self._camera = SimCamera(self.render, name="can-mock")
         return self._camera
 
     def start(self) -> MockArm:
-        """Start answering on the bus."""
+        """Start answering on the bus (reopens it after close(); the motors keep their state)."""
+        if self._can_bus is None:
+            self.bus = self._open()
         self.bus.start()
         return self
 
     def close(self) -> None:
         """Stop the motors' thread and release the bus (idempotent)."""
         self.bus.stop()
-        self._can_bus.shutdown()
+        if self._can_bus is not None:
+            self._can_bus.shutdown()
+            self._can_bus = None
 
     def __enter__(self) -> MockArm:
         return self.start()
@@ -455,3 +463,113 @@ class MockArm:
         with self._plant_lock:
             self.plant.set_joint_positions(q)
             return self.plant.render()
+
+
+class MockCanArm(CanArm):
+    """A CanArm with its own MockArm on a private virtual-bus channel: the whole CAN stack, no hardware.
+
+    `connect()` starts the simulated motors, then connects; `close()` closes both. The camera is the
+    mock arm's (renders `plant`, if given). `mock` gives access to fault injection.
+    """
+
+    def __init__(self, description: RobotDescription, config: ArmConfig | None = None,
+                 can_config: CanArmConfig | None = None, plant: Plant | None = None,
+                 motor_config: MockMotorConfig | None = None, seed: int = 0) -> None:
+        cfg = can_config or CanArmConfig()
+        jmap = cfg.joint_map if isinstance(cfg.joint_map, JointMap) else (
+            JointMap.load(cfg.joint_map) if cfg.joint_map is not None else JointMap.default_for(description))
+        interface = cfg.interface or "virtual"
+        self.mock = MockArm(description, jmap, plant, interface=interface, channel=cfg.channel,
+                            motor_config=motor_config, seed=seed)
+        cfg = replace(cfg, interface=interface, channel=self.mock.channel, joint_map=jmap)
+        super().__init__(description, config, cfg, camera=self.mock.camera)
+
+    def _driver_connect(self) -> None:
+        self.mock.start()
+        try:
+            super()._driver_connect()
+        except BaseException:
+            self.mock.close()
+            raise
+
+    def _driver_close(self) -> None:
+        try:
+            super()._driver_close()
+        finally:
+            self.mock.close()
+
+
+class FrameFuzzer:
+    """Seeded random and corrupted CAN frames, for robustness tests and the fuzz benchmark.
+
+    A mix of: random standard/extended ids with random payloads; random payloads on the map's
+    feedback ids; genuine feedback frames with flipped bits, truncated or extended; remote and
+    error frames. Frames that a drive of `joint_map` could genuinely have sent (right id, length
+    and motor id, a valid code) are left out: CAN's CRC makes those indistinguishable from real
+    feedback, so no receiver may reject them. `skipped` counts how many were left out.
+    """
+
+    def __init__(self, joint_map: JointMap, seed: int = 0) -> None:
+        self.joint_map = joint_map
+        self.rng = np.random.default_rng(seed)
+        self.skipped = 0
+        self._codecs = [get_codec(joint_map.codec, j.motor_model) for j in joint_map.joints]
+        self._feedback_ids = [j.feedback_id for j in joint_map.joints]
+
+    def is_genuine(self, msg: can.Message) -> bool:
+        """True when `msg` decodes as valid feedback of one of the map's motors."""
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            return False
+        for jm, codec in zip(self.joint_map.joints, self._codecs, strict=True):
+            if jm.feedback_id != msg.arbitration_id:
+                continue
+            try:
+                if codec.decode_feedback(bytes(msg.data)).motor_id == codec.feedback_motor_id(jm.motor_id):
+                    return True
+            except FrameError:
+                continue
+        return False
+
+    def frames(self, n: int) -> list[can.Message]:
+        """`n` frames, none of them genuine feedback."""
+        out: list[can.Message] = []
+        while len(out) < n:
+            msg = self._one()
+            if self.is_genuine(msg):
+                self.skipped += 1
+            else:
+                out.append(msg)
+        return out
+
+    def _template(self) -> tuple[int, bytes]:
+        joint = int(self.rng.integers(0, self.joint_map.n_joints))
+        jm, codec = self.joint_map.joints[joint], self._codecs[joint]
+        lo, hi = jm.motor_model.p_min_rad, jm.motor_model.p_max_rad
+        fb = Feedback(jm.motor_id, float(self.rng.uniform(lo, hi)), 0.0, 0.0, 30.0, 30.0, enabled=True)
+        return jm.feedback_id, codec.encode_feedback(fb)
+
+    def _one(self) -> can.Message:
+        rng = self.rng
+        kind = int(rng.integers(0, 6))
+        data = bytes(rng.integers(0, 256, size=int(rng.integers(0, 9)), dtype=np.uint8).tolist())
+        if kind == 0:
+            return can.Message(arbitration_id=int(rng.integers(0, 1 << 29)), data=data, is_extended_id=True)
+        if kind == 1:
+            return can.Message(arbitration_id=int(rng.integers(0, 0x800)), data=data, is_extended_id=False)
+        if kind == 2:
+            ident = int(rng.choice(self._feedback_ids))
+            return can.Message(arbitration_id=ident, data=data, is_extended_id=False)
+        ident, good = self._template()
+        if kind == 3:  # bit flips
+            flipped = bytearray(good)
+            for _ in range(int(rng.integers(1, 4))):
+                flipped[int(rng.integers(0, len(flipped)))] ^= 1 << int(rng.integers(0, 8))
+            return can.Message(arbitration_id=ident, data=bytes(flipped), is_extended_id=False)
+        if kind == 4:  # truncated or extended
+            grow = len(good) < 8 and rng.random() < 0.5
+            body = good + b"\0" if grow else good[: int(rng.integers(0, len(good)))]
+            return can.Message(arbitration_id=ident, data=body, is_extended_id=False)
+        if rng.random() < 0.5:
+            return can.Message(arbitration_id=ident, is_remote_frame=True, dlc=int(rng.integers(0, 9)),
+                               is_extended_id=False)
+        return can.Message(arbitration_id=0, is_error_frame=True, data=data)

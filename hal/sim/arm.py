@@ -13,9 +13,9 @@ Two ways to move, chosen by `ArmConfig.motion`:
 from __future__ import annotations
 
 import numpy as np
-from hal.camera import SimCamera
 
 from hal.arm import Arm, ArmConfig
+from hal.camera import SimCamera
 from hal.errors import NotConnectedError
 from hal.sim.scene import SceneConfig, SimScene
 from hal.types import ArmState, ArmStatus
@@ -60,8 +60,7 @@ class SimArm(Arm):
         q = np.clip(self._validated(q_rad, "teleport positions"), self.lower_rad, self.upper_rad)
         self.scene.set_joint_positions(q)
         if self.status is ArmStatus.ACTIVE:  # goal and smoother restart from the new measured pose
-            self.disable()
-            self.enable()
+            self._resync()
 
     # ------------------------------------------------------------------ driver hooks
     def _clock(self) -> float:

@@ -61,6 +61,8 @@ class SceneConfig:
     floor_rgba: RGBA = (0.42, 0.42, 0.42, 1.0)
     floor_half_extent_m: float = 2.5
     gravity_m_s2: float = 9.81
+    solver_iterations: int = 50
+    physics_substeps: int = 4
 
 
 def default_camera_pose(desc: RobotDescription) -> tuple[Vec3, Vec3]:
@@ -89,6 +91,9 @@ class SimScene:
         if self._client < 0:
             raise HalError("pybullet could not start a DIRECT client")
         p.setGravity(0, 0, -self.config.gravity_m_s2, physicsClientId=self._client)
+        # sub-steps: the position servos then hold the arm against gravity to ~0.1 mrad (1.5 without)
+        p.setPhysicsEngineParameter(numSolverIterations=self.config.solver_iterations,
+                                    numSubSteps=self.config.physics_substeps, physicsClientId=self._client)
         self._floor = self._make_floor()
         self._robot = -1
         self._load_robot(description)
@@ -161,7 +166,10 @@ class SimScene:
         p.setJointMotorControlArray(
             self._robot, self._joint_ids, p.POSITION_CONTROL,
             targetPositions=[float(x) for x in q_rad], targetVelocities=[float(x) for x in qd_rad_s],
-            forces=[force_n_m] * len(self._joint_ids), physicsClientId=self._client,
+            forces=[force_n_m] * len(self._joint_ids),
+            # stiff servo: pybullet's default gain (0.1) leaves a gravity sag of mrad at the wrist
+            positionGains=[1.0] * len(self._joint_ids), velocityGains=[1.0] * len(self._joint_ids),
+            physicsClientId=self._client,
         )
 
     def step(self, dt_s: float) -> None:

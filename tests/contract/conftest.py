@@ -12,7 +12,10 @@ import pytest
 
 from hal.arm import Arm, ArmConfig, BackendFactory
 from hal.camera import SimCamera
+from hal.can.mock import MockCanArm
 from hal.loopback import LoopbackArm
+from hal.sim.arm import SimArm
+from hal.sim.scene import CameraConfig, SceneConfig
 from robots.catalogue import get_robot
 from robots.description import RobotDescription
 
@@ -25,8 +28,14 @@ def _loopback(description: RobotDescription, config: ArmConfig) -> Arm:
     return LoopbackArm(description, config, camera=SimCamera(lambda: image, name="loopback"))
 
 
+def _sim(description: RobotDescription, config: ArmConfig) -> Arm:
+    return SimArm(description, config, SceneConfig(camera=CameraConfig(width_px=84, height_px=84)))
+
+
 BACKENDS: dict[str, BackendFactory] = {
     "loopback": _loopback,
+    "sim": _sim,
+    "can-mock": MockCanArm,
 }
 
 ArmFactory = Callable[..., Arm]

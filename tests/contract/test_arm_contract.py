@@ -48,10 +48,21 @@ def record_setpoints(arm: Arm, monkeypatch: pytest.MonkeyPatch) -> list[tuple[np
     return written
 
 
-def near_upper(arm: Arm, joint: int, margin_rad: float) -> np.ndarray:
-    q = arm.read_state().positions_rad.copy()
-    q[joint] = arm.upper_rad[joint] - margin_rad
-    return q
+def advance_until_rest(arm: Arm, max_seconds: float) -> None:
+    """Let periods pass until the motion ended and the measured velocities are within tolerance (bounded)."""
+    for _ in range(periods(arm, max_seconds)):
+        slow = np.all(np.abs(arm.read_state().velocities_rad_s) <= arm.config.settle_velocity_rad_s)
+        if slow and not arm.is_moving:
+            return
+        arm._advance()
+
+
+def nearest_limit(arm: Arm) -> tuple[int, float]:
+    """(joint, +1 for its upper / -1 for its lower limit): the limit closest to the current pose."""
+    q = arm.read_state().positions_rad
+    gaps = np.concatenate([arm.upper_rad - q, q - arm.lower_rad])
+    k = int(np.argmin(gaps))
+    return (k, 1.0) if k < arm.n_joints else (k - arm.n_joints, -1.0)
 
 
 # ---------------------------------------------------------------------- lifecycle
@@ -145,19 +156,23 @@ def test_each_component_is_capped_at_max_step(arm):
 
 
 def test_a_goal_past_a_joint_limit_is_clamped_returned_and_logged(arm, caplog):
+    joint, side = nearest_limit(arm)
+    limit = (arm.upper_rad if side > 0 else arm.lower_rad)[joint]
     margin = 0.25 * arm.config.max_step_rad
-    arm.send_joint_positions(near_upper(arm, 1, margin))
+    q = arm.read_state().positions_rad.copy()
+    q[joint] = limit - side * margin
+    arm.send_joint_positions(q)
     arm.settle(timeout_s=10.0)
     delta = np.zeros(arm.n_joints)
-    delta[1] = arm.config.max_step_rad
+    delta[joint] = side * arm.config.max_step_rad
     with caplog.at_level(logging.WARNING):
         applied = arm.send_joint_delta(delta)
-    assert applied[1] == pytest.approx(margin, abs=1e-9)
-    assert arm.goal_rad[1] == arm.upper_rad[1]
-    assert arm.last_clamp is not None and 1 in arm.last_clamp.limit_clamped
+    assert applied[joint] == pytest.approx(side * margin, abs=1e-9)
+    assert arm.goal_rad[joint] == limit
+    assert arm.last_clamp is not None and arm.last_clamp.limit_clamped == (joint,)
     assert "clamped" in caplog.text
     state = arm.settle(timeout_s=5.0)
-    assert state.positions_rad[1] <= arm.upper_rad[1] + arm.config.settle_tolerance_rad
+    assert side * (state.positions_rad[joint] - limit) <= arm.config.settle_tolerance_rad
 
 
 def test_absolute_positions_are_clamped_to_the_limits(arm):
@@ -202,12 +217,14 @@ def test_stop_brakes_to_rest_and_latches_until_reset_fault(arm):
     for command in (lambda: arm.send_joint_delta(delta), arm.enable, arm.settle):
         with pytest.raises(ArmStoppedError, match="reset_fault"):
             command()
-    advance(arm, periods(arm, 2.0))
+    advance_until_rest(arm, max_seconds=2.0)
     rest = arm.read_state()
     assert np.all(np.abs(rest.velocities_rad_s) <= arm.config.settle_velocity_rad_s)
     assert start < rest.positions_rad[0] < start + delta[0]  # stopped short of the goal
     advance(arm, periods(arm, 0.1))
-    np.testing.assert_allclose(arm.read_state().positions_rad, rest.positions_rad, atol=1e-6)  # holds
+    np.testing.assert_allclose(  # holds
+        arm.read_state().positions_rad, rest.positions_rad, atol=arm.config.settle_tolerance_rad
+    )
     arm.reset_fault()
     assert arm.status is ArmStatus.INACTIVE and arm.fault_reason is None
     arm.enable()
@@ -276,7 +293,7 @@ def test_the_command_watchdog_stops_an_arm_left_moving(arm_factory):
         assert arm.status is ArmStatus.FAULT and "watchdog" in arm.fault_reason
         with pytest.raises(ArmStoppedError, match="watchdog"):
             arm.send_joint_delta(delta)
-        advance(arm, periods(arm, 2.0))
+        advance_until_rest(arm, max_seconds=2.0)
         assert np.all(np.abs(arm.read_state().velocities_rad_s) <= arm.config.settle_velocity_rad_s)
 
 

@@ -1,0 +1,170 @@
+"""Supervisor: each trigger hands over to the fallback within one tick; never while the arm is stopped."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from hal.arm import ArmConfig
+from hal.errors import CameraError, StaleFrameError
+from hal.sim.arm import SimArm
+from policies.fallback import IKFallback
+from policies.supervisor import Driver, Supervisor, SupervisorConfig
+from reach_stack.targets import TargetConfig, random_target
+from robots.catalogue import get_robot
+
+STEP_RAD = np.radians(5.0)
+
+
+def _action_delta(action: int) -> np.ndarray:
+    """The paper's six actions: +-5 deg on joints 1..3."""
+    delta = np.zeros(6)
+    delta[action // 2] = STEP_RAD if action % 2 == 0 else -STEP_RAD
+    return delta
+
+
+def _oracle(arm: SimArm, target: np.ndarray):
+    """A stand-in for a trained policy: Q = minus the distance each action would leave (privileged)."""
+    fb = IKFallback(arm.description)
+
+    def q_values(_obs: np.ndarray) -> np.ndarray:
+        q = arm.goal_rad
+        return np.array([-fb.distance_m(q + _action_delta(a), target) for a in range(6)])
+
+    return q_values
+
+
+@pytest.fixture
+def setup():
+    desc = get_robot("puma560")
+    arm = SimArm(desc, ArmConfig(motion="direct"))
+    arm.connect()
+    arm.enable()
+    target = random_target(desc, TargetConfig(), np.random.default_rng(51))
+    arm.scene.set_targets(target[None])
+    yield arm, target
+    arm.close()
+
+
+def _obs(arm):
+    return arm.camera.read().image
+
+
+def _supervisor(policy, arm, **cfg):
+    return Supervisor(policy, IKFallback(arm.description), SupervisorConfig(**cfg), action_delta=_action_delta)
+
+
+def test_policy_drives_while_healthy(setup):
+    arm, target = setup
+    sup = _supervisor(_oracle(arm, target), arm)
+    d0 = arm.distance_to_closest_target()
+    for _ in range(3):
+        decision = sup.tick(_obs(arm), arm, target)
+        assert decision.driver is Driver.POLICY and decision.action is not None and not decision.switched
+    assert arm.distance_to_closest_target() < d0
+    assert sup.events == []
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_q_values_switch_in_the_same_tick(setup, bad, caplog):
+    arm, target = setup
+    q = np.zeros(6)
+    q[2] = bad
+    sup = _supervisor(lambda _o: q, arm)
+    with caplog.at_level(logging.WARNING, logger="policies.supervisor"):
+        decision = sup.tick(_obs(arm), arm, target)
+    assert decision.switched and decision.driver is Driver.FALLBACK and decision.fallback is not None
+    assert np.any(decision.applied_rad)  # the fallback moved the arm this very tick
+    assert sup.events[0].tick == 1 and "non-finite Q-values" in sup.events[0].reason
+    assert "policy -> fallback" in caplog.text
+
+
+@pytest.mark.parametrize("error", [CameraError("camera sim is not open"), StaleFrameError("frame 0.5 s old"), None])
+def test_missing_or_stale_frame_switches(setup, error):
+    arm, target = setup
+    sup = _supervisor(_oracle(arm, target), arm)
+    sup.tick(_obs(arm), arm, target)
+    decision = sup.tick(error, arm, target)
+    assert decision.switched and decision.driver is Driver.FALLBACK and decision.tick == 2
+    assert "camera frame missing" in sup.events[0].reason
+
+
+def test_no_progress_switches_after_the_configured_ticks(setup):
+    arm, target = setup
+    toggle = iter(range(1000))
+
+    def dithering(_obs):  # +5 deg, -5 deg, +5 deg ...: never closer
+        q = np.zeros(6)
+        q[next(toggle) % 2] = 1.0
+        return q
+
+    sup = _supervisor(dithering, arm, no_progress_ticks=6)
+    fb = IKFallback(arm.description)
+    d_start = fb.distance_m(arm.goal_rad, target)
+    d_moved = fb.distance_m(arm.goal_rad + _action_delta(0), target)
+    # the best distance is set at tick 1 (start pose) or tick 2 (after the first +5 deg, if closer)
+    last_best = 2 if d_moved < d_start - SupervisorConfig().min_progress_m else 1
+    decisions = [sup.tick(_obs(arm), arm, target) for _ in range(10)]
+    switched = [d.tick for d in decisions if d.switched]
+    assert switched == [last_best + 6]
+    assert "no progress for 6 ticks" in sup.events[0].reason
+    assert all(d.driver is Driver.FALLBACK for d in decisions[last_best + 5:])
+
+
+def test_user_flag_switches_at_the_next_tick(setup):
+    arm, target = setup
+    sup = _supervisor(_oracle(arm, target), arm)
+    assert not sup.tick(_obs(arm), arm, target).switched
+    sup.request_fallback("operator pressed F")
+    decision = sup.tick(_obs(arm), arm, target)
+    assert decision.switched and sup.events[-1].reason == "operator pressed F"
+
+
+def test_never_switches_or_moves_while_stopped(setup):
+    arm, target = setup
+    sup = _supervisor(lambda _o: np.full(6, np.nan), arm)
+    arm.stop("e-stop pressed")
+    goal = arm.goal_rad
+    for obs in (_obs(arm), CameraError("cut"), None):
+        decision = sup.tick(obs, arm, target)
+        assert decision.held and decision.driver is Driver.POLICY and "fault" in decision.reason
+    sup.request_fallback()
+    assert sup.tick(_obs(arm), arm, target).held
+    assert sup.events == [] and np.array_equal(arm.goal_rad, goal)
+    arm.reset_fault()
+    arm.enable()
+    decision = sup.tick(_obs(arm), arm, target)  # the pending request acts once the arm is active
+    assert decision.switched and decision.driver is Driver.FALLBACK
+
+
+def test_fallback_holds_without_a_target(setup):
+    arm, target = setup
+    sup = _supervisor(_oracle(arm, target), arm)
+    sup.request_fallback()
+    goal = arm.goal_rad
+    decision = sup.tick(_obs(arm), arm, None)
+    assert decision.switched and decision.held and np.array_equal(arm.goal_rad, goal)
+    decision = sup.tick(_obs(arm), arm, None)
+    assert decision.held and "no target" in decision.reason
+
+
+def test_camera_cut_mid_episode_fallback_finishes_the_reach(setup):
+    arm, target = setup
+    sup = _supervisor(_oracle(arm, target), arm)
+    decisions = []
+    for tick in range(1, 76):  # one paper episode
+        if tick == 4:
+            arm.camera.close()  # the camera is cut
+        try:
+            obs = arm.camera.read().image
+        except CameraError as exc:
+            obs = exc
+        decisions.append(sup.tick(obs, arm, target))
+        if decisions[-1].fallback is not None and decisions[-1].fallback.done:
+            break
+    assert [d.driver for d in decisions[:3]] == [Driver.POLICY] * 3
+    assert decisions[3].switched and len(sup.events) == 1 and sup.events[0].tick == 4
+    assert decisions[-1].fallback.success
+    assert arm.distance_to_closest_target() < 0.01
