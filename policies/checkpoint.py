@@ -265,9 +265,10 @@ def load_training_state(path: str | os.PathLike[str], agent: DQNAgent,
 
 
 def save_replay(path: str | os.PathLike[str], buffer: ReplayBuffer) -> Path:
-    """Write the replay buffer as a compressed .npz, atomically."""
+    """Write the replay buffer (filled part) as an .npz, atomically."""
     arrays = {**buffer.state_dict(), "format": np.array(REPLAY_FORMAT)}
-    return atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+    # uncompressed: zlib took tens of seconds per save on 2 cores, stalling training
+    return atomic_write(path, lambda f: np.savez(f, **arrays))
 
 
 def load_replay(path: str | os.PathLike[str]) -> ReplayBuffer:

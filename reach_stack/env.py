@@ -105,8 +105,13 @@ class ReachEnv(gym.Env):
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start an episode at the home pose; `options={"target_m": (x, y, z)}` places the target."""
         super().reset(seed=seed)
-        self._target = self._sample_target(self.description, self.config.target, self.np_random)
+        given = (options or {}).get("target_m")
+        if given is not None:
+            self._target = self._checked_target(given)
+        else:
+            self._target = self._sample_target(self.description, self.config.target, self.np_random)
         self.scene.set_targets(self._target[None])
         self._go_home()
         self._steps = 0
@@ -150,6 +155,12 @@ class ReachEnv(gym.Env):
         else:
             self.arm.send_joint_positions(self.description.home)
             self.arm.settle(timeout_s=30.0)
+
+    def _checked_target(self, target_m: object) -> np.ndarray:
+        target = np.asarray(target_m, dtype=float)
+        if target.shape != (3,) or not np.all(np.isfinite(target)):
+            raise ReachError(f"target must be 3 finite numbers X Y Z in metres, got {target_m!r}")
+        return target
 
     def _frame(self) -> np.ndarray:
         return self.arm.camera.read().image

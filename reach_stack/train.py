@@ -117,6 +117,8 @@ class Trainer:
 
     def __init__(self, config: TrainConfig, out: str | Path, resume: bool = False,
                  agent_overrides: dict[str, Any] | None = None, progress: bool = True) -> None:
+        # exploration pushes against the joint limits all the time: clamps are expected here
+        logging.getLogger("hal.arm").setLevel(logging.ERROR)
         self.run = RunFolder.create(out, resume)
         if resume:
             stored = self.run.read_config()

@@ -208,14 +208,15 @@ class _Scheduled:
 class MockMotorBus:
     """A thread answering on `bus` for `motors`, like drives on a real bus.
 
-    Every valid frame addressed to a motor advances the motors to the clock's time, is applied,
+    `bus` may be None until `start()` (set the attribute first). Every valid frame addressed to a
+    motor advances the motors to the clock's time, is applied,
     and gets one feedback frame back (on the motor's feedback id), unless a fault says otherwise.
     Call `start()` / `stop()` (or use it as a context manager). Thread-safe fault setters.
     """
 
     def __init__(
         self,
-        bus: can.BusABC,
+        bus: can.BusABC | None,
         motors: Sequence[MockMotor],
         clock: Clock = time.monotonic,
         seed: int = 0,
@@ -238,7 +239,9 @@ class MockMotorBus:
 
     # --- lifecycle -----------------------------------------------------------------------------
     def start(self) -> MockMotorBus:
-        """Start the answering thread (idempotent)."""
+        """Start the answering thread (idempotent). Raises CanError without a bus."""
+        if self.bus is None:
+            raise CanError("MockMotorBus has no bus to answer on; pass one (MockArm.start() opens its own)")
         if self._thread is None or not self._thread.is_alive():
             self._stop.clear()
             self._last_step_s = self.clock()
@@ -412,15 +415,9 @@ class MockArm:
             MockMotor(j.motor_id, j.motor_model, j.feedback_id, self.joint_map.codec, float(p), motor_config)
             for j, p in zip(self.joint_map.joints, home_motor, strict=True)
         ]
-        self._clock = clock
-        self._seed = seed
-        self._can_bus: can.BusABC | None = None
-        self.bus = self._open()
+        self._can_bus: can.BusABC | None = None  # opened by start(): an unstarted mock holds no bus
+        self.bus = MockMotorBus(None, self.motors, clock=clock, seed=seed)
         self._camera: SimCamera | None = None
-
-    def _open(self) -> MockMotorBus:
-        self._can_bus = open_bus(interface=self.interface, channel=self.channel)
-        return MockMotorBus(self._can_bus, self.motors, clock=self._clock, seed=self._seed)
 
     @property
     def camera(self) -> SimCamera | None:
@@ -432,7 +429,8 @@ class MockArm:
     def start(self) -> MockArm:
         """Start answering on the bus (reopens it after close(); the motors keep their state)."""
         if self._can_bus is None:
-            self.bus = self._open()
+            self._can_bus = open_bus(interface=self.interface, channel=self.channel)
+            self.bus.bus = self._can_bus
         self.bus.start()
         return self
 
@@ -442,6 +440,7 @@ class MockArm:
         if self._can_bus is not None:
             self._can_bus.shutdown()
             self._can_bus = None
+            self.bus.bus = None
 
     def __enter__(self) -> MockArm:
         return self.start()

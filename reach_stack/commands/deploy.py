@@ -1,0 +1,121 @@
+"""`reach-stack deploy`: run a trained policy through the HAL on the sim or a CAN arm (real or mock)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from reach_stack.cli_args import finite_float, positive_int
+
+
+def run(args: argparse.Namespace) -> int:
+    """Deploy, print the reach result per episode and overall; write an MP4 and a CAN log."""
+    import numpy as np
+
+    from reach_stack.deploy import DeployConfig, can_logger, deploy_env, open_backend, run_episode
+    from reach_stack.media import write_mp4
+    from reach_stack.policy_files import greedy_policy, load_policy
+    from robots.catalogue import get_robot
+
+    checkpoint = load_policy(args.policy, args.robot)  # refused here if it is for another robot
+    model = get_robot(args.robot)
+    cfg = DeployConfig(backend=args.backend, mock=args.mock, interface=args.interface, channel=args.channel,
+                       bitrate=args.bitrate, joint_map=args.joint_map, link_scale=args.link_scale,
+                       camera=args.camera)
+    out = Path(args.out)
+    mode = args.target[0] if len(args.target) == 1 and not _is_number(args.target[0]) else None
+    target = None if mode else _target(args.target)
+    policy = greedy_policy(checkpoint)
+    arm, scene = open_backend(model, cfg)
+    reports = []
+    try:
+        env = deploy_env(arm, scene, checkpoint.metadata.action_set, mode or "fixed")
+        log_path = out / "can_log.asc" if args.backend == "can" else None
+        with can_logger(arm, log_path) as logged:
+            for ep in range(args.episodes):
+                status = None if args.json else _status_line(ep)
+                report = run_episode(env, policy, seed=args.seed + ep, target_m=target, record=ep < args.record,
+                                     status=status)
+                reports.append(report)
+                if not args.json:
+                    print(f"\repisode {ep}: {'REACHED' if report.success else 'missed '} final distance "
+                          f"{report.final_distance_m * 100:.2f} cm in {report.steps} steps ({report.ended_by})")
+                if report.ended_by.startswith("fault"):
+                    break
+    finally:
+        arm.close()
+    frames = [f for r in reports for f in r.frames]
+    distances = np.array([r.final_distance_m for r in reports])
+    summary = {
+        "backend": args.backend + ("+mock" if args.backend == "can" and args.mock else ""),
+        "robot": args.robot, "link_scale": args.link_scale, "episodes": len(reports),
+        "success_rate": float(np.mean([r.success for r in reports])) if reports else 0.0,
+        "final_distance_cm_mean": float(distances.mean() * 100) if reports else None,
+        "faulted": any(r.ended_by.startswith("fault") for r in reports),
+        "video": str(write_mp4(frames, out / "deploy.mp4", fps=10)) if frames else None,
+        "can_log": str(logged) if logged else None,
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{summary['backend']}: success {summary['success_rate']:.0%} over {len(reports)} episodes, "
+              f"mean final distance {summary['final_distance_cm_mean']:.2f} cm")
+        print(f"  video {summary['video']}" + (f", CAN log {summary['can_log']}" if summary["can_log"] else ""))
+    return 1 if summary["faulted"] else 0
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _target(values: list[str]):
+    import numpy as np
+
+    from reach_stack.errors import ReachError
+
+    if len(values) != 3:
+        raise ReachError(f"--target takes X Y Z in metres or a mode (random, fixed, lattice), got {' '.join(values)}")
+    try:
+        return np.array([finite_float(v) for v in values])
+    except argparse.ArgumentTypeError as exc:
+        raise ReachError(f"--target: {exc}") from None
+
+
+def _status_line(episode: int):
+    def show(text: str) -> None:
+        sys.stdout.write(f"\repisode {episode}: {text}")
+        sys.stdout.flush()
+
+    return show
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `deploy`."""
+    parser = subparsers.add_parser(
+        "deploy", help="run a trained policy through the HAL (sim, or CAN: real arm or --mock)",
+        description="Deploy a policy: the same observations and the same hal.Arm front as in training. "
+                    "With --backend can --mock, simulated motors answer on a virtual CAN bus.")
+    parser.add_argument("--policy", default="pretrained", help="checkpoint file, run folder, or 'pretrained'")
+    parser.add_argument("--robot", default="puma560", help="robot name (default puma560)")
+    parser.add_argument("--backend", default="sim", help="sim or can (default sim)")
+    parser.add_argument("--mock", action="store_true", help="CAN: simulated motors on a virtual bus")
+    parser.add_argument("--interface", default=None, help="python-can interface (virtual, socketcan, ...)")
+    parser.add_argument("--channel", default=None, help="python-can channel (e.g. can0)")
+    parser.add_argument("--bitrate", type=int, default=None, help="CAN bitrate")
+    parser.add_argument("--joint-map", default=None, help="CAN calibration file (motor ids, directions, ...)")
+    parser.add_argument("--camera", default=None, help="real arm: OpenCV camera index, file or URL")
+    parser.add_argument("--link-scale", type=float, default=1.0,
+                        help="the simulated/mock arm's link-length factor (the model stays nominal)")
+    parser.add_argument("--target", nargs="+", default=["random"], help="X Y Z in metres, or a target mode: random (default), fixed, lattice")
+    parser.add_argument("--episodes", type=positive_int, default=3, help="episodes (default 3)")
+    parser.add_argument("--seed", type=int, default=777, help="seed of the first episode")
+    parser.add_argument("--record", type=int, default=1, help="episodes recorded to the MP4 (default 1)")
+    parser.add_argument("--out", default="deploy_out", help="folder for deploy.mp4 and can_log.asc")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.set_defaults(func=run)

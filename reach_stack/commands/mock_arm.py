@@ -1,0 +1,58 @@
+"""`reach-stack mock-arm`: simulated CAN motors of a robot, answering on a python-can bus."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from reach_stack.cli_args import finite_float
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the mock motors until Ctrl-C or --duration; optionally write the joint map a CanArm needs."""
+    import numpy as np
+
+    from hal.can.joint_map import JointMap
+    from hal.can.mock import MockArm
+    from hal.sim.scene import SimScene
+    from robots.catalogue import get_robot
+    from robots.description import scaled
+
+    model = get_robot(args.robot)
+    joint_map = JointMap.load(args.joint_map) if args.joint_map else JointMap.default_for(model)
+    if args.write_joint_map:
+        print(f"wrote the joint map (calibration file) to {joint_map.save(args.write_joint_map)}")
+    plant = SimScene(model if args.link_scale == 1.0 else scaled(model, args.link_scale))
+    mock = MockArm(model, joint_map, plant=plant, interface=args.interface, channel=args.channel)
+    if args.interface == "virtual":
+        print("note: python-can's virtual bus is in-process only; another process cannot reach these motors. "
+              "`reach-stack deploy --backend can --mock` runs motors and controller in one process; "
+              "use --interface socketcan for a separate process.")
+    ids = ", ".join(f"0x{m:02x}" for m in joint_map.motor_ids)
+    print(f"mock {args.robot} (links x{args.link_scale:g}) on {args.interface}:{mock.channel}, motor ids {ids}; "
+          "Ctrl-C stops")
+    end = time.monotonic() + args.duration if args.duration else None
+    with mock:
+        try:
+            while end is None or time.monotonic() < end:
+                time.sleep(0.5)
+                q = np.rad2deg(mock.joint_positions())
+                print(f"\rjoints [deg] {np.array2string(q, precision=1, suppress_small=True)}", end="", flush=True)
+        except KeyboardInterrupt:
+            pass
+    print("\nmock arm stopped")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `mock-arm`."""
+    parser = subparsers.add_parser("mock-arm", help="simulated CAN motors (and camera plant) of a robot")
+    parser.add_argument("--robot", default="puma560", help="robot name (default puma560)")
+    parser.add_argument("--link-scale", type=finite_float, default=1.0,
+                        help="the simulated arm's link-length factor (the 'real' arm that differs from the model)")
+    parser.add_argument("--interface", default="virtual", help="python-can interface (virtual, socketcan)")
+    parser.add_argument("--channel", default=None, help="channel (default: a fresh virtual channel)")
+    parser.add_argument("--joint-map", default=None, help="calibration file to use (default: the mock's map)")
+    parser.add_argument("--write-joint-map", default=None, help="write the joint map to this JSON file")
+    parser.add_argument("--duration", type=finite_float, default=None, help="seconds to run (default: until Ctrl-C)")
+    parser.set_defaults(func=run)

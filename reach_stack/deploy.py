@@ -1,0 +1,208 @@
+"""Deploying a trained policy through the HAL: to the sim backend or to a CAN arm (real or mock).
+
+The policy sees the same observations as in training (the env's camera pipeline), and its
+actions go through the same `hal.Arm` front (limits, step cap, ruckig smoothing). Backends
+are a registry: `sim` (pybullet, physics path) and `can` (python-can; `mock=True` puts
+simulated motors with a pybullet plant on a private virtual bus).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from hal.arm import Arm, ArmConfig
+from hal.errors import ArmFaultError, CameraError, HalError
+from hal.sim.scene import SimScene
+from reach_stack.env import ReachConfig, ReachEnv
+from reach_stack.errors import ReachError, unknown
+from robots.description import RobotDescription
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DeployConfig:
+    """Where and how to deploy. `link_scale` makes the (mock or sim) arm differ from the model."""
+
+    backend: str = "sim"
+    mock: bool = True
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = None
+    joint_map: str | None = None
+    link_scale: float = 1.0
+    control_rate_hz: float = 250.0
+    camera: str | None = None
+
+
+class PlantScene:
+    """The mock arm's pybullet plant seen as the env's scene: synced to the motors before reading."""
+
+    def __init__(self, plant: SimScene, joint_positions: Callable[[], np.ndarray]) -> None:
+        self._plant = plant
+        self._joint_positions = joint_positions
+
+    def set_targets(self, positions_m: np.ndarray) -> None:
+        self._plant.set_targets(positions_m)
+
+    def ee_position(self) -> np.ndarray:
+        self._plant.set_joint_positions(self._joint_positions())
+        return self._plant.ee_position()
+
+    def render(self, width_px: int | None = None, height_px: int | None = None) -> np.ndarray:
+        self._plant.set_joint_positions(self._joint_positions())
+        return self._plant.render(width_px, height_px)
+
+
+class HardwareScene:
+    """A real arm's scene: the target is given, the end effector comes from the model's FK.
+
+    With a real arm the nominal model may be wrong (that is what kinematic calibration and the
+    learned policy are for), so distances here are model estimates, not ground truth.
+    """
+
+    def __init__(self, arm: Arm) -> None:
+        from robots.kinematics import Kinematics
+
+        self._arm = arm
+        self._kinematics = Kinematics(arm.description)
+        self._target = np.zeros(3)
+
+    def set_targets(self, positions_m: np.ndarray) -> None:
+        self._target = np.asarray(positions_m, dtype=float).reshape(-1, 3)[0]
+
+    def ee_position(self) -> np.ndarray:
+        return self._kinematics.fk_position(self._arm.read_state().positions_rad)
+
+    def render(self, width_px: int | None = None, height_px: int | None = None) -> np.ndarray:
+        import cv2
+
+        image = self._arm.camera.read().image
+        if width_px and height_px:
+            image = cv2.resize(image, (width_px, height_px), interpolation=cv2.INTER_AREA)
+        return image
+
+
+def _plant_description(model: RobotDescription, link_scale: float) -> RobotDescription:
+    from robots.description import scaled
+
+    return model if link_scale == 1.0 else scaled(model, link_scale)
+
+
+def _sim_backend(model: RobotDescription, cfg: DeployConfig) -> tuple[Arm, Any]:
+    from hal.sim.arm import SimArm
+
+    arm = SimArm(_plant_description(model, cfg.link_scale), ArmConfig(control_rate_hz=cfg.control_rate_hz))
+    arm.connect()
+    return arm, arm.scene
+
+
+def _can_backend(model: RobotDescription, cfg: DeployConfig) -> tuple[Arm, Any]:
+    from hal.can.arm import CanArm, CanArmConfig
+
+    arm_config = ArmConfig(control_rate_hz=cfg.control_rate_hz)
+    if cfg.mock:
+        from hal.can.mock import MockCanArm
+
+        plant = SimScene(_plant_description(model, cfg.link_scale))
+        can_cfg = CanArmConfig(interface=cfg.interface or "virtual", channel=cfg.channel, bitrate=cfg.bitrate,
+                               joint_map=cfg.joint_map)
+        arm = MockCanArm(model, arm_config, can_cfg, plant=plant)
+        arm.connect()
+        return arm, PlantScene(plant, arm.mock.joint_positions)
+    if cfg.joint_map is None:
+        raise ReachError("a real CAN arm needs its calibration file: pass --joint-map FILE "
+                         "(motor ids, directions, gear ratios, zero offsets); see `reach-stack mock-arm --help`")
+    if cfg.camera is None:
+        raise ReachError("a real CAN arm needs a camera: pass --camera INDEX|FILE|URL (OpenCV)")
+    from hal.camera import OpenCVCamera
+
+    can_cfg = CanArmConfig(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate, joint_map=cfg.joint_map)
+    source: int | str = int(cfg.camera) if cfg.camera.isdigit() else cfg.camera
+    arm = CanArm(model, arm_config, can_cfg, camera=OpenCVCamera(source, timeout_s=1.0, max_age_s=0.5))
+    arm.connect()
+    return arm, HardwareScene(arm)
+
+
+BACKENDS: dict[str, Callable[[RobotDescription, DeployConfig], tuple[Arm, Any]]] = {
+    "sim": _sim_backend,
+    "can": _can_backend,
+}
+
+
+def open_backend(model: RobotDescription, cfg: DeployConfig) -> tuple[Arm, Any]:
+    """A connected arm and its scene for `cfg.backend`. Raises UnknownNameError listing backends."""
+    if cfg.backend not in BACKENDS:
+        raise unknown("backend", cfg.backend, list(BACKENDS))
+    return BACKENDS[cfg.backend](model, cfg)
+
+
+@contextlib.contextmanager
+def can_logger(arm: Arm, path: Path | None) -> Iterator[Path | None]:
+    """Record every frame on the arm's bus to `path` (.asc/.blf/.log, python-can's Logger)."""
+    bus_args = getattr(arm, "can_config", None)
+    if path is None or bus_args is None:
+        yield None
+        return
+    from hal.can.bus import open_bus
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    listener_bus = open_bus(interface=bus_args.interface, channel=bus_args.channel, bitrate=bus_args.bitrate)
+    writer = can.Logger(str(path))
+    notifier = can.Notifier(listener_bus, [writer])
+    try:
+        yield path
+    finally:
+        notifier.stop()
+        writer.stop()
+        listener_bus.shutdown()
+
+
+@dataclass
+class EpisodeReport:
+    """One deployed episode: final distance [m], success, steps, and why it ended."""
+
+    final_distance_m: float
+    success: bool
+    steps: int
+    ended_by: str
+    frames: list[np.ndarray] = field(default_factory=list)
+
+
+def run_episode(env: ReachEnv, policy: Callable[[np.ndarray], int], seed: int,
+                target_m: np.ndarray | None = None, record: bool = False,
+                status: Callable[[str], None] | None = None) -> EpisodeReport:
+    """One episode of `policy` on `env`; a HAL fault or camera failure stops the arm and ends it."""
+    options = {"target_m": target_m} if target_m is not None else None
+    obs, info = env.reset(seed=seed, options=options)
+    frames = [env.scene.render(240, 240)] if record else []
+    steps, ended_by = 0, "step limit"
+    try:
+        while True:
+            obs, _, terminated, truncated, info = env.step(policy(obs))
+            steps += 1
+            if record:
+                frames.append(env.scene.render(240, 240))
+            if status is not None:
+                status(f"step {steps:3d}  distance {info['distance_m'] * 100:6.2f} cm")
+            if terminated or truncated:
+                ended_by = "reached" if terminated else "step limit"
+                break
+    except (ArmFaultError, CameraError, HalError) as exc:
+        env.arm.stop(f"deploy: {exc}") if env.arm.status.value == "active" else None
+        ended_by = f"fault: {exc}"
+        log.error("episode stopped: %s", exc)
+    return EpisodeReport(info["distance_m"], bool(info["success"]), steps, ended_by, frames)
+
+
+def deploy_env(arm: Arm, scene: Any, action_set: str, targets: str) -> ReachEnv:
+    """The reaching env over an already connected arm (smooth motion: real-time on CAN)."""
+    return ReachEnv(arm=arm, scene=scene, config=ReachConfig(action_set=action_set, targets=targets))
