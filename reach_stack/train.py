@@ -58,6 +58,7 @@ class TrainConfig:
     targets: str = "random"
     action_set: str = "auto"
     reward: str = "distance"
+    success_bonus: float = 0.0
     steps: int = 30_000
     seed: int = 0
     link_scale: float = 1.0
@@ -94,7 +95,8 @@ def make_env(config: TrainConfig, description: RobotDescription | None = None) -
     """A sim env (kinematic fast path) configured for the run."""
     desc = description or robot_description(config)
     arm = SimArm(desc, ArmConfig(motion="direct"))
-    reach = ReachConfig(action_set=config.resolved_action_set, reward=config.reward, targets=config.targets)
+    reach = ReachConfig(action_set=config.resolved_action_set, reward=config.reward, targets=config.targets,
+                        success_bonus=config.success_bonus)
     return ReachEnv(arm=arm, config=reach)
 
 

@@ -57,6 +57,9 @@ class SceneConfig:
     n_targets: int = 1
     target_radius_m: float = 0.05
     target_rgba: RGBA = (1.0, 0.95, 0.2, 1.0)
+    # a dark disc on the floor under each target: one view of a floating ball is ambiguous
+    # along the camera ray; its "shadow" fixes the ground position, the gap the height
+    target_shadow_rgba: RGBA | None = (0.12, 0.12, 0.12, 1.0)
     robot_rgba: RGBA | None = (0.25, 0.3, 0.45, 1.0)
     floor_rgba: RGBA = (0.42, 0.42, 0.42, 1.0)
     floor_half_extent_m: float = 2.5
@@ -98,6 +101,8 @@ class SimScene:
         self._robot = -1
         self._load_robot(description)
         self._targets = [self._make_target() for _ in range(self.config.n_targets)]
+        self._shadows = [self._make_shadow() for _ in range(self.config.n_targets)] \
+            if self.config.target_shadow_rgba is not None else []
         self._target_positions = np.zeros((self.config.n_targets, 3))
         self._view: list[float] = []
         self._projection: list[float] = []
@@ -112,6 +117,13 @@ class SimScene:
             p.GEOM_BOX, halfExtents=extents, rgbaColor=self.config.floor_rgba, physicsClientId=self._client
         )
         return p.createMultiBody(0, col, vis, basePosition=[0, 0, -0.01], physicsClientId=self._client)
+
+    def _make_shadow(self) -> int:
+        vis = p.createVisualShape(
+            p.GEOM_CYLINDER, radius=self.config.target_radius_m, length=0.002,
+            rgbaColor=self.config.target_shadow_rgba, physicsClientId=self._client,
+        )
+        return p.createMultiBody(0, -1, vis, basePosition=[0, 0, -1], physicsClientId=self._client)
 
     def _make_target(self) -> int:
         vis = p.createVisualShape(
@@ -197,6 +209,9 @@ class SimScene:
             raise HalError(f"scene has {len(self._targets)} targets, got {positions.shape[0]} positions")
         for body, pos in zip(self._targets, positions, strict=True):
             p.resetBasePositionAndOrientation(body, pos.tolist(), [0, 0, 0, 1], physicsClientId=self._client)
+        for body, pos in zip(self._shadows, positions, strict=False):
+            p.resetBasePositionAndOrientation(body, [pos[0], pos[1], 0.001], [0, 0, 0, 1],
+                                              physicsClientId=self._client)
         self._target_positions = positions.copy()
 
     @property

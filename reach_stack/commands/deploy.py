@@ -112,7 +112,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--camera", default=None, help="real arm: OpenCV camera index, file or URL")
     parser.add_argument("--link-scale", type=float, default=1.0,
                         help="the simulated/mock arm's link-length factor (the model stays nominal)")
-    parser.add_argument("--target", nargs="+", default=["random"], help="X Y Z in metres, or a target mode: random (default), fixed, lattice")
+    parser.add_argument("--target", nargs="+", default=["random"],
+                        help="X Y Z in metres, or a target mode: random (default), fixed, lattice")
     parser.add_argument("--episodes", type=positive_int, default=3, help="episodes (default 3)")
     parser.add_argument("--seed", type=int, default=777, help="seed of the first episode")
     parser.add_argument("--record", type=int, default=1, help="episodes recorded to the MP4 (default 1)")

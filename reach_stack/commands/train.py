@@ -17,10 +17,13 @@ def run(args: argparse.Namespace) -> int:
                          action_set=args.action_set, reward=args.reward, steps=args.steps, seed=args.seed,
                          link_scale=args.link_scale, eval_every_steps=args.eval_every,
                          eval_episodes=args.eval_episodes, checkpoint_every_steps=args.checkpoint_every,
-                         stop_at_success=args.stop_at_success)
+                         stop_at_success=args.stop_at_success, success_bonus=args.success_bonus)
     _validate_names(config)
     out = Path(args.out or f"runs/{args.robot}-{args.targets}-{args.arch}-{args.preset}-s{args.seed}")
-    trainer = Trainer(config, out, resume=args.resume, progress=not args.no_progress)
+    overrides = parse_agent_overrides(args.set)
+    if args.threads is not None:
+        overrides["num_threads"] = args.threads
+    trainer = Trainer(config, out, resume=args.resume, progress=not args.no_progress, agent_overrides=overrides)
     try:
         result = trainer.run_training()
     finally:
@@ -42,6 +45,39 @@ def run(args: argparse.Namespace) -> int:
         if result.interrupted:
             print(f"  interrupted: continue with `reach-stack train --out {result.run_dir} --resume`")
     return 130 if result.interrupted else 0
+
+
+def parse_agent_overrides(items: list[str]) -> dict[str, object]:
+    """`KEY=VALUE` pairs for AgentConfig fields, converted to each field's type.
+
+    Raises ReachError naming the valid fields for an unknown key or a malformed value.
+    """
+    import dataclasses
+
+    from policies.presets import AgentConfig
+    from reach_stack.errors import ReachError
+
+    fields = {f.name: f for f in dataclasses.fields(AgentConfig)}
+    defaults = AgentConfig()
+    out: dict[str, object] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or key not in fields:
+            raise ReachError(f"--set takes KEY=VALUE with KEY one of: {', '.join(sorted(fields))}; got {item!r}")
+        current = getattr(defaults, key)
+        try:
+            if isinstance(current, bool):
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(text)
+                value: object = text.lower() in ("true", "1")
+            elif current is None:
+                value = None if text.lower() == "none" else int(text)
+            else:
+                value = type(current)(text)
+        except ValueError:
+            raise ReachError(f"--set {key}: cannot read {text!r} as {type(current).__name__}") from None
+        out[key] = value
+    return out
 
 
 def _validate_names(config) -> None:
@@ -80,6 +116,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--checkpoint-every", type=positive_int, default=2500, help="env steps between saves")
     parser.add_argument("--stop-at-success", type=float, default=None,
                         help="stop once greedy evaluation success reaches this fraction (e.g. 1.0)")
+    parser.add_argument("--success-bonus", type=float, default=0.0, help="reward added on success (default 0)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override an agent hyper-parameter of the preset, e.g. --set train_freq=8 (repeatable)")
+    parser.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: the preset's)")
     parser.add_argument("--out", default=None, help="run folder (default runs/ROBOT-TARGETS-ARCH-PRESET-sSEED)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
