@@ -203,6 +203,79 @@ def run_episode(env: ReachEnv, policy: Callable[[np.ndarray], int], seed: int,
     return EpisodeReport(info["distance_m"], bool(info["success"]), steps, ended_by, frames)
 
 
+class CameraCut:
+    """Fault injection: a camera that stops delivering after `after_reads` frames (a cut cable).
+
+    Wraps any camera; reads past the cut raise CameraNotFoundError, as a vanished device does.
+    """
+
+    def __init__(self, camera: Any, after_reads: int) -> None:
+        self._camera, self.after_reads, self.reads = camera, after_reads, 0
+
+    def read(self, max_age_s: float | None = None):
+        self.reads += 1
+        if self.reads > self.after_reads:
+            from hal.errors import CameraNotFoundError
+
+            raise CameraNotFoundError(f"camera cut after {self.after_reads} frames (fault injection)")
+        return self._camera.read(max_age_s)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._camera, name)
+
+
+def run_supervised_episode(env: ReachEnv, supervisor: Any, seed: int, target_m: np.ndarray | None = None,
+                           record: bool = False, status: Callable[[str], None] | None = None) -> EpisodeReport:
+    """One episode where a `policies.supervisor.Supervisor` picks policy or IK fallback each tick.
+
+    The camera may fail mid-episode (the supervisor then hands over within the tick); the
+    fallback uses the target position the scene knows (sim / mock plant) or was given.
+    """
+    options = {"target_m": target_m} if target_m is not None else None
+    obs, info = env.reset(seed=seed, options=options)
+    supervisor.reset()
+    target = info["target_m"]
+    frames = [env.scene.render(240, 240)] if record else []
+    steps, ended_by, distance = 0, "step limit", info["distance_m"]
+    while steps < env.config.max_steps:
+        decision = supervisor.tick(obs, env.arm, target)
+        steps += 1
+        distance = float(np.linalg.norm(env.scene.ee_position() - target))
+        if record:
+            frames.append(env.scene.render(240, 240))
+        if status is not None:
+            status(f"step {steps:3d}  {decision.driver.value:8s} distance {distance * 100:6.2f} cm")
+        if decision.held and env.arm.status.value != "active":
+            ended_by = f"fault: {decision.reason}"
+            break
+        if distance < env.config.success_threshold_m:
+            ended_by = "reached" + (" (fallback)" if decision.driver.value == "fallback" else "")
+            break
+        if decision.fallback is not None and decision.fallback.done:
+            ended_by = "fallback done"
+            break
+        try:
+            obs = env._stack.push(env.arm.camera.read().image)
+        except CameraError as exc:
+            obs = exc
+    return EpisodeReport(distance, distance < env.config.success_threshold_m, steps, ended_by, frames)
+
+
+def make_supervisor(env: ReachEnv, q_values: Callable[[np.ndarray], np.ndarray]) -> Any:
+    """A Supervisor over the policy's Q-values and an IK fallback on the arm's model."""
+    from policies.fallback import IKFallback
+    from policies.supervisor import Supervisor
+
+    joints = list(env.description.policy_joints)
+
+    def action_delta(action: int) -> np.ndarray:
+        delta = np.zeros(env.description.n_joints)
+        delta[joints] = env.action_set.deltas_rad[action]
+        return delta
+
+    return Supervisor(q_values, IKFallback(env.arm.description), action_delta=action_delta)
+
+
 def deploy_env(arm: Arm, scene: Any, action_set: str, targets: str) -> ReachEnv:
     """The reaching env over an already connected arm (smooth motion: real-time on CAN)."""
     return ReachEnv(arm=arm, scene=scene, config=ReachConfig(action_set=action_set, targets=targets))

@@ -14,7 +14,16 @@ def run(args: argparse.Namespace) -> int:
     """Deploy, print the reach result per episode and overall; write an MP4 and a CAN log."""
     import numpy as np
 
-    from reach_stack.deploy import DeployConfig, can_logger, deploy_env, open_backend, run_episode
+    from reach_stack.deploy import (
+        CameraCut,
+        DeployConfig,
+        can_logger,
+        deploy_env,
+        make_supervisor,
+        open_backend,
+        run_episode,
+        run_supervised_episode,
+    )
     from reach_stack.media import write_mp4
     from reach_stack.policy_files import greedy_policy, load_policy
     from robots.catalogue import get_robot
@@ -32,12 +41,19 @@ def run(args: argparse.Namespace) -> int:
     reports = []
     try:
         env = deploy_env(arm, scene, checkpoint.metadata.action_set, mode or "fixed")
+        supervisor = make_supervisor(env, policy.q_values) if args.fallback == "ik" else None
+        if args.cut_camera_after is not None:
+            arm.camera = CameraCut(arm.camera, args.cut_camera_after)
         log_path = out / "can_log.asc" if args.backend == "can" else None
         with can_logger(arm, log_path) as logged:
             for ep in range(args.episodes):
                 status = None if args.json else _status_line(ep)
-                report = run_episode(env, policy, seed=args.seed + ep, target_m=target, record=ep < args.record,
-                                     status=status)
+                if supervisor is not None:
+                    report = run_supervised_episode(env, supervisor, seed=args.seed + ep, target_m=target,
+                                                    record=ep < args.record, status=status)
+                else:
+                    report = run_episode(env, policy, seed=args.seed + ep, target_m=target,
+                                         record=ep < args.record, status=status)
                 reports.append(report)
                 if not args.json:
                     print(f"\repisode {ep}: {'REACHED' if report.success else 'missed '} final distance "
@@ -56,12 +72,16 @@ def run(args: argparse.Namespace) -> int:
         "faulted": any(r.ended_by.startswith("fault") for r in reports),
         "video": str(write_mp4(frames, out / "deploy.mp4", fps=10)) if frames else None,
         "can_log": str(logged) if logged else None,
+        "switches": [{"tick": e.tick, "to": e.target.value, "reason": e.reason} for e in supervisor.events]
+        if supervisor is not None else [],
     }
     if args.json:
         print(json.dumps(summary))
     else:
         print(f"{summary['backend']}: success {summary['success_rate']:.0%} over {len(reports)} episodes, "
               f"mean final distance {summary['final_distance_cm_mean']:.2f} cm")
+        for event in summary["switches"]:
+            print(f"  switch at tick {event['tick']} to {event['to']}: {event['reason']}")
         print(f"  video {summary['video']}" + (f", CAN log {summary['can_log']}" if summary["can_log"] else ""))
     return 1 if summary["faulted"] else 0
 
@@ -114,6 +134,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="the simulated/mock arm's link-length factor (the model stays nominal)")
     parser.add_argument("--target", nargs="+", default=["random"],
                         help="X Y Z in metres, or a target mode: random (default), fixed, lattice")
+    parser.add_argument("--fallback", choices=["ik", "none"], default="none",
+                        help="ik: a supervisor hands over to the Pinocchio IK controller when the policy misbehaves "
+                             "(camera lost, non-finite Q-values, no progress)")
+    parser.add_argument("--cut-camera-after", type=positive_int, default=None, metavar="N",
+                        help="fault injection: the camera fails after N frames")
     parser.add_argument("--episodes", type=positive_int, default=3, help="episodes (default 3)")
     parser.add_argument("--seed", type=int, default=777, help="seed of the first episode")
     parser.add_argument("--record", type=int, default=1, help="episodes recorded to the MP4 (default 1)")

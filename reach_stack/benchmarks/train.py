@@ -1,0 +1,71 @@
+"""`reach-stack bench train`: wall-clock time to an evaluation-success goal, and training throughput.
+
+Tasks: `fixed` (the paper's fixed target, goal 100 % success) and `random` (continuous random
+targets with the fine action set, goal 95 %). Each run trains in a temporary (or given) run
+folder with `stop_at_success`, so the figure is the training wall-clock until the greedy
+evaluation first met the goal; evaluation time is reported separately and excluded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+TASKS = {
+    "fixed": {"targets": "fixed", "goal": 1.0, "steps": 30_000, "eval_every": 1000, "eval_episodes": 1},
+    "random": {"targets": "random", "goal": 0.95, "steps": 300_000, "eval_every": 5000, "eval_episodes": 100},
+}
+
+
+def run(args: argparse.Namespace) -> int:
+    """Train to the goal and print time-to-goal and steps/s."""
+    from reach_stack.commands.train import parse_agent_overrides
+    from reach_stack.train import TrainConfig, Trainer
+
+    task = TASKS[args.task]
+    results = []
+    for seed in args.seeds:
+        out = Path(args.out) / f"{args.task}-{args.robot}-s{seed}" if args.out else Path(tempfile.mkdtemp())
+        config = TrainConfig(robot=args.robot, targets=task["targets"], steps=args.steps or task["steps"],
+                             seed=seed, preset=args.preset, eval_every_steps=task["eval_every"],
+                             eval_episodes=task["eval_episodes"], checkpoint_every_steps=10_000,
+                             stop_at_success=task["goal"], success_bonus=args.success_bonus)
+        trainer = Trainer(config, out, agent_overrides=parse_agent_overrides(args.set), progress=not args.json)
+        try:
+            result = trainer.run_training()
+        finally:
+            trainer.close()
+        results.append({
+            "seed": seed, "reached_goal": result.reached_goal_at_step is not None,
+            "steps_to_goal": result.reached_goal_at_step, "train_wall_s_to_goal": round(result.train_wall_s, 1),
+            "wall_s_incl_eval": round(result.wall_s, 1),
+            "steps_per_s": round(result.env_steps / max(result.train_wall_s, 1e-9), 1),
+            "last_eval_success": result.last_eval.get("success_rate"), "run_dir": str(result.run_dir),
+        })
+    summary = {"task": args.task, "robot": args.robot, "preset": args.preset, "goal": task["goal"],
+               "runs": results}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for r in results:
+            status = f"goal at {r['steps_to_goal']} steps" if r["reached_goal"] else "goal NOT reached"
+            print(f"seed {r['seed']}: {status}, training wall-clock {r['train_wall_s_to_goal']} s "
+                  f"({r['wall_s_incl_eval']} s with evaluation), {r['steps_per_s']} env steps/s")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `bench train`."""
+    parser = subparsers.add_parser("train", help="time to an evaluation-success goal (fixed or random targets)")
+    parser.add_argument("--task", choices=sorted(TASKS), default="fixed", help="fixed (100 %%) or random (95 %%)")
+    parser.add_argument("--robot", default="puma560")
+    parser.add_argument("--preset", default="fast")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="one run per seed (default 0)")
+    parser.add_argument("--steps", type=int, default=None, help="step budget (default: the task's)")
+    parser.add_argument("--success-bonus", type=float, default=0.0)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="agent overrides")
+    parser.add_argument("--out", default=None, help="keep the run folders here (default: temporary)")
+    parser.add_argument("--json", action="store_true")
+    parser.set_defaults(func=run)
