@@ -41,6 +41,20 @@ def linear_epsilon(step: int, start: float, end: float, decay_steps: int) -> flo
     return start + (end - start) * max(step, 0) / decay_steps
 
 
+def random_shift(obs: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
+    """DrQ augmentation: shift each (C, H, W) observation by up to `pad` pixels, edge pixels replicated.
+
+    Equal to replicate-padding by `pad` and cropping at a random offset. The same shift applies to
+    all stacked frames of one observation; samples shift independently. One gather on uint8 (<1 ms).
+    """
+    b, c, h, w = obs.shape
+    offsets = torch.randint(-pad, pad + 1, (b, 2), generator=generator)
+    rows = (torch.arange(h)[None, :] + offsets[:, :1]).clamp_(0, h - 1)
+    cols = (torch.arange(w)[None, :] + offsets[:, 1:]).clamp_(0, w - 1)
+    index = (rows[:, :, None] * w + cols[:, None, :]).reshape(b, 1, h * w).expand(b, c, h * w)
+    return torch.gather(obs.reshape(b, c, h * w), 2, index).reshape(b, c, h, w)
+
+
 class DQNAgent:
     """A DQN agent for `n_actions` discrete actions over `(4, 84, 84)` uint8 observations.
 
@@ -64,6 +78,7 @@ class DQNAgent:
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr, eps=config.adam_eps,
                                           fused=True)
         self.explore_rng = np.random.default_rng(explore_seq)
+        self._aug_gen = torch.Generator().manual_seed(int(explore_seq.generate_state(1)[0]) ^ 0x5EED)
         self.replay = ReplayBuffer(config.replay_capacity, n_step=config.n_step, gamma=config.gamma,
                                    num_envs=num_envs, rng=np.random.default_rng(replay_seq))
         self.env_steps = 0

@@ -56,6 +56,7 @@ class AgentConfig:
     num_threads: int | None = 2  # torch.set_num_threads at agent creation (None: leave as is)
     channels_last: bool = True  # NHWC memory format for convolutions (faster on CPU, see bench)
     bf16_autocast: bool = False  # updates: bfloat16 autocast of conv trunk + hidden fc (head stays fp32)
+    augment_shift_px: int = 0  # DrQ-style random shift of sampled observations by up to this many pixels
 
     def __post_init__(self) -> None:
         _check(self.network in list_networks(), "network", self.network,
@@ -73,6 +74,7 @@ class AgentConfig:
                (self.max_grad_norm, self.huber_delta), "> 0")
         for name in ("epsilon_start", "epsilon_end"):
             _check(0.0 <= getattr(self, name) <= 1.0, name, getattr(self, name), "in [0, 1]")
+        _check(0 <= self.augment_shift_px <= 16, "augment_shift_px", self.augment_shift_px, "in 0..16")
         _check(self.epsilon_decay_steps >= 0, "epsilon_decay_steps", self.epsilon_decay_steps, ">= 0")
         _check(self.num_threads is None or self.num_threads >= 1, "num_threads", self.num_threads,
                ">= 1 or None")

@@ -157,7 +157,10 @@ class ReachEnv(gym.Env):
             self.arm.settle(timeout_s=30.0)
 
     def _checked_target(self, target_m: object) -> np.ndarray:
-        target = np.asarray(target_m, dtype=float)
+        try:
+            target = np.asarray(target_m, dtype=float)
+        except (TypeError, ValueError):
+            raise ReachError(f"target must be 3 finite numbers X Y Z in metres, got {target_m!r}") from None
         if target.shape != (3,) or not np.all(np.isfinite(target)):
             raise ReachError(f"target must be 3 finite numbers X Y Z in metres, got {target_m!r}")
         return target

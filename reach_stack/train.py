@@ -133,7 +133,8 @@ class Trainer:
         self.description = robot_description(config)
         self.env = make_env(config, self.description)
         self.eval_env = make_env(config, self.description)
-        self.agent = DQNAgent(agent_config, self.env.action_space.n, seed=config.seed)
+        # int(): gymnasium gives a numpy int, which torch.load(weights_only=True) refuses in the training state
+        self.agent = DQNAgent(agent_config, int(self.env.action_space.n), seed=config.seed)
         self.metrics = CsvLog(self.run.path / "metrics.csv", EPOCH_FIELDS)
         self.evals = CsvLog(self.run.path / "eval.csv", EVAL_FIELDS)
         self.best_success = -1.0
@@ -187,6 +188,8 @@ class Trainer:
     def run_training(self) -> TrainResult:
         """Train until `steps` env steps (or the success goal); returns what was achieved."""
         cfg, agent = self.config, self.agent
+        # times of the earlier sessions of a resumed run (save() updates the attributes as it goes)
+        wall_before_s, train_wall_before_s = self.wall_offset_s, self.train_wall_offset_s
         start = time.perf_counter()
         eval_time = 0.0
         obs, _ = self.env.reset(seed=cfg.seed + agent.episodes)
@@ -208,7 +211,7 @@ class Trainer:
                     obs, _ = self.env.reset(seed=cfg.seed + agent.episodes)
                 bar.update(1)
                 step = agent.env_steps
-                wall = self.wall_offset_s + time.perf_counter() - start
+                wall = wall_before_s + time.perf_counter() - start
                 if step % cfg.epoch_steps == 0:
                     row = epoch.row(step, cfg.epoch_steps, agent.epsilon(step), agent.updates, wall)
                     self.metrics.append(row)
@@ -218,7 +221,7 @@ class Trainer:
                     epoch = _EpochStats()
                 if step % cfg.eval_every_steps == 0 or step == cfg.steps:
                     t0 = time.perf_counter()
-                    last_eval = self._evaluate(step, wall, wall - eval_time)
+                    last_eval = self._evaluate(step, wall, train_wall_before_s + wall - wall_before_s - eval_time)
                     eval_time += time.perf_counter() - t0
                     bar.write(f"step {step}: eval success {last_eval['success_rate']:.0%}, final distance "
                               f"{last_eval['final_distance_cm_mean']:.1f} cm (median "
@@ -228,18 +231,20 @@ class Trainer:
                         reached_at = step
                         break
                 if step % cfg.checkpoint_every_steps == 0:
-                    wall = self.wall_offset_s + time.perf_counter() - start
-                    self.save(wall, self.train_wall_offset_s + (time.perf_counter() - start) - eval_time)
+                    elapsed = time.perf_counter() - start
+                    self.save(wall_before_s + elapsed, train_wall_before_s + elapsed - eval_time)
         except KeyboardInterrupt:
             interrupted = True
             bar.write("interrupted: saving the run so that --resume continues it ...")
         except NonFiniteError as exc:
             bar.close()
-            raise ReachError(f"{exc}. The last good checkpoint is {self.run.latest_checkpoint}") from exc
+            kept = (f"the last good checkpoint is {self.run.latest_checkpoint}"
+                    if self.run.latest_checkpoint.is_file() else "no checkpoint had been saved yet")
+            raise ReachError(f"{exc}. Stopped at env step {agent.env_steps}; {kept}") from exc
         finally:
             bar.close()
-        wall = self.wall_offset_s + time.perf_counter() - start
-        train_wall = self.train_wall_offset_s + (time.perf_counter() - start) - eval_time
+        elapsed = time.perf_counter() - start
+        wall, train_wall = wall_before_s + elapsed, train_wall_before_s + elapsed - eval_time
         self.save(wall, train_wall)
         plot_reward_curve(self.metrics.rows(), self.evals.rows(), self.run.path / "reward_curve.png",
                           title=f"{cfg.robot} / {cfg.arch} / {cfg.preset} / {cfg.targets} targets")

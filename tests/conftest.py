@@ -12,3 +12,83 @@ from robots.description import RobotDescription
 def puma560() -> RobotDescription:
     """The Puma 560 description from the catalogue."""
     return get_robot("puma560")
+
+
+# -- trained-policy fixtures (tests/test_train_*.py, test_eval_deploy_cli.py, test_hil_deploy.py) -------
+
+TINY_AGENT = {"learning_starts": 50, "batch_size": 8, "replay_capacity": 2000, "epsilon_decay_steps": 200,
+              "num_threads": 1}
+"""AgentConfig overrides that make a run of a few hundred steps learn (and update) at all."""
+
+
+def tiny_train_config(**changes):
+    """A TrainConfig of 300 fixed-target steps: epochs of 50, evals every 150, checkpoints every 100."""
+    from reach_stack.train import TrainConfig
+
+    base = {"targets": "fixed", "steps": 300, "epoch_steps": 50, "eval_every_steps": 150, "eval_episodes": 2,
+            "checkpoint_every_steps": 100}
+    return TrainConfig(**{**base, **changes})
+
+
+def train_tiny(out, **changes):
+    """Train a tiny run into `out`; returns (TrainResult, measured wall time [s])."""
+    import time
+
+    import torch
+
+    from reach_stack.train import Trainer
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    trainer = Trainer(tiny_train_config(**changes), out, agent_overrides=TINY_AGENT, progress=False)
+    try:
+        result = trainer.run_training()
+    finally:
+        trainer.close()
+    return result, time.perf_counter() - t0
+
+
+class TinyTraining:
+    """The tiny-run helpers as a fixture (tests import no module from tests/)."""
+
+    agent = TINY_AGENT
+    config = staticmethod(tiny_train_config)
+    train = staticmethod(train_tiny)
+
+
+@pytest.fixture(scope="session")
+def tiny_training() -> TinyTraining:
+    """`tiny_training.config(**changes)`, `.train(out, **changes)`, `.agent` (AgentConfig overrides)."""
+    return TinyTraining()
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """(run folder, TrainResult, measured wall [s]) of one tiny puma560 fixed-target run (seed 0)."""
+    out = tmp_path_factory.mktemp("tiny") / "run"
+    result, wall_s = train_tiny(out)
+    return out, result, wall_s
+
+
+@pytest.fixture(scope="session")
+def reaching_run(tmp_path_factory):
+    """Run folder of a puma560 fixed-target policy trained (fast preset, seed 0) to 100 % eval success.
+
+    ~9000 env steps, ~85 s on a loaded 2-core machine; fails loudly if the goal is not reached.
+    """
+    import torch
+
+    from reach_stack.train import TrainConfig, Trainer
+
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("reaching") / "run"
+    config = TrainConfig(targets="fixed", steps=12_000, stop_at_success=1.0, eval_every_steps=1000,
+                         eval_episodes=1, seed=0)
+    trainer = Trainer(config, out, agent_overrides={"num_threads": 1}, progress=False)
+    try:
+        result = trainer.run_training()
+    finally:
+        trainer.close()
+    assert result.reached_goal_at_step is not None, (
+        f"the fixed-target policy did not reach 100 % eval success in {config.steps} steps: {result.last_eval}")
+    return out

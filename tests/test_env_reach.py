@@ -125,8 +125,8 @@ def test_distance_reward_is_the_clipped_distance_gain(scale_m):
     assert np.any(rewards > 0) and np.any(rewards < 0)
     if scale_m < 0.01:  # 5 deg moves the hand by centimetres: clipped
         assert np.any(np.abs(rewards) == 1.0)
-    else:
-        assert np.all(np.abs(rewards) < 1.0)
+    else:  # graded, not a sign
+        assert np.any((np.abs(rewards) < 0.99) & (np.abs(rewards) > 0.01))
 
 
 def test_paper_reward_is_the_sign_of_the_distance_change():
@@ -171,13 +171,13 @@ def test_reaching_the_fixed_target_terminates_with_success(robot):
         _, info = env.reset(seed=0)
         assert not info["success"]
         actions = fixed_target_actions(env)
-        for k, a in enumerate(actions):
+        ends = []
+        for a in actions:
             _, reward, term, trunc, info = env.step(a)
             assert term == info["success"] and not trunc
-            if term:
-                break
-        assert k == len(actions) - 1, "succeeded before the last action of the path"
-        assert term and info["success"]
+            ends.append(term)
+        assert ends == [False] * (len(actions) - 1) + [True], "success only on the last action of the path"
+        assert info["success"]
         assert info["distance_m"] < 1e-6
         assert reward > 0
     finally:

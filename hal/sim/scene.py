@@ -61,6 +61,9 @@ class SceneConfig:
     # along the camera ray; its "shadow" fixes the ground position, the gap the height
     target_shadow_rgba: RGBA | None = (0.12, 0.12, 0.12, 1.0)
     robot_rgba: RGBA | None = (0.25, 0.3, 0.45, 1.0)
+    # a small visual-only ball at the tool point, so the camera shows where the end effector is
+    ee_marker_radius_m: float = 0.05
+    ee_marker_rgba: RGBA | None = (0.1, 0.9, 0.3, 1.0)
     floor_rgba: RGBA = (0.42, 0.42, 0.42, 1.0)
     floor_half_extent_m: float = 2.5
     gravity_m_s2: float = 9.81
@@ -101,6 +104,7 @@ class SimScene:
         self._robot = -1
         self._load_robot(description)
         self._targets = [self._make_target() for _ in range(self.config.n_targets)]
+        self._ee_marker = self._make_ee_marker() if self.config.ee_marker_rgba is not None else -1
         self._shadows = [self._make_shadow() for _ in range(self.config.n_targets)] \
             if self.config.target_shadow_rgba is not None else []
         self._target_positions = np.zeros((self.config.n_targets, 3))
@@ -117,6 +121,13 @@ class SimScene:
             p.GEOM_BOX, halfExtents=extents, rgbaColor=self.config.floor_rgba, physicsClientId=self._client
         )
         return p.createMultiBody(0, col, vis, basePosition=[0, 0, -0.01], physicsClientId=self._client)
+
+    def _make_ee_marker(self) -> int:
+        vis = p.createVisualShape(
+            p.GEOM_SPHERE, radius=self.config.ee_marker_radius_m, rgbaColor=self.config.ee_marker_rgba,
+            physicsClientId=self._client,
+        )
+        return p.createMultiBody(0, -1, vis, basePosition=[0, 0, -1], physicsClientId=self._client)
 
     def _make_shadow(self) -> int:
         vis = p.createVisualShape(
@@ -309,6 +320,9 @@ class SimScene:
             projection = p.computeProjectionMatrixFOV(
                 cam.fov_deg, w / h, cam.near_m, cam.far_m, physicsClientId=self._client
             )
+        if self._ee_marker >= 0:
+            p.resetBasePositionAndOrientation(self._ee_marker, self.ee_position().tolist(), [0, 0, 0, 1],
+                                              physicsClientId=self._client)
         light = self.config.light
         _, _, rgba, _, _ = p.getCameraImage(
             w, h, self._view, projection, lightDirection=list(light.direction), lightColor=list(light.color),

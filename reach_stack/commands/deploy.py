@@ -24,6 +24,7 @@ def run(args: argparse.Namespace) -> int:
         run_episode,
         run_supervised_episode,
     )
+    from reach_stack.env import ReachConfig
     from reach_stack.media import write_mp4
     from reach_stack.policy_files import greedy_policy, load_policy
     from robots.catalogue import get_robot
@@ -36,6 +37,8 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     mode = args.target[0] if len(args.target) == 1 and not _is_number(args.target[0]) else None
     target = None if mode else _target(args.target)
+    # a bad target mode is refused before the backend connects: nothing moves
+    ReachConfig(action_set=checkpoint.metadata.action_set, targets=mode or "fixed").validate()
     policy = greedy_policy(checkpoint)
     arm, scene = open_backend(model, cfg)
     reports = []

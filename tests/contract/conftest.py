@@ -15,7 +15,7 @@ from hal.camera import SimCamera
 from hal.can.mock import MockCanArm
 from hal.loopback import LoopbackArm
 from hal.sim.arm import SimArm
-from hal.sim.scene import CameraConfig, SceneConfig
+from hal.sim.scene import CameraConfig, SceneConfig, SimScene
 from robots.catalogue import get_robot
 from robots.description import RobotDescription
 
@@ -32,11 +32,25 @@ def _sim(description: RobotDescription, config: ArmConfig) -> Arm:
     return SimArm(description, config, SceneConfig(camera=CameraConfig(width_px=84, height_px=84)))
 
 
+def _can_mock(description: RobotDescription, config: ArmConfig) -> Arm:
+    """The whole CAN stack on a virtual bus, its motors driving a pybullet plant that renders the camera."""
+    plant = SimScene(description, SceneConfig(camera=CameraConfig(width_px=84, height_px=84)))
+    return MockCanArm(description, config, plant=plant)
+
+
 BACKENDS: dict[str, BackendFactory] = {
     "loopback": _loopback,
     "sim": _sim,
-    "can-mock": MockCanArm,
+    "can-mock": _can_mock,
 }
+
+
+def _release(arm: Arm) -> None:
+    """Close the arm, and the plant of a mock CAN arm (a pybullet client the arm does not own)."""
+    arm.close()
+    plant = getattr(getattr(arm, "mock", None), "plant", None)
+    if plant is not None:
+        plant.close()
 
 ArmFactory = Callable[..., Arm]
 
@@ -54,7 +68,7 @@ def arm_factory(request: pytest.FixtureRequest) -> Iterator[ArmFactory]:
 
     yield make
     for arm in made:
-        arm.close()
+        _release(arm)
 
 
 @pytest.fixture

@@ -1,0 +1,206 @@
+"""Interrupted runs resume (Ctrl-C, SIGKILL); bad `reach-stack train` input fails clearly; NaN stops training."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from policies.checkpoint import load_checkpoint, load_replay
+from policies.errors import NonFiniteError
+from reach_stack.cli import main
+from reach_stack.errors import ReachError
+from reach_stack.train import Trainer
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _steps(path: Path) -> list[int]:
+    with path.open(newline="") as f:
+        return [int(r["step"]) for r in csv.DictReader(f)]
+
+
+def _stored_env_steps(path: Path) -> int:
+    """env_steps in a training-state file's metadata (read without building an agent)."""
+    return int(torch.load(path, map_location="cpu", weights_only=True)["metadata"]["env_steps"])
+
+
+class _Killed(BaseException):
+    """Stands in for SIGKILL inside the process: nothing after it runs (no handler catches it)."""
+
+
+def _fail_env_step_at(trainer: Trainer, step: int, exc: BaseException) -> None:
+    """Make the trainer's env raise `exc` on its `step`-th call."""
+    real_step, calls = trainer.env.step, [0]
+
+    def step_or_fail(action):
+        calls[0] += 1
+        if calls[0] == step:
+            raise exc
+        return real_step(action)
+
+    trainer.env.step = step_or_fail
+
+
+def _resume(out: Path, tiny_training, steps: int = 300):
+    trainer = Trainer(tiny_training.config(steps=steps), out, resume=True, progress=False)
+    try:
+        return trainer, trainer.run_training()
+    finally:
+        trainer.close()
+
+
+def test_ctrl_c_saves_the_run_and_resume_finishes_it(tiny_training, tmp_path):
+    out = tmp_path / "run"
+    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)
+    _fail_env_step_at(trainer, 131, KeyboardInterrupt())
+    try:
+        result = trainer.run_training()
+    finally:
+        trainer.close()
+    assert result.interrupted and result.env_steps == 130
+    assert _stored_env_steps(out / "state" / "training.pt") == 130  # saved at the interrupt, not at step 100
+    assert load_checkpoint(out / "checkpoints" / "latest.pt").metadata.env_steps == 130
+    assert len(load_replay(out / "state" / "replay.npz")) == 130
+
+    resumed, done = _resume(out, tiny_training)
+    assert not done.interrupted and done.env_steps == 300
+    assert resumed.agent_config.learning_starts == tiny_training.agent["learning_starts"]  # stored config reused
+    assert _steps(out / "metrics.csv") == [50, 100, 150, 200, 250, 300]
+    assert _steps(out / "eval.csv") == [150, 300]
+    assert load_checkpoint(out / "checkpoints" / "latest.pt").metadata.env_steps == 300
+
+
+def test_a_killed_run_resumes_from_its_last_checkpoint_dropping_later_rows(tiny_training, tmp_path):
+    out = tmp_path / "run"
+    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)
+    _fail_env_step_at(trainer, 171, _Killed())
+    with pytest.raises(_Killed):
+        trainer.run_training()
+    trainer.close()
+    assert _stored_env_steps(out / "state" / "training.pt") == 100
+    assert _steps(out / "metrics.csv") == [50, 100, 150]  # the row at 150 is past the checkpoint
+
+    resumed, done = _resume(out, tiny_training)
+    assert done.env_steps == 300
+    assert _steps(out / "metrics.csv") == [50, 100, 150, 200, 250, 300]  # 150 once: the stale row was dropped
+    assert _steps(out / "eval.csv") == [150, 300]
+
+
+def _train_argv(out: Path, steps: int, *extra: str) -> list[str]:
+    return ["train", "--robot", "puma560", "--targets", "fixed", "--steps", str(steps), "--checkpoint-every", "100",
+            "--eval-every", "200", "--eval-episodes", "1", "--threads", "1", "--set", "learning_starts=50",
+            "--set", "batch_size=8", "--set", "replay_capacity=2000", "--set", "epsilon_decay_steps=200",
+            "--out", str(out), "--no-progress", "--json", *extra]
+
+
+def test_sigkill_after_the_first_checkpoint_then_resume_via_cli(tmp_path, capsys):
+    out = tmp_path / "run"
+    latest = out / "checkpoints" / "latest.pt"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "reach_stack.cli", *_train_argv(out, 400)], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while not latest.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert latest.exists() and proc.poll() is None, "the run ended (or stalled) before its first checkpoint"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    # whatever the moment of the kill, every file on disk is whole (atomic writes)
+    checkpoint_steps = load_checkpoint(latest, expect={"robot": "puma560"}).metadata.env_steps
+    state_steps = _stored_env_steps(out / "state" / "training.pt")
+    assert checkpoint_steps % 100 == 0 and state_steps % 100 == 0 and 100 <= checkpoint_steps < 400
+    assert len(load_replay(out / "state" / "replay.npz")) == state_steps
+
+    assert main(_train_argv(out, 400, "--resume")) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["env_steps"] == 400 and not summary["interrupted"]
+    assert _steps(out / "eval.csv") == [200, 400]
+    assert load_checkpoint(latest).metadata.env_steps == 400
+
+
+def test_nan_loss_stops_training_naming_the_last_good_checkpoint(tiny_training, tmp_path):
+    out = tmp_path / "run"
+    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)
+    real_update = trainer.agent.update
+
+    def update_until_nan():
+        if trainer.agent.env_steps > 120:
+            raise NonFiniteError("non-finite loss (nan) at update 99; training stopped")
+        return real_update()
+
+    trainer.agent.update = update_until_nan
+    try:
+        with pytest.raises(ReachError) as err:
+            trainer.run_training()
+    finally:
+        trainer.close()
+    message = str(err.value)
+    assert "non-finite loss" in message and str(out / "checkpoints" / "latest.pt") in message
+    kept = load_checkpoint(out / "checkpoints" / "latest.pt")  # intact, from before the NaN
+    assert kept.metadata.env_steps == 100
+    assert all(torch.isfinite(w).all() for w in kept.weights.values())
+
+
+def test_nan_before_any_checkpoint_says_none_was_saved(tiny_training, tmp_path):
+    trainer = Trainer(tiny_training.config(), tmp_path / "run", agent_overrides=tiny_training.agent,
+                      progress=False)
+
+    def nan_update():
+        raise NonFiniteError("non-finite loss (nan) at update 0; training stopped")
+
+    trainer.agent.update = nan_update
+    try:
+        with pytest.raises(ReachError, match="no checkpoint had been saved yet"):
+            trainer.run_training()
+    finally:
+        trainer.close()
+
+
+# -- bad input ---------------------------------------------------------------------------------------
+
+def test_existing_run_folder_without_resume_is_refused(tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("not empty")
+    assert main(_train_argv(tmp_path, 100)) == 1
+    err = capsys.readouterr().err
+    assert "already exists and is not empty" in err and "--resume" in err
+
+
+def test_resume_of_a_folder_without_a_run_is_refused(tmp_path, capsys):
+    assert main(_train_argv(tmp_path / "empty", 100, "--resume")) == 1
+    assert "cannot resume" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("steps", ["0", "-5", "ten"])
+def test_steps_must_be_a_positive_integer(tmp_path, capsys, steps):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", "--steps", steps, "--out", str(tmp_path / "run")])
+    assert exit_info.value.code == 2
+    assert "positive integer" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize(("option", "value", "listed"), [
+    ("--robot", "puma999", ["puma560", "rv6sl"]),
+    ("--arch", "drl9", ["drl1", "drl2"]),
+    ("--preset", "turbo", ["fast", "paper"]),
+    ("--targets", "everywhere", ["fixed", "lattice", "random"]),
+])
+def test_unknown_names_are_refused_listing_the_valid_ones(tmp_path, capsys, option, value, listed):
+    out = tmp_path / "run"
+    assert main(["train", option, value, "--steps", "10", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert value in err and all(name in err for name in listed), err
+    assert not out.exists()  # refused before the run folder was made

@@ -1,0 +1,106 @@
+"""A training run's folder: config, metrics, evaluations, checkpoints, plot; same seed -> same run."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from policies.checkpoint import load_checkpoint
+
+# wall-clock columns differ between otherwise identical runs
+TIMING_FIELDS = {"wall_s", "steps_per_s", "train_wall_s"}
+
+
+def _rows(path):
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_config_json_holds_resolved_train_agent_and_env_sections(tiny_run, tiny_training):
+    run_dir, _, _ = tiny_run
+    config = json.loads((run_dir / "config.json").read_text())
+    assert {"train", "agent", "env"} <= set(config)
+    assert config["train"]["steps"] == 300 and config["train"]["targets"] == "fixed"
+    for key, value in tiny_training.agent.items():
+        assert config["agent"][key] == value, key
+    assert config["env"]["action_set"] == "paper"  # 'auto' resolved for fixed targets
+    assert config["env"]["targets"] == "fixed"
+
+
+def test_metrics_csv_has_one_row_per_epoch_and_eval_csv_one_per_evaluation(tiny_run):
+    run_dir, _, _ = tiny_run
+    metrics = _rows(run_dir / "metrics.csv")
+    assert [int(r["step"]) for r in metrics] == list(range(50, 301, 50))
+    assert [int(r["epoch"]) for r in metrics] == list(range(1, 7))
+    assert all(np.isfinite(float(r["avg_reward_per_step"])) for r in metrics)
+    assert int(metrics[-1]["updates"]) > 0, "the tiny agent never updated: the overrides did not apply"
+    assert np.isfinite(float(metrics[-1]["loss"]))
+    evals = _rows(run_dir / "eval.csv")
+    assert [int(r["step"]) for r in evals] == [150, 300]
+    assert all(0.0 <= float(r["success_rate"]) <= 1.0 for r in evals)
+
+
+def test_latest_and_best_checkpoints_load_with_the_run_metadata(tiny_run):
+    run_dir, result, _ = tiny_run
+    latest = load_checkpoint(run_dir / "checkpoints" / "latest.pt",
+                             expect={"robot": "puma560", "action_set": "paper", "network": "drl1"})
+    meta = latest.metadata
+    assert (meta.preset, meta.n_actions, meta.env_steps) == ("fast", 6, 300)
+    assert meta.env_steps == result.env_steps
+    best = load_checkpoint(run_dir / "checkpoints" / "best.pt", expect={"robot": "puma560"})
+    assert best.metadata.env_steps in (150, 300)  # saved at the evaluation that set the best success
+    net = latest.build_network()
+    q = net(torch.zeros(1, 4, 84, 84, dtype=torch.uint8))
+    assert q.shape == (1, 6)
+
+
+def test_reward_curve_png_and_eval_summary_are_written(tiny_run):
+    run_dir, result, _ = tiny_run
+    image = cv2.imread(str(run_dir / "reward_curve.png"))
+    assert image is not None and image.shape[0] > 100 and image.shape[1] > 100
+    summary = json.loads((run_dir / "eval_summary.json").read_text())
+    assert summary["env_steps"] == 300
+    last_eval = _rows(run_dir / "eval.csv")[-1]
+    assert summary["success_rate"] == pytest.approx(float(last_eval["success_rate"]))
+    assert summary["final_distance_cm_mean"] == pytest.approx(float(last_eval["final_distance_cm_mean"]))
+    assert summary == {**result.last_eval, **{k: summary[k] for k in ("env_steps", "wall_s", "train_wall_s")}}
+
+
+def test_reported_wall_times_do_not_exceed_the_measured_time(tiny_run):
+    """Regression: save() used to bump the wall offset mid-run, so each checkpoint re-added the elapsed time."""
+    run_dir, result, measured_s = tiny_run
+    assert result.wall_s <= measured_s
+    assert json.loads((run_dir / "eval_summary.json").read_text())["wall_s"] <= measured_s
+    walls = [float(r["wall_s"]) for r in _rows(run_dir / "metrics.csv")]
+    assert walls == sorted(walls) and walls[-1] <= measured_s
+    assert 0.0 < result.train_wall_s <= result.wall_s
+
+
+def test_same_seed_reproduces_every_non_timing_metric(tiny_run, tiny_training, tmp_path):
+    run_dir, _, _ = tiny_run
+    tiny_training.train(tmp_path / "again")
+    for name in ("metrics.csv", "eval.csv"):
+        first, second = _rows(run_dir / name), _rows(tmp_path / "again" / name)
+        strip = [[{k: v for k, v in r.items() if k not in TIMING_FIELDS} for r in rows] for rows in (first, second)]
+        assert strip[0] == strip[1], name
+
+
+def test_another_seed_gives_another_run(tiny_run, tiny_training, tmp_path):
+    """The reproducibility test above would pass vacuously if the seed did not reach the run."""
+    run_dir, _, _ = tiny_run
+    from reach_stack.train import Trainer
+
+    trainer = Trainer(tiny_training.config(seed=1, steps=100, eval_every_steps=100),
+                      tmp_path / "seed1", agent_overrides=tiny_training.agent, progress=False)
+    try:
+        trainer.run_training()
+    finally:
+        trainer.close()
+    first = [r["avg_reward_per_step"] for r in _rows(run_dir / "metrics.csv")[:2]]
+    other = [r["avg_reward_per_step"] for r in _rows(tmp_path / "seed1" / "metrics.csv")]
+    assert first != other
