@@ -10,8 +10,6 @@ complete: a failed calibration leaves the previous file untouched.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -22,6 +20,7 @@ from calibration.extrinsics import CameraExtrinsics
 from calibration.intrinsics import CameraIntrinsics
 from calibration.kinematic import KinematicCalibration
 from robots.description import RobotDescription
+from robots.files import atomic_write_text
 
 FORMAT = "reach-stack-calibration"
 VERSION = 1
@@ -33,17 +32,7 @@ KINDS: dict[str, type] = {
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_text(path, text)
 
 
 def save_result(path: str | Path, result: Any, report: dict[str, Any] | None = None) -> Path:

@@ -78,6 +78,7 @@ class DQNAgent:
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr, eps=config.adam_eps,
                                           fused=True)
         self.explore_rng = np.random.default_rng(explore_seq)
+        self._aug_gen = torch.Generator().manual_seed(int(explore_seq.generate_state(2)[1]))
         self._aug_gen = torch.Generator().manual_seed(int(explore_seq.generate_state(1)[0]) ^ 0x5EED)
         self.replay = ReplayBuffer(config.replay_capacity, n_step=config.n_step, gamma=config.gamma,
                                    num_envs=num_envs, rng=np.random.default_rng(replay_seq))
@@ -191,8 +192,12 @@ class DQNAgent:
     def _loss(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """Huber loss of Q_online(s, a) against the (Double) DQN n-step target, and Q_online(s)."""
         fmt, bf16 = self._memory_format, self.config.bf16_autocast
-        obs = batch.obs.contiguous(memory_format=fmt)
-        next_obs = batch.next_obs.contiguous(memory_format=fmt)
+        obs_u8, next_u8 = batch.obs, batch.next_obs
+        if self.config.augment_shift_px:
+            shift = self.config.augment_shift_px
+            obs_u8, next_u8 = random_shift(obs_u8, shift, self._aug_gen), random_shift(next_u8, shift, self._aug_gen)
+        obs = obs_u8.contiguous(memory_format=fmt)
+        next_obs = next_u8.contiguous(memory_format=fmt)
         with torch.no_grad():
             next_q_target = self.target(next_obs, bf16)
             if self.config.double_dqn:
@@ -238,6 +243,7 @@ class DQNAgent:
                                                         "pos": int(np_global["state"]["pos"])}},
                 "python": random.getstate(),
                 "torch": torch.get_rng_state(),
+                "augment": self._aug_gen.get_state(),
             },
         }
 
@@ -270,3 +276,5 @@ class DQNAgent:
         np.random.set_state(np_global)
         random.setstate(rng["python"])
         torch.set_rng_state(rng["torch"])
+        if "augment" in rng:
+            self._aug_gen.set_state(rng["augment"])

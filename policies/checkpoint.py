@@ -16,7 +16,6 @@ import hashlib
 import importlib.metadata
 import math
 import os
-import tempfile
 import zipfile
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, fields
@@ -31,6 +30,7 @@ from policies.errors import CheckpointError, ReplayError
 from policies.networks import QNetwork, get_network
 from policies.observation import OBSERVATION_SPEC
 from policies.replay import ReplayBuffer
+from robots.files import atomic_write as _atomic_write
 
 POLICY_FORMAT = "reach-stack-policy"
 TRAINING_FORMAT = "reach-stack-training-state"
@@ -124,41 +124,14 @@ def checksum(obj: Any) -> str:
 # -- atomic writes -------------------------------------------------------------------------------
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None]) -> Path:
-    """Write a file via `write(fileobj)` atomically: temp file in the same folder, fsync, replace.
+    """Write a file via `write(fileobj)` atomically (robots.files.atomic_write).
 
-    Raises CheckpointError if the folder is missing or not writable.
+    Missing folders are created. Raises CheckpointError if the path cannot be written.
     """
-    path = Path(path)
     try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        return _atomic_write(path, write)
     except OSError as exc:
-        raise CheckpointError(f"cannot write {path}: {exc.strerror}; check the folder exists and is writable"
-                              ) from exc
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-    return path
-
-
-def _fsync_dir(folder: Path) -> None:
-    """Make the rename durable (not supported on every platform/filesystem)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+        raise CheckpointError(f"cannot write {path}: {exc.strerror or exc}; check the folder is writable") from exc
 
 
 def _torch_save(path: str | os.PathLike[str], payload: dict[str, Any]) -> Path:

@@ -182,10 +182,13 @@ def run_episode(env: ReachEnv, policy: Callable[[np.ndarray], int], seed: int,
                 status: Callable[[str], None] | None = None) -> EpisodeReport:
     """One episode of `policy` on `env`; a HAL fault or camera failure stops the arm and ends it."""
     options = {"target_m": target_m} if target_m is not None else None
-    obs, info = env.reset(seed=seed, options=options)
-    frames = [env.scene.render(240, 240)] if record else []
+    frames: list[np.ndarray] = []
     steps, ended_by = 0, "step limit"
+    info: dict[str, Any] = {"distance_m": float("nan"), "success": False}  # if the move home faults
     try:
+        obs, info = env.reset(seed=seed, options=options)
+        if record:
+            frames.append(env.scene.render(240, 240))
         while True:
             obs, _, terminated, truncated, info = env.step(policy(obs))
             steps += 1

@@ -26,6 +26,7 @@ import numpy as np
 from robots.description import DHRow, RobotDescription
 from robots.dh import dh_rows
 from robots.errors import RobotConfigError
+from robots.files import atomic_write_text
 
 # Nominal density of the drawn primitives (hollow cast links): the DH-sized cylinders then weigh
 # about what the real arms do (Puma 560 upper arm ~14 kg here, 17.4 kg in Corke's model).
@@ -258,20 +259,8 @@ def to_urdf(desc: RobotDescription) -> str:
 
 
 def write_text_atomic(text: str, path: str | os.PathLike) -> Path:
-    """Write `text` to `path` through a temp file in the same folder and os.replace (no half files)."""
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return target
+    """Write `text` to `path` atomically (robots.files; no half files)."""
+    return atomic_write_text(path, text)
 
 
 def write_urdf(desc: RobotDescription, path: str | os.PathLike) -> Path:

@@ -123,8 +123,15 @@ def test_failed_write_keeps_the_previous_file(saved) -> None:
 
 
 def test_unwritable_folder_is_a_checkpoint_error(tmp_path: Path) -> None:
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
     with pytest.raises(CheckpointError, match="cannot write"):
-        save_checkpoint(tmp_path / "no" / "such" / "dir" / "p.pt", {}, META)
+        save_checkpoint(blocker / "dir" / "p.pt", {}, META)
+
+
+def test_missing_folders_are_created(tmp_path: Path) -> None:
+    path = save_checkpoint(tmp_path / "new" / "dir" / "p.pt", {}, META)
+    assert load_checkpoint(path).metadata == META
 
 
 class ChainEnv:

@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +32,7 @@ from hal.can.codec import get_codec
 from hal.can.errors import CalibrationFileError, CanError
 from hal.can.motor_models import MotorModel, get_model, model_from_dict, model_to_dict
 from robots.description import RobotDescription
+from robots.files import atomic_write_text
 
 SCHEMA_VERSION = 1
 MAX_STANDARD_ID = 0x7FF
@@ -197,20 +196,7 @@ class JointMap:
 
     def save(self, path: str | Path) -> Path:
         """Write atomically (same-directory temporary file, fsync, os.replace); returns the path."""
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-        try:
-            with os.fdopen(fd, "w") as fh:
-                json.dump(self.to_dict(), fh, indent=2)
-                fh.write("\n")
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, p)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return p
+        return atomic_write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
     def default_for(

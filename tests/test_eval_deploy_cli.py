@@ -1,0 +1,138 @@
+"""`reach-stack eval` and `reach-stack deploy` from the command line: outputs, refused policies, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import pytest
+import torch
+
+import reach_stack.deploy as deploy_module
+from reach_stack.cli import main
+from reach_stack.policy_files import PRETRAINED_DIR
+from robots.catalogue import list_robots
+
+
+def _eval(policy, out, *extra):
+    return main(["eval", "--policy", str(policy), "--robot", "puma560", "--targets", "fixed", "--episodes", "2",
+                 "--json", "--out", str(out), *extra])
+
+
+def _video_frames(path) -> int:
+    capture = cv2.VideoCapture(str(path))
+    assert capture.isOpened(), f"cv2 cannot open {path}"
+    frames = 0
+    while capture.read()[0]:
+        frames += 1
+    capture.release()
+    return frames
+
+
+def test_eval_prints_json_figures_and_writes_a_video_and_filmstrip(tiny_run, tmp_path, capsys):
+    run_dir, _, _ = tiny_run
+    assert _eval(run_dir, tmp_path) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["episodes"] == 2 and 0.0 <= summary["success_rate"] <= 1.0
+    d_mean, d_median, d_p90 = (summary[f"final_distance_cm_{k}"] for k in ("mean", "median", "p90"))
+    assert 0.0 <= d_median <= d_p90 and d_mean >= 0.0
+    # both recorded episodes: one frame before the first step and one after each step
+    assert _video_frames(tmp_path / "eval.mp4") == 2 * (summary["mean_episode_length"] + 1)
+    strip = cv2.imread(str(tmp_path / "filmstrip.png"))
+    assert strip is not None and strip.shape[1] > 4 * strip.shape[0]  # frames side by side
+
+
+def test_eval_of_a_checkpoint_file_matches_eval_of_its_run_folder(tiny_run, tmp_path, capsys):
+    run_dir, _, _ = tiny_run
+    assert _eval(run_dir, tmp_path / "a", "--record", "0") == 0
+    from_dir = json.loads(capsys.readouterr().out)
+    assert _eval(run_dir / "checkpoints" / "best.pt", tmp_path / "b", "--record", "0") == 0
+    from_file = json.loads(capsys.readouterr().out)
+    assert {k: v for k, v in from_dir.items() if k != "policy"} == {k: v for k, v in from_file.items()
+                                                                      if k != "policy"}
+    assert not (tmp_path / "a" / "eval.mp4").exists()
+
+
+def test_eval_refuses_a_policy_for_another_robot_naming_what_differs(tiny_run, tmp_path, capsys):
+    run_dir, _, _ = tiny_run
+    assert main(["eval", "--policy", str(run_dir), "--robot", "rv6sl", "--episodes", "1", "--out",
+                 str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert "robot: checkpoint has 'puma560', expected 'rv6sl'" in err
+
+
+def test_eval_refuses_a_truncated_checkpoint(tiny_run, tmp_path, capsys):
+    run_dir, _, _ = tiny_run
+    broken = tmp_path / "truncated.pt"
+    data = (run_dir / "checkpoints" / "latest.pt").read_bytes()
+    broken.write_bytes(data[: len(data) // 2])
+    assert _eval(broken, tmp_path / "out") == 1
+    assert "truncated" in capsys.readouterr().err
+
+
+def test_eval_refuses_a_checkpoint_whose_weights_were_altered(tiny_run, tmp_path, capsys):
+    run_dir, _, _ = tiny_run
+    payload = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=True)
+    name = next(iter(payload["weights"]))
+    payload["weights"][name] = payload["weights"][name] + 1e-3  # the stored checksum no longer matches
+    torch.save(payload, tmp_path / "altered.pt")
+    assert _eval(tmp_path / "altered.pt", tmp_path / "out") == 1
+    assert "altered" in capsys.readouterr().err
+
+
+def test_pretrained_for_a_robot_without_a_shipped_policy_is_a_clear_error(tmp_path, capsys):
+    missing = [r for r in list_robots() if not (PRETRAINED_DIR / f"{r}.pt").is_file()]
+    if not missing:
+        pytest.skip("every catalogue robot ships a pretrained policy")
+    assert main(["eval", "--policy", "pretrained", "--robot", missing[0], "--out", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert f"no pretrained policy for '{missing[0]}'" in err and "--policy PATH" in err
+
+
+# -- deploy: bad input is refused before anything moves --------------------------------------------
+
+@pytest.fixture
+def no_backend(monkeypatch):
+    """Fails the test if a backend is opened (connecting an arm would move it home)."""
+    opened = []
+
+    def spy(*args, **kwargs):
+        opened.append(args)
+        raise AssertionError("a backend was opened for input that should have been refused")
+
+    monkeypatch.setattr(deploy_module, "open_backend", spy)
+    return opened
+
+
+def _deploy(policy, out, *extra):
+    return main(["deploy", "--policy", str(policy), "--episodes", "1", "--json", "--out", str(out), *extra])
+
+
+def test_deploy_refuses_a_policy_for_another_robot(tiny_run, tmp_path, capsys, no_backend):
+    run_dir, _, _ = tiny_run
+    assert _deploy(run_dir, tmp_path, "--robot", "rv6sl") == 1
+    assert "expected 'rv6sl'" in capsys.readouterr().err
+
+
+def test_deploy_unknown_backend_lists_the_valid_ones(tiny_run, tmp_path, capsys):
+    run_dir, _, _ = tiny_run
+    assert _deploy(run_dir, tmp_path, "--backend", "serial") == 1
+    err = capsys.readouterr().err
+    assert "unknown backend 'serial'" in err and "can, sim" in err
+
+
+@pytest.mark.parametrize(("target", "message"), [
+    (["somewhere"], "unknown target mode 'somewhere'"),
+    (["0.3", "0.1"], "--target takes X Y Z"),
+    (["0.3", "0.1", "nan"], "must be finite"),
+])
+def test_deploy_bad_target_is_refused(tiny_run, tmp_path, capsys, no_backend, target, message):
+    run_dir, _, _ = tiny_run
+    assert _deploy(run_dir, tmp_path, "--target", *target) == 1
+    assert message in capsys.readouterr().err
+
+
+def test_deploy_missing_policy_file_is_refused(tmp_path, capsys, no_backend):
+    assert _deploy(tmp_path / "nothing.pt", tmp_path) == 1
+    assert "no checkpoint file" in capsys.readouterr().err
+

@@ -1,0 +1,174 @@
+"""Hardware-in-the-loop: a trained policy through `CanArm` to the mock arm on a virtual bus, vs the sim backend.
+
+The policy fixture (tests/conftest.py `reaching_run`) trains puma560 to 100 % success on the fixed
+target (~9000 env steps, ~85-100 s on a loaded 2-core machine), once per session.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import shutil
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+import reach_stack.deploy as deploy_module
+import reach_stack.policy_files as policy_files
+from hal.can.codec import get_codec
+from hal.can.joint_map import JointMap
+from hal.types import ArmStatus
+from policies.checkpoint import load_checkpoint
+from reach_stack.cli import main
+from reach_stack.deploy import DeployConfig, deploy_env, open_backend, run_episode
+from reach_stack.policy_files import greedy_policy, load_policy
+from robots.catalogue import get_robot
+
+pytestmark = pytest.mark.slow
+
+PUMA = get_robot("puma560")
+SUCCESS_TOLERANCE = 0.05  # the issue's "within 5 points" of the sim backend
+
+
+def _cli_json(argv: list[str]) -> tuple[int, dict]:
+    """Run the CLI in-process; its exit code and the JSON object it printed last."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(argv)
+    lines = out.getvalue().strip().splitlines()
+    assert lines, f"`reach-stack {argv[0]}` printed no JSON (exit {code}); stderr: {err.getvalue()[-2000:]}"
+    return code, json.loads(lines[-1])
+
+
+def _deploy_argv(run_dir, out, backend: str, *extra: str) -> list[str]:
+    argv = ["deploy", "--policy", str(run_dir), "--robot", "puma560", "--backend", backend, "--target", "fixed",
+            "--json", "--out", str(out), *extra]
+    return argv + (["--mock"] if backend == "can" else [])
+
+
+@pytest.fixture(scope="module")
+def sim_and_can(reaching_run, tmp_path_factory):
+    """The same 3 fixed-target episodes deployed through the sim backend and through CAN to the mock arm."""
+    out = tmp_path_factory.mktemp("deploy")
+    results = {}
+    for backend in ("sim", "can"):
+        code, summary = _cli_json(_deploy_argv(reaching_run, out / backend, backend, "--episodes", "3"))
+        assert code == 0, summary
+        results[backend] = summary
+    return results
+
+
+def test_can_mock_deploy_succeeds_within_five_points_of_sim(sim_and_can):
+    sim, can_mock = sim_and_can["sim"], sim_and_can["can"]
+    assert sim["episodes"] == can_mock["episodes"] == 3
+    assert sim["success_rate"] > 0.0, "the policy never reaches in sim: the comparison would be vacuous"
+    assert abs(can_mock["success_rate"] - sim["success_rate"]) <= SUCCESS_TOLERANCE, (sim, can_mock)
+    assert can_mock["backend"] == "can+mock" and not can_mock["faulted"]
+
+
+def test_can_log_replays_with_python_can_and_holds_command_frames(sim_and_can):
+    log_path = sim_and_can["can"]["can_log"]
+    assert log_path.endswith(".asc")
+    jmap = JointMap.default_for(PUMA)
+    codecs = {j.motor_id: get_codec(jmap.codec, j.motor_model) for j in jmap.joints}
+    commands = {motor_id: 0 for motor_id in codecs}
+    feedback_ids = {j.feedback_id for j in jmap.joints}
+    feedback = 0
+    for msg in can.LogReader(log_path):
+        if msg.arbitration_id in codecs and codecs[msg.arbitration_id].classify(bytes(msg.data)) is None:
+            commands[msg.arbitration_id] += 1
+        feedback += msg.arbitration_id in feedback_ids
+    assert all(n > 100 for n in commands.values()), commands  # every motor streamed setpoints
+    assert feedback > 0
+
+
+def test_deploy_to_a_mock_arm_with_longer_links_runs_and_reports_its_distance(reaching_run, tmp_path):
+    code, summary = _cli_json(_deploy_argv(reaching_run, tmp_path, "can", "--episodes", "1", "--link-scale", "1.1",
+                                           "--record", "0"))
+    assert code == 0 and not summary["faulted"], summary
+    assert summary["link_scale"] == 1.1 and np.isfinite(summary["final_distance_cm_mean"])
+    print(f"link scale 1.1 (policy trained on the nominal arm): final distance "
+          f"{summary['final_distance_cm_mean']:.2f} cm, success {summary['success_rate']:.0%}")
+
+
+class _SilenceMotorAt:
+    """A policy wrapper: the mock arm's motor of joint `joint` stops answering just before step `step`.
+
+    `arm_of()` gives the MockCanArm when the fault fires (the CLI builds the policy before the arm).
+    """
+
+    def __init__(self, policy, arm_of, joint: int, step: int) -> None:
+        self.policy, self.arm_of, self.joint, self.step, self.calls = policy, arm_of, joint, step, 0
+
+    def __call__(self, obs):
+        self.calls += 1
+        if self.calls == self.step:
+            mock = self.arm_of().mock
+            mock.bus.set_silent(mock.joint_map.motor_ids[self.joint])
+        return self.policy(obs)
+
+    q_values = property(lambda self: self.policy.q_values)
+
+
+def test_a_silent_motor_mid_episode_stops_the_arm_and_ends_the_episode_as_a_fault(reaching_run):
+    checkpoint = load_checkpoint(reaching_run / "checkpoints" / "best.pt", expect={"robot": "puma560"})
+    arm, scene = open_backend(PUMA, DeployConfig(backend="can", mock=True))
+    try:
+        env = deploy_env(arm, scene, checkpoint.metadata.action_set, "fixed")
+        silent_id = arm.mock.joint_map.motor_ids[2]
+        policy = _SilenceMotorAt(greedy_policy(checkpoint), lambda: arm, joint=2, step=3)
+        report = run_episode(env, policy, seed=0)
+        assert report.ended_by.startswith("fault"), report.ended_by
+        assert "watchdog" in report.ended_by and str(silent_id) in report.ended_by
+        assert report.steps <= 3  # the policy was not stepped after the fault
+        assert arm.status is ArmStatus.FAULT
+        assert arm.stats.stop_frames_sent >= PUMA.n_joints
+        assert not any(m.enabled for m in arm.mock.motors)  # the stop frames disabled every drive
+    finally:
+        arm.close()
+
+
+def test_deploy_cli_exits_non_zero_and_stops_after_a_fault(reaching_run, tmp_path, monkeypatch):
+    opened = []
+    real_open, real_greedy = deploy_module.open_backend, policy_files.greedy_policy
+
+    def open_and_remember(model, cfg):
+        opened.append(real_open(model, cfg))
+        return opened[-1]
+
+    def faulting_policy(checkpoint, threads=None):
+        return _SilenceMotorAt(real_greedy(checkpoint, threads), lambda: opened[0][0], joint=0, step=2)
+
+    monkeypatch.setattr(deploy_module, "open_backend", open_and_remember)
+    monkeypatch.setattr(policy_files, "greedy_policy", faulting_policy)
+    code, summary = _cli_json(_deploy_argv(reaching_run, tmp_path, "can", "--episodes", "3", "--record", "0"))
+    assert code == 1
+    assert summary["faulted"] and summary["episodes"] == 1  # no episode started after the fault
+    assert opened[0][0].status is ArmStatus.DISCONNECTED  # closed on the way out
+
+
+def test_deploy_refuses_the_policy_on_another_robot_before_connecting(reaching_run, tmp_path, capsys,
+                                                                     monkeypatch):
+    def must_not_open(*args):
+        raise AssertionError("a backend was opened for a policy of another robot")
+
+    monkeypatch.setattr(deploy_module, "open_backend", must_not_open)
+    assert main(_deploy_argv(reaching_run, tmp_path, "can", "--robot", "rv6sl")) == 1
+    assert "robot: checkpoint has 'puma560', expected 'rv6sl'" in capsys.readouterr().err
+
+
+def test_demo_on_an_already_trained_run_evaluates_and_deploys_over_can(reaching_run, tmp_path):
+    """`reach-stack demo --resume` with the step budget already spent skips training, then evals and deploys."""
+    shutil.copytree(reaching_run, tmp_path / "run")
+    trained_steps = load_policy(str(reaching_run), "puma560").metadata.env_steps
+    code, summary = _cli_json(["demo", "--steps", str(trained_steps), "--resume", "--out", str(tmp_path),
+                               "--no-progress", "--json"])
+    assert code == 0, summary
+    assert summary["train_steps"] == trained_steps
+    assert summary["sim_success_rate"] == 1.0 and summary["can_reached"]
+    assert summary["can_final_distance_cm"] < 2.0 and summary["can_frames_sent"] > 0
+    for key in ("video", "filmstrip", "can_log", "reward_curve"):
+        assert Path(summary[key]).is_file() and Path(summary[key]).is_relative_to(tmp_path), key
