@@ -455,8 +455,13 @@ class Arm(ABC):
         goal = np.clip(capped, self.lower_rad, self.upper_rad)
         limit_clamped = tuple(np.flatnonzero(goal != capped).tolist())
         if step_capped or limit_clamped:
+            previous = self.last_clamp
             self.last_clamp = ClampInfo(requested.copy(), goal.copy(), step_capped, limit_clamped)
-            log.warning("arm '%s': %s", self.description.name, self.last_clamp.describe())
+            # a policy pressing against a limit repeats the same clamp every step: warn once per run of them
+            repeated = previous is not None and (previous.step_capped, previous.limit_clamped) == (
+                step_capped, limit_clamped)
+            log.log(logging.DEBUG if repeated else logging.WARNING, "arm '%s': %s", self.description.name,
+                    self.last_clamp.describe())
         else:
             self.last_clamp = None
         self._goal = goal

@@ -55,13 +55,14 @@ class SceneConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     light: LightConfig = field(default_factory=LightConfig)
     n_targets: int = 1
-    target_radius_m: float = 0.05
+    target_radius_m: float = 0.08
     target_rgba: RGBA = (1.0, 0.95, 0.2, 1.0)
     # a dark disc on the floor under each target: one view of a floating ball is ambiguous
     # along the camera ray; its "shadow" fixes the ground position, the gap the height
     target_shadow_rgba: RGBA | None = (0.12, 0.12, 0.12, 1.0)
     robot_rgba: RGBA | None = (0.25, 0.3, 0.45, 1.0)
-    # a small visual-only ball at the tool point, so the camera shows where the end effector is
+    # a visual-only ball at the tool point, so the camera shows where the end effector is; smaller than
+    # the target, it disappears inside the target ball when the tool is within 3 cm of its centre
     ee_marker_radius_m: float = 0.05
     ee_marker_rgba: RGBA | None = (0.1, 0.9, 0.3, 1.0)
     floor_rgba: RGBA = (0.42, 0.42, 0.42, 1.0)
