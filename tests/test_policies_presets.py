@@ -19,7 +19,7 @@ def test_paper_preset_follows_the_paper() -> None:
 def test_fast_preset_is_the_default_double_dqn_n_step() -> None:
     fast = get_preset()
     assert fast == get_preset("fast")
-    assert fast.double_dqn and fast.n_step == 3 and fast.gamma == 0.95
+    assert fast.double_dqn and fast.n_step == 3 and fast.gamma == 0.9 and fast.augment_shift_px == 4
     assert (fast.epsilon_start, fast.epsilon_end, fast.epsilon_decay_steps) == (1.0, 0.05, 10_000)
     assert fast.train_freq == 4 and fast.update_mode == "steps"
     assert 1e-4 <= fast.lr <= 5e-4
