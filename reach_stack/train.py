@@ -3,14 +3,17 @@
 Read top to bottom: `TrainConfig` (what a run is), `Trainer.run()` (act -> step ->
 observe -> log -> evaluate -> checkpoint). Checkpoints and the training state are
 written atomically every `checkpoint_every_steps`, so a run killed with SIGKILL resumes
-from the last one; Ctrl-C saves before exiting. A resumed run starts a fresh episode.
+from the last one; Ctrl-C and SIGTERM save before exiting. A resumed run starts a fresh episode.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import signal
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -197,6 +200,7 @@ class Trainer:
         last_eval: dict[str, Any] = {}
         reached_at: int | None = None
         interrupted = False
+        restore_sigterm = _sigterm_interrupts()
         bar = tqdm(total=cfg.steps, initial=agent.env_steps, disable=not self.progress, unit="step",
                    dynamic_ncols=True, desc=f"train {cfg.robot}/{cfg.targets}")
         try:
@@ -243,6 +247,7 @@ class Trainer:
             raise ReachError(f"{exc}. Stopped at env step {agent.env_steps}; {kept}") from exc
         finally:
             bar.close()
+            restore_sigterm()
         elapsed = time.perf_counter() - start
         wall, train_wall = wall_before_s + elapsed, train_wall_before_s + elapsed - eval_time
         self.save(wall, train_wall)
@@ -325,6 +330,18 @@ class _EpochStats:
             "updates": updates, "wall_s": round(wall_s, 2),
             "steps_per_s": round(len(self.rewards) / elapsed, 1) if elapsed > 0 else float("nan"),
         }
+
+
+def _sigterm_interrupts() -> Callable[[], None]:
+    """Treat SIGTERM (a scheduler or `kill`) like Ctrl-C: the run saves, then exits. Returns the undo."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    return lambda: signal.signal(signal.SIGTERM, previous)
 
 
 def _tensorboard_writer(run_dir: Path):
