@@ -41,6 +41,10 @@ class DeployConfig:
     link_scale: float = 1.0
     control_rate_hz: float = 250.0
     camera: str | None = None
+    # the mock shares the CPU with the renderer and the policy: a loaded machine can stall its threads
+    # for a tenth of a second, so the simulated setup watches feedback with a looser timeout [s]
+    feedback_timeout_s: float | None = None
+    mock_feedback_timeout_s: float = 0.5
 
 
 class PlantScene:
@@ -114,7 +118,8 @@ def _can_backend(model: RobotDescription, cfg: DeployConfig) -> tuple[Arm, Any]:
 
         plant = SimScene(_plant_description(model, cfg.link_scale))
         can_cfg = CanArmConfig(interface=cfg.interface or "virtual", channel=cfg.channel, bitrate=cfg.bitrate,
-                               joint_map=cfg.joint_map)
+                               joint_map=cfg.joint_map,
+                               feedback_timeout_s=cfg.feedback_timeout_s or cfg.mock_feedback_timeout_s)
         arm = MockCanArm(model, arm_config, can_cfg, plant=plant)
         arm.connect()
         return arm, PlantScene(plant, arm.mock.joint_positions)
@@ -125,7 +130,8 @@ def _can_backend(model: RobotDescription, cfg: DeployConfig) -> tuple[Arm, Any]:
         raise ReachError("a real CAN arm needs a camera: pass --camera INDEX|FILE|URL (OpenCV)")
     from hal.camera import OpenCVCamera
 
-    can_cfg = CanArmConfig(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate, joint_map=cfg.joint_map)
+    can_cfg = CanArmConfig(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate, joint_map=cfg.joint_map,
+                           **({"feedback_timeout_s": cfg.feedback_timeout_s} if cfg.feedback_timeout_s else {}))
     source: int | str = int(cfg.camera) if cfg.camera.isdigit() else cfg.camera
     arm = CanArm(model, arm_config, can_cfg, camera=OpenCVCamera(source, timeout_s=1.0, max_age_s=0.5))
     arm.connect()
@@ -235,7 +241,11 @@ def run_supervised_episode(env: ReachEnv, supervisor: Any, seed: int, target_m: 
     fallback uses the target position the scene knows (sim / mock plant) or was given.
     """
     options = {"target_m": target_m} if target_m is not None else None
-    obs, info = env.reset(seed=seed, options=options)
+    try:
+        obs, info = env.reset(seed=seed, options=options)
+    except (ArmFaultError, CameraError, HalError) as exc:
+        log.error("episode stopped on the way home: %s", exc)
+        return EpisodeReport(float("nan"), False, 0, f"fault: {exc}")
     supervisor.reset()
     target = info["target_m"]
     frames = [env.scene.render(240, 240)] if record else []

@@ -85,10 +85,6 @@ def test_can_log_replays_with_python_can_and_holds_command_frames(sim_and_can):
     assert feedback > 0
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "known bug (hal.can, reported): on a loaded machine the first steps of a link-scaled CAN mock deploy "
-    "sometimes trip the 0.1 s feedback watchdog for ALL motors (the control loop stalls; the mock only "
-    "answers commands), so the run faults instead of finishing"))
 def test_deploy_to_a_mock_arm_with_longer_links_runs_and_reports_its_distance(reaching_run, tmp_path):
     code, summary = _cli_json(_deploy_argv(reaching_run, tmp_path, "can", "--episodes", "1", "--link-scale", "1.1",
                                            "--record", "0"))

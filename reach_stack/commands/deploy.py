@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     model = get_robot(args.robot)
     cfg = DeployConfig(backend=args.backend, mock=args.mock, interface=args.interface, channel=args.channel,
                        bitrate=args.bitrate, joint_map=args.joint_map, link_scale=args.link_scale,
-                       camera=args.camera)
+                       camera=args.camera, feedback_timeout_s=args.feedback_timeout)
     out = Path(args.out)
     mode = args.target[0] if len(args.target) == 1 and not _is_number(args.target[0]) else None
     target = None if mode else _target(args.target)
@@ -132,6 +132,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--channel", default=None, help="python-can channel (e.g. can0)")
     parser.add_argument("--bitrate", type=int, default=None, help="CAN bitrate")
     parser.add_argument("--joint-map", default=None, help="CAN calibration file (motor ids, directions, ...)")
+    parser.add_argument("--feedback-timeout", type=float, default=None, metavar="S",
+                        help="CAN feedback watchdog [s] (default 0.1 on hardware, 0.5 with --mock)")
     parser.add_argument("--camera", default=None, help="real arm: OpenCV camera index, file or URL")
     parser.add_argument("--link-scale", type=float, default=1.0,
                         help="the simulated/mock arm's link-length factor (the model stays nominal)")

@@ -1,0 +1,36 @@
+"""The supervisor in deployment: the camera is cut mid-episode and the IK fallback finishes the reach."""
+
+import json
+
+from reach_stack.cli import main
+
+
+def test_camera_cut_on_the_can_mock_arm_hands_over_to_ik_and_still_reaches(reaching_run, tmp_path, capsys):
+    code = main(["deploy", "--policy", str(reaching_run), "--backend", "can", "--mock", "--target", "fixed",
+                 "--fallback", "ik", "--cut-camera-after", "3", "--episodes", "1", "--record", "0",
+                 "--out", str(tmp_path), "--json"])
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert code == 0
+    assert summary["success_rate"] == 1.0
+    assert summary["final_distance_cm_mean"] < 2.0
+    assert [s["to"] for s in summary["switches"]] == ["fallback"]
+    assert "camera" in summary["switches"][0]["reason"]
+
+
+def test_without_a_fallback_a_camera_cut_stops_the_arm_and_fails(reaching_run, tmp_path, capsys):
+    code = main(["deploy", "--policy", str(reaching_run), "--backend", "sim", "--target", "fixed",
+                 "--fallback", "none", "--cut-camera-after", "3", "--episodes", "1", "--record", "0",
+                 "--out", str(tmp_path), "--json"])
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert code != 0
+    assert summary["faulted"] is True
+    assert summary["success_rate"] == 0.0
+
+
+def test_with_a_healthy_camera_the_policy_drives_and_no_switch_happens(reaching_run, tmp_path, capsys):
+    code = main(["deploy", "--policy", str(reaching_run), "--backend", "sim", "--target", "fixed",
+                 "--fallback", "ik", "--episodes", "1", "--record", "0", "--out", str(tmp_path), "--json"])
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert code == 0
+    assert summary["success_rate"] == 1.0
+    assert summary["switches"] == []
