@@ -1,15 +1,23 @@
 """The supervisor in deployment: the camera is cut mid-episode and the IK fallback finishes the reach."""
 
 import json
+import subprocess
+import sys
 
 from reach_stack.cli import main
 
 
-def test_camera_cut_on_the_can_mock_arm_hands_over_to_ik_and_still_reaches(reaching_run, tmp_path, capsys):
-    code = main(["deploy", "--policy", str(reaching_run), "--backend", "can", "--mock", "--target", "fixed",
-                 "--fallback", "ik", "--cut-camera-after", "3", "--episodes", "1", "--record", "0",
-                 "--out", str(tmp_path), "--json"])
-    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+def _run_cli(argv: list[str]) -> tuple[int, dict]:
+    """`reach-stack ARGV` in a fresh process (the CAN threads keep their own timing); exit code, last JSON."""
+    proc = subprocess.run([sys.executable, "-m", "reach_stack.cli", *argv], capture_output=True, text=True,
+                          timeout=600)
+    return proc.returncode, json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_camera_cut_on_the_can_mock_arm_hands_over_to_ik_and_still_reaches(reaching_run, tmp_path):
+    code, summary = _run_cli(["deploy", "--policy", str(reaching_run), "--backend", "can", "--mock",
+                              "--target", "fixed", "--fallback", "ik", "--cut-camera-after", "3", "--episodes", "1",
+                              "--record", "0", "--out", str(tmp_path), "--json"])
     assert code == 0
     assert summary["success_rate"] == 1.0
     assert summary["final_distance_cm_mean"] < 2.0

@@ -10,6 +10,8 @@ import contextlib
 import io
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import can
@@ -34,7 +36,20 @@ SUCCESS_TOLERANCE = 0.05  # the issue's "within 5 points" of the sim backend
 
 
 def _cli_json(argv: list[str]) -> tuple[int, dict]:
-    """Run the CLI in-process; its exit code and the JSON object it printed last."""
+    """Run `reach-stack ARGV` in a fresh process, as a user would; its exit code and the JSON it printed last.
+
+    A fresh process also keeps the CAN control and mock threads clear of this test process's
+    leftovers (trained models, garbage, pytest's capture), so their timing is the CLI's own.
+    """
+    proc = subprocess.run([sys.executable, "-m", "reach_stack.cli", *argv], capture_output=True, text=True,
+                          timeout=900)
+    lines = proc.stdout.strip().splitlines()
+    assert lines, f"`reach-stack {argv[0]}` printed no JSON (exit {proc.returncode}); stderr: {proc.stderr[-2000:]}"
+    return proc.returncode, json.loads(lines[-1])
+
+
+def _cli_json_in_process(argv: list[str]) -> tuple[int, dict]:
+    """Run the CLI in this process (for tests that patch its internals); exit code and last JSON line."""
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         code = main(argv)
@@ -144,7 +159,8 @@ def test_deploy_cli_exits_non_zero_and_stops_after_a_fault(reaching_run, tmp_pat
 
     monkeypatch.setattr(deploy_module, "open_backend", open_and_remember)
     monkeypatch.setattr(policy_files, "greedy_policy", faulting_policy)
-    code, summary = _cli_json(_deploy_argv(reaching_run, tmp_path, "can", "--episodes", "3", "--record", "0"))
+    argv = _deploy_argv(reaching_run, tmp_path, "can", "--episodes", "3", "--record", "0")
+    code, summary = _cli_json_in_process(argv)
     assert code == 1
     assert summary["faulted"] and summary["episodes"] == 1  # no episode started after the fault
     assert opened[0][0].status is ArmStatus.DISCONNECTED  # closed on the way out

@@ -1,0 +1,52 @@
+"""Training budgets of the experiments: the full runs and the `--quick` smoke runs.
+
+Quick budgets only prove the pipeline end to end (a few hundred env steps, a tiny replay): their
+DRL numbers are not results and the report labels them so.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from reach_stack.train import TrainConfig
+
+QUICK_AGENT: Mapping[str, Any] = {"learning_starts": 50, "batch_size": 8, "replay_capacity": 2000,
+                                  "epsilon_decay_steps": 200, "num_threads": 1}
+"""AgentConfig overrides that let a run of a few hundred steps update at all."""
+
+
+@dataclass(frozen=True)
+class TrainBudget:
+    """Env steps of one training run and how often it logs, evaluates and saves (all in env steps)."""
+
+    steps: int
+    epoch_steps: int = 500
+    eval_every_steps: int = 2_500
+    eval_episodes: int = 1
+    checkpoint_every_steps: int = 2_500
+    agent: Mapping[str, Any] = field(default_factory=lambda: {"num_threads": 1})
+
+    def train_config(self, **fields: Any) -> TrainConfig:
+        """A TrainConfig with this budget and the given run fields (robot, seed, link_scale, ...)."""
+        return TrainConfig(steps=self.steps, epoch_steps=self.epoch_steps, eval_every_steps=self.eval_every_steps,
+                           eval_episodes=self.eval_episodes, checkpoint_every_steps=self.checkpoint_every_steps,
+                           save_replay=False, **fields)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain form, kept in job parameters (so a job's result says what budget made it)."""
+        return {"steps": self.steps, "epoch_steps": self.epoch_steps, "eval_every_steps": self.eval_every_steps,
+                "eval_episodes": self.eval_episodes, "checkpoint_every_steps": self.checkpoint_every_steps,
+                "agent": dict(self.agent)}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> TrainBudget:
+        """Inverse of `to_dict`."""
+        return cls(**{**data, "agent": dict(data.get("agent", {}))})
+
+
+def quick_budget(steps: int = 300) -> TrainBudget:
+    """A smoke-test budget: `steps` env steps, epochs of 50, one evaluation at the end."""
+    return TrainBudget(steps=steps, epoch_steps=50, eval_every_steps=steps, eval_episodes=1,
+                       checkpoint_every_steps=steps, agent=QUICK_AGENT)

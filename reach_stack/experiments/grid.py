@@ -1,0 +1,124 @@
+"""The grid of a sweep: jobs, their run folders, which are finished, and the code-version guard.
+
+Layout of a results folder (one per experiment):
+
+    manifest.json                 experiment, code version, options, quick flag
+    jobs/<job name>/result.json   one finished job: its parameters, numbers, code version, wall time
+    jobs/<job name>/...           whatever the job keeps (a training run folder, plots)
+
+A job whose folder has a result.json of this code version is finished and skipped on a restart;
+a folder without one was interrupted and is handed to the job again (trainings resume from it).
+A results folder from another code version is refused unless `rerun` clears it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from policies.checkpoint import code_version
+from reach_stack.experiments.errors import ExperimentError, VersionMismatchError
+
+MANIFEST = "manifest.json"
+RESULT = "result.json"
+JOBS_DIR = "jobs"
+
+TaskFn = Callable[[Mapping[str, Any], Path], dict[str, Any]]
+"""(job parameters, the job's run folder) -> the job's numbers (plain JSON types)."""
+
+
+@dataclass(frozen=True)
+class Job:
+    """One cell of a sweep: `task(params, run_dir)` run in its own folder `jobs/<name>`.
+
+    `task` is a module-level function, so a job pickles by reference into worker processes.
+    """
+
+    name: str
+    task: TaskFn
+    params: Mapping[str, Any] = field(default_factory=dict)
+
+
+def job_dir(root: Path, job: Job) -> Path:
+    """The run folder of `job` under results folder `root`."""
+    return Path(root) / JOBS_DIR / job.name
+
+
+def read_result(path: Path) -> dict[str, Any] | None:
+    """The result.json in folder `path`, or None when there is none (or it is unreadable)."""
+    try:
+        return json.loads((Path(path) / RESULT).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def is_finished(root: Path, job: Job) -> bool:
+    """Whether `job` has a result of this code version."""
+    result = read_result(job_dir(root, job))
+    return result is not None and result.get("code_version") == code_version()
+
+
+def write_result(run_dir: Path, job: Job, result: Mapping[str, Any], wall_s: float) -> Path:
+    """Write the job's result.json atomically (with its parameters, code version and wall time [s])."""
+    payload = {"job": job.name, "params": dict(job.params), "code_version": code_version(),
+               "wall_s": round(wall_s, 3), "result": dict(result)}
+    path = Path(run_dir) / RESULT
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(payload, indent=2, default=_plain))
+    os.replace(tmp, path)
+    return path
+
+
+def _plain(value: Any) -> Any:
+    """JSON fallback for numpy scalars and arrays."""
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    return str(value)
+
+
+def open_results(root: Path, experiment: str, options: Mapping[str, Any], rerun: bool = False) -> Path:
+    """Prepare results folder `root` for `experiment` and return it.
+
+    A new folder gets a manifest. An existing one must be of the same experiment and code version;
+    `rerun` clears its jobs and starts over. Raises VersionMismatchError naming both versions, or
+    ExperimentError when the folder holds another experiment or cannot be written.
+    """
+    root = Path(root)
+    manifest = read_manifest(root)
+    if manifest is not None and not rerun:
+        if manifest.get("experiment") != experiment:
+            raise ExperimentError(f"{root} holds results of experiment '{manifest.get('experiment')}', "
+                                  f"not '{experiment}': choose another --out")
+        if manifest.get("code_version") != code_version():
+            raise VersionMismatchError(
+                f"{root} holds results of reach-stack {manifest.get('code_version')}, this is reach-stack "
+                f"{code_version()}: pass --rerun to redo them with {code_version()}, or choose another --out")
+    if rerun and (root / JOBS_DIR).exists():
+        shutil.rmtree(root / JOBS_DIR)
+    try:
+        (root / JOBS_DIR).mkdir(parents=True, exist_ok=True)
+        payload = {"experiment": experiment, "code_version": code_version(), "options": dict(options)}
+        (root / MANIFEST).write_text(json.dumps(payload, indent=2, default=_plain))
+    except OSError as exc:
+        raise ExperimentError(f"cannot write results folder {root}: {exc.strerror}; choose a writable --out") from exc
+    return root
+
+
+def read_manifest(root: Path) -> dict[str, Any] | None:
+    """The manifest of results folder `root`, or None when it has none."""
+    try:
+        return json.loads((Path(root) / MANIFEST).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def read_results(root: Path) -> list[dict[str, Any]]:
+    """Every result.json under `root/jobs`, sorted by job name."""
+    jobs = Path(root) / JOBS_DIR
+    found = [read_result(p.parent) for p in sorted(jobs.rglob(RESULT))] if jobs.is_dir() else []
+    return [r for r in found if r is not None]
