@@ -21,9 +21,17 @@ import pinocchio as pin
 from calibration.extrinsics import CameraExtrinsics, look_at_extrinsics
 from calibration.intrinsics import CameraIntrinsics, ChessboardSpec
 from calibration.localisation import RGB
-from hal.sim.scene import SimScene
+from hal.sim.scene import CameraConfig, SceneConfig, SimScene
 from robots.dh import dh_fk_batch
 from robots.workspace import sample_joint_configurations
+
+
+def calibration_scene_config(width_px: int, height_px: int) -> SceneConfig:
+    """The sim scene for calibration captures: the camera at `width_px` x `height_px`, no tool marker
+    (calibration attaches its own marker at the end effector) and no target shadow; the 5 cm target
+    ball the localisation tolerances were measured with."""
+    return SceneConfig(camera=CameraConfig(width_px=width_px, height_px=height_px), ee_marker_rgba=None,
+                       target_shadow_rgba=None, target_radius_m=0.05)
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ from calibration.intrinsics import calibrate_intrinsics
 from calibration.localisation import BlobDetectorConfig, detect_blob
 from calibration.sim_capture import (
     SimCaptureConfig,
+    calibration_scene_config,
     camera_name,
     marker_positions_m,
     render_chessboard_views,
@@ -18,7 +19,7 @@ from calibration.sim_capture import (
     sample_marker_poses,
     sim_camera_truth,
 )
-from hal.sim.scene import CameraConfig, SceneConfig, SimScene
+from hal.sim.scene import SimScene
 from robots.catalogue import get_robot
 
 # Stated tolerances (640x480, camera ~2.2 m from the arm, 40 poses): camera centre within 1 cm and
@@ -28,7 +29,7 @@ ROTATION_TOL_RAD = np.radians(1.0)
 
 
 def _scene(robot: str) -> SimScene:
-    return SimScene(get_robot(robot), SceneConfig(camera=CameraConfig(width_px=640, height_px=480)))
+    return SimScene(get_robot(robot), calibration_scene_config(640, 480))
 
 
 def _observations(scene: SimScene, n: int, seed: int):

@@ -9,8 +9,14 @@ import pytest
 
 from calibration.errors import BoardNotFoundError, InsufficientDataError
 from calibration.intrinsics import ChessboardSpec, IntrinsicsConfig, calibrate_intrinsics
-from calibration.sim_capture import SimCaptureConfig, camera_name, render_chessboard_views, sim_camera_truth
-from hal.sim.scene import CameraConfig, SceneConfig, SimScene
+from calibration.sim_capture import (
+    SimCaptureConfig,
+    calibration_scene_config,
+    camera_name,
+    render_chessboard_views,
+    sim_camera_truth,
+)
+from hal.sim.scene import SimScene
 from robots.catalogue import get_robot
 
 # Stated tolerances (640x480 sim camera, 20 views): focal length within 1 %, principal point within 2 px.
@@ -20,7 +26,7 @@ PRINCIPAL_TOL_PX = 2.0
 
 @pytest.fixture(scope="module")
 def scene():
-    sc = SimScene(get_robot("puma560"), SceneConfig(camera=CameraConfig(width_px=640, height_px=480)))
+    sc = SimScene(get_robot("puma560"), calibration_scene_config(640, 480))
     yield sc
     sc.close()
 

@@ -19,8 +19,8 @@ from calibration.localisation import (
     detection_error_std_m,
     triangulate,
 )
-from calibration.sim_capture import sim_camera_truth
-from hal.sim.scene import CameraConfig, SceneConfig, SimScene
+from calibration.sim_capture import calibration_scene_config, sim_camera_truth
+from hal.sim.scene import SimScene
 from reach_stack.targets import TargetConfig, random_target
 from robots.catalogue import get_robot
 
@@ -34,7 +34,7 @@ SPHERE_MEDIAN_TOL_M = 0.05
 
 @pytest.fixture(scope="module")
 def scene():
-    sc = SimScene(get_robot("puma560"), SceneConfig(camera=CameraConfig(width_px=640, height_px=480)))
+    sc = SimScene(get_robot("puma560"), calibration_scene_config(640, 480))
     yield sc
     sc.close()
 

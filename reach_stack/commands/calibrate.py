@@ -34,9 +34,10 @@ from robots.workspace import sample_joint_configurations
 
 
 def _sim_scene(args: argparse.Namespace):
-    from hal.sim.scene import CameraConfig, SceneConfig, SimScene
+    from calibration.sim_capture import calibration_scene_config
+    from hal.sim.scene import SimScene
 
-    return SimScene(get_robot(args.robot), SceneConfig(camera=CameraConfig(width_px=args.width, height_px=args.height)))
+    return SimScene(get_robot(args.robot), calibration_scene_config(args.width, args.height))
 
 
 def _rejected(rejected) -> list[dict[str, str]]:

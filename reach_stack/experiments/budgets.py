@@ -47,6 +47,6 @@ class TrainBudget:
 
 
 def quick_budget(steps: int = 300) -> TrainBudget:
-    """A smoke-test budget: `steps` env steps, epochs of 50, one evaluation at the end."""
-    return TrainBudget(steps=steps, epoch_steps=50, eval_every_steps=steps, eval_episodes=1,
+    """A smoke-test budget: `steps` env steps, epochs of one 75-step episode, one evaluation at the end."""
+    return TrainBudget(steps=steps, epoch_steps=75, eval_every_steps=steps, eval_episodes=1,
                        checkpoint_every_steps=steps, agent=QUICK_AGENT)

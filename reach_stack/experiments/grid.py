@@ -28,13 +28,14 @@ MANIFEST = "manifest.json"
 RESULT = "result.json"
 JOBS_DIR = "jobs"
 
-TaskFn = Callable[[Mapping[str, Any], Path], dict[str, Any]]
-"""(job parameters, the job's run folder) -> the job's numbers (plain JSON types)."""
+TaskFn = Callable[[Mapping[str, Any], Path, Path], dict[str, Any]]
+"""(job parameters, the job's run folder, the sweep's jobs folder) -> the job's numbers (plain JSON
+types). The jobs folder lets a later stage find an earlier stage's runs by job name."""
 
 
 @dataclass(frozen=True)
 class Job:
-    """One cell of a sweep: `task(params, run_dir)` run in its own folder `jobs/<name>`.
+    """One cell of a sweep: `task(params, run_dir, jobs_root)` run in its own folder `jobs/<name>`.
 
     `task` is a module-level function, so a job pickles by reference into worker processes.
     """
@@ -98,6 +99,12 @@ def open_results(root: Path, experiment: str, options: Mapping[str, Any], rerun:
             raise VersionMismatchError(
                 f"{root} holds results of reach-stack {manifest.get('code_version')}, this is reach-stack "
                 f"{code_version()}: pass --rerun to redo them with {code_version()}, or choose another --out")
+        if bool(manifest.get("options", {}).get("quick")) != bool(options.get("quick")):
+            kinds = {True: "--quick", False: "full-budget"}
+            raise ExperimentError(
+                f"{root} holds {kinds[bool(manifest['options'].get('quick'))]} results; this run is "
+                f"{kinds[bool(options.get('quick'))]}: never mixed. Choose another --out, or pass --rerun "
+                "to replace them")
     if rerun and (root / JOBS_DIR).exists():
         shutil.rmtree(root / JOBS_DIR)
     try:
@@ -122,3 +129,44 @@ def read_results(root: Path) -> list[dict[str, Any]]:
     jobs = Path(root) / JOBS_DIR
     found = [read_result(p.parent) for p in sorted(jobs.rglob(RESULT))] if jobs.is_dir() else []
     return [r for r in found if r is not None]
+
+
+@dataclass(frozen=True)
+class SweepOptions:
+    """What a sweep covers: robots, seeds per cell, quick (smoke) budgets, link-scale levels (None: the
+    experiment's own)."""
+
+    robots: tuple[str, ...]
+    seeds: int = 3
+    quick: bool = False
+    levels: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.seeds < 1:
+            raise ExperimentError(f"--seeds must be at least 1, got {self.seeds}")
+        if not self.robots:
+            raise ExperimentError("a sweep needs at least one robot")
+        if self.levels is not None and any(not (s > 0) for s in self.levels):
+            raise ExperimentError(f"link-scale levels must be positive numbers, got {list(self.levels)}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain form for the manifest."""
+        return {"robots": list(self.robots), "seeds": self.seeds, "quick": self.quick,
+                "levels": None if self.levels is None else list(self.levels)}
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One of the paper's experiments as a sweep.
+
+    stages: the job lists to run one after another (a later stage may read an earlier one's folders).
+    summarise: result.json payloads -> the experiment's tables (plain JSON).
+    render: (summary, figures folder, regenerate command) -> a Markdown section; writes its PNGs.
+    """
+
+    name: str
+    title: str
+    default_robots: tuple[str, ...]
+    stages: Callable[[SweepOptions], list[list[Job]]]
+    summarise: Callable[[list[dict[str, Any]]], dict[str, Any]]
+    render: Callable[[dict[str, Any], Path, str], str]

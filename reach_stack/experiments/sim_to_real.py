@@ -1,0 +1,116 @@
+"""Sim-to-"real": the nominal-model policy deployed through the CAN backend to mock arms with scaled
+links, beside the same policy fine-tuned on each scaled arm (in simulation) and deployed again.
+
+Stage 1 trains the nominal policy per robot and seed (fixed target, fine action set). Stage 2, per
+level: deploy it on the scaled mock arm (`reach_stack.deploy`, backend "can", mock motors on a
+virtual bus, pybullet plant with the scaled links), fine-tune it from its weights on the scaled
+sim arm with the target where the nominal arm's was, deploy the fine-tuned policy.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from policies.checkpoint import load_checkpoint
+from reach_stack.deploy import DeployConfig, deploy_env, open_backend, run_episode
+from reach_stack.experiments import tables
+from reach_stack.experiments.budgets import TrainBudget, quick_budget
+from reach_stack.experiments.grid import Experiment, Job, SweepOptions
+from reach_stack.experiments.sensitivity import NOMINAL_FIXED, target_of
+from reach_stack.experiments.training import TRAIN_DIR, train_and_measure
+from reach_stack.policy_files import greedy_policy
+from robots.catalogue import get_robot
+
+ACTION_SET = "fine"
+LEVELS: tuple[float, ...] = (1.05, 1.10, 1.15, 1.20)
+QUICK_LEVELS: tuple[float, ...] = (1.10,)
+FULL = {"nominal": TrainBudget(steps=20_000), "finetune": TrainBudget(steps=5_000), "episodes": 5}
+QUICK = {"nominal": quick_budget(300), "finetune": quick_budget(100), "episodes": 1}
+FINETUNE_EPSILON_START = 0.2  # the fine-tune starts from a policy that reaches: explore a little, not from 1.0
+
+
+def nominal_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
+    """Train the nominal-model policy (fixed target, fine action set)."""
+    budget = TrainBudget.from_dict(params["budget"])
+    config = budget.train_config(robot=params["robot"], targets="fixed", action_set=ACTION_SET, seed=params["seed"])
+    return train_and_measure(config, budget.agent, run_dir)
+
+
+def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: int, seed: int) -> dict[str, Any]:
+    """Episodes of a policy on a mock CAN arm whose links are `level` x nominal; errors [cm] per episode."""
+    checkpoint = load_checkpoint(checkpoint_path, expect={"robot": robot})
+    policy = greedy_policy(checkpoint, threads=1)
+    model = get_robot(robot)
+    arm, scene = open_backend(model, DeployConfig(backend="can", mock=True, link_scale=level))
+    env = deploy_env(arm, scene, checkpoint.metadata.action_set, "fixed")
+    try:
+        reports = [run_episode(env, policy, seed=seed + ep, target_m=target_of(model)) for ep in range(episodes)]
+    finally:
+        env.close()
+    return {"final_distance_cm": [100 * r.final_distance_m for r in reports],
+            "success": [r.success for r in reports], "ended_by": [r.ended_by for r in reports]}
+
+
+def transfer_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
+    """Deploy the nominal policy on the scaled mock arm, fine-tune it on the scaled sim arm, deploy again."""
+    robot, level, seed = params["robot"], params["level"], params["seed"]
+    nominal = jobs_root / params["nominal_job"] / TRAIN_DIR / "checkpoints" / "latest.pt"
+    before = deploy_on_mock(nominal, robot, level, params["episodes"], seed)
+    budget = TrainBudget.from_dict(params["budget"])
+    config = budget.train_config(robot=robot, targets=NOMINAL_FIXED, action_set=ACTION_SET, seed=seed,
+                                 link_scale=level)
+    weights = load_checkpoint(nominal, expect={"robot": robot}).weights
+    tuned = train_and_measure(config, {**budget.agent, "epsilon_start": FINETUNE_EPSILON_START}, run_dir,
+                              init_weights=weights)
+    after = deploy_on_mock(Path(tuned["checkpoint"]), robot, level, params["episodes"], seed)
+    return {"nominal_policy": before, "finetuned_policy": after, "finetune": tuned}
+
+
+def stages(options: SweepOptions) -> list[list[Job]]:
+    """Stage 1: nominal runs per robot x seed; stage 2: transfer per robot x level x seed."""
+    plan = QUICK if options.quick else FULL
+    levels = options.levels or (QUICK_LEVELS if options.quick else LEVELS)
+    first, second = [], []
+    for robot in options.robots:
+        for seed in range(options.seeds):
+            name = f"{robot}/nominal/s{seed}"
+            first.append(Job(name, nominal_job, {"robot": robot, "seed": seed,
+                                                 "budget": plan["nominal"].to_dict()}))
+            second += [Job(f"{robot}/x{level:.2f}/s{seed}", transfer_job,
+                           {"robot": robot, "level": level, "seed": seed, "nominal_job": name,
+                            "episodes": plan["episodes"], "budget": plan["finetune"].to_dict()})
+                       for level in levels]
+    return [first, second]
+
+
+def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per robot and level: mean final error [cm] and success of both policies on the mock arm."""
+    cells: dict[tuple[str, float], list[dict[str, Any]]] = {}
+    for payload in results:
+        if "level" in payload["params"]:
+            cells.setdefault((payload["params"]["robot"], payload["params"]["level"]), []).append(payload)
+    rows = []
+    for (robot, level), payloads in sorted(cells.items()):
+        def pooled(which: str, key: str, payloads=payloads) -> list[float]:
+            return [float(v) for p in payloads for v in p["result"][which][key]]
+
+        rows.append({"robot": robot, "level": level,
+                     "nominal_cm": tables.mean_std(pooled("nominal_policy", "final_distance_cm")),
+                     "nominal_success": float(np.mean(pooled("nominal_policy", "success"))),
+                     "finetuned_cm": tables.mean_std(pooled("finetuned_policy", "final_distance_cm")),
+                     "finetuned_success": float(np.mean(pooled("finetuned_policy", "success"))),
+                     "finetune_steps": payloads[0]["params"]["budget"]["steps"]})
+    return {"rows": rows}
+
+
+def render(summary: dict[str, Any], figures: Path, command: str) -> str:
+    """The transfer table."""
+    return tables.sim_to_real_section(summary, figures, command) + f"\nRegenerate: `{command}`\n"
+
+
+EXPERIMENT = Experiment(name="sim-to-real", title='Sim-to-"real": nominal vs fine-tuned policy on scaled mock CAN arms',
+                        default_robots=("puma560", "rv6sl"), stages=stages, summarise=summarise, render=render)

@@ -1,0 +1,70 @@
+"""One training run inside an experiment job: train (or resume), optionally from given weights, then
+measure the greedy policy's final error and keep the reward curve."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from reach_stack.env import ReachEnv
+from reach_stack.train import TrainConfig, Trainer
+
+TRAIN_DIR = "train"
+ROLLOUT_SEED = 7_000_001  # the greedy rollout's episode seed (fixed targets do not depend on it)
+
+
+def greedy_rollout(env: ReachEnv, policy: Callable[[np.ndarray], int], seed: int = ROLLOUT_SEED) -> dict[str, Any]:
+    """One episode of `policy`: final and closest distance [cm], steps, success, the distance path [cm]."""
+    obs, info = env.reset(seed=seed)
+    path = [info["distance_m"]]
+    done = False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        path.append(info["distance_m"])
+        done = terminated or truncated
+    return {"final_distance_cm": 100 * float(path[-1]), "min_distance_cm": 100 * float(min(path)),
+            "steps": len(path) - 1, "success": bool(info["success"]),
+            "path_cm": [round(100 * float(d), 3) for d in path]}
+
+
+def reward_curve(trainer: Trainer) -> list[dict[str, float | None]]:
+    """Per epoch: env step, epoch, average episode return and training success rate (metrics.csv)."""
+    keys = ("step", "epoch", "avg_episode_return", "success_rate")
+    return [{k: _float(row.get(k)) for k in keys} for row in trainer.metrics.rows()]
+
+
+def _float(text: Any) -> float | None:
+    """A CSV cell as a float; None for an empty or NaN cell (JSON has no NaN)."""
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        return None
+    return value if np.isfinite(value) else None
+
+
+def train_and_measure(config: TrainConfig, agent_overrides: Mapping[str, Any], run_dir: Path,
+                      init_weights: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Train `config` in `run_dir/train` (resumed when a run is already there) and measure it.
+
+    `init_weights` (a state dict) starts a fresh run from those weights (a fine-tune). Returns the
+    run's numbers: env steps, wall times [s], last evaluation, greedy rollout, reward curve.
+    """
+    train_dir = Path(run_dir) / TRAIN_DIR
+    resume = (train_dir / "config.json").is_file()
+    trainer = Trainer(config, train_dir, resume=resume, agent_overrides=dict(agent_overrides), progress=False)
+    try:
+        if init_weights is not None and not resume:
+            trainer.agent.online.load_state_dict(init_weights)
+            trainer.agent.target.load_state_dict(init_weights)
+        result = trainer.run_training()
+        rollout = greedy_rollout(trainer.eval_env, trainer.greedy_policy)
+        curve = reward_curve(trainer)
+    finally:
+        trainer.close()
+    return {"env_steps": result.env_steps, "wall_s": round(result.wall_s, 2),
+            "train_wall_s": round(result.train_wall_s, 2), "last_eval": result.last_eval,
+            "best_success": result.best_success, "rollout": rollout, "curve": curve,
+            "checkpoint": str(trainer.run.latest_checkpoint)}

@@ -1,0 +1,128 @@
+"""Sweep bookkeeping: run folders, skipping finished jobs, failures, and the code-version guard."""
+
+import json
+import sys
+import types
+
+import pytest
+
+from policies.checkpoint import code_version
+from reach_stack.cli import main
+from reach_stack.errors import UnknownNameError
+from reach_stack.experiments import get_experiment, list_experiments
+from reach_stack.experiments.errors import ExperimentError, RayUnavailableError, VersionMismatchError
+from reach_stack.experiments.grid import MANIFEST, Job, is_finished, job_dir, open_results, read_results
+from reach_stack.experiments.runner import RAY_HINT, RunnerConfig, run_jobs
+from reach_stack.experiments.sensitivity import kinematics_job
+
+CALLS: list[str] = []
+
+
+def echo_task(params, run_dir, jobs_root):
+    CALLS.append(params["name"])
+    if params.get("fail"):
+        raise RuntimeError("this job breaks on purpose")
+    return {"twice": 2 * params["x"]}
+
+
+def _jobs(*xs, fail=()):
+    return [Job(f"cell/x{x}", echo_task, {"name": f"x{x}", "x": x, "fail": x in fail}) for x in xs]
+
+
+def test_each_job_writes_its_own_result_with_the_code_version(tmp_path):
+    root = open_results(tmp_path / "r", "unit", {"quick": True})
+    outcomes = run_jobs(_jobs(1, 2), root)
+    assert [o.status for o in outcomes] == ["done", "done"]
+    results = read_results(root)
+    assert [r["result"]["twice"] for r in results] == [2, 4]
+    assert all(r["code_version"] == code_version() for r in results)
+
+
+def test_a_failing_job_is_reported_and_the_others_still_run(tmp_path):
+    root = open_results(tmp_path / "r", "unit", {"quick": True})
+    outcomes = {o.name: o for o in run_jobs(_jobs(1, 2, 3, fail=(2,)), root)}
+    assert outcomes["cell/x2"].status == "failed" and "on purpose" in outcomes["cell/x2"].error
+    assert outcomes["cell/x1"].status == outcomes["cell/x3"].status == "done"
+    assert "RuntimeError" in (job_dir(root, _jobs(2)[0]) / "error.txt").read_text()
+    CALLS.clear()
+    again = {o.name: o.status for o in run_jobs(_jobs(1, 2, 3), root)}  # fixed: only the failed one reruns
+    assert CALLS == ["x2"] and again == {"cell/x1": "skipped", "cell/x3": "skipped", "cell/x2": "done"}
+
+
+def test_an_interrupted_job_without_a_result_is_run_again(tmp_path):
+    root = open_results(tmp_path / "r", "unit", {"quick": True})
+    job = _jobs(5)[0]
+    job_dir(root, job).mkdir(parents=True)  # the folder of a job killed before it finished
+    assert not is_finished(root, job)
+    assert run_jobs([job], root)[0].status == "done" and is_finished(root, job)
+
+
+def test_results_of_another_code_version_are_refused_naming_both(tmp_path):
+    root = open_results(tmp_path / "r", "unit", {"quick": True})
+    manifest = json.loads((root / MANIFEST).read_text())
+    (root / MANIFEST).write_text(json.dumps({**manifest, "code_version": "0.0.1-old"}))
+    with pytest.raises(VersionMismatchError) as info:
+        open_results(root, "unit", {"quick": True})
+    assert "0.0.1-old" in str(info.value) and code_version() in str(info.value) and "--rerun" in str(info.value)
+
+
+def test_rerun_clears_old_results_and_redoes_them(tmp_path):
+    root = open_results(tmp_path / "r", "unit", {"quick": True})
+    run_jobs(_jobs(1), root)
+    manifest = json.loads((root / MANIFEST).read_text())
+    (root / MANIFEST).write_text(json.dumps({**manifest, "code_version": "0.0.1-old"}))
+    open_results(root, "unit", {"quick": True}, rerun=True)
+    assert read_results(root) == []
+    assert json.loads((root / MANIFEST).read_text())["code_version"] == code_version()
+
+
+def test_quick_and_full_results_never_share_a_folder(tmp_path):
+    root = open_results(tmp_path / "r", "unit", {"quick": True})
+    with pytest.raises(ExperimentError, match="--quick results"):
+        open_results(root, "unit", {"quick": False})
+    with pytest.raises(ExperimentError, match="experiment 'unit'"):
+        open_results(root, "other", {"quick": True})
+
+
+def test_local_process_pool_runs_jobs_in_parallel_processes(tmp_path):
+    root = open_results(tmp_path / "r", "unit", {"quick": True})
+    jobs = [Job(f"puma560/x{s}", kinematics_job, {"robot": "puma560", "level": s, "seeds": 1}) for s in (1.0, 1.2)]
+    outcomes = run_jobs(jobs, root, RunnerConfig(workers=2))
+    assert sorted(o.status for o in outcomes) == ["done", "done"]
+    errors = {r["params"]["level"]: r["result"]["ik_fk_cm"] for r in read_results(root)}
+    assert errors[1.2] > errors[1.0] + 10
+
+
+def test_ray_without_ray_installed_says_what_to_do(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError, installed or not
+    with pytest.raises(RayUnavailableError, match="pip install ray"):
+        run_jobs(_jobs(1), tmp_path, RunnerConfig(backend="ray"))
+    assert main(["experiment", "networks", "--quick", "--ray", "--out", str(tmp_path / "n")]) == 1
+    assert RAY_HINT in capsys.readouterr().err
+    assert not (tmp_path / "n").exists()  # refused before anything was written
+
+
+def test_an_unreachable_ray_address_suggests_local_mode(tmp_path, monkeypatch):
+    fake = types.ModuleType("ray")
+
+    def init(address=None, **kwargs):
+        raise ConnectionError(f"could not connect to {address}")
+
+    fake.init = init
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    root = open_results(tmp_path / "r", "unit", {"quick": True})
+    with pytest.raises(RayUnavailableError) as info:
+        run_jobs(_jobs(1), root, RunnerConfig(backend="ray", ray_address="10.0.0.1:6379"))
+    assert "10.0.0.1:6379" in str(info.value) and "local processes" in str(info.value)
+
+
+def test_unknown_experiment_and_robot_names_list_the_valid_ones(tmp_path, capsys):
+    with pytest.raises(UnknownNameError, match="sensitivity"):
+        get_experiment("sensitivty")
+    with pytest.raises(SystemExit):
+        main(["experiment", "sensitivty"])
+    err = capsys.readouterr().err
+    assert all(name in err for name in list_experiments())
+    assert main(["experiment", "sensitivity", "--quick", "--robot", "puma", "--out", str(tmp_path / "s")]) == 1
+    err = capsys.readouterr().err
+    assert "unknown robot 'puma'" in err and "puma560" in err and "rv6sl" in err

@@ -1,0 +1,57 @@
+"""The other experiments' --quick pipelines end to end: networks, robots, sim-to-real, and their report."""
+
+import json
+
+import pytest
+
+from reach_stack.cli import main
+
+
+def _run(name, out, *extra):
+    return main(["experiment", name, "--quick", "--out", str(out / name), "--json", *extra])
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pipelines")
+    assert _run("networks", out) == 0
+    assert _run("robots", out, "--robot", "rv6sl") == 0
+    return out
+
+
+def test_networks_runs_both_networks_and_keeps_their_reward_curves(results):
+    payloads = [json.loads(p.read_text()) for p in (results / "networks").glob("jobs/**/result.json")]
+    assert sorted(p["params"]["arch"] for p in payloads) == ["drl1", "drl2"]
+    for p in payloads:
+        curve = p["result"]["curve"]
+        assert len(curve) == p["params"]["budget"]["steps"] // p["params"]["budget"]["epoch_steps"]
+        assert p["result"]["wall_s"] > 0 and 0.0 <= p["result"]["last_eval"]["success_rate"] <= 1.0
+
+
+def test_report_draws_the_curves_with_their_regenerate_command(results, tmp_path):
+    assert main(["report", "--results", str(results), "--out", str(tmp_path)]) == 0
+    report = (tmp_path / "report.md").read_text()
+    for figure in ("networks.png", "robots.png"):
+        assert (tmp_path / "figures" / figure).stat().st_size > 1000
+        assert f"figures/{figure}" in report
+    assert "puma560 DRL1" in report and "puma560 DRL2" in report and "| rv6sl |" in report
+    assert "reach-stack experiment robots --robot rv6sl --seeds 1 --quick" in report
+
+
+def test_report_without_results_says_how_to_make_them(tmp_path, capsys):
+    assert main(["report", "--results", str(tmp_path / "none"), "--out", str(tmp_path / "docs")]) == 1
+    assert "reach-stack experiment NAME" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_sim_to_real_deploys_nominal_and_finetuned_policies_on_a_scaled_mock_can_arm(tmp_path, capsys):
+    assert _run("sim-to-real", tmp_path, "--robot", "puma560") == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["jobs"]["done"] == 2  # the nominal run, then one level's transfer
+    [row] = printed["summary"]["rows"]
+    assert row["level"] == 1.1 and row["finetune_steps"] > 0
+    transfer = json.loads(next((tmp_path / "sim-to-real").glob("jobs/puma560/x1.10/**/result.json")).read_text())
+    for which in ("nominal_policy", "finetuned_policy"):
+        episode = transfer["result"][which]
+        assert len(episode["final_distance_cm"]) == 1 and not episode["ended_by"][0].startswith("fault")
+    assert transfer["result"]["finetune"]["env_steps"] == transfer["params"]["budget"]["steps"]

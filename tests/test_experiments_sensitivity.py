@@ -1,0 +1,130 @@
+"""Sensitivity study: the exact kinematic columns, and the quick sweep end to end through the CLI and report."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from reach_stack.actions import make_action_set
+from reach_stack.cli import main
+from reach_stack.experiments.sensitivity import (
+    PAPER_TABLE2_CM,
+    kinematics_job,
+    nominal_fixed_target,
+    steps_to_reach,
+    target_of,
+)
+from reach_stack.targets import TargetConfig
+from robots.catalogue import get_robot
+from robots.description import scaled
+
+LEVELS = (1.0, 1.05, 1.10, 1.15, 1.20)
+
+
+@pytest.fixture(scope="module", params=["puma560", "rv6sl"])
+def kinematic_rows(request, tmp_path_factory):
+    out = tmp_path_factory.mktemp("kin")
+    return request.param, [kinematics_job({"robot": request.param, "level": s, "seeds": 2}, out, out) for s in LEVELS]
+
+
+def test_ik_fk_error_grows_with_the_link_scale(kinematic_rows):
+    _, rows = kinematic_rows
+    errors = [r["ik_fk_cm"] for r in rows]
+    assert errors[0] < 0.05  # the nominal model is right about the nominal arm
+    assert all(b > a + 1.0 for a, b in zip(errors, errors[1:], strict=False))
+
+
+def test_calibrated_ik_fk_stays_within_two_millimetres(kinematic_rows):
+    _, rows = kinematic_rows
+    for level, row in zip(LEVELS, rows, strict=True):
+        assert max(row["calibrated_ik_fk_cm"]) <= 0.2
+        assert np.allclose(row["identified_scale"], level, atol=0.005)
+
+
+def test_lattice_floors_are_zero_on_the_nominal_arm_and_the_fine_set_is_finer(kinematic_rows):
+    _, rows = kinematic_rows
+    assert rows[0]["floor_paper_cm"] < 1e-6 and rows[0]["floor_fine_cm"] < 1e-6
+    for row in rows[1:]:
+        assert row["floor_paper_cm"] > 0.1  # the target left the 5-degree lattice of the grown arm
+        assert row["floor_fine_cm"] < 1.0  # 1-degree steps get within a centimetre
+        assert row["floor_fine_cm"] < row["ik_fk_cm"]
+
+
+def test_the_target_stays_where_the_nominal_arm_had_it():
+    nominal = get_robot("puma560")
+    grown = scaled(nominal, 1.2)
+    target = nominal_fixed_target(grown, TargetConfig(), np.random.default_rng(0))
+    assert np.allclose(target, target_of(nominal), atol=1e-12)
+
+
+@pytest.mark.parametrize(("k", "expected"), [(0, 0), (3, 3), (4, 2), (5, 1), (6, 2), (9, 3), (-7, 3)])
+def test_steps_to_reach_counts_large_steps_and_overshoot(k, expected):
+    fine = make_action_set("fine")
+    assert steps_to_reach(np.array([[k, 0, 0]]), fine)[0] == expected
+    assert steps_to_reach(np.array([[k, k, 0]]), make_action_set("paper"))[0] == 2 * abs(k)
+
+
+@pytest.fixture(scope="module")
+def quick_sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("exp") / "sensitivity-quick"
+    t0 = time.perf_counter()
+    code = main(["experiment", "sensitivity", "--quick", "--robot", "puma560", "--levels", "1.1", "--out", str(out),
+                 "--json"])
+    return out, code, time.perf_counter() - t0
+
+
+def test_quick_sensitivity_for_one_robot_and_level_runs_in_a_minute(quick_sweep):
+    out, code, wall_s = quick_sweep
+    assert code == 0
+    assert wall_s < 60
+    results = sorted(out.glob("jobs/**/result.json"))
+    assert len(results) == 5  # kinematics + 2 rewards x 2 action sets
+    drl = [json.loads(p.read_text()) for p in results if "drl-" in str(p)]
+    assert {(d["params"]["reward"], d["params"]["action_set"]) for d in drl} == {
+        ("distance", "paper"), ("distance", "fine"), ("paper", "paper"), ("paper", "fine")}
+    for d in drl:
+        assert d["code_version"]
+        assert d["result"]["env_steps"] == d["params"]["budget"]["steps"]
+        assert (out / "jobs" / d["job"] / "train" / "checkpoints" / "latest.pt").is_file()
+        assert d["result"]["rollout"]["final_distance_cm"] >= 0
+
+
+def test_a_restarted_sweep_skips_the_finished_jobs(quick_sweep, capsys):
+    out, _, _ = quick_sweep
+    stamps = {p: p.stat().st_mtime_ns for p in out.glob("jobs/**/result.json")}
+    capsys.readouterr()
+    assert main(["experiment", "sensitivity", "--quick", "--robot", "puma560", "--levels", "1.1", "--out",
+                 str(out), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["jobs"] == {"done": 0, "skipped": 5, "failed": 0}
+    assert {p: p.stat().st_mtime_ns for p in out.glob("jobs/**/result.json")} == stamps
+    row = printed["summary"]["rows"][0]
+    assert row["ik_fk_cm"] > 5 * row["calibrated_ik_fk_cm"]["mean"]
+
+
+def test_report_puts_our_numbers_beside_the_papers_and_labels_quick_runs(quick_sweep, tmp_path):
+    out, _, _ = quick_sweep
+    assert main(["report", "--results", str(out.parent), "--out", str(tmp_path / "docs")]) == 0
+    report = (tmp_path / "docs" / "report.md").read_text()
+    assert "QUICK MODE" in report
+    assert f"{PAPER_TABLE2_CM[1.10][1]:.2f}" in report and f"{PAPER_TABLE2_CM[1.10][0]:.2f}" in report
+    figure = tmp_path / "docs" / "figures" / "sensitivity_puma560.png"
+    assert figure.is_file() and figure.stat().st_size > 1000
+    assert "Regenerate: `reach-stack experiment sensitivity --robot puma560" in report
+    raw = json.loads((tmp_path / "docs" / "results" / "sensitivity.json").read_text())
+    assert len(raw["jobs"]) == 5 and raw["manifest"]["options"]["quick"] is True
+
+
+def test_report_refuses_results_of_mixed_code_versions(quick_sweep, tmp_path, capsys):
+    import shutil
+
+    out, _, _ = quick_sweep
+    copy = tmp_path / "results" / "sensitivity-quick"
+    shutil.copytree(out, copy)
+    stale = next(copy.glob("jobs/**/drl-paper-fine/**/result.json"))
+    payload = json.loads(stale.read_text())
+    stale.write_text(json.dumps({**payload, "code_version": "0.0.1-old"}))
+    assert main(["report", "--results", str(copy.parent), "--out", str(tmp_path / "docs")]) == 1
+    err = capsys.readouterr().err
+    assert "0.0.1-old" in err and "--rerun" in err
