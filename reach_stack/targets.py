@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from reach_stack.errors import unknown
-from robots.description import RobotDescription
+from robots.description import RobotDescription, nominal
 from robots.workspace import ee_positions
 
 LATTICE_STEP_DEG = 5.0
@@ -38,8 +38,13 @@ TargetSampler = Callable[[RobotDescription, TargetConfig, np.random.Generator], 
 
 
 def fixed_target(desc: RobotDescription, cfg: TargetConfig, rng: np.random.Generator) -> np.ndarray:
-    """The one fixed target: home plus `fixed_offset_deg` (multiples of 5 deg: reachable exactly)."""
-    return ee_positions(desc, _joints_from_offsets(desc, np.asarray([cfg.fixed_offset_deg])))[0]
+    """The one fixed target: the NOMINAL arm at home plus `fixed_offset_deg` (multiples of 5 deg).
+
+    A fixed point in space: an arm with scaled links (the sensitivity study) sees the same target,
+    which the nominal arm reaches exactly on the 5-degree lattice.
+    """
+    model = nominal(desc)
+    return ee_positions(model, _joints_from_offsets(model, np.asarray([cfg.fixed_offset_deg])))[0]
 
 
 def random_target(desc: RobotDescription, cfg: TargetConfig, rng: np.random.Generator) -> np.ndarray:

@@ -62,6 +62,8 @@ class TrainConfig:
     action_set: str = "auto"
     reward: str = "distance"
     success_bonus: float = 0.0
+    success_threshold_m: float = 0.02
+    terminate_on_success: bool = True
     steps: int = 30_000
     seed: int = 0
     link_scale: float = 1.0
@@ -99,7 +101,8 @@ def make_env(config: TrainConfig, description: RobotDescription | None = None) -
     desc = description or robot_description(config)
     arm = SimArm(desc, ArmConfig(motion="direct"))
     reach = ReachConfig(action_set=config.resolved_action_set, reward=config.reward, targets=config.targets,
-                        success_bonus=config.success_bonus)
+                        success_bonus=config.success_bonus, success_threshold_m=config.success_threshold_m,
+                        terminate_on_success=config.terminate_on_success)
     return ReachEnv(arm=arm, config=reach)
 
 

@@ -131,6 +131,13 @@ class RobotDescription:
         return np.asarray(self.max_jerk_rad_s3, dtype=np.float64)
 
 
+def nominal(desc: RobotDescription) -> RobotDescription:
+    """The unscaled arm a `scaled()` description was made from (itself when not scaled)."""
+    if not desc.link_scale or np.allclose(desc.link_scale, 1.0):
+        return desc
+    return replace(scaled(desc, 1.0 / np.asarray(desc.link_scale)), link_scale=())
+
+
 def scaled(desc: RobotDescription, factor: float | Sequence[float]) -> RobotDescription:
     """A copy of a DH robot with link lengths (d and a of each row) scaled.
 

@@ -27,7 +27,8 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
 
 def render(summary: dict[str, Any], figures: Path, command: str) -> str:
     """The curves figure and the finals table."""
-    return tables.curves_section(summary, figures, command, "networks", "DRL1 vs DRL2: average reward per epoch")
+    return tables.curves_section(summary, figures, command, "networks", "DRL1 vs DRL2: average reward per epoch",
+                                 compare_spread=True)
 
 
 EXPERIMENT = Experiment(name="networks", title="Network comparison (Fig. 1 left)", default_robots=("puma560",),

@@ -52,7 +52,7 @@ def regenerate_command(manifest: dict[str, Any], folder: Path, results_dir: Path
     options = manifest["options"]
     parts = [f"reach-stack experiment {manifest['experiment']}"]
     robots = options["robots"]
-    parts.append(f"--robot {robots[0]}" if len(robots) == 1 else "--robot all" if len(robots) > 2 else "")
+    parts.append(f"--robot {robots[0]}" if len(robots) == 1 else "--robot all")
     parts.append(f"--seeds {options['seeds']}")
     if options.get("levels"):
         parts.append("--levels " + " ".join(f"{lv:g}" for lv in options["levels"]))

@@ -28,7 +28,7 @@ from reach_stack.experiments.grid import Experiment, Job, SweepOptions
 from reach_stack.experiments.training import train_and_measure
 from reach_stack.lattice import ActionLattice, solve
 from reach_stack.rewards import get_reward
-from reach_stack.targets import TARGET_MODES, TargetConfig, fixed_target
+from reach_stack.targets import TargetConfig, fixed_target
 from robots.catalogue import get_robot
 from robots.description import RobotDescription, scaled
 from robots.kinematics import Kinematics
@@ -37,7 +37,7 @@ from robots.workspace import ee_positions
 LEVELS: tuple[float, ...] = (1.0, 1.05, 1.10, 1.15, 1.20)
 REWARDS: tuple[str, ...] = ("distance", "paper")
 ACTION_SETS: tuple[str, ...] = ("paper", "fine")
-NOMINAL_FIXED = "nominal_fixed"
+NOMINAL_FIXED = "fixed"  # a fixed point in space: the nominal arm's fixed target
 FULL_BUDGET = TrainBudget(steps=20_000)
 QUICK_BUDGET = quick_budget(300)
 # the paper's Table 2 [cm]: link scale -> (DRL error, IK/FK error)
@@ -45,20 +45,9 @@ PAPER_TABLE2_CM: dict[float, tuple[float, float]] = {1.05: (0.04, 2.39), 1.10: (
                                                      1.15: (0.03, 10.52), 1.20: (0.10, 13.95)}
 
 
-def nominal_description(desc: RobotDescription) -> RobotDescription:
-    """The unscaled arm a (possibly link-scaled) description was made from."""
-    if not desc.link_scale or np.allclose(desc.link_scale, 1.0):
-        return desc
-    return scaled(desc, 1.0 / np.asarray(desc.link_scale))
-
-
 def nominal_fixed_target(desc: RobotDescription, cfg: TargetConfig, rng: np.random.Generator) -> np.ndarray:
-    """The nominal arm's fixed target, whatever the arm's link scale: the target stays, the arm changes."""
-    return fixed_target(nominal_description(desc), cfg, rng)
-
-
-# the env looks target modes up by name: runs of this study name this one
-TARGET_MODES.setdefault(NOMINAL_FIXED, nominal_fixed_target)
+    """The nominal arm's fixed target, whatever the arm's link scale (the env's `fixed` mode)."""
+    return fixed_target(desc, cfg, rng)
 
 
 @dataclass(frozen=True)

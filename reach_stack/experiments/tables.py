@@ -129,14 +129,17 @@ def _plot_sensitivity(rows: list[dict[str, Any]], variants: list[str], path: Pat
 
 # -- reward curves (networks, robots) --------------------------------------------------------------
 
-def curves_section(summary: dict[str, Any], figures: Path, command: str, name: str, title: str) -> str:
-    """One figure of the groups' mean reward curves with min-max shading, and a table of finals."""
+def curves_section(summary: dict[str, Any], figures: Path, command: str, name: str, title: str,
+                   compare_spread: bool = False) -> str:
+    """One figure of the groups' mean reward curves with min-max shading, a table of finals and, with
+    `compare_spread`, whether two groups lie within one spread of each other."""
     path = _plot_curves(summary["groups"], figures / f"{name}.png", title)
     header = ["run", "seeds", "final eval success", "final eval distance (cm)", "wall-clock (s)",
               "last-epoch avg return"]
     body = [[g["label"], str(g["seeds"]), fmt(g["success"]), fmt(g["final_distance_cm"]), fmt(g["wall_s"], 0),
              fmt(g["last_return"])] for g in summary["groups"]]
-    return markdown_table(header, body) + "\n\n" + spread_goal(summary["groups"]) + figure_block(path, title, command)
+    goal = spread_goal(summary["groups"]) if compare_spread else ""
+    return markdown_table(header, body) + "\n\n" + goal + figure_block(path, title, command)
 
 
 def spread_goal(groups: list[dict[str, Any]]) -> str:
