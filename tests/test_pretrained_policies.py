@@ -1,0 +1,39 @@
+"""The policies shipped in the package: the right metadata, small files, and better than chance on fresh seeds."""
+
+import numpy as np
+import pytest
+
+from policies.checkpoint import load_checkpoint
+from reach_stack.evaluate import evaluate
+from reach_stack.policy_files import greedy_policy, load_policy, pretrained_path
+from reach_stack.train import TrainConfig, make_env
+
+ROBOTS = ["puma560", "rv6sl"]
+
+
+@pytest.mark.parametrize("robot", ROBOTS)
+def test_a_shipped_policy_exists_for_each_catalogue_robot_with_its_metadata(robot):
+    path = pretrained_path(robot)
+    assert path.stat().st_size < 8 * 2**20  # "a few MB"
+    meta = load_checkpoint(path, expect={"robot": robot}).metadata
+    assert (meta.action_set, meta.n_actions, meta.network, meta.link_scale) == ("fine", 12, "drl1", 1.0)
+    assert meta.extra["targets"] == "random" and meta.env_steps > 0
+
+
+@pytest.mark.parametrize("robot", ROBOTS)
+def test_a_shipped_policy_ends_far_closer_to_random_targets_than_chance(robot):
+    env = make_env(TrainConfig(robot=robot, targets="random"))
+    rng = np.random.default_rng(0)
+    try:
+        trained = evaluate(greedy_policy(load_policy("pretrained", robot)), env, episodes=10, seed=424242)
+        chance = evaluate(lambda obs: int(rng.integers(env.action_space.n)), env, episodes=10, seed=424242)
+    finally:
+        env.close()
+    assert trained.final_distances_m.mean() < 0.5 * chance.final_distances_m.mean()
+
+
+def test_a_shipped_policy_is_refused_for_the_other_robot():
+    from policies.errors import CheckpointError
+
+    with pytest.raises(CheckpointError, match="robot"):
+        load_checkpoint(pretrained_path("puma560"), expect={"robot": "rv6sl"})
