@@ -223,6 +223,11 @@ class Arm(ABC):
             self._driver_disable()
             if self.status is ArmStatus.ACTIVE:
                 self.status = ArmStatus.INACTIVE
+            # forget the unfinished motion: nothing may resume it (a later stop() must not "brake" through it)
+            here = np.clip(np.asarray(self._driver_read().positions_rad, dtype=np.float64), self.lower_rad,
+                           self.upper_rad)
+            self._goal = here
+            self._smoother.reset(here, np.zeros(self.n_joints))
 
     def close(self) -> None:
         """Any state -> DISCONNECTED: close the driver and the camera. Idempotent."""

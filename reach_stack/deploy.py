@@ -120,8 +120,12 @@ def _can_backend(model: RobotDescription, cfg: DeployConfig) -> tuple[Arm, Any]:
         can_cfg = CanArmConfig(interface=cfg.interface or "virtual", channel=cfg.channel, bitrate=cfg.bitrate,
                                joint_map=cfg.joint_map,
                                feedback_timeout_s=cfg.feedback_timeout_s or cfg.mock_feedback_timeout_s)
-        arm = MockCanArm(model, arm_config, can_cfg, plant=plant)
-        arm.connect()
+        arm = MockCanArm(model, arm_config, can_cfg, plant=plant, owns_plant=True)
+        try:
+            arm.connect()
+        except BaseException:
+            plant.close()
+            raise
         return arm, PlantScene(plant, arm.mock.joint_positions)
     if cfg.joint_map is None:
         raise ReachError("a real CAN arm needs its calibration file: pass --joint-map FILE "

@@ -125,8 +125,10 @@ class Trainer:
 
     def __init__(self, config: TrainConfig, out: str | Path, resume: bool = False,
                  agent_overrides: dict[str, Any] | None = None, progress: bool = True) -> None:
-        # exploration pushes against the joint limits all the time: clamps are expected here
-        logging.getLogger("hal.arm").setLevel(logging.ERROR)
+        # exploration pushes against the joint limits all the time: clamps are expected here; close() restores
+        self._hal_log = logging.getLogger("hal.arm")
+        self._hal_log_level = self._hal_log.level
+        self._hal_log.setLevel(logging.ERROR)
         self.run = RunFolder.create(out, resume)
         if resume:
             stored = self.run.read_config()
@@ -289,9 +291,10 @@ class Trainer:
                 self._tb.add_scalar(f"train/{key}", value, step)
 
     def close(self) -> None:
-        """Release both envs."""
+        """Release both envs and give the HAL its clamp warnings back."""
         self.env.close()
         self.eval_env.close()
+        self._hal_log.setLevel(self._hal_log_level)
 
 
 class _EpochStats:

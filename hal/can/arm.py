@@ -169,6 +169,9 @@ class CanArm(Arm):
                  can_config: CanArmConfig | None = None, camera: Camera | None = None) -> None:
         self.can_config = can_config or CanArmConfig()
         _validate_config(self.can_config)
+        if config is not None and config.motion != "smooth":
+            # "direct" writes a whole goal as one setpoint: on real drives that is a position jump
+            raise CanConfigError(f"a CAN arm moves only with motion='smooth' (ruckig), got {config.motion!r}")
         self.joint_map = _resolve_joint_map(self.can_config.joint_map, description)
         self.joint_map.check_fits(description)
         codec_name = self.can_config.codec or self.joint_map.codec

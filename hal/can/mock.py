@@ -473,7 +473,7 @@ class MockCanArm(CanArm):
 
     def __init__(self, description: RobotDescription, config: ArmConfig | None = None,
                  can_config: CanArmConfig | None = None, plant: Plant | None = None,
-                 motor_config: MockMotorConfig | None = None, seed: int = 0) -> None:
+                 motor_config: MockMotorConfig | None = None, seed: int = 0, owns_plant: bool = False) -> None:
         cfg = can_config or CanArmConfig()
         jmap = cfg.joint_map if isinstance(cfg.joint_map, JointMap) else (
             JointMap.load(cfg.joint_map) if cfg.joint_map is not None else JointMap.default_for(description))
@@ -481,6 +481,7 @@ class MockCanArm(CanArm):
         self.mock = MockArm(description, jmap, plant, interface=interface, channel=cfg.channel,
                             motor_config=motor_config, seed=seed)
         cfg = replace(cfg, interface=interface, channel=self.mock.channel, joint_map=jmap)
+        self._owns_plant = owns_plant  # True: close() closes the plant too (it was made for this arm)
         super().__init__(description, config, cfg, camera=self.mock.camera)
 
     def _driver_connect(self) -> None:
@@ -496,6 +497,8 @@ class MockCanArm(CanArm):
             super()._driver_close()
         finally:
             self.mock.close()
+            if self._owns_plant and self.mock.plant is not None and hasattr(self.mock.plant, "close"):
+                self.mock.plant.close()
 
 
 class FrameFuzzer:

@@ -16,10 +16,14 @@ from hal.errors import (
     ArmFaultError,
     ArmNotActiveError,
     ArmStoppedError,
+    HalError,
     InvalidCommandError,
     NotConnectedError,
 )
 from hal.types import ArmStatus
+
+# backends of conftest.BACKENDS that accept ArmConfig(motion="direct"); the others must refuse it
+DIRECT_MOTION_BACKENDS = frozenset({"loopback", "sim"})
 
 # Float error only (ruckig integrates exactly).
 RTOL = 1e-6
@@ -268,7 +272,12 @@ def test_streamed_setpoints_respect_position_velocity_acceleration_and_jerk_limi
     assert np.all(np.abs(np.diff(p, axis=0)) <= desc.max_velocity * dt * (1 + RTOL) + ATOL)
 
 
-def test_direct_motion_writes_the_goal_at_once_and_settles(arm_factory, monkeypatch):
+def test_direct_motion_writes_the_goal_at_once_and_settles(arm_factory, monkeypatch, request):
+    if request.node.callspec.params["arm_factory"] not in DIRECT_MOTION_BACKENDS:
+        # real drives get no position jumps: such a backend must refuse the mode outright
+        with pytest.raises(HalError, match="smooth"):
+            arm_factory(ArmConfig(motion="direct"))
+        return
     with arm_factory(ArmConfig(motion="direct")) as arm:
         written = record_setpoints(arm, monkeypatch)
         delta = np.zeros(arm.n_joints)
@@ -325,3 +334,22 @@ def test_camera_frames_are_rgb_uint8_with_a_timestamp(arm_factory):
         assert np.isfinite(frame.timestamp_s)
     assert second.timestamp_s >= first.timestamp_s
     assert not arm.camera.is_open
+
+
+def test_stop_after_disable_mid_move_never_resumes_the_old_motion(arm_factory):
+    with arm_factory() as arm:
+        start = arm.read_state().positions_rad.copy()
+        delta = np.zeros(arm.n_joints)
+        delta[0] = np.radians(10.0)
+        arm.send_joint_delta(delta)
+        for _ in range(5):  # the move has begun
+            arm._advance()
+        arm.disable()
+        held = arm.read_state().positions_rad.copy()
+        arm.stop("e-stop on a disabled arm")
+        for _ in range(100):  # 0.4 s at 250 Hz: ample time to finish the old 10-degree move
+            arm._advance()
+        now = arm.read_state().positions_rad
+        assert abs(now[0] - held[0]) < np.radians(1.0)
+        assert abs(now[0] - start[0]) < np.radians(5.0)
+        assert arm.status is ArmStatus.FAULT
