@@ -81,6 +81,8 @@ class TrainConfig:
                                  f"got {getattr(self, name)}")
         if not np.isfinite(self.link_scale) or self.link_scale <= 0:
             raise ReachError(f"link scale must be positive, got {self.link_scale}")
+        if self.stop_at_success is not None and not 0 < self.stop_at_success <= 1:
+            raise ReachError(f"stop_at_success is a success rate in (0, 1], got {self.stop_at_success}")
 
     @property
     def resolved_action_set(self) -> str:
@@ -132,6 +134,7 @@ class Trainer:
         self.run = RunFolder.create(out, resume)
         if resume:
             stored = self.run.read_config()
+            _warn_ignored_on_resume(config, stored["train"])
             config = TrainConfig(**{**stored["train"], "steps": config.steps})
             agent_config = AgentConfig(**stored["agent"])
         else:
@@ -336,6 +339,16 @@ class _EpochStats:
             "updates": updates, "wall_s": round(wall_s, 2),
             "steps_per_s": round(len(self.rewards) / elapsed, 1) if elapsed > 0 else float("nan"),
         }
+
+
+def _warn_ignored_on_resume(given: TrainConfig, stored: dict[str, Any]) -> None:
+    """A resumed run keeps its stored config: say which explicitly given settings are ignored."""
+    defaults = asdict(TrainConfig())
+    ignored = {k: v for k, v in asdict(given).items()
+               if k != "steps" and k in stored and v != stored[k] and v != defaults[k]}
+    if ignored:
+        log.warning("--resume keeps the run's stored config; ignoring %s (stored: %s)", ignored,
+                    {k: stored[k] for k in ignored})
 
 
 def _sigterm_interrupts() -> Callable[[], None]:

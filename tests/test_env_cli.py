@@ -63,3 +63,24 @@ def test_bench_env_prints_json_with_both_throughputs(capsys):
     assert result["robot"] == "puma560" and result["steps"] == 200
     assert result["single_process_steps_per_s"] > 0
     assert result["2_processes_steps_per_s"] > 0
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["eval", "--seed", "-5"], "--seed: must be >= 0"),
+    (["deploy", "--record", "-1"], "--record: must be >= 0"),
+    (["deploy", "--link-scale", "nan"], "--link-scale: must be finite"),
+    (["train", "--stop-at-success", "7"], "--stop-at-success: must be in (0, 1]"),
+    (["calibrate", "camera", "--sim", "--width", "-5"], "--width: must be a positive integer"),
+    (["mock-arm", "--duration", "-1"], "--duration: must be > 0"),
+])
+def test_invalid_flag_values_are_refused_with_what_is_valid(argv, fragment, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    assert fragment in capsys.readouterr().err
+
+
+def test_an_unwritable_output_path_is_an_error_message_not_a_traceback(capsys):
+    assert main(["robots", "urdf", "puma560", "-o", "/proc/no-such-dir/x.urdf"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error: cannot access") and "Traceback" not in err

@@ -27,6 +27,7 @@ from calibration.intrinsics import (
 )
 from calibration.kinematic import MODES, KinematicConfig, identify_link_scales
 from calibration.localisation import BlobDetectorConfig, detect_blob
+from reach_stack.cli_args import nonneg_float, nonneg_int, positive_float, positive_int
 from robots.catalogue import get_robot
 from robots.description import scaled
 from robots.dh import dh_fk_batch
@@ -229,17 +230,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--sim", action="store_true", help="make the data in the sim instead of reading files")
     parser.add_argument("--robot", default="puma560", help="robot name (default: puma560)")
     parser.add_argument("--camera", help="camera identity written to the file (default: folder name / sim:ROBOT)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the sim data")
-    parser.add_argument("--width", type=int, default=640, help="sim image width [px]")
-    parser.add_argument("--height", type=int, default=480, help="sim image height [px]")
+    parser.add_argument("--seed", type=nonneg_int, default=0, help="seed of the sim data")
+    parser.add_argument("--width", type=positive_int, default=640, help="sim image width [px]")
+    parser.add_argument("--height", type=positive_int, default=480, help="sim image height [px]")
     parser.add_argument("--board", default="7x5", help="chessboard inner corners COLSxROWS (default 7x5)")
-    parser.add_argument("--square-m", type=float, default=0.04, help="chessboard square side [m]")
+    parser.add_argument("--square-m", type=positive_float, default=0.04, help="chessboard square side [m]")
     parser.add_argument("--distortion", default="radial", choices=sorted(DISTORTION_MODELS))
-    parser.add_argument("--n-images", type=int, default=20, help="sim chessboard views")
-    parser.add_argument("--min-images", type=int, default=IntrinsicsConfig.min_images)
+    parser.add_argument("--n-images", type=positive_int, default=20, help="sim chessboard views")
+    parser.add_argument("--min-images", type=positive_int, default=IntrinsicsConfig.min_images)
     parser.add_argument("--intrinsics", help="intrinsics file (for extrinsics)")
-    parser.add_argument("--n-poses", type=int, default=None, help="sim arm poses (extrinsics 40, kinematics 20)")
-    parser.add_argument("--min-poses", type=int, default=None, help="usable poses needed")
+    parser.add_argument("--n-poses", type=positive_int, default=None,
+                        help="sim arm poses (extrinsics 40, kinematics 20)")
+    parser.add_argument("--min-poses", type=positive_int, default=None, help="usable poses needed")
     parser.add_argument("--marker-rgb", type=_rgb, nargs=3, default=(0.1, 0.85, 0.2), help="marker ball colour")
     parser.add_argument("--marker-offset-m", type=float, nargs=3, default=(0.0, 0.0, 0.08),
                         help="marker centre in the flange frame [m]")
@@ -247,7 +249,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--mode", default="per_row", choices=sorted(MODES), help="kinematics: factors to fit")
     parser.add_argument("--scale", type=float, nargs="+", default=[1.1],
                         help="kinematics --sim: true link scale (1 or one per DH row)")
-    parser.add_argument("--noise-m", type=float, default=0.001, help="kinematics --sim: observation noise [m]")
+    parser.add_argument("--noise-m", type=nonneg_float, default=0.001, help="kinematics --sim: observation noise [m]")
     parser.add_argument("-o", "--output", help="result file (default: TARGET.json)")
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
     parser.set_defaults(func=_run_with_defaults)

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from reach_stack.cli_args import positive_int
+from reach_stack.cli_args import nonneg_int, positive_int
 
 
 def run(args: argparse.Namespace) -> int:
@@ -73,7 +73,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                    description=__doc__)
     parser.add_argument("--robot", default="puma560", help="robot name (default puma560)")
     parser.add_argument("--steps", type=positive_int, default=15_000, help="training step budget (default 15000)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=nonneg_int, default=0)
     parser.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted demo run")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

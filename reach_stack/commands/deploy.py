@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from reach_stack.cli_args import finite_float, positive_int
+from reach_stack.cli_args import finite_float, nonneg_int, positive_float, positive_int
 
 
 def run(args: argparse.Namespace) -> int:
@@ -132,10 +132,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--channel", default=None, help="python-can channel (e.g. can0)")
     parser.add_argument("--bitrate", type=int, default=None, help="CAN bitrate")
     parser.add_argument("--joint-map", default=None, help="CAN calibration file (motor ids, directions, ...)")
-    parser.add_argument("--feedback-timeout", type=float, default=None, metavar="S",
+    parser.add_argument("--feedback-timeout", type=positive_float, default=None, metavar="S",
                         help="CAN feedback watchdog [s] (default 0.1 on hardware, 0.5 with --mock)")
     parser.add_argument("--camera", default=None, help="real arm: OpenCV camera index, file or URL")
-    parser.add_argument("--link-scale", type=float, default=1.0,
+    parser.add_argument("--link-scale", type=positive_float, default=1.0,
                         help="the simulated/mock arm's link-length factor (the model stays nominal)")
     parser.add_argument("--target", nargs="+", default=["random"],
                         help="X Y Z in metres, or a target mode: random (default), fixed, lattice")
@@ -145,8 +145,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--cut-camera-after", type=positive_int, default=None, metavar="N",
                         help="fault injection: the camera fails after N frames")
     parser.add_argument("--episodes", type=positive_int, default=3, help="episodes (default 3)")
-    parser.add_argument("--seed", type=int, default=777, help="seed of the first episode")
-    parser.add_argument("--record", type=int, default=1, help="episodes recorded to the MP4 (default 1)")
+    parser.add_argument("--seed", type=nonneg_int, default=777, help="seed of the first episode")
+    parser.add_argument("--record", type=nonneg_int, default=1, help="episodes recorded to the MP4 (default 1)")
     parser.add_argument("--out", default="deploy_out", help="folder for deploy.mp4 and can_log.asc")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=run)

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from reach_stack.cli_args import positive_int
+from reach_stack.cli_args import nonneg_int, positive_float, positive_int
 
 
 def run(args: argparse.Namespace) -> int:
@@ -59,9 +59,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--robot", default="puma560", help="robot name (default puma560)")
     parser.add_argument("--targets", default="random", help="target mode: fixed, random (default), lattice")
     parser.add_argument("--episodes", type=positive_int, default=50, help="episodes (default 50)")
-    parser.add_argument("--seed", type=int, default=12345, help="seed of the first episode (default 12345)")
-    parser.add_argument("--link-scale", type=float, default=None, help="link scale of the evaluated arm")
-    parser.add_argument("--record", type=int, default=3, help="episodes recorded to the MP4 (default 3)")
+    parser.add_argument("--seed", type=nonneg_int, default=12345, help="seed of the first episode (default 12345)")
+    parser.add_argument("--link-scale", type=positive_float, default=None, help="link scale of the evaluated arm")
+    parser.add_argument("--record", type=nonneg_int, default=3, help="episodes recorded to the MP4 (default 3)")
     parser.add_argument("--out", default="eval_out", help="folder for eval.mp4 and filmstrip.png")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=run)

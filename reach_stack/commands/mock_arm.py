@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from reach_stack.cli_args import finite_float
+from reach_stack.cli_args import positive_float
 
 
 def run(args: argparse.Namespace) -> int:
@@ -48,11 +48,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `mock-arm`."""
     parser = subparsers.add_parser("mock-arm", help="simulated CAN motors (and camera plant) of a robot")
     parser.add_argument("--robot", default="puma560", help="robot name (default puma560)")
-    parser.add_argument("--link-scale", type=finite_float, default=1.0,
+    parser.add_argument("--link-scale", type=positive_float, default=1.0,
                         help="the simulated arm's link-length factor (the 'real' arm that differs from the model)")
     parser.add_argument("--interface", default="virtual", help="python-can interface (virtual, socketcan)")
     parser.add_argument("--channel", default=None, help="channel (default: a fresh virtual channel)")
     parser.add_argument("--joint-map", default=None, help="calibration file to use (default: the mock's map)")
     parser.add_argument("--write-joint-map", default=None, help="write the joint map to this JSON file")
-    parser.add_argument("--duration", type=finite_float, default=None, help="seconds to run (default: until Ctrl-C)")
+    parser.add_argument("--duration", type=positive_float, default=None, help="seconds to run (default: until Ctrl-C)")
     parser.set_defaults(func=run)

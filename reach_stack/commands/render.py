@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from policies.observation import preprocess_frame
+from reach_stack.cli_args import nonneg_int
 
 
 def run(args: argparse.Namespace) -> int:
@@ -39,6 +40,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("render", help="save a picture of the camera view of the default scene")
     parser.add_argument("--robot", default="puma560", help="robot name (default: puma560)")
     parser.add_argument("--targets", default="random", help="target mode for the shown target")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=nonneg_int, default=0)
     parser.add_argument("-o", "--output", default="view.png", help="PNG file to write (default view.png)")
     parser.set_defaults(func=run)

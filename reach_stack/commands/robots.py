@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from reach_stack.cli_args import nonneg_int, positive_float
 from robots.catalogue import list_robots
 from robots.description import RobotDescription, scaled
 from robots.kinematics import Kinematics
@@ -182,8 +183,8 @@ def _add_ik(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--q0", type=float, nargs="+", metavar="DEG", help="start angles [deg] (default: home)")
     p.add_argument("--joints", choices=("all", "policy"), default="all",
                    help="move all joints or only the policy joints (others stay at q0)")
-    p.add_argument("--tol-m", type=float, default=1e-4, help="position tolerance [m] (default 1e-4)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random restarts")
+    p.add_argument("--tol-m", type=positive_float, default=1e-4, help="position tolerance [m] (default 1e-4)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the random restarts")
     p.set_defaults(func=cmd_ik)
 
 

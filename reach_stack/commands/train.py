@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from reach_stack.cli_args import positive_int
+from reach_stack.cli_args import fraction, nonneg_int, positive_float, positive_int
 
 
 def run(args: argparse.Namespace) -> int:
@@ -109,12 +109,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="paper, fine, paper+noop, fine+noop; auto = fine for random targets, else paper")
     parser.add_argument("--reward", default="distance", help="distance (default) or paper (the sign reward)")
     parser.add_argument("--steps", type=positive_int, default=30_000, help="env steps in total (default 30000)")
-    parser.add_argument("--seed", type=int, default=0, help="the one seed of the run (default 0)")
-    parser.add_argument("--link-scale", type=float, default=1.0, help="scale all link lengths (default 1.0)")
+    parser.add_argument("--seed", type=nonneg_int, default=0, help="the one seed of the run (default 0)")
+    parser.add_argument("--link-scale", type=positive_float, default=1.0, help="scale all link lengths (default 1.0)")
     parser.add_argument("--eval-every", type=positive_int, default=2500, help="env steps between evaluations")
     parser.add_argument("--eval-episodes", type=positive_int, default=20, help="episodes per evaluation")
     parser.add_argument("--checkpoint-every", type=positive_int, default=2500, help="env steps between saves")
-    parser.add_argument("--stop-at-success", type=float, default=None,
+    parser.add_argument("--stop-at-success", type=fraction, default=None,
                         help="stop once greedy evaluation success reaches this fraction (e.g. 1.0)")
     parser.add_argument("--success-bonus", type=float, default=0.0, help="reward added on success (default 0)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
