@@ -435,3 +435,19 @@ def test_motion_over_a_real_bus() -> None:
     finally:
         arm.close()
         mock.close()
+
+
+def test_hold_stop_keeps_commanding_the_pose_where_the_stop_found_the_arm() -> None:
+    with rig(listen=True, stop_mode="hold") as (arm, mock, listener):
+        arm.stop("hold test")
+        codec = get_codec(arm.joint_map.codec, arm.joint_map.joints[0].motor_model)
+        motor_id = arm.joint_map.joints[0].motor_id
+        first = first_frame(listener, lambda m: m.arbitration_id == motor_id and codec.classify(bytes(m.data)) is None)
+        assert first is not None
+        held = codec.decode_command(bytes(first.data)).position_rad
+        mock.motors[0].position_rad += 0.2  # the arm sags or is pushed: the hold target must not follow it
+        time.sleep(0.1)
+        drain(listener)
+        later = first_frame(listener, lambda m: m.arbitration_id == motor_id and codec.classify(bytes(m.data)) is None)
+        assert later is not None
+        assert abs(codec.decode_command(bytes(later.data)).position_rad - held) < 1e-3

@@ -186,6 +186,7 @@ class CanArm(Arm):
             _PLAUSIBLE_SLACK_STEPS * (j.motor_model.p_max_rad - j.motor_model.p_min_rad) / (2**_POSITION_BITS - 1)
             for j in self.joint_map.joints])
         self.stats = CanArmStats()
+        self._hold_motor: np.ndarray | None = None  # motor-side hold pose of the current stop [rad]
         self.last_codec_clamp: CodecClamp | None = None
         self._warned_clamps: set[tuple[str, tuple[str, ...]]] = set()
         self._measured = _Measured(n)
@@ -235,6 +236,7 @@ class CanArm(Arm):
         self._shutdown(send_disable=True)
 
     def _driver_enable(self) -> None:
+        self._hold_motor = None
         with self._state_lock:
             age = time.monotonic() - self._measured.fresh_s
         silent = [j.motor_id for j, a in zip(self.joint_map.joints, age, strict=True)
@@ -552,8 +554,12 @@ class CanArm(Arm):
             self._send_stop(jm.motor_id, codec.special_frame(Special.DISABLE))
 
     def _stop_hold(self) -> None:
-        with self._state_lock:
-            held = self._measured.position.copy()
+        # hold where the stop found the arm: re-reading the pose every period would let the drives'
+        # tracking error under load accumulate, and the arm would creep (e.g. sink under gravity)
+        if self._hold_motor is None:
+            with self._state_lock:
+                self._hold_motor = self._measured.position.copy()
+        held = self._hold_motor
         cfg = self.can_config
         for jm, codec, p in zip(self.joint_map.joints, self._codecs, held, strict=True):
             self._send_stop(jm.motor_id, codec.encode_command(MotorCommand(float(p), 0.0, cfg.kp, cfg.kd)).data)
