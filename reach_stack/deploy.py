@@ -21,6 +21,7 @@ import numpy as np
 from hal.arm import Arm, ArmConfig
 from hal.errors import ArmFaultError, CameraError, HalError
 from hal.sim.scene import SimScene
+from hal.types import ArmStatus
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.errors import ReachError, unknown
 from robots.description import RobotDescription
@@ -210,7 +211,8 @@ def run_episode(env: ReachEnv, policy: Callable[[np.ndarray], int], seed: int,
                 ended_by = "reached" if terminated else "step limit"
                 break
     except (ArmFaultError, CameraError, HalError) as exc:
-        env.arm.stop(f"deploy: {exc}") if env.arm.status.value == "active" else None
+        if env.arm.status is ArmStatus.ACTIVE:
+            env.arm.stop(f"deploy: {exc}")
         ended_by = f"fault: {exc}"
         log.error("episode stopped: %s", exc)
     return EpisodeReport(info["distance_m"], bool(info["success"]), steps, ended_by, frames)
@@ -257,12 +259,12 @@ def run_supervised_episode(env: ReachEnv, supervisor: Any, seed: int, target_m: 
     while steps < env.config.max_steps:
         decision = supervisor.tick(obs, env.arm, target)
         steps += 1
-        distance = float(np.linalg.norm(env.scene.ee_position() - target))
+        distance = env.distance_m()
         if record:
             frames.append(env.scene.render(240, 240))
         if status is not None:
             status(f"step {steps:3d}  {decision.driver.value:8s} distance {distance * 100:6.2f} cm")
-        if decision.held and env.arm.status.value != "active":
+        if decision.held and env.arm.status is not ArmStatus.ACTIVE:
             ended_by = f"fault: {decision.reason}"
             break
         if distance < env.config.success_threshold_m:
@@ -272,7 +274,7 @@ def run_supervised_episode(env: ReachEnv, supervisor: Any, seed: int, target_m: 
             ended_by = "fallback done"
             break
         try:
-            obs = env._stack.push(env.arm.camera.read().image)
+            obs = env.observe()
         except CameraError as exc:
             obs = exc
     return EpisodeReport(distance, distance < env.config.success_threshold_m, steps, ended_by, frames)
@@ -283,14 +285,7 @@ def make_supervisor(env: ReachEnv, q_values: Callable[[np.ndarray], np.ndarray])
     from policies.fallback import IKFallback
     from policies.supervisor import Supervisor
 
-    joints = list(env.description.policy_joints)
-
-    def action_delta(action: int) -> np.ndarray:
-        delta = np.zeros(env.description.n_joints)
-        delta[joints] = env.action_set.deltas_rad[action]
-        return delta
-
-    return Supervisor(q_values, IKFallback(env.arm.description), action_delta=action_delta)
+    return Supervisor(q_values, IKFallback(env.arm.description), action_delta=env.action_delta)
 
 
 def deploy_env(arm: Arm, scene: Any, action_set: str, targets: str) -> ReachEnv:

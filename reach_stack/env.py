@@ -20,6 +20,7 @@ import gymnasium as gym
 import numpy as np
 
 from hal.arm import Arm, ArmConfig
+from hal.types import ArmStatus
 from policies.observation import FrameStack, ObservationSpec
 from reach_stack.actions import make_action_set
 from reach_stack.errors import ReachError
@@ -86,9 +87,9 @@ class ReachEnv(gym.Env):
             description = get_robot(robot) if isinstance(robot, str) else robot
             arm = SimArm(description, ArmConfig(motion="direct"))
         self.arm = arm
-        if self.arm.status.value == "disconnected":
+        if self.arm.status is ArmStatus.DISCONNECTED:
             self.arm.connect()
-        if self.arm.status.value != "active":
+        if self.arm.status is not ArmStatus.ACTIVE:
             self.arm.enable()
         self.scene: Scene = scene if scene is not None else arm.scene  # type: ignore[attr-defined]
         self.description = arm.description
@@ -122,10 +123,8 @@ class ReachEnv(gym.Env):
     def step(self, action):
         if not self.action_space.contains(action):
             raise ReachError(f"action {action!r} is not in 0..{self.action_set.n_actions - 1}")
-        delta = np.zeros(self.description.n_joints)
         joints = list(self.description.policy_joints)
-        delta[joints] = self.action_set.deltas_rad[int(action)]
-        applied = self.arm.send_joint_delta(delta)
+        applied = self.arm.send_joint_delta(self.action_delta(int(action)))
         self.arm.settle()
         self._steps += 1
         d_prev, self._distance = self._distance, self._measure_distance()
@@ -135,8 +134,22 @@ class ReachEnv(gym.Env):
             reward += self.config.success_bonus
         terminated = bool(success and self.config.terminate_on_success)
         truncated = bool(self._steps >= self.config.max_steps and not terminated)
-        obs = self._stack.push(self._frame())
+        obs = self.observe()
         return obs, float(reward), terminated, truncated, self._info(applied=np.asarray(applied)[joints])
+
+    def action_delta(self, action: int) -> np.ndarray:
+        """The joint delta [rad] (one value per joint) of discrete `action`."""
+        delta = np.zeros(self.description.n_joints)
+        delta[list(self.description.policy_joints)] = self.action_set.deltas_rad[action]
+        return delta
+
+    def observe(self) -> np.ndarray:
+        """Read the camera and push the frame: the next stacked observation. Raises hal CameraError."""
+        return self._stack.push(self._frame())
+
+    def distance_m(self) -> float:
+        """Current end-effector-to-target distance [m] (from the scene)."""
+        return self._measure_distance()
 
     def render(self) -> np.ndarray | None:
         """A larger RGB view of the scene (render_mode 'rgb_array')."""
