@@ -442,6 +442,8 @@ def test_hold_stop_keeps_commanding_the_pose_where_the_stop_found_the_arm() -> N
         arm.stop("hold test")
         codec = get_codec(arm.joint_map.codec, arm.joint_map.joints[0].motor_model)
         motor_id = arm.joint_map.joints[0].motor_id
+        assert wait_for(lambda: arm.stats.stop_frames_sent > 12)  # braking is over: hold frames flow
+        drain(listener)
         first = first_frame(listener, lambda m: m.arbitration_id == motor_id and codec.classify(bytes(m.data)) is None)
         assert first is not None
         held = codec.decode_command(bytes(first.data)).position_rad

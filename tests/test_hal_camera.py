@@ -60,8 +60,10 @@ def test_opencv_camera_replays_a_file_in_order_as_rgb_then_reports_end_of_stream
             assert frame.image.shape == (SIZE, SIZE, 3) and frame.image.dtype == np.uint8
             seen.append((colour_index(frame.image), frame.timestamp_s))
     indices = [i for i, _ in seen]
-    assert indices[0] == 0 and indices[-1] == len(COLOURS) - 1  # the first frame is red in RGB order
+    # the reader keeps the newest frame, so a busy machine may skip some; the order is what a BGR/RGB swap
+    # breaks (red <-> blue are indices 0 and 2), and the last frame must arrive before "end of stream"
     assert indices == sorted(set(indices)), f"frames out of order or repeated: {indices}"
+    assert indices[-1] == len(COLOURS) - 1 and len(indices) >= len(COLOURS) // 2
     stamps = [t for _, t in seen]
     assert stamps == sorted(stamps)
     assert not cam.is_open
