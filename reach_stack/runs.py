@@ -14,6 +14,7 @@ Layout of a run folder:
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 from collections.abc import Mapping
@@ -21,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from reach_stack.errors import ReachError
+from robots.files import atomic_write_text
 
 
 class RunFolder:
@@ -78,9 +80,7 @@ class RunFolder:
     # config
     def write_config(self, config: Mapping[str, Any]) -> None:
         """Write config.json atomically."""
-        tmp = self.config_path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(config, indent=2, sort_keys=True, default=str))
-        os.replace(tmp, self.config_path)
+        atomic_write_text(self.config_path, json.dumps(config, indent=2, sort_keys=True, default=str))
 
     def read_config(self) -> dict[str, Any]:
         """The stored config.json."""
@@ -89,10 +89,7 @@ class RunFolder:
     def write_json(self, name: str, data: Mapping[str, Any]) -> Path:
         """Write `name` (e.g. eval_summary.json) atomically."""
         path = self.path / name
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(json.dumps(data, indent=2, default=str))
-        os.replace(tmp, path)
-        return path
+        return atomic_write_text(path, json.dumps(data, indent=2, default=str))
 
 
 class CsvLog:
@@ -117,9 +114,8 @@ class CsvLog:
     def truncate_after(self, step: int) -> None:
         """Keep only rows with `step` <= step (after a resume from an older checkpoint)."""
         kept = [r for r in self.rows() if int(float(r["step"])) <= step]
-        tmp = self.path.with_suffix(".csv.tmp")
-        with tmp.open("w", newline="") as f:
-            writer = csv.DictWriter(f, self.fields, extrasaction="ignore")
-            writer.writeheader()
-            writer.writerows(kept)
-        os.replace(tmp, self.path)
+        text = io.StringIO(newline="")
+        writer = csv.DictWriter(text, self.fields, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(kept)
+        atomic_write_text(self.path, text.getvalue())

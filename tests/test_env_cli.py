@@ -66,8 +66,8 @@ def test_bench_env_prints_json_with_both_throughputs(capsys):
 
 
 @pytest.mark.parametrize("argv, fragment", [
-    (["eval", "--seed", "-5"], "--seed: must be >= 0"),
-    (["deploy", "--record", "-1"], "--record: must be >= 0"),
+    (["eval", "--seed", "-5"], "--seed: must be an integer >= 0"),
+    (["deploy", "--record", "-1"], "--record: must be an integer >= 0"),
     (["deploy", "--link-scale", "nan"], "--link-scale: must be finite"),
     (["train", "--stop-at-success", "7"], "--stop-at-success: must be in (0, 1]"),
     (["calibrate", "camera", "--sim", "--width", "-5"], "--width: must be a positive integer"),
