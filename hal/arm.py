@@ -139,6 +139,7 @@ class Arm(ABC):
         self._periods_since_command = 0
         self._hold_rad: np.ndarray | None = None  # direct mode: where stop() froze the arm
         self._lock = threading.RLock()
+        self._connect_lock = threading.Lock()
         self._smoother = JointSmoother(
             self.config.dt_s,
             description.max_velocity,
@@ -169,20 +170,22 @@ class Arm(ABC):
     # ------------------------------------------------------------------ lifecycle
     def connect(self) -> Arm:
         """DISCONNECTED -> INACTIVE: open the driver and the camera. No-op when connected."""
-        with self._lock:
-            if self.status is not ArmStatus.DISCONNECTED:
-                return self
-        self._driver_connect()
-        try:
-            if self.camera is not None:
-                self.camera.open()
-        except BaseException:
-            self._driver_close()
-            raise
-        with self._lock:
-            self.status = ArmStatus.INACTIVE
-            self.fault_reason = None
-            self._stopped = False
+        # a lock of its own: the driver's threads may need the front's lock while the bus opens
+        with self._connect_lock:
+            with self._lock:
+                if self.status is not ArmStatus.DISCONNECTED:
+                    return self
+            self._driver_connect()
+            try:
+                if self.camera is not None:
+                    self.camera.open()
+            except BaseException:
+                self._driver_close()
+                raise
+            with self._lock:
+                self.status = ArmStatus.INACTIVE
+                self.fault_reason = None
+                self._stopped = False
         return self
 
     def enable(self) -> None:

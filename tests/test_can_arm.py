@@ -453,3 +453,20 @@ def test_hold_stop_keeps_commanding_the_pose_where_the_stop_found_the_arm() -> N
         later = first_frame(listener, lambda m: m.arbitration_id == motor_id and codec.classify(bytes(m.data)) is None)
         assert later is not None
         assert abs(codec.decode_command(bytes(later.data)).position_rad - held) < 1e-3
+
+
+def test_stats_counts_from_many_threads_lose_no_increment() -> None:
+    import threading
+
+    from hal.can.arm import CanArmStats
+
+    stats = CanArmStats()
+    threads = [threading.Thread(target=lambda: [stats.count("frames_received") for _ in range(20_000)])
+               for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert stats.frames_received == 80_000
+    with pytest.raises(AttributeError):
+        stats.count("no_such_counter")

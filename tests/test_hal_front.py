@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -39,6 +40,24 @@ def test_connect_twice_opens_the_driver_once(puma560):
     arm = Counting(puma560)
     assert arm.connect().connect() is arm
     assert arm.connects == 1
+    arm.close()
+
+
+def test_concurrent_connects_open_the_driver_once(puma560):
+    class SlowCounting(LoopbackArm):
+        connects = 0
+
+        def _driver_connect(self) -> None:
+            self.connects += 1
+            time.sleep(0.05)  # a bus that takes a while to open: the window for a second connect
+
+    arm = SlowCounting(puma560)
+    threads = [threading.Thread(target=arm.connect) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert arm.connects == 1 and arm.status is ArmStatus.INACTIVE
     arm.close()
 
 

@@ -112,6 +112,13 @@ class CanArmStats:
     stop_frames_sent: int = 0
     codec_clamps: int = 0
     overruns: int = 0
+    # the receive, send and control threads all count: one lock keeps the increments whole
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
+
+    def count(self, name: str, n: int = 1) -> None:
+        """Add `n` to counter `name` (thread-safe). Raises AttributeError for an unknown counter."""
+        with self._lock:
+            setattr(self, name, getattr(self, name) + n)
 
     @property
     def rejected(self) -> int:
@@ -260,7 +267,7 @@ class CanArm(Arm):
                 if encoded.clamped:
                     self._report_clamp(jm.joint, jm.motor_id, encoded.clamped)
                 self._send(jm.motor_id, encoded.data)
-                self.stats.commands_sent += 1
+                self.stats.count("commands_sent")
         except _SendFailed as exc:
             self._request_fault(str(exc))
 
@@ -335,7 +342,7 @@ class CanArm(Arm):
             deadline += period
             now = time.perf_counter()
             if now > deadline:
-                self.stats.overruns += 1
+                self.stats.count("overruns")
                 deadline += math.ceil((now - deadline) / period) * period
             deadline = self._wait_until(deadline)
 
@@ -443,7 +450,7 @@ class CanArm(Arm):
             except (can.CanError, OSError) as exc:
                 if self._stopping.is_set():
                     return
-                self.stats.bus_errors += 1
+                self.stats.count("bus_errors")
                 self._count_bus_error(f"receive error: {exc}")
                 time.sleep(self.can_config.recv_poll_s)
                 continue
@@ -452,7 +459,7 @@ class CanArm(Arm):
                     self._on_frame(msg)
                 except Exception:  # a frame must never stop the receive loop
                     log.exception("unexpected error handling a CAN frame")
-                    self.stats.decode_errors += 1
+                    self.stats.count("decode_errors")
 
     def _count_bus_error(self, what: str) -> None:
         self._bus_error_run += 1
@@ -461,15 +468,15 @@ class CanArm(Arm):
                                 "termination and bitrate")
 
     def _on_frame(self, msg: can.Message) -> None:
-        self.stats.frames_received += 1
+        self.stats.count("frames_received")
         if msg.is_error_frame:
-            self.stats.error_frames += 1
+            self.stats.count("error_frames")
             self._count_bus_error("error frame")
             return
         self._bus_error_run = 0  # a frame arrived: the bus works
         routes = self._routes.get(msg.arbitration_id)
         if msg.is_remote_frame or msg.is_extended_id or routes is None:
-            self.stats.ignored_frames += 1
+            self.stats.count("ignored_frames")
             return
         data = bytes(msg.data)
         match = None
@@ -482,7 +489,7 @@ class CanArm(Arm):
                 match = (joint, fb)
                 break
         if match is None:
-            self.stats.decode_errors += 1
+            self.stats.count("decode_errors")
             return
         self._accept(msg, *match)
 
@@ -492,22 +499,22 @@ class CanArm(Arm):
         with self._state_lock:
             m = self._measured
             if time.time() - bus_ts > self.can_config.max_feedback_age_s:
-                self.stats.stale += 1
+                self.stats.count("stale")
                 return
             if bus_ts <= m.bus_ts[joint]:
-                self.stats.reordered += 1
+                self.stats.count("reordered")
                 return
             if np.isfinite(m.bus_ts[joint]):
                 reach = self._speed_limit[joint] * (bus_ts - m.bus_ts[joint]) + self._position_slack[joint]
                 if abs(fb.position_rad - m.position[joint]) > reach:
-                    self.stats.implausible += 1
+                    self.stats.count("implausible")
                     return
             m.position[joint], m.velocity[joint], m.torque[joint] = fb.position_rad, fb.velocity_rad_s, fb.torque_nm
             if fb.temperature_c is not None:
                 m.temperature[joint] = fb.temperature_c
             m.bus_ts[joint] = bus_ts
             m.fresh_s[joint] = time.monotonic()
-        self.stats.feedback_accepted += 1
+        self.stats.count("feedback_accepted")
         if fb.fault is not None:
             self._request_fault(f"motor id {jm.motor_id} (joint '{jm.joint}') reports {fb.fault}")
         elif (fb.enabled is False and self.status is ArmStatus.ACTIVE
@@ -527,7 +534,7 @@ class CanArm(Arm):
                 bus.send(msg, timeout=self._period_s)
                 return
             except (can.CanError, OSError) as exc:
-                self.stats.send_failures += 1
+                self.stats.count("send_failures")
                 last = exc
                 if attempt < cfg.send_retries:
                     time.sleep(cfg.send_backoff_s * 2**attempt)
@@ -567,12 +574,12 @@ class CanArm(Arm):
     def _send_stop(self, motor_id: int, data: bytes) -> None:
         try:
             self._send(motor_id, data)
-            self.stats.stop_frames_sent += 1
+            self.stats.count("stop_frames_sent")
         except _SendFailed as exc:
             log.warning("stop frame not sent: %s", exc)
 
     def _report_clamp(self, joint: str, motor_id: int, fields: tuple[str, ...]) -> None:
-        self.stats.codec_clamps += 1
+        self.stats.count("codec_clamps")
         self.last_codec_clamp = CodecClamp(joint, motor_id, fields)
         if (joint, fields) not in self._warned_clamps:
             self._warned_clamps.add((joint, fields))
