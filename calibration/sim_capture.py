@@ -22,8 +22,7 @@ from calibration.extrinsics import CameraExtrinsics, look_at_extrinsics
 from calibration.intrinsics import CameraIntrinsics, ChessboardSpec
 from calibration.localisation import RGB
 from hal.sim.scene import CameraConfig, SceneConfig, SimScene
-from robots.dh import dh_fk_batch
-from robots.workspace import sample_joint_configurations
+from robots.workspace import flange_poses, sample_joint_configurations
 
 
 def calibration_scene_config(width_px: int, height_px: int) -> SceneConfig:
@@ -137,9 +136,9 @@ def render_chessboard_views(scene: SimScene, n_views: int, rng: np.random.Genera
 
 def marker_positions_m(scene: SimScene, q_rad: np.ndarray, config: SimCaptureConfig | None = None
                        ) -> np.ndarray:
-    """Marker centres (N, 3) [m, base frame] by DH forward kinematics of the scene's arm model."""
+    """Marker centres (N, 3) [m, base frame] by forward kinematics of the scene's arm model."""
     config = config or SimCaptureConfig()
-    flange = dh_fk_batch(scene.description, np.atleast_2d(q_rad))[:, -1]
+    flange = flange_poses(scene.description, q_rad)
     offset = np.append(np.asarray(config.marker_offset_m, float), 1.0)
     return (flange @ offset)[:, :3]
 

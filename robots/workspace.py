@@ -85,6 +85,17 @@ def sample_joint_configurations(
     return q
 
 
+def flange_poses(desc: RobotDescription, q_rad: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) base-frame tool poses [m] of (N, n) configurations (DH table, else Pinocchio)."""
+    q_rad = np.atleast_2d(q_rad)
+    if desc.dh is not None:
+        return dh_fk_batch(desc, q_rad)[:, -1]
+    from robots.kinematics import Kinematics  # URDF robots only: Pinocchio model
+
+    kin = Kinematics(desc)
+    return np.array([kin.fk_pose(q) for q in q_rad])
+
+
 def ee_positions(desc: RobotDescription, q_rad: np.ndarray) -> np.ndarray:
     """(N, 3) end-effector positions [m] of (N, n) configurations (DH table, else Pinocchio)."""
     if desc.dh is not None:

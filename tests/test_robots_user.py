@@ -116,3 +116,14 @@ def test_missing_config_file_and_wrong_suffix(tmp_path: Path) -> None:
     (tmp_path / "arm.yaml").write_text("x: 1")
     with pytest.raises(RobotConfigError, match=".toml or .json"):
         load_user_robot(tmp_path / "arm.yaml")
+
+
+def test_flange_poses_of_a_urdf_arm_match_the_dh_arm_it_was_written_from(user_dir: Path) -> None:
+    from robots.dh import dh_fk_batch
+    from robots.workspace import flange_poses
+
+    ref = get_robot("rv6sl")
+    user = load_user_robot(user_dir / "arm.toml")
+    q = np.random.default_rng(1).uniform(ref.lower, ref.upper, size=(10, 6))
+    np.testing.assert_allclose(flange_poses(user, q)[:, :3, 3], dh_fk_batch(ref, q)[:, -1, :3, 3], atol=1e-9)
+    np.testing.assert_allclose(flange_poses(ref, q), dh_fk_batch(ref, q)[:, -1])

@@ -30,8 +30,7 @@ from calibration.localisation import BlobDetectorConfig, detect_blob
 from reach_stack.cli_args import nonneg_float, nonneg_int, positive_float, positive_int
 from robots.catalogue import get_robot
 from robots.description import scaled
-from robots.dh import dh_fk_batch
-from robots.workspace import sample_joint_configurations
+from robots.workspace import ee_positions, flange_poses, sample_joint_configurations
 
 
 def _sim_scene(args: argparse.Namespace):
@@ -141,7 +140,7 @@ def _extrinsics(args: argparse.Namespace) -> dict[str, Any]:
         raise CalibrationError("give --intrinsics FILE (from `reach-stack calibrate camera`)")
     h, w = images[0].shape[:2]
     intr = load_intrinsics(args.intrinsics, camera=camera, image_size=(w, h))
-    flange = dh_fk_batch(desc, q)[:, -1]
+    flange = flange_poses(desc, q)
     points = (flange @ np.append(offset, 1.0))[:, :3]
     result = estimate_extrinsics(points, _marker_pixels(images, rgb), intr, desc.name,
                                  ExtrinsicsConfig(min_poses=args.min_poses), names)
@@ -166,7 +165,7 @@ def _kinematics(args: argparse.Namespace) -> dict[str, Any]:
         rng = np.random.default_rng(args.seed)
         truth = np.full(desc.n_joints, args.scale) if len(args.scale) == 1 else np.asarray(args.scale)
         q = sample_joint_configurations(desc, args.n_poses, rng, joints=range(desc.n_joints), margin_rad=0.1)
-        observed = dh_fk_batch(scaled(desc, truth), q)[:, -1, :3, 3] + rng.normal(0, args.noise_m, (len(q), 3))
+        observed = ee_positions(scaled(desc, truth), q) + rng.normal(0, args.noise_m, (len(q), 3))
     else:
         if not args.observations:
             raise CalibrationError("give --observations FILE (JSON with q_rad and observed_m lists) or --sim")
