@@ -59,3 +59,11 @@ def fraction(text: str) -> float:
     if not 0 < value <= 1:
         raise argparse.ArgumentTypeError(f"must be in (0, 1], e.g. 0.95, got {text}")
     return value
+
+
+def unit_float(text: str) -> float:
+    """A finite float in [0, 1] (probabilities that may be zero)."""
+    value = finite_float(text)
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], e.g. 0.05, got {text}")
+    return value

@@ -61,3 +61,25 @@ def greedy_policy(checkpoint: Checkpoint, threads: int | None = None) -> Callabl
 
     policy.q_values = q_values  # type: ignore[attr-defined]
     return policy
+
+
+def epsilon_policy(policy: Callable[[np.ndarray], int], n_actions: int, epsilon: float,
+                   seed: int = 0) -> Callable[[np.ndarray], int]:
+    """`policy`, replaced by a uniformly random action with probability `epsilon` each step.
+
+    The DQN evaluation protocol (Mnih et al. 2015 evaluate at epsilon = 0.05): an occasional
+    random step breaks the two-action oscillations a greedy pixel policy can fall into near the
+    target (docs/tuning.md). Random actions are ordinary actions: the arm's limits still apply.
+    Raises ReachError for epsilon outside [0, 1] or n_actions < 1.
+    """
+    if not 0.0 <= epsilon <= 1.0 or n_actions < 1:
+        raise ReachError(f"epsilon must be in [0, 1] and n_actions >= 1, got {epsilon}, {n_actions}")
+    if epsilon == 0.0:
+        return policy
+    rng = np.random.default_rng(seed)
+
+    def exploring(obs: np.ndarray) -> int:
+        action = policy(obs)  # always evaluated: a NaN network still stops the episode
+        return int(rng.integers(n_actions)) if rng.random() < epsilon else action
+
+    return exploring

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import cv2
+import numpy as np
 import pytest
 import torch
 
@@ -51,6 +52,29 @@ def test_eval_of_a_checkpoint_file_matches_eval_of_its_run_folder(tiny_run, tmp_
     assert {k: v for k, v in from_dir.items() if k != "policy"} == {k: v for k, v in from_file.items()
                                                                       if k != "policy"}
     assert not (tmp_path / "a" / "eval.mp4").exists()
+
+
+def test_eval_epsilon_is_reported_and_an_out_of_range_value_is_refused(tiny_run, tmp_path, capsys):
+    run_dir, _, _ = tiny_run
+    assert _eval(run_dir, tmp_path, "--record", "0", "--epsilon", "0.5") == 0
+    assert json.loads(capsys.readouterr().out)["epsilon"] == 0.5
+    with pytest.raises(SystemExit):
+        _eval(run_dir, tmp_path, "--epsilon", "1.5")
+    assert "must be in [0, 1]" in capsys.readouterr().err
+
+
+def test_epsilon_policy_takes_random_actions_at_the_given_rate_and_none_at_zero():
+    from reach_stack.errors import ReachError
+    from reach_stack.policy_files import epsilon_policy
+
+    always_zero = lambda obs: 0  # noqa: E731
+    assert epsilon_policy(always_zero, 6, 0.0) is always_zero
+    explorer = epsilon_policy(always_zero, 6, 0.3, seed=1)
+    actions = np.array([explorer(None) for _ in range(6000)])
+    # a random action is 0 one time in 6: non-zero actions come at 0.3 * 5/6 = 0.25
+    assert abs(np.mean(actions != 0) - 0.25) < 0.02 and set(actions) == set(range(6))
+    with pytest.raises(ReachError, match="epsilon"):
+        epsilon_policy(always_zero, 6, -0.1)
 
 
 def test_eval_refuses_a_policy_for_another_robot_naming_what_differs(tiny_run, tmp_path, capsys):

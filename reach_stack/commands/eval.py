@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from reach_stack.cli_args import nonneg_int, positive_float, positive_int
+from reach_stack.cli_args import nonneg_int, positive_float, positive_int, unit_float
 
 
 def run(args: argparse.Namespace) -> int:
@@ -16,7 +16,7 @@ def run(args: argparse.Namespace) -> int:
     from reach_stack.env import ReachConfig, ReachEnv
     from reach_stack.evaluate import evaluate
     from reach_stack.media import write_filmstrip, write_mp4
-    from reach_stack.policy_files import greedy_policy, load_policy
+    from reach_stack.policy_files import epsilon_policy, greedy_policy, load_policy
     from robots.catalogue import get_robot
     from robots.description import scaled
 
@@ -29,12 +29,13 @@ def run(args: argparse.Namespace) -> int:
     env = ReachEnv(arm=SimArm(desc, ArmConfig(motion="direct")),
                    config=ReachConfig(action_set=meta.action_set, targets=args.targets))
     try:
-        result = evaluate(greedy_policy(checkpoint), env, args.episodes, seed=args.seed,
+        policy = epsilon_policy(greedy_policy(checkpoint), meta.n_actions, args.epsilon, seed=args.seed)
+        result = evaluate(policy, env, args.episodes, seed=args.seed,
                           record_episodes=min(args.record, args.episodes))
     finally:
         env.close()
     summary = {"policy": args.policy, "robot": args.robot, "targets": args.targets, "seed": args.seed,
-               "link_scale": scale, **result.summary()}
+               "link_scale": scale, "epsilon": args.epsilon, **result.summary()}
     out = Path(args.out)
     if result.videos:
         frames = [f for video in result.videos for f in video]
@@ -43,7 +44,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"{args.episodes} episodes, {args.robot}, {args.targets} targets, seed {args.seed}:")
+        policy_kind = "greedy" if args.epsilon == 0 else f"epsilon {args.epsilon:g}"
+        print(f"{args.episodes} episodes, {args.robot}, {args.targets} targets, seed {args.seed}, {policy_kind}:")
         print(f"  success rate {summary['success_rate']:.1%} (final distance < 2 cm)")
         print(f"  final distance: mean {summary['final_distance_cm_mean']:.2f} cm, median "
               f"{summary['final_distance_cm_median']:.2f} cm, p90 {summary['final_distance_cm_p90']:.2f} cm")
@@ -61,6 +63,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--episodes", type=positive_int, default=50, help="episodes (default 50)")
     parser.add_argument("--seed", type=nonneg_int, default=12345, help="seed of the first episode (default 12345)")
     parser.add_argument("--link-scale", type=positive_float, default=None, help="link scale of the evaluated arm")
+    parser.add_argument("--epsilon", type=unit_float, default=0.0,
+                        help="random-action probability per step (default 0: greedy; 0.05: DQN's eval protocol)")
     parser.add_argument("--record", type=nonneg_int, default=3, help="episodes recorded to the MP4 (default 3)")
     parser.add_argument("--out", default="eval_out", help="folder for eval.mp4 and filmstrip.png")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
