@@ -55,3 +55,36 @@ def test_sim_to_real_deploys_nominal_and_finetuned_policies_on_a_scaled_mock_can
         episode = transfer["result"][which]
         assert len(episode["final_distance_cm"]) == 1 and not episode["ended_by"][0].startswith("fault")
     assert transfer["result"]["finetune"]["env_steps"] == transfer["params"]["budget"]["steps"]
+
+
+def test_an_interrupted_training_job_is_not_recorded_as_finished_and_resumes(tmp_path, monkeypatch):
+    import reach_stack.train as train_module
+    from reach_stack.experiments.budgets import quick_budget
+    from reach_stack.experiments.errors import JobInterruptedError
+    from reach_stack.experiments.training import train_and_measure
+    from reach_stack.runs import RunFolder
+
+    budget = quick_budget(300)
+    config = budget.train_config(robot="puma560", targets="fixed", seed=0)
+    real_step = train_module.ReachEnv.step
+    calls = {"n": 0}
+
+    def step_then_ctrl_c(self, action):  # the user presses Ctrl-C during step 120
+        calls["n"] += 1
+        if calls["n"] == 120:
+            raise KeyboardInterrupt
+        return real_step(self, action)
+
+    monkeypatch.setattr(train_module.ReachEnv, "step", step_then_ctrl_c)
+    with pytest.raises(JobInterruptedError, match="resumes"):
+        train_and_measure(config, budget.agent, tmp_path)
+    from policies.agent import DQNAgent
+    from policies.checkpoint import load_training_state
+    from policies.presets import AgentConfig
+
+    run = RunFolder(tmp_path / "train")
+    saved = load_training_state(run.training_state, DQNAgent(AgentConfig(**run.read_config()["agent"]), 6))
+    assert 100 <= saved.env_steps < 300  # Ctrl-C saved the run part-way
+    monkeypatch.setattr(train_module.ReachEnv, "step", real_step)
+    result = train_and_measure(config, budget.agent, tmp_path)  # the rerun continues the saved run
+    assert result["env_steps"] == 300

@@ -15,3 +15,7 @@ class VersionMismatchError(ExperimentError):
 
 class RayUnavailableError(ExperimentError):
     """`--ray` without Ray installed, or a Ray cluster address that cannot be reached."""
+
+
+class JobInterruptedError(ExperimentError):
+    """A job's training stopped early (Ctrl-C, SIGTERM): saved, not finished; a rerun resumes it."""

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from reach_stack.env import ReachEnv
+from reach_stack.experiments.errors import JobInterruptedError
 from reach_stack.train import TrainConfig, Trainer
 
 TRAIN_DIR = "train"
@@ -51,6 +52,7 @@ def train_and_measure(config: TrainConfig, agent_overrides: Mapping[str, Any], r
 
     `init_weights` (a state dict) starts a fresh run from those weights (a fine-tune). Returns the
     run's numbers: env steps, wall times [s], last evaluation, greedy rollout, reward curve.
+    Raises JobInterruptedError when the training was interrupted before its step budget.
     """
     train_dir = Path(run_dir) / TRAIN_DIR
     resume = (train_dir / "config.json").is_file()
@@ -60,6 +62,9 @@ def train_and_measure(config: TrainConfig, agent_overrides: Mapping[str, Any], r
             trainer.agent.online.load_state_dict(init_weights)
             trainer.agent.target.load_state_dict(init_weights)
         result = trainer.run_training()
+        if result.interrupted:  # a result.json now would mark a half-trained job as finished
+            raise JobInterruptedError(f"training stopped at step {result.env_steps} of {config.steps}; "
+                                      "its checkpoint is saved and rerunning the sweep resumes it")
         rollout = greedy_rollout(trainer.eval_env, trainer.greedy_policy)
         curve = reward_curve(trainer)
     finally:
