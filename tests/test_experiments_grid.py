@@ -10,7 +10,12 @@ from policies.checkpoint import code_version
 from reach_stack.cli import main
 from reach_stack.errors import UnknownNameError
 from reach_stack.experiments import get_experiment, list_experiments
-from reach_stack.experiments.errors import ExperimentError, RayUnavailableError, VersionMismatchError
+from reach_stack.experiments.errors import (
+    ExperimentError,
+    JobInterruptedError,
+    RayUnavailableError,
+    VersionMismatchError,
+)
 from reach_stack.experiments.grid import MANIFEST, Job, is_finished, job_dir, open_results, read_results
 from reach_stack.experiments.runner import RAY_HINT, RunnerConfig, run_jobs
 from reach_stack.experiments.sensitivity import kinematics_job
@@ -22,6 +27,8 @@ def echo_task(params, run_dir, jobs_root):
     CALLS.append(params["name"])
     if params.get("fail"):
         raise RuntimeError("this job breaks on purpose")
+    if params.get("interrupt"):
+        raise JobInterruptedError("training stopped at step 10 of 20")
     return {"twice": 2 * params["x"]}
 
 
@@ -55,6 +62,15 @@ def test_an_interrupted_job_without_a_result_is_run_again(tmp_path):
     job_dir(root, job).mkdir(parents=True)  # the folder of a job killed before it finished
     assert not is_finished(root, job)
     assert run_jobs([job], root)[0].status == "done" and is_finished(root, job)
+
+
+def test_ctrl_c_inside_a_job_stops_the_sweep_and_leaves_no_result(tmp_path):
+    root = open_results(tmp_path / "r", "unit", {"quick": True})
+    interrupted = Job("cell/x7", echo_task, {"name": "x7", "x": 7, "interrupt": True})
+    CALLS.clear()
+    with pytest.raises(KeyboardInterrupt, match="step 10 of 20"):
+        run_jobs([interrupted, *_jobs(8)], root)
+    assert CALLS == ["x7"] and not is_finished(root, interrupted)  # x8 never started
 
 
 def test_results_of_another_code_version_are_refused_naming_both(tmp_path):

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from reach_stack.errors import unknown
-from reach_stack.experiments.errors import ExperimentError, RayUnavailableError
+from reach_stack.experiments.errors import ExperimentError, JobInterruptedError, RayUnavailableError
 from reach_stack.experiments.grid import JOBS_DIR, Job, is_finished, job_dir, read_result, write_result
 
 log = logging.getLogger(__name__)
@@ -63,6 +63,8 @@ def execute(job: Job, root: Path) -> JobOutcome:
         # trainings print their evaluations: into the job's log, so the CLI's stdout stays its own (--json)
         with (run_dir / JOB_LOG).open("a") as job_log, contextlib.redirect_stdout(job_log):
             result = job.task(job.params, run_dir, Path(root) / JOBS_DIR)
+    except JobInterruptedError as exc:  # Ctrl-C / SIGTERM reached the training: stop the sweep, not just the job
+        raise KeyboardInterrupt(str(exc)) from exc
     except Exception as exc:  # a job's failure must not take the sweep down: it is reported instead
         text = f"{type(exc).__name__}: {exc}"
         (run_dir / "error.txt").write_text(traceback.format_exc())
