@@ -38,6 +38,22 @@ def test_report_draws_the_curves_with_their_regenerate_command(results, tmp_path
     assert "reach-stack experiment robots --robot rv6sl --seeds 1 --quick" in report
 
 
+def test_two_results_folders_of_one_experiment_keep_separate_sections_and_raw_files(results, tmp_path):
+    import shutil
+
+    shutil.copytree(results / "robots", tmp_path / "runs" / "robots-rv6sl")
+    assert main(["experiment", "robots", "--quick", "--robot", "puma560", "--json",
+                 "--out", str(tmp_path / "runs" / "robots-puma560")]) == 0
+    assert main(["report", "--results", str(tmp_path / "runs"), "--out", str(tmp_path / "docs")]) == 0
+    report = (tmp_path / "docs" / "report.md").read_text()
+    for name in ("robots-puma560", "robots-rv6sl"):
+        raw = json.loads((tmp_path / "docs" / "results" / f"{name}.json").read_text())
+        assert raw["manifest"]["options"]["robots"] == [name.split("-")[1]]
+        assert f"`{name}`" in report and f"results/{name}.json" in report
+        assert (tmp_path / "docs" / "figures" / name / "robots.png").stat().st_size > 1000
+        assert f"figures/{name}/robots.png" in report
+
+
 def test_report_without_results_says_how_to_make_them(tmp_path, capsys):
     assert main(["report", "--results", str(tmp_path / "none"), "--out", str(tmp_path / "docs")]) == 1
     assert "reach-stack experiment NAME" in capsys.readouterr().err

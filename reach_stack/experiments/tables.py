@@ -38,8 +38,12 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 
 def figure_block(path: Path, caption: str, command: str) -> str:
-    """A figure in Markdown with the command that regenerates it written beside it."""
-    return f"![{caption}](figures/{path.name})\n\n*{caption}.* Regenerate: `{command}`\n"
+    """A figure in Markdown with the command that regenerates it written beside it.
+
+    `path` lies in the report's `figures/` folder or in one sub-folder of it (one per results folder).
+    """
+    link = path.name if path.parent.name == "figures" else f"{path.parent.name}/{path.name}"
+    return f"![{caption}](figures/{link})\n\n*{caption}.* Regenerate: `{command}`\n"
 
 
 def _save(fig: Any, path: Path) -> Path:
