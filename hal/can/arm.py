@@ -304,6 +304,8 @@ class CanArm(Arm):
         for thread in self._threads:
             if thread is not current:
                 thread.join(timeout=2.0)
+                if thread.is_alive():  # a bus call that does not return: say so instead of hanging
+                    log.warning("CAN thread %s did not stop within 2 s; shutting the bus under it", thread.name)
         self._threads = []
         if self._bus is not None:
             if send_disable:
