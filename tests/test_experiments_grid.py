@@ -73,6 +73,19 @@ def test_ctrl_c_inside_a_job_stops_the_sweep_and_leaves_no_result(tmp_path):
     assert CALLS == ["x7"] and not is_finished(root, interrupted)  # x8 never started
 
 
+def test_a_job_whose_parameters_changed_runs_again_from_an_empty_folder(tmp_path):
+    root = open_results(tmp_path / "r", "unit", {"quick": True})
+    old = Job("cell/x4", echo_task, {"name": "x4", "x": 4})
+    assert run_jobs([old], root)[0].status == "done"
+    (job_dir(root, old) / "leftover.ckpt").write_text("a checkpoint of the old definition")
+    assert run_jobs([old], root)[0].status == "skipped"  # unchanged: finished
+    changed = Job("cell/x4", echo_task, {"name": "x4", "x": 5})
+    assert not is_finished(root, changed)
+    outcome = run_jobs([changed], root)[0]
+    assert outcome.status == "done" and outcome.payload["result"] == {"twice": 10}
+    assert not (job_dir(root, changed) / "leftover.ckpt").exists()
+
+
 def test_results_of_another_code_version_are_refused_naming_both(tmp_path):
     root = open_results(tmp_path / "r", "unit", {"quick": True})
     manifest = json.loads((root / MANIFEST).read_text())

@@ -59,9 +59,21 @@ def read_result(path: Path) -> dict[str, Any] | None:
 
 
 def is_finished(root: Path, job: Job) -> bool:
-    """Whether `job` has a result of this code version."""
+    """Whether `job` has a result of this code version and these parameters."""
     result = read_result(job_dir(root, job))
-    return result is not None and result.get("code_version") == code_version()
+    return (result is not None and result.get("code_version") == code_version()
+            and result.get("params") == _as_json(job.params))
+
+
+def is_stale(root: Path, job: Job) -> bool:
+    """Whether `job`'s folder holds a result of other parameters (the job's definition changed)."""
+    result = read_result(job_dir(root, job))
+    return result is not None and result.get("params") != _as_json(job.params)
+
+
+def _as_json(params: Mapping[str, Any]) -> Any:
+    """`params` as they read back from result.json (tuples become lists, ...)."""
+    return json.loads(json.dumps(dict(params), default=_plain))
 
 
 def write_result(run_dir: Path, job: Job, result: Mapping[str, Any], wall_s: float) -> Path:

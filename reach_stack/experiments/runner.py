@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import multiprocessing
+import shutil
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -21,7 +22,7 @@ from typing import Any
 
 from reach_stack.errors import unknown
 from reach_stack.experiments.errors import ExperimentError, JobInterruptedError, RayUnavailableError
-from reach_stack.experiments.grid import JOBS_DIR, Job, is_finished, job_dir, read_result, write_result
+from reach_stack.experiments.grid import JOBS_DIR, Job, is_finished, is_stale, job_dir, read_result, write_result
 
 log = logging.getLogger(__name__)
 
@@ -163,6 +164,10 @@ def run_jobs(jobs: Sequence[Job], root: Path, cfg: RunnerConfig | None = None,
     if len(set(names)) != len(names):
         raise ExperimentError("two jobs of the sweep share a run folder name; every job needs its own")
     notify = on_done or (lambda outcome: None)
+    for job in jobs:
+        if is_stale(root, job):  # its checkpoints belong to the old definition: never resume or mix them
+            log.warning("job %s was defined with other parameters before: running it again from scratch", job.name)
+            shutil.rmtree(job_dir(root, job))
     skipped = [JobOutcome(job.name, "skipped", payload=read_result(job_dir(root, job)))
                for job in jobs if is_finished(root, job)]
     todo = [job for job in jobs if not is_finished(root, job)]
