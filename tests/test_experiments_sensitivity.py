@@ -129,16 +129,3 @@ def test_report_refuses_results_of_mixed_code_versions(quick_sweep, tmp_path, ca
     err = capsys.readouterr().err
     assert "0.0.1-old" in err and "--rerun" in err
 
-
-def test_fine_set_jobs_end_just_beyond_the_fine_floor_and_paper_set_jobs_at_two_centimetres(kinematic_rows):
-    from reach_stack.experiments.grid import SweepOptions
-    from reach_stack.experiments.sensitivity import stages
-
-    robot, rows = kinematic_rows
-    jobs = {job.name: job.params for job in stages(SweepOptions(robots=(robot,), seeds=1, quick=True))[0]}
-    for level, row in zip(LEVELS, rows, strict=True):
-        cell = f"{robot}/x{level:.2f}"
-        for reward in ("distance", "paper"):
-            fine = jobs[f"{cell}/drl-{reward}-fine/s0"]["success_threshold_m"]
-            assert fine == pytest.approx(row["floor_fine_cm"] / 100 + 0.001, abs=2e-5) and fine < 0.01
-            assert "success_threshold_m" not in jobs[f"{cell}/drl-{reward}-paper/s0"]  # the default 2 cm

@@ -153,24 +153,9 @@ def kinematics_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) ->
 def drl_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
     """Train a fixed-target policy on the scaled arm; its greedy final error against the nominal target."""
     budget = TrainBudget.from_dict(params["budget"])
-    threshold = params.get("success_threshold_m", KinematicSettings().success_threshold_m)
     config = budget.train_config(robot=params["robot"], targets=NOMINAL_FIXED, action_set=params["action_set"],
-                                 reward=params["reward"], seed=params["seed"], link_scale=params["level"],
-                                 success_threshold_m=threshold)
+                                 reward=params["reward"], seed=params["seed"], link_scale=params["level"])
     return train_and_measure(config, budget.agent, run_dir)
-
-
-def fine_success_threshold_m(robot: str, level: float) -> float:
-    """Where fine-set episodes end [m]: 1 mm beyond the fine lattice's floor at this level.
-
-    With the default 2 cm an episode ends as soon as the tool is within 2 cm, so the policy is never
-    asked for the sub-centimetre finish the fine set exists for (it stopped on the paper set's points).
-    """
-    nominal = get_robot(robot)
-    true_arm = nominal if level == 1.0 else scaled(nominal, level)
-    settings = KinematicSettings()
-    fine = make_action_set("fine", len(true_arm.policy_joints))
-    return round(local_floor_m(true_arm, target_of(nominal), fine, settings) + 0.001, 5)
 
 
 def stages(options: SweepOptions) -> list[list[Job]]:
@@ -183,14 +168,12 @@ def stages(options: SweepOptions) -> list[list[Job]]:
             cell = f"{robot}/x{level:.2f}"
             jobs.append(Job(f"{cell}/kinematics", kinematics_job,
                             {"robot": robot, "level": level, "seeds": options.seeds}))
-            fine_threshold = {"success_threshold_m": fine_success_threshold_m(robot, level)}
             for reward in REWARDS:
                 for action_set in ACTION_SETS:
                     for seed in range(options.seeds):
                         jobs.append(Job(f"{cell}/drl-{reward}-{action_set}/s{seed}", drl_job,
                                         {"robot": robot, "level": level, "reward": reward,
-                                         "action_set": action_set, "seed": seed, "budget": budget.to_dict(),
-                                         **(fine_threshold if action_set == "fine" else {})}))
+                                         "action_set": action_set, "seed": seed, "budget": budget.to_dict()}))
     return [jobs]
 
 
