@@ -54,6 +54,20 @@ def test_two_results_folders_of_one_experiment_keep_separate_sections_and_raw_fi
         assert f"figures/{name}/robots.png" in report
 
 
+def test_a_report_of_quick_and_full_folders_says_which_sections_are_quick(results, tmp_path):
+    import shutil
+
+    shutil.copytree(results / "networks", tmp_path / "runs" / "networks")
+    full = tmp_path / "runs" / "robots"
+    shutil.copytree(results / "robots", full)
+    manifest = json.loads((full / "manifest.json").read_text())
+    manifest["options"]["quick"] = False  # stands in for a full-budget folder (too slow for a unit test)
+    (full / "manifest.json").write_text(json.dumps(manifest))
+    assert main(["report", "--results", str(tmp_path / "runs"), "--out", str(tmp_path / "docs")]) == 0
+    report = (tmp_path / "docs" / "report.md").read_text()
+    assert "PART QUICK MODE" in report and "(quick)" in report and "(full budget)" in report
+
+
 def test_report_without_results_says_how_to_make_them(tmp_path, capsys):
     assert main(["report", "--results", str(tmp_path / "none"), "--out", str(tmp_path / "docs")]) == 1
     assert "reach-stack experiment NAME" in capsys.readouterr().err
