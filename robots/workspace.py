@@ -98,12 +98,7 @@ def flange_poses(desc: RobotDescription, q_rad: np.ndarray) -> np.ndarray:
 
 def ee_positions(desc: RobotDescription, q_rad: np.ndarray) -> np.ndarray:
     """(N, 3) end-effector positions [m] of (N, n) configurations (DH table, else Pinocchio)."""
-    if desc.dh is not None:
-        return dh_fk_batch(desc, q_rad)[:, -1, :3, 3]
-    from robots.kinematics import Kinematics  # URDF robots only: Pinocchio model
-
-    kin = Kinematics(desc)
-    return np.array([kin.fk_position(q) for q in q_rad])
+    return flange_poses(desc, q_rad)[:, :3, 3]
 
 
 def sample_reachable_targets(

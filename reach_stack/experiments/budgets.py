@@ -7,7 +7,7 @@ DRL numbers are not results and the report labels them so.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from reach_stack.train import TrainConfig
@@ -30,15 +30,12 @@ class TrainBudget:
 
     def train_config(self, **fields: Any) -> TrainConfig:
         """A TrainConfig with this budget and the given run fields (robot, seed, link_scale, ...)."""
-        return TrainConfig(steps=self.steps, epoch_steps=self.epoch_steps, eval_every_steps=self.eval_every_steps,
-                           eval_episodes=self.eval_episodes, checkpoint_every_steps=self.checkpoint_every_steps,
-                           save_replay=False, **fields)
+        counts = {k: v for k, v in self.to_dict().items() if k != "agent"}
+        return TrainConfig(**counts, save_replay=False, **fields)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain form, kept in job parameters (so a job's result says what budget made it)."""
-        return {"steps": self.steps, "epoch_steps": self.epoch_steps, "eval_every_steps": self.eval_every_steps,
-                "eval_episodes": self.eval_episodes, "checkpoint_every_steps": self.checkpoint_every_steps,
-                "agent": dict(self.agent)}
+        return {**{f.name: getattr(self, f.name) for f in fields(self)}, "agent": dict(self.agent)}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> TrainBudget:

@@ -14,7 +14,6 @@ A results folder from another code version is refused unless `rerun` clears it.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -23,6 +22,7 @@ from typing import Any
 
 from policies.checkpoint import code_version
 from reach_stack.experiments.errors import ExperimentError, VersionMismatchError
+from robots.files import atomic_write_text
 
 MANIFEST = "manifest.json"
 RESULT = "result.json"
@@ -80,11 +80,7 @@ def write_result(run_dir: Path, job: Job, result: Mapping[str, Any], wall_s: flo
     """Write the job's result.json atomically (with its parameters, code version and wall time [s])."""
     payload = {"job": job.name, "params": dict(job.params), "code_version": code_version(),
                "wall_s": round(wall_s, 3), "result": dict(result)}
-    path = Path(run_dir) / RESULT
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(payload, indent=2, default=_plain))
-    os.replace(tmp, path)
-    return path
+    return atomic_write_text(Path(run_dir) / RESULT, json.dumps(payload, indent=2, default=_plain))
 
 
 def _plain(value: Any) -> Any:
@@ -122,7 +118,7 @@ def open_results(root: Path, experiment: str, options: Mapping[str, Any], rerun:
     try:
         (root / JOBS_DIR).mkdir(parents=True, exist_ok=True)
         payload = {"experiment": experiment, "code_version": code_version(), "options": dict(options)}
-        (root / MANIFEST).write_text(json.dumps(payload, indent=2, default=_plain))
+        atomic_write_text(root / MANIFEST, json.dumps(payload, indent=2, default=_plain))
     except OSError as exc:
         raise ExperimentError(f"cannot write results folder {root}: {exc.strerror}; choose a writable --out") from exc
     return root

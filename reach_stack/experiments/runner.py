@@ -168,9 +168,10 @@ def run_jobs(jobs: Sequence[Job], root: Path, cfg: RunnerConfig | None = None,
         if is_stale(root, job):  # its checkpoints belong to the old definition: never resume or mix them
             log.warning("job %s was defined with other parameters before: running it again from scratch", job.name)
             shutil.rmtree(job_dir(root, job))
+    finished = {job.name for job in jobs if is_finished(root, job)}
     skipped = [JobOutcome(job.name, "skipped", payload=read_result(job_dir(root, job)))
-               for job in jobs if is_finished(root, job)]
-    todo = [job for job in jobs if not is_finished(root, job)]
+               for job in jobs if job.name in finished]
+    todo = [job for job in jobs if job.name not in finished]
     for outcome in skipped:
         notify(outcome)
     if not todo:
