@@ -9,6 +9,11 @@ Cadence (`observe`): once the buffer holds `learning_starts` transitions, every 
 env steps owe `gradient_steps` updates; `update_mode="steps"` runs them at once,
 `"episode"` defers them to the next episode end (the paper updates after each episode).
 
+Auxiliary loss (`aux_weight > 0`, `aux_dim > 0`): a linear head on the hidden features regresses
+a per-frame vector the simulator knows (the trainer gives the target's offset from the tool), and
+`aux_weight * MSE` is added to the TD loss. It shapes the features only during training: the head
+is not part of the policy checkpoint, so acting and deployment still use pixels alone.
+
 A NaN/inf loss, Q-value or gradient norm raises NonFiniteError *before* the optimizer step, so
 the weights stay those of the last good update.
 
@@ -26,8 +31,9 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch import nn
 
-from policies.errors import NonFiniteError, PolicyError
+from policies.errors import ConfigError, NonFiniteError, PolicyError
 from policies.networks import QNetwork, get_network
 from policies.observation import check_observation_batch
 from policies.presets import AgentConfig
@@ -60,28 +66,34 @@ class DQNAgent:
 
     seed: the one seed of the agent's randomness (network init, exploration, replay sampling).
     num_envs: replay streams, one per vectorised env (`observe_batch`).
+    aux_dim: length of the auxiliary vector passed to `observe` (used when config.aux_weight > 0).
     Calls torch.set_num_threads(config.num_threads) unless that is None (a process-wide setting).
+    Raises ConfigError when aux_weight > 0 but aux_dim is 0.
     """
 
-    def __init__(self, config: AgentConfig, n_actions: int, *, seed: int = 0, num_envs: int = 1) -> None:
+    def __init__(self, config: AgentConfig, n_actions: int, *, seed: int = 0, num_envs: int = 1,
+                 aux_dim: int = 0) -> None:
+        if config.aux_weight > 0 and aux_dim < 1:
+            raise ConfigError("aux_weight > 0 needs aux_dim >= 1 (the length of the auxiliary vector)")
         self.config = config
         self.n_actions = n_actions
+        self.aux_dim = aux_dim if config.aux_weight > 0 else 0
         if config.num_threads is not None:
             torch.set_num_threads(config.num_threads)
         init_seq, explore_seq, replay_seq = np.random.SeedSequence(seed).spawn(3)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(init_seq.generate_state(1)[0]))
             self.online: QNetwork = get_network(config.network, n_actions)
+            self.aux_head = nn.Linear(self.online.feature_size, self.aux_dim) if self.aux_dim else None
         self._memory_format = torch.channels_last if config.channels_last else torch.contiguous_format
         self.online.to(memory_format=self._memory_format)
         self.target: QNetwork = copy.deepcopy(self.online).requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr, eps=config.adam_eps,
+        self.optimizer = torch.optim.Adam(self._trained_parameters(), lr=config.lr, eps=config.adam_eps,
                                           fused=True)
         self.explore_rng = np.random.default_rng(explore_seq)
-        self._aug_gen = torch.Generator().manual_seed(int(explore_seq.generate_state(2)[1]))
         self._aug_gen = torch.Generator().manual_seed(int(explore_seq.generate_state(1)[0]) ^ 0x5EED)
         self.replay = ReplayBuffer(config.replay_capacity, n_step=config.n_step, gamma=config.gamma,
-                                   num_envs=num_envs, rng=np.random.default_rng(replay_seq))
+                                   num_envs=num_envs, rng=np.random.default_rng(replay_seq), aux_dim=self.aux_dim)
         self.env_steps = 0
         self.updates = 0
         self.episodes = 0
@@ -126,22 +138,35 @@ class DQNAgent:
 
     # -- learning ------------------------------------------------------------------------------
 
+    def _trained_parameters(self) -> list[nn.Parameter]:
+        """The online network's parameters and the auxiliary head's (when there is one)."""
+        head = list(self.aux_head.parameters()) if self.aux_head is not None else []
+        return [*self.online.parameters(), *head]
+
     def observe(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray,
-                terminated: bool, truncated: bool, env_index: int = 0) -> list[dict[str, float]]:
-        """Store one env step and run the updates the cadence calls for; returns their stats."""
-        self.replay.add(obs, action, reward, next_obs, terminated, truncated, env_index)
+                terminated: bool, truncated: bool, env_index: int = 0,
+                aux_obs: np.ndarray | None = None, aux_next: np.ndarray | None = None) -> list[dict[str, float]]:
+        """Store one env step and run the updates the cadence calls for; returns their stats.
+
+        aux_obs/aux_next: the auxiliary vectors at obs and next_obs (needed when aux_dim > 0).
+        """
+        self.replay.add(obs, action, reward, next_obs, terminated, truncated, env_index,
+                        aux_obs=aux_obs, aux_next=aux_next)
         ended = bool(terminated or truncated)
         self._count_step(ended)
         return self._pay_updates(ended)
 
     def observe_batch(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
-                      next_obs: np.ndarray, terminated: np.ndarray, truncated: np.ndarray
+                      next_obs: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
+                      aux_obs: np.ndarray | None = None, aux_next: np.ndarray | None = None
                       ) -> list[dict[str, float]]:
-        """`observe` for one step of `num_envs` vectorised envs (row i is env i)."""
+        """`observe` for one step of `num_envs` vectorised envs (row i is env i; aux rows likewise)."""
         ended_any = False
         for i in range(len(obs)):
             self.replay.add(obs[i], int(actions[i]), float(rewards[i]), next_obs[i],
-                            bool(terminated[i]), bool(truncated[i]), env_index=i)
+                            bool(terminated[i]), bool(truncated[i]), env_index=i,
+                            aux_obs=None if aux_obs is None else aux_obs[i],
+                            aux_next=None if aux_next is None else aux_next[i])
             ended = bool(terminated[i] or truncated[i])
             ended_any |= ended
             self._count_step(ended)
@@ -167,13 +192,13 @@ class DQNAgent:
         return stats
 
     def update(self) -> dict[str, float]:
-        """One gradient step on a sampled batch; returns loss, q_mean and grad_norm.
+        """One gradient step on a sampled batch; returns loss, q_mean, grad_norm (and aux_loss).
 
         Raises NonFiniteError (weights untouched) for a NaN/inf loss, Q-value or gradient norm,
         ReplayError when the buffer holds no sampleable transition.
         """
         batch = self.replay.sample(self.config.batch_size)
-        loss, q = self._loss(batch)
+        loss, q, aux_loss = self._loss(batch)
         if not (torch.isfinite(loss) and torch.isfinite(q).all()):
             raise NonFiniteError(
                 f"non-finite loss ({loss.item()}) or Q-values at update {self.updates}; training stopped, "
@@ -181,16 +206,23 @@ class DQNAgent:
             )
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.config.max_grad_norm)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self._trained_parameters(), self.config.max_grad_norm)
         if not torch.isfinite(grad_norm):
             raise NonFiniteError(f"non-finite gradient norm at update {self.updates}; training stopped")
         self.optimizer.step()
         self.updates += 1
         self._update_target()
-        return {"loss": loss.item(), "q_mean": q.mean().item(), "grad_norm": grad_norm.item()}
+        stats = {"loss": loss.item(), "q_mean": q.mean().item(), "grad_norm": grad_norm.item()}
+        if aux_loss is not None:
+            stats["aux_loss"] = aux_loss.item()
+        return stats
 
-    def _loss(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        """Huber loss of Q_online(s, a) against the (Double) DQN n-step target, and Q_online(s)."""
+    def _loss(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Total loss, Q_online(s) and the auxiliary MSE (None without an aux head).
+
+        Total = Huber loss of Q_online(s, a) against the (Double) DQN n-step target
+        + aux_weight * MSE of the aux head's prediction of `batch.aux`.
+        """
         fmt, bf16 = self._memory_format, self.config.bf16_autocast
         obs_u8, next_u8 = batch.obs, batch.next_obs
         if self.config.augment_shift_px:
@@ -206,9 +238,14 @@ class DQNAgent:
             else:
                 next_value = next_q_target.max(dim=1).values
             target = batch.returns + batch.discounts * next_value
-        q = self.online(obs, bf16)
+        features = self.online.features(obs, bf16)
+        q = self.online.out(features)
         q_taken = q.gather(1, batch.actions[:, None]).squeeze(1)
-        return F.smooth_l1_loss(q_taken, target, beta=self.config.huber_delta), q.detach()
+        loss = F.smooth_l1_loss(q_taken, target, beta=self.config.huber_delta)
+        if self.aux_head is None or batch.aux is None:
+            return loss, q.detach(), None
+        aux_loss = F.mse_loss(self.aux_head(features), batch.aux)
+        return loss + self.config.aux_weight * aux_loss, q.detach(), aux_loss.detach()
 
     def _update_target(self) -> None:
         c = self.config
@@ -231,6 +268,7 @@ class DQNAgent:
         return {
             "online": self.online.state_dict(),
             "target": self.target.state_dict(),
+            **({"aux_head": self.aux_head.state_dict()} if self.aux_head is not None else {}),
             "optimizer": self.optimizer.state_dict(),
             "config": self.config.to_dict(),
             "n_actions": self.n_actions,
@@ -261,6 +299,8 @@ class DQNAgent:
             )
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
+        if self.aux_head is not None:
+            self.aux_head.load_state_dict(state["aux_head"])
         self.optimizer.load_state_dict(state["optimizer"])
         counters = state["counters"]
         self.env_steps, self.updates, self.episodes = (counters["env_steps"], counters["updates"],

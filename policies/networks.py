@@ -38,11 +38,20 @@ class QNetwork(nn.Module):
         self.hidden = nn.Sequential(nn.Flatten(), nn.Linear(trunk_features, hidden), nn.ReLU())
         self.out = nn.Linear(hidden, n_actions)  # linear: Q-values may be negative (module docstring)
 
-    def forward(self, obs: torch.Tensor, bf16_autocast: bool = False) -> torch.Tensor:
-        """Q-values `(B, n_actions)` float32 for a batch of uint8 (or float 0..255) observations."""
+    @property
+    def feature_size(self) -> int:
+        """Width of the hidden layer's output (what the Q head and auxiliary heads read)."""
+        return self.out.in_features
+
+    def features(self, obs: torch.Tensor, bf16_autocast: bool = False) -> torch.Tensor:
+        """Hidden-layer features `(B, feature_size)` float32 of a batch of uint8 (or 0..255) observations."""
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16_autocast):
             features = self.hidden(self.trunk(obs.float() * PIXEL_SCALE))
-        return self.out(features.float())
+        return features.float()
+
+    def forward(self, obs: torch.Tensor, bf16_autocast: bool = False) -> torch.Tensor:
+        """Q-values `(B, n_actions)` float32 for a batch of uint8 (or float 0..255) observations."""
+        return self.out(self.features(obs, bf16_autocast))
 
 
 def _drl1(n_actions: int) -> QNetwork:

@@ -16,7 +16,11 @@ n-step targets: with m = min(n, steps to the episode's end), `returns = sum_k ga
 *terminated* inside the window (then 0). A truncated episode (step limit) bootstraps from its
 final observation.
 
-Memory: one frame (84*84 = 7056 B) plus 21 B of per-slot fields, and one extra frame per episode
+Auxiliary targets (`aux_dim > 0`): each slot can also hold a float32 vector describing the state
+at that frame (e.g. the target's offset from the tool, known in simulation); a sampled batch
+carries the one of its observation's newest frame (`Batch.aux`), for auxiliary losses.
+
+Memory: one frame (84*84 = 7056 B) plus 21 B of per-slot fields (and 4 B per aux value), and one extra frame per episode
 for its first observation: ~7.1 kB per transition against 56.4 kB for storing `obs` and
 `next_obs` stacks naively (see `memory_report`).
 """
@@ -43,7 +47,7 @@ class Batch:
 
     obs, next_obs: uint8 (B, 4, 84, 84); actions: int64 (B,); returns: float32 (B,) n-step
     discounted reward sums; discounts: float32 (B,) = gamma^m * (1 - terminated), the factor of
-    the bootstrapped value of next_obs.
+    the bootstrapped value of next_obs; aux: float32 (B, aux_dim) at obs, or None (aux_dim 0).
     """
 
     obs: torch.Tensor
@@ -51,6 +55,7 @@ class Batch:
     returns: torch.Tensor
     next_obs: torch.Tensor
     discounts: torch.Tensor
+    aux: torch.Tensor | None = None
 
 
 _SLOT_FIELDS: dict[str, type] = {
@@ -66,13 +71,17 @@ class ReplayBuffer:
     capacity: frame slots in all (split evenly over `num_envs` streams); a stream holds about
     `capacity / num_envs * L / (L + 1)` transitions for episodes of L steps.
     n_step >= 1, 0 < gamma <= 1. `rng`: a seeded numpy Generator (or an int seed) for sampling.
+    aux_dim: length of the per-frame auxiliary vector (0: none).
     Raises ConfigError for bad settings.
     """
 
     def __init__(self, capacity: int, *, n_step: int = 1, gamma: float = 0.99, num_envs: int = 1,
-                 rng: np.random.Generator | int = 0, spec: ObservationSpec = OBSERVATION_SPEC) -> None:
+                 rng: np.random.Generator | int = 0, spec: ObservationSpec = OBSERVATION_SPEC,
+                 aux_dim: int = 0) -> None:
         if num_envs < 1:
             raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
+        if aux_dim < 0:
+            raise ConfigError(f"aux_dim must be >= 0, got {aux_dim}")
         slots = capacity // num_envs
         if slots < spec.frames + n_step + 1:
             raise ConfigError(
@@ -90,6 +99,8 @@ class ReplayBuffer:
         self.slots = slots
         self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         self.frames = np.zeros((num_envs, slots, *spec.frame_shape), dtype=np.uint8)
+        self.aux_dim = aux_dim
+        self.aux = np.zeros((num_envs, slots, aux_dim), dtype=np.float32)
         self._slot = {name: np.zeros((num_envs, slots), dtype=dtype) for name, dtype in _SLOT_FIELDS.items()}
         self._slot["stamp"].fill(-1)
         self._cursor = np.zeros(num_envs, dtype=np.int64)  # next slot to write
@@ -110,12 +121,15 @@ class ReplayBuffer:
     # -- writing -------------------------------------------------------------------------------
 
     def add(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray,
-            terminated: bool, truncated: bool, env_index: int = 0) -> None:
+            terminated: bool, truncated: bool, env_index: int = 0,
+            aux_obs: np.ndarray | None = None, aux_next: np.ndarray | None = None) -> None:
         """Store one transition of stream `env_index`; only the newest frame of each stack is kept.
 
         `obs` must continue the stream: the first observation of an episode is its first frame
         repeated (FrameStack.reset), later ones end with the previous `next_obs`'s newest frame.
-        Raises ReplayError otherwise, or for a bad env_index, action or observation.
+        With aux_dim > 0, `aux_obs`/`aux_next` are the auxiliary vectors at obs and next_obs
+        (`aux_obs` is stored only at an episode's first step).
+        Raises ReplayError otherwise, or for a bad env_index, action, observation or aux vector.
         """
         if not 0 <= env_index < self.num_envs:
             raise ReplayError(f"env_index {env_index} out of range 0..{self.num_envs - 1}")
@@ -123,6 +137,7 @@ class ReplayBuffer:
             raise ReplayError(f"action {action} must be a non-negative action index")
         obs = check_observation_batch(obs, self.spec)[0]
         next_obs = check_observation_batch(next_obs, self.spec)[0]
+        aux_obs, aux_next = self._checked_aux(aux_obs), self._checked_aux(aux_next)
         e = env_index
         if not self._in_episode[e]:
             if not (obs == obs[-1]).all():
@@ -130,7 +145,7 @@ class ReplayBuffer:
                     "an episode's first observation must be its first frame repeated (FrameStack.reset); "
                     "if this env's previous episode was cut short, call end_episode(env_index) first"
                 )
-            self._write_frame(e, obs[-1], pos=0)
+            self._write_frame(e, obs[-1], pos=0, aux=aux_obs)
             self._in_episode[e] = True
         prev = (self._cursor[e] - 1) % self.slots
         if not np.array_equal(self.frames[e, prev], obs[-1]):
@@ -145,9 +160,20 @@ class ReplayBuffer:
         slot["terminated"][e, prev] = terminated
         slot["truncated"][e, prev] = truncated
         self._stored += 1
-        self._write_frame(e, next_obs[-1], pos=int(slot["pos"][e, prev]) + 1)
+        self._write_frame(e, next_obs[-1], pos=int(slot["pos"][e, prev]) + 1, aux=aux_next)
         if terminated or truncated:
             self._in_episode[e] = False
+
+    def _checked_aux(self, aux: np.ndarray | None) -> np.ndarray | None:
+        """`aux` as float32 (aux_dim,); None when the buffer keeps no aux. Raises ReplayError."""
+        if not self.aux_dim:
+            return None
+        if aux is None:
+            raise ReplayError(f"this buffer keeps aux vectors of {self.aux_dim} values: pass aux_obs and aux_next")
+        vector = np.asarray(aux, dtype=np.float32).reshape(-1)
+        if vector.shape != (self.aux_dim,) or not np.isfinite(vector).all():
+            raise ReplayError(f"aux vector must be {self.aux_dim} finite values, got {aux!r}")
+        return vector
 
     def end_episode(self, env_index: int = 0) -> None:
         """Close stream `env_index`'s episode without a terminal step (e.g. an env reset early).
@@ -156,12 +182,14 @@ class ReplayBuffer:
         """
         self._in_episode[env_index] = False
 
-    def _write_frame(self, e: int, frame: np.ndarray, pos: int) -> None:
+    def _write_frame(self, e: int, frame: np.ndarray, pos: int, aux: np.ndarray | None = None) -> None:
         c = self._cursor[e]
         slot = self._slot
         if slot["has_next"][e, c]:
             self._stored -= 1
         self.frames[e, c] = frame
+        if aux is not None:
+            self.aux[e, c] = aux
         slot["stamp"][e, c] = self._count[e]
         slot["pos"][e, c] = pos
         slot["has_next"][e, c] = False
@@ -256,6 +284,7 @@ class ReplayBuffer:
             returns=torch.from_numpy(returns.astype(np.float32)),
             next_obs=torch.from_numpy(self.frames[e2, next_slots]),
             discounts=torch.from_numpy(discounts.astype(np.float32)),
+            aux=torch.from_numpy(self.aux[env, idx]) if self.aux_dim else None,
         )
 
     # -- memory and persistence ---------------------------------------------------------------
@@ -263,12 +292,12 @@ class ReplayBuffer:
     def memory_report(self, episode_steps: int = 75) -> dict[str, float]:
         """Bytes per transition here vs naive `obs`+`next_obs` stacks, for episodes of `episode_steps`."""
         fields_bytes = sum(np.dtype(t).itemsize for t in _SLOT_FIELDS.values())
-        per_slot = int(np.prod(self.spec.frame_shape)) + fields_bytes
+        per_slot = int(np.prod(self.spec.frame_shape)) + fields_bytes + 4 * self.aux_dim
         here = per_slot * (episode_steps + 1) / episode_steps
         # naive: obs + next_obs stacks, int64 action, float32 reward, two bool flags
         naive = 2 * int(np.prod(self.spec.shape)) + 8 + 4 + 2
         return {"bytes_per_transition": here, "naive_bytes_per_transition": float(naive),
-                "ratio": naive / here, "allocated_bytes": float(self.frames.nbytes + sum(
+                "ratio": naive / here, "allocated_bytes": float(self.frames.nbytes + self.aux.nbytes + sum(
                     a.nbytes for a in self._slot.values()))}
 
     def state_dict(self) -> dict[str, Any]:
@@ -276,9 +305,11 @@ class ReplayBuffer:
         used = int(min(self._count.max(), self.slots))
         state: dict[str, Any] = {f"slot_{k}": v[:, :used] for k, v in self._slot.items()}
         state["frames"] = self.frames[:, :used]
+        state["aux"] = self.aux[:, :used]
         state.update(cursor=self._cursor, count=self._count, in_episode=self._in_episode)
         settings = {"capacity": self.capacity, "n_step": self.n_step, "gamma": self.gamma,
                     "num_envs": self.num_envs, "spec": self.spec.to_dict(), "stored": self._stored,
+                    "aux_dim": self.aux_dim,
                     "rng": self.rng.bit_generator.state}
         state["settings"] = np.array(json.dumps(settings))
         return state
@@ -289,10 +320,13 @@ class ReplayBuffer:
         try:
             settings = json.loads(str(state["settings"]))
             buffer = cls(settings["capacity"], n_step=settings["n_step"], gamma=settings["gamma"],
-                         num_envs=settings["num_envs"], spec=ObservationSpec(**settings["spec"]))
+                         num_envs=settings["num_envs"], spec=ObservationSpec(**settings["spec"]),
+                         aux_dim=settings.get("aux_dim", 0))
             buffer.rng.bit_generator.state = settings["rng"]
             used = state["frames"].shape[1]
             buffer.frames[:, :used] = state["frames"]
+            if buffer.aux_dim:
+                buffer.aux[:, :used] = state["aux"]
             for name in _SLOT_FIELDS:
                 buffer._slot[name][:, :used] = state[f"slot_{name}"]
             buffer._cursor[:] = state["cursor"]

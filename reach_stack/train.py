@@ -49,6 +49,13 @@ EPOCH_FIELDS = ["step", "epoch", "episodes", "avg_reward_per_step", "avg_episode
 EVAL_FIELDS = ["step", "wall_s", "train_wall_s", "success_rate", "final_distance_cm_mean",
                "final_distance_cm_median", "final_distance_cm_p90", "mean_return", "mean_episode_length"]
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never share seeds with training episodes
+AUX_DIM = 3
+AUX_SCALE_M = 0.1  # auxiliary targets in decimetres: offsets of up to ~1 m stay O(1) for the MSE
+
+
+def aux_target(info: dict[str, Any]) -> np.ndarray:
+    """The auxiliary regression target of a frame: the target's offset from the tool [dm], (3,)."""
+    return (np.asarray(info["target_m"]) - np.asarray(info["ee_position_m"])) / AUX_SCALE_M
 
 
 @dataclass(frozen=True)
@@ -145,7 +152,8 @@ class Trainer:
         self.env = make_env(config, self.description)
         self.eval_env = make_env(config, self.description)
         # int(): gymnasium gives a numpy int, which torch.load(weights_only=True) refuses in the training state
-        self.agent = DQNAgent(agent_config, int(self.env.action_space.n), seed=config.seed)
+        self.agent = DQNAgent(agent_config, int(self.env.action_space.n), seed=config.seed,
+                              aux_dim=AUX_DIM if agent_config.aux_weight > 0 else 0)
         self.metrics = CsvLog(self.run.path / "metrics.csv", EPOCH_FIELDS)
         self.evals = CsvLog(self.run.path / "eval.csv", EVAL_FIELDS)
         self.best_success = -1.0
@@ -203,7 +211,9 @@ class Trainer:
         wall_before_s, train_wall_before_s = self.wall_offset_s, self.train_wall_offset_s
         start = time.perf_counter()
         eval_time = 0.0
-        obs, _ = self.env.reset(seed=cfg.seed + agent.episodes)
+        obs, info = self.env.reset(seed=cfg.seed + agent.episodes)
+        with_aux = agent.aux_dim > 0
+        aux = aux_target(info) if with_aux else None
         epoch = _EpochStats()
         last_eval: dict[str, Any] = {}
         reached_at: int | None = None
@@ -215,12 +225,15 @@ class Trainer:
             while agent.env_steps < cfg.steps:
                 action = agent.act(obs, agent.env_steps)
                 next_obs, reward, terminated, truncated, info = self.env.step(action)
-                stats = agent.observe(obs, action, reward, next_obs, terminated, truncated)
+                aux_next = aux_target(info) if with_aux else None
+                stats = agent.observe(obs, action, reward, next_obs, terminated, truncated,
+                                      aux_obs=aux, aux_next=aux_next)
                 epoch.add(reward, stats)
-                obs = next_obs
+                obs, aux = next_obs, aux_next
                 if terminated or truncated:
                     epoch.end_episode(info)
-                    obs, _ = self.env.reset(seed=cfg.seed + agent.episodes)
+                    obs, info = self.env.reset(seed=cfg.seed + agent.episodes)
+                    aux = aux_target(info) if with_aux else None
                 bar.update(1)
                 step = agent.env_steps
                 wall = wall_before_s + time.perf_counter() - start

@@ -209,7 +209,7 @@ def test_bf16_autocast_gradients_agree_with_float32() -> None:
     for bf16 in (False, True):
         agent = DQNAgent(dataclasses.replace(TINY, bf16_autocast=bf16, batch_size=16), 6, seed=5)
         fill(agent, 60)
-        loss, _ = agent._loss(agent.replay.sample(16))
+        loss, _, _ = agent._loss(agent.replay.sample(16))
         loss.backward()
         grads.append(torch.cat([p.grad.flatten() for p in agent.online.parameters()]))
     cosine = F.cosine_similarity(grads[0], grads[1], dim=0).item()

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import time
 
 from reach_stack.benchmarks.train import TASKS
@@ -32,6 +33,8 @@ def run(args: argparse.Namespace) -> int:
     from reach_stack.train import EVAL_SEED_OFFSET, TrainConfig, make_env
 
     torch.set_num_threads(args.threads)
+    # exploration presses against the joint limits all the time; the trainer silences these clamps too
+    logging.getLogger("hal.arm").setLevel(logging.ERROR)
     task = TASKS[args.task]
     cfg = TrainConfig(robot=args.robot, targets=task["targets"], seed=args.seed)
     env, eval_env = make_env(cfg), make_env(cfg)
