@@ -116,3 +116,30 @@ def test_the_aux_head_learns_its_target_and_stays_out_of_the_policy_weights() ->
 def test_the_trainers_aux_target_is_the_target_offset_from_the_tool_in_decimetres() -> None:
     info = {"target_m": np.array([0.5, 0.1, 0.3]), "ee_position_m": np.array([0.4, 0.2, 0.3])}
     np.testing.assert_allclose(aux_target(info), np.array([0.1, -0.1, 0.0]) / AUX_SCALE_M)
+
+
+def test_a_run_with_the_aux_loss_stores_offsets_resumes_and_ships_pixel_only_weights(tiny_training, tmp_path):
+    from policies.checkpoint import load_checkpoint, load_replay
+    from policies.networks import get_network
+    from reach_stack.train import Trainer
+
+    out = tmp_path / "run"
+    agent = {**tiny_training.agent, "aux_weight": 1.0}
+    trainer = Trainer(tiny_training.config(steps=150), out, agent_overrides=agent, progress=False)
+    try:
+        trainer.run_training()
+        replay = trainer.agent.replay
+        # every stored frame's aux is the scene's offset: never zero for a fixed target away from home
+        stored = replay.aux[0, :min(int(replay._count[0]), replay.slots)]
+        assert np.all(np.linalg.norm(stored, axis=1) > 0)
+    finally:
+        trainer.close()
+    assert load_replay(out / "state" / "replay.npz").aux_dim == 3
+    resumed = Trainer(tiny_training.config(steps=300), out, resume=True, progress=False)
+    try:
+        assert resumed.run_training().env_steps == 300
+    finally:
+        resumed.close()
+    checkpoint = load_checkpoint(out / "checkpoints" / "latest.pt")
+    # the shipped weights load into the plain network: deploy and eval need no aux head
+    get_network(checkpoint.metadata.network, checkpoint.metadata.n_actions).load_state_dict(checkpoint.weights)
