@@ -13,7 +13,7 @@ target_m, success and the applied (clamped) joint delta.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -146,6 +146,15 @@ class ReachEnv(gym.Env):
     def observe(self) -> np.ndarray:
         """Read the camera and push the frame: the next stacked observation. Raises hal CameraError."""
         return self._stack.push(self._frame())
+
+    def set_success_threshold(self, threshold_m: float) -> None:
+        """Change where success starts [m] (a threshold curriculum); the next step uses it.
+
+        Raises ReachError for a threshold that is not positive and finite.
+        """
+        if not np.isfinite(threshold_m) or threshold_m <= 0:
+            raise ReachError(f"success threshold must be a positive distance in metres, got {threshold_m}")
+        self.config = replace(self.config, success_threshold_m=float(threshold_m))
 
     def distance_m(self) -> float:
         """Current end-effector-to-target distance [m] (from the scene)."""

@@ -47,7 +47,10 @@ log = logging.getLogger(__name__)
 EPOCH_FIELDS = ["step", "epoch", "episodes", "avg_reward_per_step", "avg_episode_return", "success_rate",
                 "final_distance_cm", "epsilon", "loss", "q_mean", "updates", "wall_s", "steps_per_s"]
 EVAL_FIELDS = ["step", "wall_s", "train_wall_s", "success_rate", "final_distance_cm_mean",
-               "final_distance_cm_median", "final_distance_cm_p90", "mean_return", "mean_episode_length"]
+               "final_distance_cm_median", "final_distance_cm_p90", "mean_return", "mean_episode_length",
+               "success_threshold_cm"]
+CURRICULUM_PROMOTE = 0.8  # an epoch with this training success rate tightens the threshold ...
+CURRICULUM_FACTOR = 0.8  # ... by this factor, down to TrainConfig.success_threshold_final_m
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never share seeds with training episodes
 AUX_DIM = 3
 AUX_SCALE_M = 0.1  # auxiliary targets in decimetres: offsets of up to ~1 m stay O(1) for the MSE
@@ -70,6 +73,7 @@ class TrainConfig:
     reward: str = "distance"
     success_bonus: float = 0.0
     success_threshold_m: float = 0.02
+    success_threshold_final_m: float | None = None  # set: a threshold curriculum from success_threshold_m to this
     terminate_on_success: bool = True
     steps: int = 30_000
     seed: int = 0
@@ -90,6 +94,18 @@ class TrainConfig:
             raise ReachError(f"link scale must be positive, got {self.link_scale}")
         if self.stop_at_success is not None and not 0 < self.stop_at_success <= 1:
             raise ReachError(f"stop_at_success is a success rate in (0, 1], got {self.stop_at_success}")
+        final = self.success_threshold_final_m
+        if final is not None and not 0 < final <= self.success_threshold_m:
+            raise ReachError(f"the curriculum's final success threshold must be in (0, {self.success_threshold_m}] m, "
+                             f"got {final}")
+
+    def next_threshold_m(self, current_m: float, epoch_success_rate: float) -> float:
+        """The success threshold [m] after an epoch: tightened by CURRICULUM_FACTOR (not below the final
+        one) when the epoch's training success rate reached CURRICULUM_PROMOTE, else unchanged."""
+        final = self.success_threshold_final_m
+        if final is None or not epoch_success_rate >= CURRICULUM_PROMOTE:  # NaN: no episode ended
+            return current_m
+        return max(final, current_m * CURRICULUM_FACTOR)
 
     @property
     def resolved_action_set(self) -> str:
@@ -157,6 +173,7 @@ class Trainer:
         self.metrics = CsvLog(self.run.path / "metrics.csv", EPOCH_FIELDS)
         self.evals = CsvLog(self.run.path / "eval.csv", EVAL_FIELDS)
         self.best_success = -1.0
+        self.threshold_m = config.success_threshold_m  # the curriculum's current success threshold
         self.wall_offset_s = 0.0
         self.train_wall_offset_s = 0.0
         if resume:
@@ -174,7 +191,8 @@ class Trainer:
             n_actions=int(self.env.action_space.n), network=self.agent_config.network,
             preset=self.config.preset, link_scale=self.config.link_scale, env_steps=self.agent.env_steps,
             extra={"targets": self.config.targets, "reward": self.config.reward, "seed": self.config.seed,
-                   "best_success": self.best_success, "wall_s": self.wall_offset_s,
+                   "best_success": self.best_success, "success_threshold_m": self.threshold_m,
+                   "wall_s": self.wall_offset_s,
                    "train_wall_s": self.train_wall_offset_s},
         )
 
@@ -187,6 +205,7 @@ class Trainer:
         meta = load_training_state(self.run.training_state, self.agent,
                                    expect={"robot": self.config.robot, "network": self.agent_config.network})
         self.best_success = float(meta.extra.get("best_success", -1.0))
+        self._set_threshold(float(meta.extra.get("success_threshold_m", self.config.success_threshold_m)))
         self.wall_offset_s = float(meta.extra.get("wall_s", 0.0))
         self.train_wall_offset_s = float(meta.extra.get("train_wall_s", 0.0))
         self.metrics.truncate_after(self.agent.env_steps)
@@ -240,6 +259,11 @@ class Trainer:
                 if step % cfg.epoch_steps == 0:
                     row = epoch.row(step, cfg.epoch_steps, agent.epsilon(step), agent.updates, wall)
                     self.metrics.append(row)
+                    tightened = cfg.next_threshold_m(self.threshold_m, row["success_rate"])
+                    if tightened < self.threshold_m:
+                        self._set_threshold(tightened)
+                        self.best_success = -1.0  # "best" is judged at the tightest threshold reached
+                        bar.write(f"step {step}: success threshold tightened to {100 * tightened:.2f} cm")
                     self._tb_scalars(row, step)
                     bar.set_postfix(reward=f"{row['avg_episode_return']:.2f}",
                                     success=f"{row['success_rate']:.0%}", eps=f"{row['epsilon']:.2f}")
@@ -286,13 +310,19 @@ class Trainer:
     def _evaluate(self, step: int, wall_s: float, train_wall_s: float) -> dict[str, Any]:
         result = evaluate(self.greedy_policy, self.eval_env, self.config.eval_episodes,
                           seed=self.config.seed + EVAL_SEED_OFFSET)
-        summary = result.summary()
+        summary = {**result.summary(), "success_threshold_cm": round(100 * self.threshold_m, 3)}
         self.evals.append({"step": step, "wall_s": round(wall_s, 2), "train_wall_s": round(train_wall_s, 2),
                            **summary})
         if summary["success_rate"] > self.best_success:
             self.best_success = summary["success_rate"]
             save_checkpoint(self.run.best_checkpoint, self.agent.online.state_dict(), self._metadata())
         return summary
+
+    def _set_threshold(self, threshold_m: float) -> None:
+        """Use `threshold_m` [m] as the success threshold of both envs (the curriculum's current one)."""
+        self.threshold_m = threshold_m
+        for env in (self.env, self.eval_env):
+            env.set_success_threshold(threshold_m)
 
     def greedy_policy(self, obs: np.ndarray) -> int:
         """The current greedy action for one observation."""

@@ -17,7 +17,10 @@ def run(args: argparse.Namespace) -> int:
                          action_set=args.action_set, reward=args.reward, steps=args.steps, seed=args.seed,
                          link_scale=args.link_scale, eval_every_steps=args.eval_every,
                          eval_episodes=args.eval_episodes, checkpoint_every_steps=args.checkpoint_every,
-                         stop_at_success=args.stop_at_success, success_bonus=args.success_bonus)
+                         stop_at_success=args.stop_at_success, success_bonus=args.success_bonus,
+                         success_threshold_m=args.success_threshold_cm / 100,
+                         success_threshold_final_m=None if args.threshold_curriculum_cm is None
+                         else args.threshold_curriculum_cm / 100)
     _validate_names(config)
     out = Path(args.out or f"runs/{args.robot}-{args.targets}-{args.arch}-{args.preset}-s{args.seed}")
     overrides = parse_agent_overrides(args.set)
@@ -117,6 +120,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--stop-at-success", type=fraction, default=None,
                         help="stop once greedy evaluation success reaches this fraction (e.g. 1.0)")
     parser.add_argument("--success-bonus", type=float, default=0.0, help="reward added on success (default 0)")
+    parser.add_argument("--success-threshold-cm", type=positive_float, default=2.0,
+                        help="an episode succeeds (and ends) within this distance [cm] (default 2)")
+    parser.add_argument("--threshold-curriculum-cm", type=positive_float, default=None, metavar="CM",
+                        help="tighten the success threshold by x0.8 after each epoch with >= 80%% training "
+                             "success, down to CM (e.g. 0.5 for sub-centimetre finishes with the fine set)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override an agent hyper-parameter of the preset, e.g. --set train_freq=8 (repeatable)")
     parser.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: the preset's)")
