@@ -39,6 +39,10 @@ log = logging.getLogger(__name__)
 _PLAN_SLACK_RAD = 1e-9
 # Relative margin that keeps a sanitised start state strictly inside ruckig's feasible region.
 _BOUNDARY_MARGIN = 1e-9
+# ruckig 0.19 throws on inputs exactly on a profile boundary, e.g. a rest-to-rest move of exactly
+# 2 amax^3 / jmax^2 (rv6sl J1: 20 degrees, reached by four 5-degree policy steps). A retry with the
+# jerk limit lowered by this relative amount plans normally and stays within the limits.
+_JERK_NUDGE = 1e-9
 
 
 @dataclass(frozen=True)
@@ -242,25 +246,35 @@ class JointSmoother:
             raise InvalidCommandError(f"{what} has NaN/inf at joints {np.flatnonzero(~np.isfinite(x)).tolist()}")
         return x
 
+    def _jerk_limits(self) -> tuple[list[float], list[float]]:
+        """The jerk limits to try, in order: the configured ones, then nudged below them (_JERK_NUDGE)."""
+        return self.max_jerk.tolist(), (self.max_jerk * (1.0 - _JERK_NUDGE)).tolist()
+
     def _update(self) -> Result:
-        """One ruckig update; a numerically degenerate plan is retried without time synchronisation."""
+        """One ruckig update; a numerically degenerate plan is retried with a nudged jerk limit, then
+        without time synchronisation."""
         for synchronization in (self._inp.synchronization, Synchronization.No):
-            self._inp.synchronization = synchronization
-            try:
-                result = self._otg.update(self._inp, self._out)
-            except RuckigError:
-                continue
-            if result in (Result.Working, Result.Finished):
-                return result
+            for jerk in self._jerk_limits():
+                self._inp.synchronization = synchronization
+                self._inp.max_jerk = jerk
+                try:
+                    result = self._otg.update(self._inp, self._out)
+                except RuckigError:
+                    continue
+                if result in (Result.Working, Result.Finished):
+                    return result
         raise HalError(f"ruckig could not plan the motion from this state; input: {self._inp}")
 
     def _plan_stays_inside(self) -> tuple[bool, Trajectory | None]:
         """Plan from the current input; (whether its positions stay inside the limits, the plan or None)."""
-        traj = Trajectory(self.n_joints)
-        try:
-            result = self._otg.calculate(self._inp, traj)
-        except RuckigError:
-            return False, None
+        traj, result = Trajectory(self.n_joints), None
+        for jerk in self._jerk_limits():
+            self._inp.max_jerk = jerk
+            try:
+                result = self._otg.calculate(self._inp, traj)
+            except RuckigError:
+                continue
+            break
         if result not in (Result.Working, Result.Finished):
             return False, None
         lo = np.array([e.min for e in traj.position_extrema])

@@ -193,3 +193,22 @@ def test_set_goal_refuses_non_finite_or_misshapen_goals(bad):
     with pytest.raises(InvalidCommandError):
         sm.set_goal(np.array(bad))
     assert sm.done
+
+
+def test_a_move_exactly_on_a_ruckig_profile_boundary_still_reaches_its_goal() -> None:
+    # rv6sl J1 at 20 deg (four 5-degree steps, summed in floating point) back to home: the distance is
+    # exactly 2 amax^3 / jmax^2, where ruckig 0.19 throws; this faulted the mock CAN arm mid-experiment
+    from robots.catalogue import get_robot
+
+    desc = get_robot("rv6sl")
+    smoother = JointSmoother(1 / 250, desc.max_velocity, desc.max_acceleration, desc.max_jerk, desc.lower, desc.upper)
+    start = desc.home.copy()
+    start[:3] = [0.3490658503988661, 0.3316125578789222, 1.850049007113989]
+    smoother.reset(start)
+    smoother.set_goal(desc.home)
+    for _ in range(1000):
+        setpoint = smoother.step()
+        assert np.all(np.abs(setpoint.acceleration) <= desc.max_acceleration * (1 + 1e-6))
+        if smoother.done:
+            break
+    np.testing.assert_allclose(setpoint.position, desc.home, atol=1e-9)
