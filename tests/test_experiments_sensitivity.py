@@ -129,3 +129,35 @@ def test_report_refuses_results_of_mixed_code_versions(quick_sweep, tmp_path, ca
     err = capsys.readouterr().err
     assert "0.0.1-old" in err and "--rerun" in err
 
+
+
+def _rows(counts: list[int]) -> dict:
+    from reach_stack.experiments.tables import mean_std
+
+    return {"rows": [{"robot": "puma560", "level": 1.0 + 0.05 * i, "ik_fk_cm": 1.0 + i,
+                      "drl": {"distance/paper": mean_std([0.5 + 0.1 * k for k in range(n)])}}
+                     for i, n in enumerate(counts)]}
+
+
+def test_a_table_with_unequal_seed_counts_says_each_cells_n(tmp_path) -> None:
+    from reach_stack.experiments.tables import sensitivity_section
+
+    text = sensitivity_section(_rows([3, 1]), tmp_path, "cmd")
+    assert "(n=3)" in text and "(n=1)" in text and "seeds per cell differ" in text
+
+
+def test_a_table_with_equal_seed_counts_says_it_once(tmp_path) -> None:
+    from reach_stack.experiments.tables import sensitivity_section
+
+    text = sensitivity_section(_rows([3, 3]), tmp_path, "cmd")
+    assert "3 seeds per cell" in text and "(n=" not in text
+
+
+def test_the_sweep_runs_every_kinematics_job_first_and_the_drl_jobs_seed_by_seed() -> None:
+    from reach_stack.experiments.grid import SweepOptions
+    from reach_stack.experiments.sensitivity import stages
+
+    kinematics, drl = stages(SweepOptions(robots=("puma560",), seeds=3, quick=True))
+    assert [job.name.split("/")[-1] for job in kinematics] == ["kinematics"] * 5
+    seeds = [job.params["seed"] for job in drl]
+    assert seeds == sorted(seeds) and len(drl) == 3 * 5 * 4

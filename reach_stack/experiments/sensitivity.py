@@ -159,22 +159,21 @@ def drl_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[s
 
 
 def stages(options: SweepOptions) -> list[list[Job]]:
-    """Kinematic jobs (cheap, deterministic) and the DRL grid robot x level x reward x action set x seed."""
+    """Stage 1: the kinematic jobs (cheap, deterministic), so that a sweep stopped part-way still
+    reports every level's IK/FK, calibration and floors; stage 2: the DRL grid
+    robot x level x reward x action set x seed."""
     budget = QUICK_BUDGET if options.quick else FULL_BUDGET
     levels = options.levels or LEVELS
-    jobs = []
-    for robot in options.robots:
-        for level in levels:
-            cell = f"{robot}/x{level:.2f}"
-            jobs.append(Job(f"{cell}/kinematics", kinematics_job,
-                            {"robot": robot, "level": level, "seeds": options.seeds}))
-            for reward in REWARDS:
-                for action_set in ACTION_SETS:
-                    for seed in range(options.seeds):
-                        jobs.append(Job(f"{cell}/drl-{reward}-{action_set}/s{seed}", drl_job,
-                                        {"robot": robot, "level": level, "reward": reward,
-                                         "action_set": action_set, "seed": seed, "budget": budget.to_dict()}))
-    return [jobs]
+    kinematics = [Job(f"{robot}/x{level:.2f}/kinematics", kinematics_job,
+                      {"robot": robot, "level": level, "seeds": options.seeds})
+                  for robot in options.robots for level in levels]
+    # seed-major: a sweep stopped part-way has the same number of seeds in (nearly) every cell
+    drl = [Job(f"{robot}/x{level:.2f}/drl-{reward}-{action_set}/s{seed}", drl_job,
+               {"robot": robot, "level": level, "reward": reward, "action_set": action_set, "seed": seed,
+                "budget": budget.to_dict()})
+           for seed in range(options.seeds) for robot in options.robots for level in levels
+           for reward in REWARDS for action_set in ACTION_SETS]
+    return [kinematics, drl]
 
 
 def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:

@@ -19,15 +19,25 @@ def mean_std(values: Sequence[float]) -> dict[str, float | int]:
     return {"mean": float(a.mean()), "std": float(a.std()), "n": int(a.size)}
 
 
-def fmt(stat: dict[str, Any] | float | None, digits: int = 2) -> str:
-    """'m ± s' of a mean_std dict (just 'm' for one value), a plain number, or '-' for None."""
+def fmt(stat: dict[str, Any] | float | None, digits: int = 2, show_n: bool = False) -> str:
+    """'m ± s' of a mean_std dict (just 'm' for one value; ' (n=k)' added with show_n), a plain
+    number, or '-' for None."""
     if stat is None:
         return "-"
     if isinstance(stat, dict):
-        if stat["n"] > 1:
-            return f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
-        return f"{stat['mean']:.{digits}f}"
+        text = f"{stat['mean']:.{digits}f}" + (f" ± {stat['std']:.{digits}f}" if stat["n"] > 1 else "")
+        return text + (f" (n={stat['n']})" if show_n else "")
     return f"{stat:.{digits}f}"
+
+
+def seeds_note(counts: set[int]) -> tuple[str, bool]:
+    """How many seeds the DRL cells hold, and whether the cells must say it (counts differ)."""
+    if not counts:
+        return "no DRL cells yet", False
+    if len(counts) == 1:
+        n = next(iter(counts))
+        return f"{n} seed{'s' if n != 1 else ''} per cell", False
+    return "seeds per cell differ (a sweep still running or partly done): each cell says its n", True
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
@@ -63,6 +73,7 @@ def sensitivity_section(summary: dict[str, Any], figures: Path, command: str) ->
     for robot in robots:
         rows = [r for r in summary["rows"] if r["robot"] == robot]
         variants = sorted({key for r in rows for key in r["drl"]})
+        seeds, show_n = seeds_note({r["drl"][v]["n"] for r in rows for v in r["drl"]})
         header = ["link scale", "IK/FK (cm)", "paper IK/FK", "calibrated IK/FK", "identified scale",
                   "floor paper set", "floor fine set", "DP optimum paper set: distance / sign reward",
                   *[f"DRL {v}" for v in variants], "paper DRL"]
@@ -74,9 +85,9 @@ def sensitivity_section(summary: dict[str, Any], figures: Path, command: str) ->
                          fmt(r.get("calibrated_ik_fk_cm"), 3), fmt(r.get("identified_scale"), 4),
                          fmt(r.get("floor_paper_cm")), fmt(r.get("floor_fine_cm")),
                          f"{fmt(dp.get('distance'))} / {fmt(dp.get('paper'))}",
-                         *[fmt(r["drl"].get(v)) for v in variants], fmt(paper.get("drl"))])
+                         *[fmt(r["drl"].get(v), show_n=show_n) for v in variants], fmt(paper.get("drl"))])
         path = _plot_sensitivity(rows, variants, figures / f"sensitivity_{robot}.png", robot)
-        parts.append(f"### {robot}\n\nFinal Euclidean error in cm (DRL: mean ± std over seeds; "
+        parts.append(f"### {robot}\n\nFinal Euclidean error in cm (DRL: mean ± std over seeds, {seeds}; "
                      "variants are reward/action set).\n\n" + markdown_table(header, body) + "\n\n"
                      + sensitivity_goals(rows) + "\n"
                      + figure_block(path, f"Final error vs link scale, {robot}", command))
