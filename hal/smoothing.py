@@ -246,15 +246,23 @@ class JointSmoother:
             raise InvalidCommandError(f"{what} has NaN/inf at joints {np.flatnonzero(~np.isfinite(x)).tolist()}")
         return x
 
-    def _jerk_limits(self) -> tuple[list[float], list[float]]:
-        """The jerk limits to try, in order: the configured ones, then nudged below them (_JERK_NUDGE)."""
-        return self.max_jerk.tolist(), (self.max_jerk * (1.0 - _JERK_NUDGE)).tolist()
+    def _jerk_limits(self, current_first: bool) -> tuple[list[float], list[float]]:
+        """The jerk limits to try: the configured ones and those nudged below them (_JERK_NUDGE).
+
+        current_first: the ones ruckig's input holds now first. `_update` keeps the limit the plan
+        was made with: switching would make ruckig re-plan silently mid-move, bypassing the
+        position-limit check of `_choose_plan`.
+        """
+        configured, nudged = self.max_jerk.tolist(), (self.max_jerk * (1.0 - _JERK_NUDGE)).tolist()
+        if current_first and list(self._inp.max_jerk) == nudged:
+            return nudged, configured
+        return configured, nudged
 
     def _update(self) -> Result:
         """One ruckig update; a numerically degenerate plan is retried with a nudged jerk limit, then
         without time synchronisation."""
         for synchronization in (self._inp.synchronization, Synchronization.No):
-            for jerk in self._jerk_limits():
+            for jerk in self._jerk_limits(current_first=True):
                 self._inp.synchronization = synchronization
                 self._inp.max_jerk = jerk
                 try:
@@ -268,7 +276,7 @@ class JointSmoother:
     def _plan_stays_inside(self) -> tuple[bool, Trajectory | None]:
         """Plan from the current input; (whether its positions stay inside the limits, the plan or None)."""
         traj, result = Trajectory(self.n_joints), None
-        for jerk in self._jerk_limits():
+        for jerk in self._jerk_limits(current_first=False):
             self._inp.max_jerk = jerk
             try:
                 result = self._otg.calculate(self._inp, traj)

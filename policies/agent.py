@@ -242,8 +242,10 @@ class DQNAgent:
         q = self.online.out(features)
         q_taken = q.gather(1, batch.actions[:, None]).squeeze(1)
         loss = F.smooth_l1_loss(q_taken, target, beta=self.config.huber_delta)
-        if self.aux_head is None or batch.aux is None:
+        if self.aux_head is None:
             return loss, q.detach(), None
+        if batch.aux is None:
+            raise PolicyError("the agent has an aux head but its replay buffer keeps no aux vectors")
         aux_loss = F.mse_loss(self.aux_head(features), batch.aux)
         return loss + self.config.aux_weight * aux_loss, q.detach(), aux_loss.detach()
 
@@ -287,7 +289,7 @@ class DQNAgent:
 
     def load_training_state(self, state: dict[str, Any]) -> None:
         """Restore `training_state()` output. Raises PolicyError if it is for another setup."""
-        if state["n_actions"] != self.n_actions or state["config"] != self.config.to_dict():
+        if state["n_actions"] != self.n_actions or _with_defaults(state["config"]) != self.config.to_dict():
             raise PolicyError(
                 "training state is for another agent setup (config or n_actions differ); "
                 "resume with the run's saved config"
@@ -296,6 +298,11 @@ class DQNAgent:
             raise PolicyError(
                 f"the replay buffer has n_step={self.replay.n_step}, gamma={self.replay.gamma} but the config "
                 f"{self.config.n_step}, {self.config.gamma}; delete the replay file or use the run's config"
+            )
+        if self.replay.aux_dim != self.aux_dim:
+            raise PolicyError(
+                f"the replay buffer keeps aux vectors of {self.replay.aux_dim} values but the agent needs "
+                f"{self.aux_dim}; delete the replay file or use the run's config"
             )
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
@@ -318,3 +325,14 @@ class DQNAgent:
         torch.set_rng_state(rng["torch"])
         if "augment" in rng:
             self._aug_gen.set_state(rng["augment"])
+
+
+def _with_defaults(config: dict[str, Any]) -> dict[str, Any]:
+    """A stored AgentConfig dict with fields added since it was saved filled in (older runs resume).
+
+    Raises PolicyError for a field this version does not know.
+    """
+    try:
+        return AgentConfig(**config).to_dict()
+    except TypeError as exc:
+        raise PolicyError(f"training state holds an agent config this version cannot read ({exc})") from exc

@@ -169,7 +169,8 @@ class ReplayBuffer:
         if not self.aux_dim:
             return None
         if aux is None:
-            raise ReplayError(f"this buffer keeps aux vectors of {self.aux_dim} values: pass aux_obs and aux_next")
+            raise ReplayError(f"this buffer keeps aux vectors of {self.aux_dim} values: pass aux_obs and aux_next "
+                              "(aux_obs is stored at an episode's first step)")
         vector = np.asarray(aux, dtype=np.float32).reshape(-1)
         if vector.shape != (self.aux_dim,) or not np.isfinite(vector).all():
             raise ReplayError(f"aux vector must be {self.aux_dim} finite values, got {aux!r}")

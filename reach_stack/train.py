@@ -45,7 +45,7 @@ from robots.description import RobotDescription, scaled
 log = logging.getLogger(__name__)
 
 EPOCH_FIELDS = ["step", "epoch", "episodes", "avg_reward_per_step", "avg_episode_return", "success_rate",
-                "final_distance_cm", "epsilon", "loss", "q_mean", "updates", "wall_s", "steps_per_s"]
+                "final_distance_cm", "epsilon", "loss", "q_mean", "updates", "wall_s", "steps_per_s", "aux_loss"]
 EVAL_FIELDS = ["step", "wall_s", "train_wall_s", "success_rate", "final_distance_cm_mean",
                "final_distance_cm_median", "final_distance_cm_p90", "mean_return", "mean_episode_length",
                "success_threshold_cm"]
@@ -276,7 +276,9 @@ class Trainer:
                               f"{last_eval['final_distance_cm_mean']:.1f} cm (median "
                               f"{last_eval['final_distance_cm_median']:.1f})")
                     goal = cfg.stop_at_success
-                    if goal is not None and last_eval["success_rate"] >= goal and reached_at is None:
+                    final = cfg.success_threshold_final_m
+                    at_final = final is None or self.threshold_m <= final  # a curriculum stops at its end only
+                    if goal is not None and at_final and last_eval["success_rate"] >= goal and reached_at is None:
                         reached_at = step
                         break
                 if step % cfg.checkpoint_every_steps == 0:
@@ -352,6 +354,7 @@ class _EpochStats:
         self.successes: list[bool] = []
         self.finals: list[float] = []
         self.losses: list[float] = []
+        self.aux_losses: list[float] = []
         self.q_means: list[float] = []
         self._episode_return = 0.0
         self._t0 = time.perf_counter()
@@ -361,6 +364,8 @@ class _EpochStats:
         self._episode_return += reward
         for s in stats:
             self.losses.append(s["loss"])
+            if "aux_loss" in s:
+                self.aux_losses.append(s["aux_loss"])
             self.q_means.append(s["q_mean"])
 
     def end_episode(self, info: dict[str, Any]) -> None:
@@ -379,6 +384,7 @@ class _EpochStats:
             "final_distance_cm": 100 * float(np.mean(self.finals)) if self.finals else float("nan"),
             "epsilon": float(epsilon), "loss": float(np.mean(self.losses)) if self.losses else float("nan"),
             "q_mean": float(np.mean(self.q_means)) if self.q_means else float("nan"),
+            "aux_loss": float(np.mean(self.aux_losses)) if self.aux_losses else float("nan"),
             "updates": updates, "wall_s": round(wall_s, 2),
             "steps_per_s": round(len(self.rewards) / elapsed, 1) if elapsed > 0 else float("nan"),
         }

@@ -157,7 +157,8 @@ def test_the_sweep_runs_every_kinematics_job_first_and_the_drl_jobs_seed_by_seed
     from reach_stack.experiments.grid import SweepOptions
     from reach_stack.experiments.sensitivity import stages
 
-    kinematics, drl = stages(SweepOptions(robots=("puma560",), seeds=3, quick=True))
+    (jobs,) = stages(SweepOptions(robots=("puma560",), seeds=3, quick=True))
+    kinematics, drl = jobs[:5], jobs[5:]
     assert [job.name.split("/")[-1] for job in kinematics] == ["kinematics"] * 5
     seeds = [job.params["seed"] for job in drl]
     assert seeds == sorted(seeds) and len(drl) == 3 * 5 * 4

@@ -206,9 +206,11 @@ def test_a_move_exactly_on_a_ruckig_profile_boundary_still_reaches_its_goal() ->
     start[:3] = [0.3490658503988661, 0.3316125578789222, 1.850049007113989]
     smoother.reset(start)
     smoother.set_goal(desc.home)
-    for _ in range(1000):
+    for step in range(1000):
         setpoint = smoother.step()
         assert np.all(np.abs(setpoint.acceleration) <= desc.max_acceleration * (1 + 1e-6))
+        # one plan for the whole move: a silent re-plan would skip the position-limit check
+        assert step == 0 or not smoother._out.new_calculation
         if smoother.done:
             break
     np.testing.assert_allclose(setpoint.position, desc.home, atol=1e-9)

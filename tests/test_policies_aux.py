@@ -143,3 +143,21 @@ def test_a_run_with_the_aux_loss_stores_offsets_resumes_and_ships_pixel_only_wei
     checkpoint = load_checkpoint(out / "checkpoints" / "latest.pt")
     # the shipped weights load into the plain network: deploy and eval need no aux head
     get_network(checkpoint.metadata.network, checkpoint.metadata.n_actions).load_state_dict(checkpoint.weights)
+
+
+def test_a_training_state_saved_before_a_new_config_field_still_resumes() -> None:
+    agent = DQNAgent(small_config(), 6, seed=0)
+    state = agent.training_state()
+    del state["config"]["aux_weight"]  # as written by a version without the field
+    DQNAgent(small_config(), 6, seed=1).load_training_state(state)
+
+
+def test_a_replay_without_aux_vectors_is_refused_for_an_aux_agent() -> None:
+    from policies.errors import PolicyError
+
+    plain = DQNAgent(small_config(), 6, seed=0)
+    agent = DQNAgent(small_config(aux_weight=1.0), 6, seed=0, aux_dim=3)
+    state = agent.training_state()
+    agent.replay = plain.replay  # what resuming with an old replay file would do
+    with pytest.raises(PolicyError, match="aux vectors"):
+        agent.load_training_state(state)

@@ -75,3 +75,17 @@ def test_the_cli_refuses_a_curriculum_that_ends_above_its_start(tmp_path, capsys
     assert main(["train", "--steps", "100", "--threshold-curriculum-cm", "5", "--out", str(out)]) == 1
     assert "final success threshold" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_stop_at_success_waits_for_the_curriculums_final_threshold(tiny_training, tmp_path) -> None:
+    # every evaluation succeeds at these loose thresholds, but the final 0.5 m is 7 tightenings away
+    changes = {"success_threshold_m": 2.0, "success_threshold_final_m": 0.5, "eval_every_steps": 50,
+               "stop_at_success": 1.0}
+    trainer = Trainer(tiny_training.config(steps=200, **changes), tmp_path / "run",
+                      agent_overrides=tiny_training.agent, progress=False)
+    try:
+        result = trainer.run_training()
+    finally:
+        trainer.close()
+    assert result.last_eval["success_rate"] == 1.0
+    assert result.reached_goal_at_step is None and result.env_steps == 200

@@ -159,9 +159,9 @@ def drl_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[s
 
 
 def stages(options: SweepOptions) -> list[list[Job]]:
-    """Stage 1: the kinematic jobs (cheap, deterministic), so that a sweep stopped part-way still
-    reports every level's IK/FK, calibration and floors; stage 2: the DRL grid
-    robot x level x reward x action set x seed."""
+    """One stage: the kinematic jobs first (cheap, deterministic), so that a sweep stopped part-way
+    still reports every level's IK/FK, calibration and floors, then the DRL grid
+    robot x level x reward x action set x seed (a failed kinematics job does not hold it back)."""
     budget = QUICK_BUDGET if options.quick else FULL_BUDGET
     levels = options.levels or LEVELS
     kinematics = [Job(f"{robot}/x{level:.2f}/kinematics", kinematics_job,
@@ -173,7 +173,7 @@ def stages(options: SweepOptions) -> list[list[Job]]:
                 "budget": budget.to_dict()})
            for seed in range(options.seeds) for robot in options.robots for level in levels
            for reward in REWARDS for action_set in ACTION_SETS]
-    return [kinematics, drl]
+    return [kinematics + drl]
 
 
 def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
