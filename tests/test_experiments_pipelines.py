@@ -80,6 +80,7 @@ def test_sim_to_real_deploys_nominal_and_finetuned_policies_on_a_scaled_mock_can
     assert printed["jobs"]["done"] == 2  # the nominal run, then one level's transfer
     [row] = printed["summary"]["rows"]
     assert row["level"] == 1.1 and row["finetune_steps"] > 0
+    assert abs(row["ik_fk_cm"] - 8.87) < 0.05  # the open-loop baseline beside it (sensitivity table, x1.10)
     transfer = json.loads(next((tmp_path / "sim-to-real").glob("jobs/puma560/x1.10/**/result.json")).read_text())
     for which in ("nominal_policy", "finetuned_policy"):
         episode = transfer["result"][which]

@@ -20,10 +20,11 @@ from reach_stack.deploy import DeployConfig, deploy_env, open_backend, run_episo
 from reach_stack.experiments import tables
 from reach_stack.experiments.budgets import TrainBudget, quick_budget
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
-from reach_stack.experiments.sensitivity import NOMINAL_FIXED, target_of
+from reach_stack.experiments.sensitivity import NOMINAL_FIXED, ik_fk_error_m, target_of
 from reach_stack.experiments.training import TRAIN_DIR, train_and_measure
 from reach_stack.policy_files import greedy_policy
 from robots.catalogue import get_robot
+from robots.description import scaled
 
 ACTION_SET = "fine"
 LEVELS: tuple[float, ...] = (1.05, 1.10, 1.15, 1.20)
@@ -103,7 +104,9 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
                      "nominal_success": float(np.mean(pooled("nominal_policy", "success"))),
                      "finetuned_cm": tables.mean_std(pooled("finetuned_policy", "final_distance_cm")),
                      "finetuned_success": float(np.mean(pooled("finetuned_policy", "success"))),
-                     "finetune_steps": payloads[0]["params"]["budget"]["steps"]})
+                     "finetune_steps": payloads[0]["params"]["budget"]["steps"],
+                     "ik_fk_cm": 100 * ik_fk_error_m(get_robot(robot), scaled(get_robot(robot), level),
+                                                     target_of(get_robot(robot)))})
     return {"rows": rows}
 
 
