@@ -12,6 +12,7 @@ import pytest
 
 from hal.arm import Arm, ArmConfig, BackendFactory
 from hal.camera import SimCamera
+from hal.can.arm import CanArmConfig
 from hal.can.mock import MockCanArm
 from hal.loopback import LoopbackArm
 from hal.sim.arm import SimArm
@@ -32,10 +33,17 @@ def _sim(description: RobotDescription, config: ArmConfig) -> Arm:
     return SimArm(description, config, SceneConfig(camera=CameraConfig(width_px=84, height_px=84)))
 
 
+# The contract is about the Arm API, not feedback timing: with the production 0.1 s watchdog, a
+# loaded 2-core CI machine (xdist workers rendering the plant) once stalled the mock motors' thread
+# past it and faulted the arm mid-test. The watchdog has its own tests (tests/test_can_arm.py).
+CONTRACT_FEEDBACK_TIMEOUT_S = 0.5
+
+
 def _can_mock(description: RobotDescription, config: ArmConfig) -> Arm:
     """The whole CAN stack on a virtual bus, its motors driving a pybullet plant that renders the camera."""
     plant = SimScene(description, SceneConfig(camera=CameraConfig(width_px=84, height_px=84)))
-    return MockCanArm(description, config, plant=plant)
+    can_config = CanArmConfig(feedback_timeout_s=CONTRACT_FEEDBACK_TIMEOUT_S)
+    return MockCanArm(description, config, can_config=can_config, plant=plant)
 
 
 BACKENDS: dict[str, BackendFactory] = {
