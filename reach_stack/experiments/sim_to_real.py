@@ -105,9 +105,14 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
                      "finetuned_cm": tables.mean_std(pooled("finetuned_policy", "final_distance_cm")),
                      "finetuned_success": float(np.mean(pooled("finetuned_policy", "success"))),
                      "finetune_steps": payloads[0]["params"]["budget"]["steps"],
-                     "ik_fk_cm": 100 * ik_fk_error_m(get_robot(robot), scaled(get_robot(robot), level),
-                                                     target_of(get_robot(robot)))})
+                     "ik_fk_cm": _ik_fk_cm(robot, level)})
     return {"rows": rows}
+
+
+def _ik_fk_cm(robot: str, level: float) -> float:
+    """The open-loop baseline [cm]: IK on the nominal model, FK of the arm scaled by `level`."""
+    nominal = get_robot(robot)
+    return 100 * ik_fk_error_m(nominal, scaled(nominal, level), target_of(nominal))
 
 
 def render(summary: dict[str, Any], figures: Path, command: str) -> str:
