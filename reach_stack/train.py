@@ -13,7 +13,7 @@ import logging
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -121,14 +121,26 @@ def robot_description(config: TrainConfig) -> RobotDescription:
     return desc if config.link_scale == 1.0 else scaled(desc, config.link_scale)
 
 
+def reach_config(config: TrainConfig) -> ReachConfig:
+    """The task settings of a run's envs."""
+    return ReachConfig(action_set=config.resolved_action_set, reward=config.reward, targets=config.targets,
+                       success_bonus=config.success_bonus, success_threshold_m=config.success_threshold_m,
+                       terminate_on_success=config.terminate_on_success)
+
+
+def resolve_agent_config(config: TrainConfig, overrides: Mapping[str, Any] | None = None) -> AgentConfig:
+    """The run's agent settings: its preset with its network and `overrides` (AgentConfig fields) applied.
+
+    Raises PolicyError for an unknown preset, or TypeError for an override AgentConfig lacks.
+    """
+    return dataclasses.replace(get_preset(config.preset), network=config.arch, **dict(overrides or {}))
+
+
 def make_env(config: TrainConfig, description: RobotDescription | None = None) -> ReachEnv:
     """A sim env (kinematic fast path) configured for the run."""
     desc = description or robot_description(config)
     arm = SimArm(desc, ArmConfig(motion="direct"))
-    reach = ReachConfig(action_set=config.resolved_action_set, reward=config.reward, targets=config.targets,
-                        success_bonus=config.success_bonus, success_threshold_m=config.success_threshold_m,
-                        terminate_on_success=config.terminate_on_success)
-    return ReachEnv(arm=arm, config=reach)
+    return ReachEnv(arm=arm, config=reach_config(config))
 
 
 @dataclass
@@ -161,8 +173,7 @@ class Trainer:
             config = TrainConfig(**{**stored["train"], "steps": config.steps})
             agent_config = AgentConfig(**stored["agent"])
         else:
-            agent_config = dataclasses.replace(get_preset(config.preset), network=config.arch,
-                                               **(agent_overrides or {}))
+            agent_config = resolve_agent_config(config, agent_overrides)
         self.config, self.agent_config, self.progress = config, agent_config, progress
         self.description = robot_description(config)
         self.env = make_env(config, self.description)

@@ -86,6 +86,45 @@ def test_a_job_whose_parameters_changed_runs_again_from_an_empty_folder(tmp_path
     assert not (job_dir(root, changed) / "leftover.ckpt").exists()
 
 
+SETTINGS = {"current": "v1"}
+
+
+def check_settings(params, run_dir):
+    """A job check: the folder's recorded settings are the ones in force now."""
+    recorded = run_dir / "settings.txt"
+    return recorded.is_file() and recorded.read_text() == SETTINGS["current"]
+
+
+def settings_task(params, run_dir, jobs_root):
+    CALLS.append(params["name"])
+    (run_dir / "settings.txt").write_text(SETTINGS["current"])
+    return {"settings": SETTINGS["current"]}
+
+
+def test_a_finished_job_made_with_other_settings_runs_again_from_an_empty_folder(tmp_path, monkeypatch):
+    monkeypatch.setitem(SETTINGS, "current", "v1")
+    root = open_results(tmp_path / "r", "unit", {"quick": True})
+    job = Job("cell/s", settings_task, {"name": "s"}, check=check_settings)
+    assert run_jobs([job], root)[0].status == "done"
+    (job_dir(root, job) / "leftover.ckpt").write_text("a checkpoint made with v1")
+    assert run_jobs([job], root)[0].status == "skipped" and is_finished(root, job)
+    monkeypatch.setitem(SETTINGS, "current", "v2")  # same parameters, other settings (a changed preset)
+    assert not is_finished(root, job)
+    outcome = run_jobs([job], root)[0]
+    assert outcome.status == "done" and outcome.payload["result"] == {"settings": "v2"}
+    assert not (job_dir(root, job) / "leftover.ckpt").exists()
+
+
+def test_a_finished_job_whose_run_folder_was_deleted_runs_again(tmp_path, monkeypatch):
+    monkeypatch.setitem(SETTINGS, "current", "v1")
+    root = open_results(tmp_path / "r", "unit", {"quick": True})
+    job = Job("cell/s", settings_task, {"name": "s"}, check=check_settings)
+    run_jobs([job], root)
+    (job_dir(root, job) / "settings.txt").unlink()  # the result cannot be checked against its run any more
+    CALLS.clear()
+    assert run_jobs([job], root)[0].status == "done" and CALLS == ["s"]
+
+
 def test_results_of_another_code_version_are_refused_naming_both(tmp_path):
     root = open_results(tmp_path / "r", "unit", {"quick": True})
     manifest = json.loads((root / MANIFEST).read_text())

@@ -11,7 +11,8 @@ import numpy as np
 
 from reach_stack.experiments import tables
 from reach_stack.experiments.budgets import TrainBudget, quick_budget
-from reach_stack.experiments.training import train_and_measure
+from reach_stack.experiments.training import is_current, train_and_measure
+from reach_stack.train import TrainConfig
 
 FULL_BUDGET = TrainBudget(steps=30_000, eval_episodes=20)
 QUICK_BUDGET = quick_budget(300)
@@ -22,11 +23,20 @@ def budget_for(quick: bool) -> TrainBudget:
     return QUICK_BUDGET if quick else FULL_BUDGET
 
 
-def curve_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
-    """Train one run (robot, arch, seed; the project's default task and preset) and keep its curve."""
+def curve_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
+    """A curve job's training run (robot, arch, seed; the default task and preset): config, agent overrides."""
     budget = TrainBudget.from_dict(params["budget"])
-    config = budget.train_config(robot=params["robot"], arch=params["arch"], seed=params["seed"])
-    return train_and_measure(config, budget.agent, run_dir)
+    return budget.train_config(robot=params["robot"], arch=params["arch"], seed=params["seed"]), budget.agent
+
+
+def curve_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
+    """Train one run and keep its curve."""
+    return train_and_measure(*curve_run(params), run_dir)
+
+
+def curve_current(params: Mapping[str, Any], run_dir: Path) -> bool:
+    """Whether a curve job's run folder was trained with the settings the job would use now."""
+    return is_current(*curve_run(params), run_dir)
 
 
 def group_curves(results: list[dict[str, Any]], label_of: Any) -> dict[str, Any]:

@@ -6,8 +6,10 @@ Layout of a results folder (one per experiment):
     jobs/<job name>/result.json   one finished job: its parameters, numbers, code version, wall time
     jobs/<job name>/...           whatever the job keeps (a training run folder, plots)
 
-A job whose folder has a result.json of this code version is finished and skipped on a restart;
-a folder without one was interrupted and is handed to the job again (trainings resume from it).
+A job whose folder has a result.json of this code version and parameters, and passes the job's own
+check (its training runs were made with the settings it would use now), is finished and skipped on a
+restart; one that fails either was defined otherwise and is run again from scratch. A folder without
+a result.json was interrupted and is handed to the job again (trainings resume from it).
 A results folder from another code version is refused unless `rerun` clears it.
 """
 
@@ -32,17 +34,23 @@ TaskFn = Callable[[Mapping[str, Any], Path, Path], dict[str, Any]]
 """(job parameters, the job's run folder, the sweep's jobs folder) -> the job's numbers (plain JSON
 types). The jobs folder lets a later stage find an earlier stage's runs by job name."""
 
+CheckFn = Callable[[Mapping[str, Any], Path], bool]
+"""(job parameters, the job's run folder) -> whether what the folder holds was made with the settings
+the job would use now (parameters name only overrides: a changed preset or default escapes them)."""
+
 
 @dataclass(frozen=True)
 class Job:
     """One cell of a sweep: `task(params, run_dir, jobs_root)` run in its own folder `jobs/<name>`.
 
-    `task` is a module-level function, so a job pickles by reference into worker processes.
+    `task` (and `check`, when given) are module-level functions, so a job pickles by reference into
+    worker processes.
     """
 
     name: str
     task: TaskFn
     params: Mapping[str, Any] = field(default_factory=dict)
+    check: CheckFn | None = None
 
 
 def job_dir(root: Path, job: Job) -> Path:
@@ -59,16 +67,21 @@ def read_result(path: Path) -> dict[str, Any] | None:
 
 
 def is_finished(root: Path, job: Job) -> bool:
-    """Whether `job` has a result of this code version and these parameters."""
+    """Whether `job` has a result of this code version, these parameters and current settings."""
     result = read_result(job_dir(root, job))
     return (result is not None and result.get("code_version") == code_version()
-            and result.get("params") == _as_json(job.params))
+            and result.get("params") == _as_json(job.params) and _is_current(root, job))
 
 
 def is_stale(root: Path, job: Job) -> bool:
-    """Whether `job`'s folder holds a result of other parameters (the job's definition changed)."""
+    """Whether `job`'s folder holds a result of other parameters or settings (the job's definition changed)."""
     result = read_result(job_dir(root, job))
-    return result is not None and result.get("params") != _as_json(job.params)
+    return result is not None and (result.get("params") != _as_json(job.params) or not _is_current(root, job))
+
+
+def _is_current(root: Path, job: Job) -> bool:
+    """The job's own check of its folder (True for a job without one)."""
+    return job.check is None or job.check(job.params, job_dir(root, job))
 
 
 def _as_json(params: Mapping[str, Any]) -> Any:

@@ -166,7 +166,8 @@ def run_jobs(jobs: Sequence[Job], root: Path, cfg: RunnerConfig | None = None,
     notify = on_done or (lambda outcome: None)
     for job in jobs:
         if is_stale(root, job):  # its checkpoints belong to the old definition: never resume or mix them
-            log.warning("job %s was defined with other parameters before: running it again from scratch", job.name)
+            log.warning("job %s was made with other parameters or settings (or its run folder is gone): "
+                        "running it again from scratch", job.name)
             shutil.rmtree(job_dir(root, job))
     finished = {job.name for job in jobs if is_finished(root, job)}
     skipped = [JobOutcome(job.name, "skipped", payload=read_result(job_dir(root, job)))

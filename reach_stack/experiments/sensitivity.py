@@ -25,10 +25,11 @@ from reach_stack.actions import ActionSet, make_action_set
 from reach_stack.experiments import tables
 from reach_stack.experiments.budgets import TrainBudget, quick_budget
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
-from reach_stack.experiments.training import train_and_measure
+from reach_stack.experiments.training import is_current, train_and_measure
 from reach_stack.lattice import ActionLattice, solve
 from reach_stack.rewards import get_reward
 from reach_stack.targets import TargetConfig, fixed_target
+from reach_stack.train import TrainConfig
 from robots.catalogue import get_robot
 from robots.description import RobotDescription, scaled
 from robots.kinematics import Kinematics
@@ -150,12 +151,22 @@ def kinematics_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) ->
             "calibration": dataclasses.asdict(settings), **lattice_numbers(true_arm, target, settings)}
 
 
-def drl_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
-    """Train a fixed-target policy on the scaled arm; its greedy final error against the nominal target."""
+def drl_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
+    """A DRL job's training run: a fixed-target policy on the scaled arm (config, agent overrides)."""
     budget = TrainBudget.from_dict(params["budget"])
     config = budget.train_config(robot=params["robot"], targets=NOMINAL_FIXED, action_set=params["action_set"],
                                  reward=params["reward"], seed=params["seed"], link_scale=params["level"])
-    return train_and_measure(config, budget.agent, run_dir)
+    return config, budget.agent
+
+
+def drl_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
+    """Train a fixed-target policy on the scaled arm; its greedy final error against the nominal target."""
+    return train_and_measure(*drl_run(params), run_dir)
+
+
+def drl_current(params: Mapping[str, Any], run_dir: Path) -> bool:
+    """Whether a DRL job's run folder was trained with the settings the job would use now."""
+    return is_current(*drl_run(params), run_dir)
 
 
 def stages(options: SweepOptions) -> list[list[Job]]:
@@ -170,7 +181,7 @@ def stages(options: SweepOptions) -> list[list[Job]]:
     # seed-major: a sweep stopped part-way has the same number of seeds in (nearly) every cell
     drl = [Job(f"{robot}/x{level:.2f}/drl-{reward}-{action_set}/s{seed}", drl_job,
                {"robot": robot, "level": level, "reward": reward, "action_set": action_set, "seed": seed,
-                "budget": budget.to_dict()})
+                "budget": budget.to_dict()}, check=drl_current)
            for seed in range(options.seeds) for robot in options.robots for level in levels
            for reward in REWARDS for action_set in ACTION_SETS]
     return [kinematics + drl]

@@ -21,8 +21,9 @@ from reach_stack.experiments import tables
 from reach_stack.experiments.budgets import TrainBudget, quick_budget
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
 from reach_stack.experiments.sensitivity import NOMINAL_FIXED, ik_fk_error_m, target_of
-from reach_stack.experiments.training import TRAIN_DIR, train_and_measure
+from reach_stack.experiments.training import TRAIN_DIR, is_current, train_and_measure
 from reach_stack.policy_files import greedy_policy
+from reach_stack.train import TrainConfig
 from robots.catalogue import get_robot
 from robots.description import scaled
 
@@ -34,11 +35,35 @@ QUICK = {"nominal": quick_budget(300), "finetune": quick_budget(100), "episodes"
 FINETUNE_EPSILON_START = 0.2  # the fine-tune starts from a policy that reaches: explore a little, not from 1.0
 
 
-def nominal_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
-    """Train the nominal-model policy (fixed target, fine action set)."""
+def nominal_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
+    """The nominal-model policy's training run (fixed target, fine action set): config, agent overrides."""
     budget = TrainBudget.from_dict(params["budget"])
     config = budget.train_config(robot=params["robot"], targets="fixed", action_set=ACTION_SET, seed=params["seed"])
-    return train_and_measure(config, budget.agent, run_dir)
+    return config, budget.agent
+
+
+def nominal_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
+    """Train the nominal-model policy."""
+    return train_and_measure(*nominal_run(params), run_dir)
+
+
+def nominal_current(params: Mapping[str, Any], run_dir: Path) -> bool:
+    """Whether a nominal job's run folder was trained with the settings it would use now."""
+    return is_current(*nominal_run(params), run_dir)
+
+
+def finetune_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
+    """A transfer job's fine-tune on the scaled sim arm, target where the nominal arm's was."""
+    budget = TrainBudget.from_dict(params["budget"])
+    config = budget.train_config(robot=params["robot"], targets=NOMINAL_FIXED, action_set=ACTION_SET,
+                                 seed=params["seed"], link_scale=params["level"])
+    return config, {**budget.agent, "epsilon_start": FINETUNE_EPSILON_START}
+
+
+def transfer_current(params: Mapping[str, Any], run_dir: Path) -> bool:
+    """Whether a transfer job's fine-tune was trained with the settings it would use now (the nominal
+    policy it started from is checked by its own job)."""
+    return is_current(*finetune_run(params), run_dir)
 
 
 def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: int, seed: int) -> dict[str, Any]:
@@ -61,12 +86,8 @@ def transfer_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> d
     robot, level, seed = params["robot"], params["level"], params["seed"]
     nominal = jobs_root / params["nominal_job"] / TRAIN_DIR / "checkpoints" / "latest.pt"
     before = deploy_on_mock(nominal, robot, level, params["episodes"], seed)
-    budget = TrainBudget.from_dict(params["budget"])
-    config = budget.train_config(robot=robot, targets=NOMINAL_FIXED, action_set=ACTION_SET, seed=seed,
-                                 link_scale=level)
     weights = load_checkpoint(nominal, expect={"robot": robot}).weights
-    tuned = train_and_measure(config, {**budget.agent, "epsilon_start": FINETUNE_EPSILON_START}, run_dir,
-                              init_weights=weights)
+    tuned = train_and_measure(*finetune_run(params), run_dir, init_weights=weights)
     after = deploy_on_mock(Path(tuned["checkpoint"]), robot, level, params["episodes"], seed)
     return {"nominal_policy": before, "finetuned_policy": after, "finetune": tuned}
 
@@ -80,10 +101,11 @@ def stages(options: SweepOptions) -> list[list[Job]]:
         for seed in range(options.seeds):
             name = f"{robot}/nominal/s{seed}"
             first.append(Job(name, nominal_job, {"robot": robot, "seed": seed,
-                                                 "budget": plan["nominal"].to_dict()}))
+                                                 "budget": plan["nominal"].to_dict()}, check=nominal_current))
             second += [Job(f"{robot}/x{level:.2f}/s{seed}", transfer_job,
                            {"robot": robot, "level": level, "seed": seed, "nominal_job": name,
-                            "episodes": plan["episodes"], "budget": plan["finetune"].to_dict()})
+                            "episodes": plan["episodes"], "budget": plan["finetune"].to_dict()},
+                           check=transfer_current)
                        for level in levels]
     return [first, second]
 

@@ -1,20 +1,63 @@
 """One training run inside an experiment job: train (or resume), optionally from given weights, then
-measure the greedy policy's final error and keep the reward curve."""
+measure the greedy policy's final error and keep the reward curve.
+
+A run's *definition* is its resolved settings (train, agent and env config, defaults and preset
+filled in). A job's parameters name only a budget's overrides, so a changed preset or default would
+otherwise resume or skip runs of the old settings: `is_current` compares the run folder's stored
+definition with the one the job would train now.
+"""
 
 from __future__ import annotations
 
+import json
+import logging
+import shutil
 from collections.abc import Callable, Mapping
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from reach_stack.env import ReachEnv
+from policies.presets import AgentConfig
+from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.experiments.errors import JobInterruptedError
-from reach_stack.train import TrainConfig, Trainer
+from reach_stack.targets import TargetConfig
+from reach_stack.train import TrainConfig, Trainer, reach_config, resolve_agent_config
+
+log = logging.getLogger(__name__)
 
 TRAIN_DIR = "train"
 ROLLOUT_SEED = 7_000_001  # the greedy rollout's episode seed (fixed targets do not depend on it)
+
+
+def run_definition(config: TrainConfig, agent_overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """The resolved settings a run of `config` with `agent_overrides` trains with (plain JSON types)."""
+    return _plain({"train": asdict(config), "agent": resolve_agent_config(config, agent_overrides).to_dict(),
+                   "env": asdict(reach_config(config))})
+
+
+def stored_definition(train_dir: Path) -> dict[str, Any] | None:
+    """The definition a run folder was created with, fields added since then filled with their defaults;
+    None when the folder has no readable config.json (or one this version cannot read)."""
+    try:
+        stored = json.loads((Path(train_dir) / "config.json").read_text())
+        env = dict(stored["env"])
+        env["target"] = TargetConfig(**env["target"])
+        return _plain({"train": asdict(TrainConfig(**stored["train"])),
+                       "agent": AgentConfig(**stored["agent"]).to_dict(), "env": asdict(ReachConfig(**env))})
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def is_current(config: TrainConfig, agent_overrides: Mapping[str, Any], run_dir: Path) -> bool:
+    """Whether the training run in job folder `run_dir` was made with the settings it would get now."""
+    return stored_definition(Path(run_dir) / TRAIN_DIR) == run_definition(config, agent_overrides)
+
+
+def _plain(value: Any) -> Any:
+    """`value` as it reads back from JSON (tuples become lists)."""
+    return json.loads(json.dumps(value))
 
 
 def greedy_rollout(env: ReachEnv, policy: Callable[[np.ndarray], int], seed: int = ROLLOUT_SEED) -> dict[str, Any]:
@@ -50,12 +93,18 @@ def train_and_measure(config: TrainConfig, agent_overrides: Mapping[str, Any], r
                       init_weights: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Train `config` in `run_dir/train` (resumed when a run is already there) and measure it.
 
+    A run folder made with other settings (`is_current`) is cleared and trained again.
     `init_weights` (a state dict) starts a fresh run from those weights (a fine-tune). Returns the
     run's numbers: env steps, wall times [s], last evaluation, greedy rollout, reward curve.
     Raises JobInterruptedError when the training was interrupted before its step budget.
     """
     train_dir = Path(run_dir) / TRAIN_DIR
     resume = (train_dir / "config.json").is_file()
+    if resume and not is_current(config, agent_overrides, run_dir):  # never resume into other settings
+        log.warning("%s was trained with other settings (a changed preset or default): starting it again",
+                    train_dir)
+        shutil.rmtree(train_dir)
+        resume = False
     trainer = Trainer(config, train_dir, resume=resume, agent_overrides=dict(agent_overrides), progress=False)
     try:
         if init_weights is not None and not resume:
