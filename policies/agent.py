@@ -35,7 +35,7 @@ from torch import nn
 
 from policies.errors import ConfigError, NonFiniteError, PolicyError
 from policies.networks import QNetwork, get_network
-from policies.observation import check_observation_batch
+from policies.observation import split_observation
 from policies.presets import AgentConfig
 from policies.replay import Batch, ReplayBuffer
 
@@ -72,18 +72,19 @@ class DQNAgent:
     """
 
     def __init__(self, config: AgentConfig, n_actions: int, *, seed: int = 0, num_envs: int = 1,
-                 aux_dim: int = 0) -> None:
+                 aux_dim: int = 0, joint_dim: int = 0) -> None:
         if config.aux_weight > 0 and aux_dim < 1:
             raise ConfigError("aux_weight > 0 needs aux_dim >= 1 (the length of the auxiliary vector)")
         self.config = config
         self.n_actions = n_actions
         self.aux_dim = aux_dim if config.aux_weight > 0 else 0
+        self.joint_dim = joint_dim
         if config.num_threads is not None:
             torch.set_num_threads(config.num_threads)
         init_seq, explore_seq, replay_seq = np.random.SeedSequence(seed).spawn(3)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(init_seq.generate_state(1)[0]))
-            self.online: QNetwork = get_network(config.network, n_actions)
+            self.online: QNetwork = get_network(config.network, n_actions, joint_dim)
             self.aux_head = nn.Linear(self.online.feature_size, self.aux_dim) if self.aux_dim else None
         self._memory_format = torch.channels_last if config.channels_last else torch.contiguous_format
         self.online.to(memory_format=self._memory_format)
@@ -93,7 +94,8 @@ class DQNAgent:
         self.explore_rng = np.random.default_rng(explore_seq)
         self._aug_gen = torch.Generator().manual_seed(int(explore_seq.generate_state(1)[0]) ^ 0x5EED)
         self.replay = ReplayBuffer(config.replay_capacity, n_step=config.n_step, gamma=config.gamma,
-                                   num_envs=num_envs, rng=np.random.default_rng(replay_seq), aux_dim=self.aux_dim)
+                                   num_envs=num_envs, rng=np.random.default_rng(replay_seq), aux_dim=self.aux_dim,
+                                   joint_dim=joint_dim)
         self.env_steps = 0
         self.updates = 0
         self.episodes = 0
@@ -107,31 +109,39 @@ class DQNAgent:
         c = self.config
         return linear_epsilon(step, c.epsilon_start, c.epsilon_end, c.epsilon_decay_steps)
 
-    def q_values(self, obs: np.ndarray) -> np.ndarray:
-        """Online-network Q-values `(B, n_actions)` for `(4, 84, 84)` or `(B, 4, 84, 84)` uint8 obs.
+    def q_values(self, obs: np.ndarray | dict[str, np.ndarray]) -> np.ndarray:
+        """Online-network Q-values `(B, n_actions)` for `(4, 84, 84)` or `(B, 4, 84, 84)` uint8 obs
+        (for joint input: a dict of those "pixels" and "joints" `(joint_dim,)` or `(B, joint_dim)`).
 
         Raises ObservationError for bad input, NonFiniteError for NaN/inf outputs.
         """
-        batch = torch.from_numpy(check_observation_batch(obs)).contiguous(memory_format=self._memory_format)
+        pixels, joints = split_observation(obs, self.joint_dim)
+        batch = torch.from_numpy(pixels).contiguous(memory_format=self._memory_format)
         with torch.inference_mode():
-            q = self.online(batch)
+            q = self.online(batch, joints=None if joints is None else torch.from_numpy(joints))
         if not torch.isfinite(q).all():
             raise NonFiniteError(
                 "the policy network produced NaN/inf Q-values; reload the last good checkpoint")
         return q.numpy()
 
-    def act(self, obs: np.ndarray, step: int, greedy: bool = False) -> int:
-        """An epsilon-greedy action for one `(4, 84, 84)` observation (greedy=True: no exploration)."""
-        return int(self.act_batch(obs[None] if np.ndim(obs) == 3 else obs, step, greedy)[0])
+    def act(self, obs: np.ndarray | dict[str, np.ndarray], step: int, greedy: bool = False) -> int:
+        """An epsilon-greedy action for one observation (greedy=True: no exploration)."""
+        pixels, joints = split_observation(obs, self.joint_dim)
+        batch = pixels if joints is None else {"pixels": pixels, "joints": joints}
+        return int(self.act_batch(batch, step, greedy)[0])
 
-    def act_batch(self, obs: np.ndarray, step: int, greedy: bool = False) -> np.ndarray:
-        """Epsilon-greedy actions int64 `(B,)` for a `(B, 4, 84, 84)` batch, epsilon at env `step`."""
-        n = len(obs)
+    def act_batch(self, obs: np.ndarray | dict[str, np.ndarray], step: int, greedy: bool = False) -> np.ndarray:
+        """Epsilon-greedy actions int64 `(B,)` for a `(B, 4, 84, 84)` batch (or a dict of batches,
+        for joint input), epsilon at env `step`."""
+        pixels, joints = split_observation(obs, self.joint_dim)
+        n = len(pixels)
         explore = np.zeros(n, bool) if greedy else self.explore_rng.random(n) < self.epsilon(step)
         random_actions = self.explore_rng.integers(0, self.n_actions, size=n) if explore.any() else None
         actions = np.empty(n, dtype=np.int64)
         if not explore.all():
-            actions[~explore] = self.q_values(np.asarray(obs)[~explore]).argmax(axis=1)
+            keep = ~explore
+            chosen = pixels[keep] if joints is None else {"pixels": pixels[keep], "joints": joints[keep]}
+            actions[keep] = self.q_values(chosen).argmax(axis=1)
         if random_actions is not None:
             actions[explore] = random_actions[explore]
         return actions
@@ -143,7 +153,8 @@ class DQNAgent:
         head = list(self.aux_head.parameters()) if self.aux_head is not None else []
         return [*self.online.parameters(), *head]
 
-    def observe(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray,
+    def observe(self, obs: np.ndarray | dict[str, np.ndarray], action: int, reward: float,
+                next_obs: np.ndarray | dict[str, np.ndarray],
                 terminated: bool, truncated: bool, env_index: int = 0,
                 aux_obs: np.ndarray | None = None, aux_next: np.ndarray | None = None) -> list[dict[str, float]]:
         """Store one env step and run the updates the cadence calls for; returns their stats.
@@ -156,14 +167,14 @@ class DQNAgent:
         self._count_step(ended)
         return self._pay_updates(ended)
 
-    def observe_batch(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
-                      next_obs: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
+    def observe_batch(self, obs: Any, actions: np.ndarray, rewards: np.ndarray,
+                      next_obs: Any, terminated: np.ndarray, truncated: np.ndarray,
                       aux_obs: np.ndarray | None = None, aux_next: np.ndarray | None = None
                       ) -> list[dict[str, float]]:
         """`observe` for one step of `num_envs` vectorised envs (row i is env i; aux rows likewise)."""
         ended_any = False
-        for i in range(len(obs)):
-            self.replay.add(obs[i], int(actions[i]), float(rewards[i]), next_obs[i],
+        for i in range(len(actions)):
+            self.replay.add(_row(obs, i), int(actions[i]), float(rewards[i]), _row(next_obs, i),
                             bool(terminated[i]), bool(truncated[i]), env_index=i,
                             aux_obs=None if aux_obs is None else aux_obs[i],
                             aux_next=None if aux_next is None else aux_next[i])
@@ -231,14 +242,14 @@ class DQNAgent:
         obs = obs_u8.contiguous(memory_format=fmt)
         next_obs = next_u8.contiguous(memory_format=fmt)
         with torch.no_grad():
-            next_q_target = self.target(next_obs, bf16)
+            next_q_target = self.target(next_obs, bf16, batch.next_joints)
             if self.config.double_dqn:
-                best = self.online(next_obs, bf16).argmax(dim=1, keepdim=True)
+                best = self.online(next_obs, bf16, batch.next_joints).argmax(dim=1, keepdim=True)
                 next_value = next_q_target.gather(1, best).squeeze(1)
             else:
                 next_value = next_q_target.max(dim=1).values
             target = batch.returns + batch.discounts * next_value
-        features = self.online.features(obs, bf16)
+        features = self.online.features(obs, bf16, batch.joints)
         q = self.online.out(features)
         q_taken = q.gather(1, batch.actions[:, None]).squeeze(1)
         loss = F.smooth_l1_loss(q_taken, target, beta=self.config.huber_delta)
@@ -274,6 +285,7 @@ class DQNAgent:
             "optimizer": self.optimizer.state_dict(),
             "config": self.config.to_dict(),
             "n_actions": self.n_actions,
+            "joint_dim": self.joint_dim,
             "counters": {"env_steps": self.env_steps, "updates": self.updates, "episodes": self.episodes,
                          "steps_since_owed": self._steps_since_owed, "owed_updates": self._owed_updates},
             "rng": {
@@ -298,6 +310,11 @@ class DQNAgent:
             raise PolicyError(
                 f"the replay buffer has n_step={self.replay.n_step}, gamma={self.replay.gamma} but the config "
                 f"{self.config.n_step}, {self.config.gamma}; delete the replay file or use the run's config"
+            )
+        if int(state.get("joint_dim", 0)) != self.joint_dim or self.replay.joint_dim != self.joint_dim:
+            raise PolicyError(
+                f"the training state has joint input {state.get('joint_dim', 0)} and the replay "
+                f"{self.replay.joint_dim}, but the agent {self.joint_dim}; resume with the run's saved config"
             )
         if self.replay.aux_dim != self.aux_dim:
             raise PolicyError(
@@ -325,6 +342,11 @@ class DQNAgent:
         torch.set_rng_state(rng["torch"])
         if "augment" in rng:
             self._aug_gen.set_state(rng["augment"])
+
+
+def _row(obs: Any, i: int) -> Any:
+    """Row `i` of a batch of observations (pixel arrays, or dicts of arrays)."""
+    return {key: value[i] for key, value in obs.items()} if isinstance(obs, dict) else obs[i]
 
 
 def _with_defaults(config: dict[str, Any]) -> dict[str, Any]:

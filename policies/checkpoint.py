@@ -63,6 +63,11 @@ class CheckpointMetadata:
     code_version: str = field(default_factory=code_version)
     extra: dict[str, Any] = field(default_factory=dict)  # free-form: tensors and plain python types
 
+    @property
+    def joint_dim(self) -> int:
+        """Joint angles the policy reads beside the pixels (0: pixels only; `observation["joints"]`)."""
+        return int(self.observation.get("joints", 0))
+
     def to_dict(self) -> dict[str, Any]:
         """Plain-python form, as stored."""
         return asdict(self)
@@ -86,7 +91,7 @@ class Checkpoint:
 
     def build_network(self) -> QNetwork:
         """The network named in the metadata with these weights, in eval mode."""
-        net = get_network(self.metadata.network, self.metadata.n_actions)
+        net = get_network(self.metadata.network, self.metadata.n_actions, self.metadata.joint_dim)
         net.load_state_dict(self.weights)
         return net.eval()
 

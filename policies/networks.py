@@ -7,6 +7,10 @@ Layers follow Table 1 of the paper exactly (kernel, stride, filters, ReLU, fc wi
 output layer: Table 1 lists 18 ReLU units, which is the Atari action count of the DQN the paper
 builds on, and a ReLU cannot output the negative Q-values that the +-1 reward produces. Here the
 head is one *linear* unit per action of the chosen action set (6 for the paper's set).
+
+Optional joint input (`joint_dim > 0`, not in the paper): the arm's measured joint angles,
+normalised to [-1, 1] over their limits, are concatenated with the flattened conv features before
+the hidden fc layer. With `joint_dim = 0` (the default) the networks are exactly Table 1's.
 """
 
 from __future__ import annotations
@@ -29,13 +33,18 @@ class QNetwork(nn.Module):
     the output layer always runs in float32, so Q-values keep full precision for argmax and loss.
     """
 
-    def __init__(self, trunk: nn.Sequential, trunk_features: int, hidden: int, n_actions: int) -> None:
+    def __init__(self, trunk: nn.Sequential, trunk_features: int, hidden: int, n_actions: int,
+                 joint_dim: int = 0) -> None:
         super().__init__()
         if n_actions < 1:
             raise ConfigError(f"n_actions must be >= 1, got {n_actions}")
+        if joint_dim < 0:
+            raise ConfigError(f"joint_dim must be >= 0, got {joint_dim}")
         self.n_actions = n_actions
+        self.joint_dim = joint_dim
         self.trunk = trunk
-        self.hidden = nn.Sequential(nn.Flatten(), nn.Linear(trunk_features, hidden), nn.ReLU())
+        # Flatten stays inside `hidden` (a no-op on the flat input): the state-dict keys of saved policies
+        self.hidden = nn.Sequential(nn.Flatten(), nn.Linear(trunk_features + joint_dim, hidden), nn.ReLU())
         self.out = nn.Linear(hidden, n_actions)  # linear: Q-values may be negative (module docstring)
 
     @property
@@ -43,28 +52,47 @@ class QNetwork(nn.Module):
         """Width of the hidden layer's output (what the Q head and auxiliary heads read)."""
         return self.out.in_features
 
-    def features(self, obs: torch.Tensor, bf16_autocast: bool = False) -> torch.Tensor:
-        """Hidden-layer features `(B, feature_size)` float32 of a batch of uint8 (or 0..255) observations."""
+    def features(self, obs: torch.Tensor, bf16_autocast: bool = False,
+                 joints: torch.Tensor | None = None) -> torch.Tensor:
+        """Hidden-layer features `(B, feature_size)` float32 of a batch of uint8 (or 0..255) observations
+        and, for a network with joint input, their normalised joint angles `(B, joint_dim)`.
+
+        Raises ConfigError when `joints` is missing (or given) against the network's joint_dim.
+        """
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16_autocast):
-            features = self.hidden(self.trunk(obs.float() * PIXEL_SCALE))
+            flat = self.trunk(obs.float() * PIXEL_SCALE).flatten(1)
+            features = self.hidden(self._with_joints(flat, joints))
         return features.float()
 
-    def forward(self, obs: torch.Tensor, bf16_autocast: bool = False) -> torch.Tensor:
-        """Q-values `(B, n_actions)` float32 for a batch of uint8 (or float 0..255) observations."""
-        return self.out(self.features(obs, bf16_autocast))
+    def forward(self, obs: torch.Tensor, bf16_autocast: bool = False,
+                joints: torch.Tensor | None = None) -> torch.Tensor:
+        """Q-values `(B, n_actions)` float32 for a batch of uint8 (or float 0..255) observations
+        (and their joint angles, for a network with joint input)."""
+        return self.out(self.features(obs, bf16_autocast, joints))
+
+    def _with_joints(self, flat: torch.Tensor, joints: torch.Tensor | None) -> torch.Tensor:
+        if self.joint_dim == 0:
+            if joints is not None:
+                raise ConfigError("this network has no joint input: pass pixels only")
+            return flat
+        if joints is None or tuple(joints.shape) != (flat.shape[0], self.joint_dim):
+            got = None if joints is None else tuple(joints.shape)
+            raise ConfigError(f"this network takes {self.joint_dim} joint angles per observation beside the "
+                              f"pixels, got {got}")
+        return torch.cat([flat, joints.to(flat.dtype)], dim=1)
 
 
-def _drl1(n_actions: int) -> QNetwork:
+def _drl1(n_actions: int, joint_dim: int = 0) -> QNetwork:
     """Table 1, smaller network: conv 8x8/4 32 -> conv 4x4/2 64 -> fc 256 -> n_actions."""
     channels = OBSERVATION_SPEC.frames
     trunk = nn.Sequential(
         nn.Conv2d(channels, 32, kernel_size=8, stride=4), nn.ReLU(),  # 20x20x32
         nn.Conv2d(32, 64, kernel_size=4, stride=2), nn.ReLU(),  # 9x9x64
     )
-    return QNetwork(trunk, 9 * 9 * 64, 256, n_actions)
+    return QNetwork(trunk, 9 * 9 * 64, 256, n_actions, joint_dim)
 
 
-def _drl2(n_actions: int) -> QNetwork:
+def _drl2(n_actions: int, joint_dim: int = 0) -> QNetwork:
     """Table 1, larger network: conv 8x8/4 32 -> 4x4/2 64 -> 3x3/1 64 -> fc 512 -> n_actions."""
     channels = OBSERVATION_SPEC.frames
     trunk = nn.Sequential(
@@ -72,10 +100,10 @@ def _drl2(n_actions: int) -> QNetwork:
         nn.Conv2d(32, 64, kernel_size=4, stride=2), nn.ReLU(),  # 9x9x64
         nn.Conv2d(64, 64, kernel_size=3, stride=1), nn.ReLU(),  # 7x7x64
     )
-    return QNetwork(trunk, 7 * 7 * 64, 512, n_actions)
+    return QNetwork(trunk, 7 * 7 * 64, 512, n_actions, joint_dim)
 
 
-_REGISTRY: dict[str, Callable[[int], QNetwork]] = {"drl1": _drl1, "drl2": _drl2}
+_REGISTRY: dict[str, Callable[[int, int], QNetwork]] = {"drl1": _drl1, "drl2": _drl2}
 
 
 def register_network(name: str, factory: Callable[[int], QNetwork]) -> None:
@@ -88,8 +116,8 @@ def list_networks() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def get_network(name: str, n_actions: int) -> QNetwork:
-    """A freshly initialised network `name` with `n_actions` outputs.
+def get_network(name: str, n_actions: int, joint_dim: int = 0) -> QNetwork:
+    """A freshly initialised network `name` with `n_actions` outputs (and `joint_dim` joint inputs).
 
     Raises UnknownNetworkError (listing the valid names) and ConfigError for n_actions < 1.
     """
@@ -99,4 +127,4 @@ def get_network(name: str, n_actions: int) -> QNetwork:
         raise UnknownNetworkError(
             f"unknown network {name!r}; choose one of: {', '.join(list_networks())}"
         ) from None
-    return factory(n_actions)
+    return factory(n_actions, joint_dim)

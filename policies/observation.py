@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -126,3 +127,27 @@ def check_observation_batch(obs: np.ndarray, spec: ObservationSpec = OBSERVATION
             f"got {obs.dtype} {obs.shape}. Build it with FrameStack"
         )
     return obs
+
+
+def split_observation(obs: Any, joint_dim: int, spec: ObservationSpec = OBSERVATION_SPEC
+                      ) -> tuple[np.ndarray, np.ndarray | None]:
+    """An observation (or batch) as (uint8 pixels `(B, 4, 84, 84)`, float32 joints `(B, joint_dim)` or None).
+
+    Raises ObservationError for pixels of the wrong shape or dtype, for a dict where plain pixels are
+    expected or the other way round, and for joint angles of the wrong length or not finite.
+    """
+    if not joint_dim:
+        if isinstance(obs, dict):
+            raise ObservationError("this policy sees pixels only, but the observation holds joint angles: "
+                                   "use an env without joint_input")
+        return check_observation_batch(obs, spec), None
+    if not isinstance(obs, dict) or "pixels" not in obs or "joints" not in obs:
+        raise ObservationError(f"this policy also reads {joint_dim} joint angles: the observation must be "
+                               "{'pixels': ..., 'joints': ...} (ReachEnv with joint_input)")
+    pixels = check_observation_batch(obs["pixels"], spec)
+    joints = np.asarray(obs["joints"], dtype=np.float32)
+    joints = joints[None] if joints.ndim == 1 else joints
+    if joints.shape != (len(pixels), joint_dim) or not np.isfinite(joints).all():
+        raise ObservationError(f"joints must be {joint_dim} finite values per observation, got shape "
+                               f"{np.shape(obs['joints'])}")
+    return pixels, np.ascontiguousarray(joints)

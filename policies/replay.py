@@ -20,8 +20,12 @@ Auxiliary targets (`aux_dim > 0`): each slot can also hold a float32 vector desc
 at that frame (e.g. the target's offset from the tool, known in simulation); a sampled batch
 carries the one of its observation's newest frame (`Batch.aux`), for auxiliary losses.
 
-Memory: one frame (84*84 = 7056 B) plus 21 B of per-slot fields (and 4 B per aux value), and one extra frame per episode
-for its first observation: ~7.1 kB per transition against 56.4 kB for storing `obs` and
+Joint input (`joint_dim > 0`): observations are dicts {"pixels": (4, 84, 84) uint8, "joints":
+(joint_dim,) float32} (`ReachEnv` with joint_input), and each slot keeps its frame's joint angles;
+a batch carries those of obs and of next_obs (`Batch.joints`, `Batch.next_joints`).
+
+Memory: one frame (84*84 = 7056 B) plus 21 B of per-slot fields (and 4 B per aux or joint value),
+and one extra frame per episode for its first observation: ~7.1 kB per transition against 56.4 kB for storing `obs` and
 `next_obs` stacks naively (see `memory_report`).
 """
 
@@ -35,7 +39,7 @@ import numpy as np
 import torch
 
 from policies.errors import ConfigError, ReplayError
-from policies.observation import OBSERVATION_SPEC, ObservationSpec, check_observation_batch
+from policies.observation import OBSERVATION_SPEC, ObservationSpec, split_observation
 
 # Below this acceptance rate of uniform slot draws, sampling switches to an exact validity scan.
 _MIN_ACCEPTANCE = 0.5
@@ -47,7 +51,8 @@ class Batch:
 
     obs, next_obs: uint8 (B, 4, 84, 84); actions: int64 (B,); returns: float32 (B,) n-step
     discounted reward sums; discounts: float32 (B,) = gamma^m * (1 - terminated), the factor of
-    the bootstrapped value of next_obs; aux: float32 (B, aux_dim) at obs, or None (aux_dim 0).
+    the bootstrapped value of next_obs; aux: float32 (B, aux_dim) at obs, or None (aux_dim 0);
+    joints, next_joints: float32 (B, joint_dim) at obs and next_obs, or None (joint_dim 0).
     """
 
     obs: torch.Tensor
@@ -56,6 +61,8 @@ class Batch:
     next_obs: torch.Tensor
     discounts: torch.Tensor
     aux: torch.Tensor | None = None
+    joints: torch.Tensor | None = None
+    next_joints: torch.Tensor | None = None
 
 
 _SLOT_FIELDS: dict[str, type] = {
@@ -72,16 +79,17 @@ class ReplayBuffer:
     `capacity / num_envs * L / (L + 1)` transitions for episodes of L steps.
     n_step >= 1, 0 < gamma <= 1. `rng`: a seeded numpy Generator (or an int seed) for sampling.
     aux_dim: length of the per-frame auxiliary vector (0: none).
+    joint_dim: joint angles per observation (0: pixel observations; else {"pixels", "joints"} dicts).
     Raises ConfigError for bad settings.
     """
 
     def __init__(self, capacity: int, *, n_step: int = 1, gamma: float = 0.99, num_envs: int = 1,
                  rng: np.random.Generator | int = 0, spec: ObservationSpec = OBSERVATION_SPEC,
-                 aux_dim: int = 0) -> None:
+                 aux_dim: int = 0, joint_dim: int = 0) -> None:
         if num_envs < 1:
             raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
-        if aux_dim < 0:
-            raise ConfigError(f"aux_dim must be >= 0, got {aux_dim}")
+        if aux_dim < 0 or joint_dim < 0:
+            raise ConfigError(f"aux_dim and joint_dim must be >= 0, got {aux_dim} and {joint_dim}")
         slots = capacity // num_envs
         if slots < spec.frames + n_step + 1:
             raise ConfigError(
@@ -101,6 +109,8 @@ class ReplayBuffer:
         self.frames = np.zeros((num_envs, slots, *spec.frame_shape), dtype=np.uint8)
         self.aux_dim = aux_dim
         self.aux = np.zeros((num_envs, slots, aux_dim), dtype=np.float32)
+        self.joint_dim = joint_dim
+        self.joints = np.zeros((num_envs, slots, joint_dim), dtype=np.float32)
         self._slot = {name: np.zeros((num_envs, slots), dtype=dtype) for name, dtype in _SLOT_FIELDS.items()}
         self._slot["stamp"].fill(-1)
         self._cursor = np.zeros(num_envs, dtype=np.int64)  # next slot to write
@@ -135,8 +145,8 @@ class ReplayBuffer:
             raise ReplayError(f"env_index {env_index} out of range 0..{self.num_envs - 1}")
         if not 0 <= int(action) <= np.iinfo(np.int16).max:
             raise ReplayError(f"action {action} must be a non-negative action index")
-        obs = check_observation_batch(obs, self.spec)[0]
-        next_obs = check_observation_batch(next_obs, self.spec)[0]
+        obs, joints_obs = self._split(obs)
+        next_obs, joints_next = self._split(next_obs)
         aux_obs, aux_next = self._checked_aux(aux_obs), self._checked_aux(aux_next)
         e = env_index
         if not self._in_episode[e]:
@@ -145,7 +155,7 @@ class ReplayBuffer:
                     "an episode's first observation must be its first frame repeated (FrameStack.reset); "
                     "if this env's previous episode was cut short, call end_episode(env_index) first"
                 )
-            self._write_frame(e, obs[-1], pos=0, aux=aux_obs)
+            self._write_frame(e, obs[-1], pos=0, aux=aux_obs, joints=joints_obs)
             self._in_episode[e] = True
         prev = (self._cursor[e] - 1) % self.slots
         if not np.array_equal(self.frames[e, prev], obs[-1]):
@@ -160,9 +170,14 @@ class ReplayBuffer:
         slot["terminated"][e, prev] = terminated
         slot["truncated"][e, prev] = truncated
         self._stored += 1
-        self._write_frame(e, next_obs[-1], pos=int(slot["pos"][e, prev]) + 1, aux=aux_next)
+        self._write_frame(e, next_obs[-1], pos=int(slot["pos"][e, prev]) + 1, aux=aux_next, joints=joints_next)
         if terminated or truncated:
             self._in_episode[e] = False
+
+    def _split(self, obs: Any) -> tuple[np.ndarray, np.ndarray | None]:
+        """An observation as (pixels (4, 84, 84), joints (joint_dim,) or None). Raises ObservationError."""
+        pixels, joints = split_observation(obs, self.joint_dim, self.spec)
+        return pixels[0], None if joints is None else joints[0]
 
     def _checked_aux(self, aux: np.ndarray | None) -> np.ndarray | None:
         """`aux` as float32 (aux_dim,); None when the buffer keeps no aux. Raises ReplayError."""
@@ -183,7 +198,8 @@ class ReplayBuffer:
         """
         self._in_episode[env_index] = False
 
-    def _write_frame(self, e: int, frame: np.ndarray, pos: int, aux: np.ndarray | None = None) -> None:
+    def _write_frame(self, e: int, frame: np.ndarray, pos: int, aux: np.ndarray | None = None,
+                     joints: np.ndarray | None = None) -> None:
         c = self._cursor[e]
         slot = self._slot
         if slot["has_next"][e, c]:
@@ -191,6 +207,8 @@ class ReplayBuffer:
         self.frames[e, c] = frame
         if aux is not None:
             self.aux[e, c] = aux
+        if joints is not None:
+            self.joints[e, c] = joints
         slot["stamp"][e, c] = self._count[e]
         slot["pos"][e, c] = pos
         slot["has_next"][e, c] = False
@@ -286,6 +304,8 @@ class ReplayBuffer:
             next_obs=torch.from_numpy(self.frames[e2, next_slots]),
             discounts=torch.from_numpy(discounts.astype(np.float32)),
             aux=torch.from_numpy(self.aux[env, idx]) if self.aux_dim else None,
+            joints=torch.from_numpy(self.joints[env, idx]) if self.joint_dim else None,
+            next_joints=torch.from_numpy(self.joints[env, next_idx]) if self.joint_dim else None,
         )
 
     # -- memory and persistence ---------------------------------------------------------------
@@ -293,13 +313,14 @@ class ReplayBuffer:
     def memory_report(self, episode_steps: int = 75) -> dict[str, float]:
         """Bytes per transition here vs naive `obs`+`next_obs` stacks, for episodes of `episode_steps`."""
         fields_bytes = sum(np.dtype(t).itemsize for t in _SLOT_FIELDS.values())
-        per_slot = int(np.prod(self.spec.frame_shape)) + fields_bytes + 4 * self.aux_dim
+        per_slot = int(np.prod(self.spec.frame_shape)) + fields_bytes + 4 * (self.aux_dim + self.joint_dim)
         here = per_slot * (episode_steps + 1) / episode_steps
         # naive: obs + next_obs stacks, int64 action, float32 reward, two bool flags
         naive = 2 * int(np.prod(self.spec.shape)) + 8 + 4 + 2
+        allocated = self.frames.nbytes + self.aux.nbytes + self.joints.nbytes + sum(
+            a.nbytes for a in self._slot.values())
         return {"bytes_per_transition": here, "naive_bytes_per_transition": float(naive),
-                "ratio": naive / here, "allocated_bytes": float(self.frames.nbytes + self.aux.nbytes + sum(
-                    a.nbytes for a in self._slot.values()))}
+                "ratio": naive / here, "allocated_bytes": float(allocated)}
 
     def state_dict(self) -> dict[str, Any]:
         """Plain arrays (filled part only) and settings; `from_state_dict` rebuilds the buffer."""
@@ -307,10 +328,11 @@ class ReplayBuffer:
         state: dict[str, Any] = {f"slot_{k}": v[:, :used] for k, v in self._slot.items()}
         state["frames"] = self.frames[:, :used]
         state["aux"] = self.aux[:, :used]
+        state["joints"] = self.joints[:, :used]
         state.update(cursor=self._cursor, count=self._count, in_episode=self._in_episode)
         settings = {"capacity": self.capacity, "n_step": self.n_step, "gamma": self.gamma,
                     "num_envs": self.num_envs, "spec": self.spec.to_dict(), "stored": self._stored,
-                    "aux_dim": self.aux_dim,
+                    "aux_dim": self.aux_dim, "joint_dim": self.joint_dim,
                     "rng": self.rng.bit_generator.state}
         state["settings"] = np.array(json.dumps(settings))
         return state
@@ -322,12 +344,14 @@ class ReplayBuffer:
             settings = json.loads(str(state["settings"]))
             buffer = cls(settings["capacity"], n_step=settings["n_step"], gamma=settings["gamma"],
                          num_envs=settings["num_envs"], spec=ObservationSpec(**settings["spec"]),
-                         aux_dim=settings.get("aux_dim", 0))
+                         aux_dim=settings.get("aux_dim", 0), joint_dim=settings.get("joint_dim", 0))
             buffer.rng.bit_generator.state = settings["rng"]
             used = state["frames"].shape[1]
             buffer.frames[:, :used] = state["frames"]
             if buffer.aux_dim:
                 buffer.aux[:, :used] = state["aux"]
+            if buffer.joint_dim:
+                buffer.joints[:, :used] = state["joints"]
             for name in _SLOT_FIELDS:
                 buffer._slot[name][:, :used] = state[f"slot_{name}"]
             buffer._cursor[:] = state["cursor"]

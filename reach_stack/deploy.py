@@ -22,8 +22,10 @@ from hal.arm import Arm, ArmConfig
 from hal.errors import ArmFaultError, CameraError, HalError
 from hal.sim.scene import SimScene
 from hal.types import ArmStatus
-from reach_stack.env import ReachConfig, ReachEnv
+from policies.checkpoint import CheckpointMetadata
+from reach_stack.env import ReachEnv
 from reach_stack.errors import ReachError, unknown
+from reach_stack.policy_files import policy_env_config
 from robots.description import RobotDescription
 
 log = logging.getLogger(__name__)
@@ -288,6 +290,7 @@ def make_supervisor(env: ReachEnv, q_values: Callable[[np.ndarray], np.ndarray])
     return Supervisor(q_values, IKFallback(env.arm.description), action_delta=env.action_delta)
 
 
-def deploy_env(arm: Arm, scene: Any, action_set: str, targets: str) -> ReachEnv:
-    """The reaching env over an already connected arm (smooth motion: real-time on CAN)."""
-    return ReachEnv(arm=arm, scene=scene, config=ReachConfig(action_set=action_set, targets=targets))
+def deploy_env(arm: Arm, scene: Any, metadata: CheckpointMetadata, targets: str) -> ReachEnv:
+    """The reaching env a policy needs (its action set and observation) over an already connected arm
+    (smooth motion: real-time on CAN)."""
+    return ReachEnv(arm=arm, scene=scene, config=policy_env_config(metadata, targets))

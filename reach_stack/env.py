@@ -6,6 +6,10 @@ discrete set of joint-angle changes of the policy joints (`reach_stack.actions`)
 Reward: `reach_stack.rewards` by name. Episodes last 75 steps (the paper) and end on
 success by default, since the paper's action set has no "stay" action.
 
+With `joint_input` the observation is a dict: "pixels" (the frame stack above) and "joints", the
+measured angles of the policy joints normalised to [-1, 1] over their limits (float32), which the
+networks' optional joint input reads. The encoders give them on a real arm as in simulation.
+
 The distance to the target comes from the scene: the sim backend (and the mock CAN arm's
 plant) know the end effector exactly. `info` carries distance_m, ee_position_m,
 target_m, success and the applied (clamped) joint delta.
@@ -54,6 +58,7 @@ class ReachConfig:
     success_threshold_m: float = 0.02
     terminate_on_success: bool = True
     frame_stack: int = 4
+    joint_input: bool = False  # observations as {"pixels", "joints"} (module docstring)
 
     def validate(self) -> None:
         """Resolve every name once, so a typo fails at construction with the valid choices."""
@@ -65,7 +70,7 @@ class ReachConfig:
 
 
 class ReachEnv(gym.Env):
-    """Reach a target with the end effector, seeing only camera pixels."""
+    """Reach a target with the end effector, seeing camera pixels (and, optionally, its joint angles)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
@@ -99,7 +104,11 @@ class ReachEnv(gym.Env):
         self._stack = FrameStack(ObservationSpec(frames=self.config.frame_stack))
         self.render_mode = render_mode
         self.action_space = gym.spaces.Discrete(self.action_set.n_actions)
-        self.observation_space = gym.spaces.Box(0, 255, (self.config.frame_stack, 84, 84), dtype=np.uint8)
+        pixels = gym.spaces.Box(0, 255, (self.config.frame_stack, 84, 84), dtype=np.uint8)
+        n_policy = len(self.description.policy_joints)
+        self.observation_space = gym.spaces.Dict(
+            {"pixels": pixels, "joints": gym.spaces.Box(-1.0, 1.0, (n_policy,), dtype=np.float32)}
+        ) if self.config.joint_input else pixels
         self._target = np.zeros(3)
         self._distance = 0.0
         self._steps = 0
@@ -117,7 +126,7 @@ class ReachEnv(gym.Env):
         self._go_home()
         self._steps = 0
         self._distance = self._measure_distance()
-        obs = self._stack.reset(self._frame())
+        obs = self._with_joints(self._stack.reset(self._frame()))
         return obs, self._info(applied=np.zeros(len(self.description.policy_joints)))
 
     def step(self, action):
@@ -143,9 +152,19 @@ class ReachEnv(gym.Env):
         delta[list(self.description.policy_joints)] = self.action_set.deltas_rad[action]
         return delta
 
-    def observe(self) -> np.ndarray:
-        """Read the camera and push the frame: the next stacked observation. Raises hal CameraError."""
-        return self._stack.push(self._frame())
+    def observe(self) -> np.ndarray | dict[str, np.ndarray]:
+        """Read the camera and push the frame: the next observation (with the joints, for `joint_input`).
+
+        Raises hal CameraError.
+        """
+        return self._with_joints(self._stack.push(self._frame()))
+
+    def normalised_joints(self) -> np.ndarray:
+        """The policy joints' measured angles mapped from [lower, upper] to [-1, 1], float32 (n_policy,)."""
+        joints = list(self.description.policy_joints)
+        q = self.arm.read_state().positions_rad[joints]
+        lower, upper = self.description.lower[joints], self.description.upper[joints]
+        return np.clip(2.0 * (q - lower) / (upper - lower) - 1.0, -1.0, 1.0).astype(np.float32)
 
     def set_success_threshold(self, threshold_m: float) -> None:
         """Change where success starts [m] (a threshold curriculum); the next step uses it.
@@ -186,6 +205,11 @@ class ReachEnv(gym.Env):
         if target.shape != (3,) or not np.all(np.isfinite(target)):
             raise ReachError(f"target must be 3 finite numbers X Y Z in metres, got {target_m!r}")
         return target
+
+    def _with_joints(self, pixels: np.ndarray) -> np.ndarray | dict[str, np.ndarray]:
+        if not self.config.joint_input:
+            return pixels
+        return {"pixels": pixels, "joints": self.normalised_joints()}
 
     def _frame(self) -> np.ndarray:
         return self.arm.camera.read().image

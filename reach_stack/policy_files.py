@@ -4,12 +4,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-from policies.checkpoint import Checkpoint, load_checkpoint
+from policies.checkpoint import Checkpoint, CheckpointMetadata, load_checkpoint
 from policies.errors import NonFiniteError
+from policies.observation import split_observation
+from reach_stack.env import ReachConfig
 from reach_stack.errors import ReachError
 
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
@@ -43,18 +46,28 @@ def load_policy(spec: str, robot: str) -> Checkpoint:
     return load_checkpoint(resolve_policy(spec, robot), expect={"robot": robot})
 
 
-def greedy_policy(checkpoint: Checkpoint, threads: int | None = None) -> Callable[[np.ndarray], int]:
-    """obs (4, 84, 84) uint8 -> greedy action; raises NonFiniteError on NaN/inf Q-values."""
+def policy_env_config(metadata: CheckpointMetadata, targets: str) -> ReachConfig:
+    """The task settings a policy acts in: its action set and observation (joint input or not), `targets`."""
+    return ReachConfig(action_set=metadata.action_set, targets=targets, joint_input=metadata.joint_dim > 0)
+
+
+def greedy_policy(checkpoint: Checkpoint, threads: int | None = None) -> Callable[[Any], int]:
+    """obs (4, 84, 84) uint8 (or {"pixels", "joints"} for a joint-input policy) -> greedy action.
+
+    Raises NonFiniteError on NaN/inf Q-values, ObservationError for an observation of another kind.
+    """
     if threads is not None:
         torch.set_num_threads(threads)
     network = checkpoint.build_network()
+    joint_dim = checkpoint.metadata.joint_dim
 
-    def policy(obs: np.ndarray) -> int:
+    def policy(obs: Any) -> int:
         return int(q_values(obs).argmax())
 
-    def q_values(obs: np.ndarray) -> np.ndarray:
+    def q_values(obs: Any) -> np.ndarray:
+        pixels, joints = split_observation(obs, joint_dim)
         with torch.inference_mode():
-            q = network(torch.from_numpy(np.ascontiguousarray(obs))[None])[0]
+            q = network(torch.from_numpy(pixels), joints=None if joints is None else torch.from_numpy(joints))[0]
         if not torch.isfinite(q).all():
             raise NonFiniteError("the policy produced NaN/inf Q-values")
         return q.numpy()

@@ -33,6 +33,7 @@ from policies.checkpoint import (
     save_training_state,
 )
 from policies.errors import NonFiniteError
+from policies.observation import OBSERVATION_SPEC
 from policies.presets import AgentConfig, get_preset
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.errors import ReachError
@@ -75,6 +76,7 @@ class TrainConfig:
     success_threshold_m: float = 0.02
     success_threshold_final_m: float | None = None  # set: a threshold curriculum from success_threshold_m to this
     terminate_on_success: bool = True
+    joint_input: bool = False  # the policy also reads its joint angles (ReachConfig.joint_input)
     steps: int = 30_000
     seed: int = 0
     link_scale: float = 1.0
@@ -125,7 +127,7 @@ def reach_config(config: TrainConfig) -> ReachConfig:
     """The task settings of a run's envs."""
     return ReachConfig(action_set=config.resolved_action_set, reward=config.reward, targets=config.targets,
                        success_bonus=config.success_bonus, success_threshold_m=config.success_threshold_m,
-                       terminate_on_success=config.terminate_on_success)
+                       terminate_on_success=config.terminate_on_success, joint_input=config.joint_input)
 
 
 def resolve_agent_config(config: TrainConfig, overrides: Mapping[str, Any] | None = None) -> AgentConfig:
@@ -180,7 +182,7 @@ class Trainer:
         self.eval_env = make_env(config, self.description)
         # int(): gymnasium gives a numpy int, which torch.load(weights_only=True) refuses in the training state
         self.agent = DQNAgent(agent_config, int(self.env.action_space.n), seed=config.seed,
-                              aux_dim=AUX_DIM if agent_config.aux_weight > 0 else 0)
+                              aux_dim=AUX_DIM if agent_config.aux_weight > 0 else 0, joint_dim=self.joint_dim)
         self.metrics = CsvLog(self.run.path / "metrics.csv", EPOCH_FIELDS)
         self.evals = CsvLog(self.run.path / "eval.csv", EVAL_FIELDS)
         self.best_success = -1.0
@@ -196,11 +198,17 @@ class Trainer:
         self._tb = _tensorboard_writer(self.run.path)
 
     # ------------------------------------------------------------------ state
+    @property
+    def joint_dim(self) -> int:
+        """Joint angles the policy reads beside the pixels (0 without joint input)."""
+        return len(self.description.policy_joints) if self.config.joint_input else 0
+
     def _metadata(self) -> CheckpointMetadata:
         return CheckpointMetadata(
             robot=self.config.robot, action_set=self.env.config.action_set,
             n_actions=int(self.env.action_space.n), network=self.agent_config.network,
             preset=self.config.preset, link_scale=self.config.link_scale, env_steps=self.agent.env_steps,
+            observation={**OBSERVATION_SPEC.to_dict(), **({"joints": self.joint_dim} if self.joint_dim else {})},
             extra={"targets": self.config.targets, "reward": self.config.reward, "seed": self.config.seed,
                    "best_success": self.best_success, "success_threshold_m": self.threshold_m,
                    "wall_s": self.wall_offset_s,

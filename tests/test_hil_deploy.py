@@ -132,7 +132,7 @@ def test_a_silent_motor_mid_episode_stops_the_arm_and_ends_the_episode_as_a_faul
     checkpoint = load_checkpoint(reaching_run / "checkpoints" / "best.pt", expect={"robot": "puma560"})
     arm, scene = open_backend(PUMA, DeployConfig(backend="can", mock=True))
     try:
-        env = deploy_env(arm, scene, checkpoint.metadata.action_set, "fixed")
+        env = deploy_env(arm, scene, checkpoint.metadata, "fixed")
         silent_id = arm.mock.joint_map.motor_ids[2]
         policy = _SilenceMotorAt(greedy_policy(checkpoint), lambda: arm, joint=2, step=3)
         report = run_episode(env, policy, seed=0)

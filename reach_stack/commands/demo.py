@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     model = get_robot(args.robot)
     arm, scene = open_backend(model, DeployConfig(backend="can", mock=True))
     try:
-        env = deploy_env(arm, scene, checkpoint.metadata.action_set, "fixed")
+        env = deploy_env(arm, scene, checkpoint.metadata, "fixed")
         with can_logger(arm, out / "can_log.asc"):
             report = run_episode(env, policy, seed=args.seed)
         stats = arm.stats

@@ -24,9 +24,8 @@ def run(args: argparse.Namespace) -> int:
         run_episode,
         run_supervised_episode,
     )
-    from reach_stack.env import ReachConfig
     from reach_stack.media import write_mp4
-    from reach_stack.policy_files import greedy_policy, load_policy
+    from reach_stack.policy_files import greedy_policy, load_policy, policy_env_config
     from robots.catalogue import get_robot
 
     checkpoint = load_policy(args.policy, args.robot)  # refused here if it is for another robot
@@ -38,12 +37,12 @@ def run(args: argparse.Namespace) -> int:
     mode = args.target[0] if len(args.target) == 1 and not _is_number(args.target[0]) else None
     target = None if mode else _target(args.target)
     # a bad target mode is refused before the backend connects: nothing moves
-    ReachConfig(action_set=checkpoint.metadata.action_set, targets=mode or "fixed").validate()
+    policy_env_config(checkpoint.metadata, mode or "fixed").validate()
     policy = greedy_policy(checkpoint)
     arm, scene = open_backend(model, cfg)
     reports = []
     try:
-        env = deploy_env(arm, scene, checkpoint.metadata.action_set, mode or "fixed")
+        env = deploy_env(arm, scene, checkpoint.metadata, mode or "fixed")
         supervisor = make_supervisor(env, policy.q_values) if args.fallback == "ik" else None
         if args.cut_camera_after is not None:
             arm.camera = CameraCut(arm.camera, args.cut_camera_after)

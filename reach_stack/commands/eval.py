@@ -13,10 +13,10 @@ def run(args: argparse.Namespace) -> int:
     """Evaluate a checkpoint (or the shipped policy) on fresh seeds and print the figures."""
     from hal.arm import ArmConfig
     from hal.sim.arm import SimArm
-    from reach_stack.env import ReachConfig, ReachEnv
+    from reach_stack.env import ReachEnv
     from reach_stack.evaluate import evaluate
     from reach_stack.media import write_filmstrip, write_mp4
-    from reach_stack.policy_files import epsilon_policy, greedy_policy, load_policy
+    from reach_stack.policy_files import epsilon_policy, greedy_policy, load_policy, policy_env_config
     from robots.catalogue import get_robot
     from robots.description import scaled
 
@@ -27,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
     if scale != 1.0:
         desc = scaled(desc, scale)
     env = ReachEnv(arm=SimArm(desc, ArmConfig(motion="direct")),
-                   config=ReachConfig(action_set=meta.action_set, targets=args.targets))
+                   config=policy_env_config(meta, args.targets))
     try:
         policy = epsilon_policy(greedy_policy(checkpoint), meta.n_actions, args.epsilon, seed=args.seed)
         result = evaluate(policy, env, args.episodes, seed=args.seed,

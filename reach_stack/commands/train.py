@@ -18,7 +18,7 @@ def run(args: argparse.Namespace) -> int:
                          link_scale=args.link_scale, eval_every_steps=args.eval_every,
                          eval_episodes=args.eval_episodes, checkpoint_every_steps=args.checkpoint_every,
                          stop_at_success=args.stop_at_success, success_bonus=args.success_bonus,
-                         success_threshold_m=args.success_threshold_cm / 100,
+                         success_threshold_m=args.success_threshold_cm / 100, joint_input=args.joint_input,
                          success_threshold_final_m=None if args.threshold_curriculum_cm is None
                          else args.threshold_curriculum_cm / 100)
     _validate_names(config)
@@ -125,6 +125,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--threshold-curriculum-cm", type=positive_float, default=None, metavar="CM",
                         help="tighten the success threshold by x0.8 after each epoch with >= 80%% training "
                              "success, down to CM (e.g. 0.5 for sub-centimetre finishes with the fine set)")
+    parser.add_argument("--joint-input", action="store_true",
+                        help="the policy also reads the arm's joint angles beside the pixels (fed into the "
+                             "hidden fc layer; not in the paper). eval and deploy read it from the policy file")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override an agent hyper-parameter of the preset, e.g. --set train_freq=8 (repeatable)")
     parser.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: the preset's)")

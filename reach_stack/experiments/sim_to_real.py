@@ -72,7 +72,7 @@ def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: in
     policy = greedy_policy(checkpoint, threads=1)
     model = get_robot(robot)
     arm, scene = open_backend(model, DeployConfig(backend="can", mock=True, link_scale=level))
-    env = deploy_env(arm, scene, checkpoint.metadata.action_set, "fixed")
+    env = deploy_env(arm, scene, checkpoint.metadata, "fixed")
     try:
         reports = [run_episode(env, policy, seed=seed + ep, target_m=target_of(model)) for ep in range(episodes)]
     finally:
