@@ -14,6 +14,10 @@ a per-frame vector the simulator knows (the trainer gives the target's offset fr
 `aux_weight * MSE` is added to the TD loss. It shapes the features only during training: the head
 is not part of the policy checkpoint, so acting and deployment still use pixels alone.
 
+Joint input (`joint_dim > 0`): observations are {"pixels", "joints"} dicts (ReachEnv with
+joint_input); the replay keeps each frame's joint angles and the networks read them beside the
+conv features, for acting and for both sides of the TD target.
+
 A NaN/inf loss, Q-value or gradient norm raises NonFiniteError *before* the optimizer step, so
 the weights stay those of the last good update.
 
