@@ -45,7 +45,8 @@ def test_a_field_added_since_the_run_was_made_keeps_it_current_at_its_default(tr
     config, run_dir = trained
     path = run_dir / TRAIN_DIR / "config.json"
     stored = json.loads(path.read_text())
-    del stored["agent"]["aux_weight"], stored["train"]["success_threshold_final_m"]  # a run of an older version
+    # a run of an older version: fields added since, at the values the run used
+    del stored["train"]["joint_input"], stored["env"]["joint_input"], stored["train"]["success_threshold_final_m"]
     path.write_text(json.dumps(stored))
     assert stored_definition(run_dir / TRAIN_DIR) is not None
     assert is_current(config, BUDGET.agent, run_dir)

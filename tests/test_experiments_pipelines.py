@@ -112,9 +112,12 @@ def test_an_interrupted_training_job_is_not_recorded_as_finished_and_resumes(tmp
     from policies.agent import DQNAgent
     from policies.checkpoint import load_training_state
     from policies.presets import AgentConfig
+    from reach_stack.train import AUX_DIM
 
     run = RunFolder(tmp_path / "train")
-    saved = load_training_state(run.training_state, DQNAgent(AgentConfig(**run.read_config()["agent"]), 6))
+    agent_config = AgentConfig(**run.read_config()["agent"])
+    agent = DQNAgent(agent_config, 6, aux_dim=AUX_DIM if agent_config.aux_weight else 0)
+    saved = load_training_state(run.training_state, agent)
     assert 100 <= saved.env_steps < 300  # Ctrl-C saved the run part-way
     monkeypatch.setattr(train_module.ReachEnv, "step", real_step)
     result = train_and_measure(config, budget.agent, tmp_path)  # the rerun continues the saved run

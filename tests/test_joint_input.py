@@ -126,7 +126,7 @@ def test_a_pixel_network_has_table1_shapes_and_refuses_joints():
 
 def test_an_agent_with_joint_input_acts_and_learns_from_dict_observations():
     config = dataclasses.replace(get_preset("fast"), learning_starts=20, batch_size=8, replay_capacity=500,
-                                 num_threads=1)
+                                 num_threads=1, aux_weight=0.0)
     agent = DQNAgent(config, 6, seed=0, joint_dim=JOINTS)
     fill(agent.replay, episodes=2, length=30)
     stats = agent.update()
@@ -138,7 +138,8 @@ def test_an_agent_with_joint_input_acts_and_learns_from_dict_observations():
 
 
 def test_a_training_state_of_another_joint_input_is_refused():
-    config = dataclasses.replace(get_preset("fast"), learning_starts=20, replay_capacity=500, num_threads=1)
+    config = dataclasses.replace(get_preset("fast"), learning_starts=20, replay_capacity=500, num_threads=1,
+                                 aux_weight=0.0)
     state = DQNAgent(config, 6, seed=0, joint_dim=JOINTS).training_state()
     with pytest.raises(PolicyError, match="joint input"):
         DQNAgent(config, 6, seed=0).load_training_state(state)

@@ -38,7 +38,7 @@ def test_random_shift_moves_content_and_keeps_frames_of_one_observation_aligned(
 
 def _filled_agent(shift: int) -> DQNAgent:
     config = dataclasses.replace(get_preset("fast"), learning_starts=40, batch_size=8, num_threads=1,
-                                 augment_shift_px=shift, bf16_autocast=False)
+                                 augment_shift_px=shift, bf16_autocast=False, aux_weight=0.0)
     agent = DQNAgent(config, 6, seed=1)
     rng = np.random.default_rng(0)
     stack = FrameStack()

@@ -76,8 +76,10 @@ def test_replay_state_round_trip_keeps_the_aux_vectors() -> None:
 
 
 def small_config(**overrides):
+    """The fast preset, small, without the auxiliary loss unless `overrides` turn it on."""
     return dataclasses.replace(get_preset("fast"), learning_starts=32, batch_size=16, replay_capacity=2000,
-                               num_threads=1, bf16_autocast=False, augment_shift_px=0, **overrides)
+                               num_threads=1, bf16_autocast=False, augment_shift_px=0,
+                               **{"aux_weight": 0.0, **overrides})
 
 
 def test_aux_weight_without_an_aux_vector_is_refused() -> None:

@@ -25,6 +25,7 @@ from policies.agent import DQNAgent
 from policies.networks import list_networks
 from policies.observation import OBSERVATION_SPEC
 from policies.presets import get_preset
+from reach_stack.train import AUX_DIM
 
 EPISODE_STEPS = 75
 WARMUP_CALLS = 5
@@ -69,14 +70,16 @@ def _filled_agent(arch: str, batch: int, threads: int, options: dict[str, bool],
     config = dataclasses.replace(get_preset("fast"), network=arch, batch_size=batch, num_threads=threads,
                                  replay_capacity=FILL_STEPS + 2 * EPISODE_STEPS, learning_starts=batch,
                                  **options)
-    agent = DQNAgent(config, N_ACTIONS, seed=seed)
+    aux_dim = AUX_DIM if config.aux_weight > 0 else 0  # the preset's auxiliary head costs its share too
+    agent = DQNAgent(config, N_ACTIONS, seed=seed, aux_dim=aux_dim)
     rng = np.random.default_rng(seed)
     frames = rng.integers(0, 256, size=(FILL_STEPS + 1, *OBSERVATION_SPEC.frame_shape), dtype=np.uint8)
     obs = np.repeat(frames[:1], OBSERVATION_SPEC.frames, axis=0)
     for t in range(FILL_STEPS):
         next_obs = np.concatenate([obs[1:], frames[t + 1][None]])
         last = (t + 1) % EPISODE_STEPS == 0
-        agent.replay.add(obs, int(rng.integers(N_ACTIONS)), float(rng.uniform(-1, 1)), next_obs, False, last)
+        aux = {"aux_obs": rng.normal(size=aux_dim), "aux_next": rng.normal(size=aux_dim)} if aux_dim else {}
+        agent.replay.add(obs, int(rng.integers(N_ACTIONS)), float(rng.uniform(-1, 1)), next_obs, False, last, **aux)
         obs = np.repeat(next_obs[-1:], OBSERVATION_SPEC.frames, axis=0) if last else next_obs
     return agent
 

@@ -12,6 +12,10 @@ from typing import Any
 
 from reach_stack.train import TrainConfig
 
+FULL_AGENT: Mapping[str, Any] = {"num_threads": 1, "aux_weight": 0.0}
+"""AgentConfig overrides of the full runs. aux_weight is pinned at 0: the reported experiments were run
+before the `fast` preset turned the auxiliary loss on, and a job trained with other settings is rerun."""
+
 QUICK_AGENT: Mapping[str, Any] = {"learning_starts": 50, "batch_size": 8, "replay_capacity": 2000,
                                   "epsilon_decay_steps": 200, "num_threads": 1}
 """AgentConfig overrides that let a run of a few hundred steps update at all."""
@@ -26,7 +30,7 @@ class TrainBudget:
     eval_every_steps: int = 2_500
     eval_episodes: int = 1
     checkpoint_every_steps: int = 2_500
-    agent: Mapping[str, Any] = field(default_factory=lambda: {"num_threads": 1})
+    agent: Mapping[str, Any] = field(default_factory=lambda: dict(FULL_AGENT))
 
     def train_config(self, **fields: Any) -> TrainConfig:
         """A TrainConfig with this budget and the given run fields (robot, seed, link_scale, ...)."""
