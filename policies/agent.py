@@ -78,7 +78,9 @@ class DQNAgent:
     def __init__(self, config: AgentConfig, n_actions: int, *, seed: int = 0, num_envs: int = 1,
                  aux_dim: int = 0, joint_dim: int = 0) -> None:
         if config.aux_weight > 0 and aux_dim < 1:
-            raise ConfigError("aux_weight > 0 needs aux_dim >= 1 (the length of the auxiliary vector)")
+            raise ConfigError("aux_weight > 0 (the fast preset's auxiliary loss) needs aux_dim >= 1, the length of "
+                              "the per-frame auxiliary vector you will pass to observe(); without one, set "
+                              "aux_weight=0 (dataclasses.replace(config, aux_weight=0.0))")
         self.config = config
         self.n_actions = n_actions
         self.aux_dim = aux_dim if config.aux_weight > 0 else 0

@@ -15,6 +15,7 @@ the hidden fc layer. With `joint_dim = 0` (the default) the networks are exactly
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 
 import torch
@@ -61,8 +62,10 @@ class QNetwork(nn.Module):
         """
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16_autocast):
             flat = self.trunk(obs.float() * PIXEL_SCALE).flatten(1)
-            features = self.hidden(self._with_joints(flat, joints))
-        return features.float()
+            if self.joint_dim == 0:
+                return self.hidden(self._with_joints(flat, joints)).float()
+        # joint angles stay float32: bfloat16's 8-bit mantissa would round them to ~1 deg near the limits
+        return self.hidden(self._with_joints(flat.float(), joints)).float()
 
     def forward(self, obs: torch.Tensor, bf16_autocast: bool = False,
                 joints: torch.Tensor | None = None) -> torch.Tensor:
@@ -79,7 +82,7 @@ class QNetwork(nn.Module):
             got = None if joints is None else tuple(joints.shape)
             raise ConfigError(f"this network takes {self.joint_dim} joint angles per observation beside the "
                               f"pixels, got {got}")
-        return torch.cat([flat, joints.to(flat.dtype)], dim=1)
+        return torch.cat([flat, joints.float()], dim=1)
 
 
 def _drl1(n_actions: int, joint_dim: int = 0) -> QNetwork:
@@ -103,11 +106,12 @@ def _drl2(n_actions: int, joint_dim: int = 0) -> QNetwork:
     return QNetwork(trunk, 7 * 7 * 64, 512, n_actions, joint_dim)
 
 
-_REGISTRY: dict[str, Callable[[int, int], QNetwork]] = {"drl1": _drl1, "drl2": _drl2}
+_REGISTRY: dict[str, Callable[..., QNetwork]] = {"drl1": _drl1, "drl2": _drl2}
 
 
-def register_network(name: str, factory: Callable[[int], QNetwork]) -> None:
-    """Add a network factory `factory(n_actions) -> QNetwork` under `name`."""
+def register_network(name: str, factory: Callable[..., QNetwork]) -> None:
+    """Add a network factory under `name`: `factory(n_actions) -> QNetwork`, or
+    `factory(n_actions, joint_dim) -> QNetwork` for one that can take joint input."""
     _REGISTRY[name] = factory
 
 
@@ -119,7 +123,8 @@ def list_networks() -> list[str]:
 def get_network(name: str, n_actions: int, joint_dim: int = 0) -> QNetwork:
     """A freshly initialised network `name` with `n_actions` outputs (and `joint_dim` joint inputs).
 
-    Raises UnknownNetworkError (listing the valid names) and ConfigError for n_actions < 1.
+    Raises UnknownNetworkError (listing the valid names), ConfigError for n_actions < 1 or for joint
+    input to a network whose factory takes n_actions only.
     """
     try:
         factory = _REGISTRY[name]
@@ -127,4 +132,9 @@ def get_network(name: str, n_actions: int, joint_dim: int = 0) -> QNetwork:
         raise UnknownNetworkError(
             f"unknown network {name!r}; choose one of: {', '.join(list_networks())}"
         ) from None
+    if joint_dim == 0:
+        return factory(n_actions)  # one-argument factories (pixels only) keep working
+    if len(inspect.signature(factory).parameters) < 2:
+        raise ConfigError(f"network {name!r} cannot take joint input (its factory takes n_actions only): "
+                          "train it without --joint-input")
     return factory(n_actions, joint_dim)

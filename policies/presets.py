@@ -11,7 +11,11 @@ Presets:
 - `fast` (the default): a starting point for wall-clock learning speed on 2 CPU cores: Double
   DQN, 3-step returns, epsilon 1.0 -> 0.05 over 10k env steps, updates every 4 env steps,
   target sync every 250 updates (= 1000 env steps), bfloat16 autocast in updates (~30 % faster
-  on this machine's AMX-capable CPU; `reach-stack bench updates`). Tuned later on the real env.
+  on this machine's AMX-capable CPU; `reach-stack bench updates`), DrQ shifts of +-4 px, and the
+  auxiliary offset loss (aux_weight 1.0). Tuned on the real env (docs/tuning.md).
+  The auxiliary loss needs a per-frame target vector: a DQNAgent built from `fast` needs `aux_dim`
+  (the trainer gives the target's offset from the tool, `reach_stack.train.AUX_DIM` = 3 values), or
+  `aux_weight=0` when there is none.
 Override single fields with `dataclasses.replace(get_preset("fast"), lr=1e-4)`.
 """
 

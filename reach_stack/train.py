@@ -412,11 +412,12 @@ class _EpochStats:
 def _warn_ignored_on_resume(given: TrainConfig, stored: dict[str, Any]) -> None:
     """A resumed run keeps its stored config: say which explicitly given settings are ignored."""
     defaults = asdict(TrainConfig())
-    ignored = {k: v for k, v in asdict(given).items()
-               if k != "steps" and k in stored and v != stored[k] and v != defaults[k]}
+    # a field the stored config lacks (a run of an older version) was at its default
+    kept = {**defaults, **stored}
+    ignored = {k: v for k, v in asdict(given).items() if k != "steps" and v != kept[k] and v != defaults[k]}
     if ignored:
         log.warning("--resume keeps the run's stored config; ignoring %s (stored: %s)", ignored,
-                    {k: stored[k] for k in ignored})
+                    {k: kept[k] for k in ignored})
 
 
 def _sigterm_interrupts() -> Callable[[], None]:

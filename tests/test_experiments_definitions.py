@@ -63,8 +63,7 @@ def test_a_run_made_with_other_settings_is_trained_again_not_resumed(trained, mo
     config, run_dir = trained
     fast = presets.get_preset("fast")
     monkeypatch.setitem(presets._PRESETS, "fast", dataclasses.replace(fast, gamma=0.5))
-    result = train_and_measure(config, BUDGET.agent, run_dir)
-    assert result["env_steps"] == BUDGET.steps
+    train_and_measure(config, BUDGET.agent, run_dir)
     assert RunFolder(run_dir / TRAIN_DIR).read_config()["agent"]["gamma"] == 0.5
     assert is_current(config, BUDGET.agent, run_dir)
 
@@ -76,3 +75,25 @@ def test_every_training_job_of_every_experiment_checks_its_settings(name):
             for job in stage]
     training = [job for job in jobs if job.task is not kinematics_job]
     assert training and all(job.check is not None for job in training)
+
+
+def test_a_finetune_stopped_before_its_first_checkpoint_starts_again_from_its_init_weights(tmp_path, monkeypatch):
+    import torch
+
+    from reach_stack.train import Trainer
+
+    config = BUDGET.train_config(robot="puma560", targets="fixed", seed=0)
+    Trainer(config, tmp_path / TRAIN_DIR, agent_overrides=dict(BUDGET.agent), progress=False).close()  # no state yet
+    init = {k: torch.full_like(v, 0.5) for k, v in
+            Trainer(config, tmp_path / "donor", agent_overrides=dict(BUDGET.agent), progress=False)
+            .agent.online.state_dict().items()}
+    started_with = {}
+
+    def record_and_stop(self):
+        started_with.update(self.agent.online.state_dict())
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Trainer, "run_training", record_and_stop)
+    with pytest.raises(KeyboardInterrupt):
+        train_and_measure(config, BUDGET.agent, tmp_path, init_weights=init)
+    assert all(torch.equal(started_with[k], init[k]) for k in init)

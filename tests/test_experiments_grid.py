@@ -89,7 +89,7 @@ def test_a_job_whose_parameters_changed_runs_again_from_an_empty_folder(tmp_path
 SETTINGS = {"current": "v1"}
 
 
-def check_settings(params, run_dir):
+def check_settings(params, run_dir, jobs_root):
     """A job check: the folder's recorded settings are the ones in force now."""
     recorded = run_dir / "settings.txt"
     return recorded.is_file() and recorded.read_text() == SETTINGS["current"]

@@ -87,6 +87,16 @@ def test_sim_to_real_deploys_nominal_and_finetuned_policies_on_a_scaled_mock_can
         assert len(episode["final_distance_cm"]) == 1 and not episode["ended_by"][0].startswith("fault")
     assert transfer["result"]["finetune"]["env_steps"] == transfer["params"]["budget"]["steps"]
 
+    # a retrained nominal policy makes the transfers measured on the old one stale: they run again
+    from policies.checkpoint import load_checkpoint, save_checkpoint
+
+    nominal = tmp_path / "sim-to-real" / "jobs" / "puma560" / "nominal" / "s0" / "train" / "checkpoints" / "latest.pt"
+    old = load_checkpoint(nominal)
+    save_checkpoint(nominal, {k: v + 0.01 for k, v in old.weights.items()}, old.metadata)
+    assert _run("sim-to-real", tmp_path, "--robot", "puma560") == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["jobs"]["skipped"] == 1 and again["jobs"]["done"] == 1  # nominal kept, transfer redone
+
 
 def test_an_interrupted_training_job_is_not_recorded_as_finished_and_resumes(tmp_path, monkeypatch):
     import reach_stack.train as train_module

@@ -179,3 +179,46 @@ def test_eval_and_mock_can_deploy_feed_a_joint_input_policy_its_joints(joint_run
                  "--json", "--out", str(tmp_path / "deploy")]) == 0
     deployed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert deployed["episodes"] == 1 and not deployed["faulted"]
+
+
+def test_joint_angles_keep_float32_precision_under_bf16_autocast():
+    torch.manual_seed(0)
+    net = get_network("drl1", 6, joint_dim=JOINTS)
+    pixels = torch.randint(0, 256, (1, 4, 84, 84), dtype=torch.uint8)
+    near_limit = torch.full((1, JOINTS), 0.9885)
+    nudged = near_limit + 0.001  # both round to the same bfloat16 (resolution 2^-8 here): ~0.3 deg on the Puma's J1
+    assert torch.equal(near_limit.bfloat16(), nudged.bfloat16())
+    assert not torch.equal(net(pixels, True, near_limit), net(pixels, True, nudged))
+
+
+class RecordingNetwork(torch.nn.Module):
+    """Wraps a network and records the joints each call receives."""
+
+    def __init__(self, inner):
+        super().__init__()
+        self.inner, self.seen = inner, []
+
+    def forward(self, obs, bf16_autocast=False, joints=None):
+        self.seen.append(joints)
+        return self.inner(obs, bf16_autocast, joints)
+
+
+def test_the_td_target_reads_the_next_observations_joints():
+    config = dataclasses.replace(get_preset("fast"), learning_starts=20, batch_size=8, replay_capacity=500,
+                                 num_threads=1, aux_weight=0.0, augment_shift_px=0)
+    agent = DQNAgent(config, 6, seed=0, joint_dim=JOINTS)
+    fill(agent.replay, episodes=2, length=30)
+    batch = agent.replay.sample(8)
+    agent.target = RecordingNetwork(agent.target)
+    agent._loss(batch)
+    [seen] = agent.target.seen
+    assert torch.equal(seen, batch.next_joints) and not torch.equal(seen, batch.joints)
+
+
+def test_a_one_argument_network_factory_still_registers_and_refuses_joint_input():
+    from policies.networks import _drl1, register_network
+
+    register_network("pixels-only-test", lambda n_actions: _drl1(n_actions))
+    assert get_network("pixels-only-test", 6).n_actions == 6
+    with pytest.raises(ConfigError, match="cannot take joint input"):
+        get_network("pixels-only-test", 6, joint_dim=JOINTS)

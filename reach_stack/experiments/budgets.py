@@ -17,8 +17,8 @@ FULL_AGENT: Mapping[str, Any] = {"num_threads": 1, "aux_weight": 0.0}
 before the `fast` preset turned the auxiliary loss on, and a job trained with other settings is rerun."""
 
 QUICK_AGENT: Mapping[str, Any] = {"learning_starts": 50, "batch_size": 8, "replay_capacity": 2000,
-                                  "epsilon_decay_steps": 200, "num_threads": 1}
-"""AgentConfig overrides that let a run of a few hundred steps update at all."""
+                                  "epsilon_decay_steps": 200, "num_threads": 1, "aux_weight": 0.0}
+"""AgentConfig overrides that let a run of a few hundred steps update at all (aux pinned as in the full runs)."""
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,7 @@ def curve_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict
     return train_and_measure(*curve_run(params), run_dir)
 
 
-def curve_current(params: Mapping[str, Any], run_dir: Path) -> bool:
+def curve_current(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> bool:
     """Whether a curve job's run folder was trained with the settings the job would use now."""
     return is_current(*curve_run(params), run_dir)
 

@@ -34,9 +34,10 @@ TaskFn = Callable[[Mapping[str, Any], Path, Path], dict[str, Any]]
 """(job parameters, the job's run folder, the sweep's jobs folder) -> the job's numbers (plain JSON
 types). The jobs folder lets a later stage find an earlier stage's runs by job name."""
 
-CheckFn = Callable[[Mapping[str, Any], Path], bool]
-"""(job parameters, the job's run folder) -> whether what the folder holds was made with the settings
-the job would use now (parameters name only overrides: a changed preset or default escapes them)."""
+CheckFn = Callable[[Mapping[str, Any], Path, Path], bool]
+"""(job parameters, the job's run folder, the sweep's jobs folder) -> whether what the folder holds was
+made with the settings the job would use now (parameters name only overrides: a changed preset or
+default escapes them) and from the earlier-stage runs there are now."""
 
 
 @dataclass(frozen=True)
@@ -81,7 +82,7 @@ def is_stale(root: Path, job: Job) -> bool:
 
 def _is_current(root: Path, job: Job) -> bool:
     """The job's own check of its folder (True for a job without one)."""
-    return job.check is None or job.check(job.params, job_dir(root, job))
+    return job.check is None or job.check(job.params, job_dir(root, job), Path(root) / JOBS_DIR)
 
 
 def _as_json(params: Mapping[str, Any]) -> Any:

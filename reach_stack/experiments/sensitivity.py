@@ -164,7 +164,7 @@ def drl_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[s
     return train_and_measure(*drl_run(params), run_dir)
 
 
-def drl_current(params: Mapping[str, Any], run_dir: Path) -> bool:
+def drl_current(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> bool:
     """Whether a DRL job's run folder was trained with the settings the job would use now."""
     return is_current(*drl_run(params), run_dir)
 

@@ -9,13 +9,14 @@ sim arm with the target where the nominal arm's was, deploy the fine-tuned polic
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from policies.checkpoint import load_checkpoint
+from policies.checkpoint import checksum, load_checkpoint
 from reach_stack.deploy import DeployConfig, deploy_env, open_backend, run_episode
 from reach_stack.experiments import tables
 from reach_stack.experiments.budgets import TrainBudget, quick_budget
@@ -26,12 +27,14 @@ from reach_stack.policy_files import greedy_policy
 from reach_stack.train import TrainConfig
 from robots.catalogue import get_robot
 from robots.description import scaled
+from robots.files import atomic_write_text
 
 ACTION_SET = "fine"
 LEVELS: tuple[float, ...] = (1.05, 1.10, 1.15, 1.20)
 QUICK_LEVELS: tuple[float, ...] = (1.10,)
 FULL = {"nominal": TrainBudget(steps=20_000), "finetune": TrainBudget(steps=5_000), "episodes": 5}
 QUICK = {"nominal": quick_budget(300), "finetune": quick_budget(100), "episodes": 1}
+NOMINAL_STAMP = "nominal.sha256"  # in a transfer job's folder: the nominal weights it started from
 FINETUNE_EPSILON_START = 0.2  # the fine-tune starts from a policy that reaches: explore a little, not from 1.0
 
 
@@ -47,7 +50,7 @@ def nominal_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> di
     return train_and_measure(*nominal_run(params), run_dir)
 
 
-def nominal_current(params: Mapping[str, Any], run_dir: Path) -> bool:
+def nominal_current(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> bool:
     """Whether a nominal job's run folder was trained with the settings it would use now."""
     return is_current(*nominal_run(params), run_dir)
 
@@ -60,10 +63,23 @@ def finetune_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, A
     return config, {**budget.agent, "epsilon_start": FINETUNE_EPSILON_START}
 
 
-def transfer_current(params: Mapping[str, Any], run_dir: Path) -> bool:
-    """Whether a transfer job's fine-tune was trained with the settings it would use now (the nominal
-    policy it started from is checked by its own job)."""
-    return is_current(*finetune_run(params), run_dir)
+def transfer_current(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> bool:
+    """Whether a transfer job's fine-tune was trained with the settings it would use now, from the
+    nominal policy its nominal job holds now (a rerun nominal makes its transfers stale)."""
+    recorded = Path(run_dir) / NOMINAL_STAMP
+    return (is_current(*finetune_run(params), run_dir) and recorded.is_file()
+            and recorded.read_text().strip() == nominal_checksum(jobs_root, params))
+
+
+def nominal_checksum(jobs_root: Path, params: Mapping[str, Any]) -> str:
+    """The SHA-256 of the nominal policy's weights a transfer job starts from ('' when there is none)."""
+    path = nominal_checkpoint(jobs_root, params)
+    return checksum(load_checkpoint(path).weights) if path.is_file() else ""
+
+
+def nominal_checkpoint(jobs_root: Path, params: Mapping[str, Any]) -> Path:
+    """The nominal job's latest policy file."""
+    return Path(jobs_root) / params["nominal_job"] / TRAIN_DIR / "checkpoints" / "latest.pt"
 
 
 def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: int, seed: int) -> dict[str, Any]:
@@ -84,7 +100,11 @@ def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: in
 def transfer_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
     """Deploy the nominal policy on the scaled mock arm, fine-tune it on the scaled sim arm, deploy again."""
     robot, level, seed = params["robot"], params["level"], params["seed"]
-    nominal = jobs_root / params["nominal_job"] / TRAIN_DIR / "checkpoints" / "latest.pt"
+    nominal = nominal_checkpoint(jobs_root, params)
+    stamp, current = Path(run_dir) / NOMINAL_STAMP, nominal_checksum(jobs_root, params)
+    if stamp.is_file() and stamp.read_text().strip() != current and (Path(run_dir) / TRAIN_DIR).exists():
+        shutil.rmtree(Path(run_dir) / TRAIN_DIR)  # a fine-tune begun from an earlier nominal policy
+    atomic_write_text(stamp, current + "\n")
     before = deploy_on_mock(nominal, robot, level, params["episodes"], seed)
     weights = load_checkpoint(nominal, expect={"robot": robot}).weights
     tuned = train_and_measure(*finetune_run(params), run_dir, init_weights=weights)

@@ -22,6 +22,7 @@ import numpy as np
 from policies.presets import AgentConfig
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.experiments.errors import JobInterruptedError
+from reach_stack.runs import RunFolder
 from reach_stack.targets import TargetConfig
 from reach_stack.train import TrainConfig, Trainer, reach_config, resolve_agent_config
 
@@ -103,8 +104,11 @@ def train_and_measure(config: TrainConfig, agent_overrides: Mapping[str, Any], r
     if resume and not is_current(config, agent_overrides, run_dir):  # never resume into other settings
         log.warning("%s was trained with other settings (a changed preset or default): starting it again",
                     train_dir)
-        shutil.rmtree(train_dir)
         resume = False
+    elif resume and not RunFolder(train_dir).training_state.is_file():
+        resume = False  # stopped before its first checkpoint: nothing to resume (and a fine-tune keeps init_weights)
+    if not resume and train_dir.exists():
+        shutil.rmtree(train_dir)
     trainer = Trainer(config, train_dir, resume=resume, agent_overrides=dict(agent_overrides), progress=False)
     try:
         if init_weights is not None and not resume:
