@@ -102,7 +102,7 @@ _PRESETS: dict[str, AgentConfig] = {
         target_update_interval=1000, epsilon_start=0.1, epsilon_end=0.1, epsilon_decay_steps=0,
     ),
     # tuned on random targets (docs/tuning.md): gamma 0.9, DrQ shifts and the auxiliary offset loss
-    # (aux_weight 1.0: +11 points on puma560 over 140k-230k steps, +14 on rv6sl at 90k) learn fastest so far
+    # (aux_weight 1.0: +11 points on puma560 over 140k-230k steps, +22 on rv6sl over 100k-300k) learn fastest so far
     "fast": AgentConfig(
         gamma=0.9, n_step=3, double_dqn=True, lr=2.5e-4, batch_size=32, replay_capacity=100_000,
         learning_starts=1000, train_freq=4, gradient_steps=1, update_mode="steps",

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from policies.checkpoint import load_checkpoint
+from reach_stack.env import ReachEnv
 from reach_stack.evaluate import evaluate
-from reach_stack.policy_files import greedy_policy, load_policy, pretrained_path
-from reach_stack.train import TrainConfig, make_env
+from reach_stack.policy_files import greedy_policy, load_policy, policy_env_config, pretrained_path
 
 ROBOTS = ["puma560", "rv6sl"]
 
@@ -22,10 +22,11 @@ def test_a_shipped_policy_exists_for_each_catalogue_robot_with_its_metadata(robo
 
 @pytest.mark.parametrize("robot", ROBOTS)
 def test_a_shipped_policy_ends_far_closer_to_random_targets_than_chance(robot):
-    env = make_env(TrainConfig(robot=robot, targets="random"))
+    checkpoint = load_policy("pretrained", robot)
+    env = ReachEnv(robot=robot, config=policy_env_config(checkpoint.metadata, "random"))  # its observation kind
     rng = np.random.default_rng(0)
     try:
-        trained = evaluate(greedy_policy(load_policy("pretrained", robot)), env, episodes=10, seed=424242)
+        trained = evaluate(greedy_policy(checkpoint), env, episodes=10, seed=424242)
         chance = evaluate(lambda obs: int(rng.integers(env.action_space.n)), env, episodes=10, seed=424242)
     finally:
         env.close()
