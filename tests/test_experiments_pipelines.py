@@ -132,3 +132,19 @@ def test_an_interrupted_training_job_is_not_recorded_as_finished_and_resumes(tmp
     monkeypatch.setattr(train_module.ReachEnv, "step", real_step)
     result = train_and_measure(config, budget.agent, tmp_path)  # the rerun continues the saved run
     assert result["env_steps"] == 300
+
+
+def test_a_report_leaves_out_results_made_with_other_settings_and_says_so(results, tmp_path):
+    import shutil
+
+    folder = tmp_path / "runs" / "networks"
+    shutil.copytree(results / "networks", folder)
+    config_path = next(folder.glob("jobs/puma560/drl2/**/train/config.json"))
+    config = json.loads(config_path.read_text())
+    config["agent"]["gamma"] = 0.5  # as if trained under another preset
+    config_path.write_text(json.dumps(config))
+    assert main(["report", "--results", str(tmp_path / "runs"), "--out", str(tmp_path / "docs")]) == 0
+    report = (tmp_path / "docs" / "report.md").read_text()
+    assert "1 older results are left out" in report and "puma560/drl2/s0" in report
+    raw = json.loads((tmp_path / "docs" / "results" / "networks.json").read_text())
+    assert [job["job"] for job in raw["jobs"]] == ["puma560/drl1/s0"]

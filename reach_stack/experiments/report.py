@@ -15,7 +15,7 @@ from typing import Any
 
 from reach_stack.experiments import get_experiment, list_experiments
 from reach_stack.experiments.errors import ExperimentError, VersionMismatchError
-from reach_stack.experiments.grid import read_manifest, read_results
+from reach_stack.experiments.grid import Experiment, SweepOptions, is_finished, read_manifest, read_results
 
 QUICK_BANNER = ("> **QUICK MODE** — these results come from `--quick` runs with tiny training budgets (a few "
                 "hundred env steps). They prove the pipeline end to end; the DRL numbers are NOT results. The "
@@ -48,6 +48,28 @@ def _check_versions(folders: list[Path]) -> str:
         raise VersionMismatchError(f"results from different reach-stack versions cannot share a report ({listing}); "
                                    "rerun the older ones with `reach-stack experiment NAME --rerun`")
     return next(iter(versions))
+
+
+def current_results(folder: Path, experiment: Experiment, manifest: dict[str, Any]
+                    ) -> tuple[list[dict[str, Any]], list[str]]:
+    """The folder's results of jobs that are finished now (this code version, parameters and settings:
+    `grid.is_finished`), and the names of the results left out (made otherwise, or unverifiable)."""
+    options = manifest["options"]
+    levels = options.get("levels")
+    sweep = SweepOptions(robots=tuple(options["robots"]), seeds=int(options["seeds"]),
+                         quick=bool(options.get("quick")), levels=None if levels is None else tuple(levels))
+    current = {job.name for stage in experiment.stages(sweep) for job in stage if is_finished(folder, job)}
+    payloads = read_results(folder)
+    return ([p for p in payloads if p["job"] in current],
+            sorted(p["job"] for p in payloads if p["job"] not in current))
+
+
+def _left_out_note(left_out: list[str]) -> str:
+    if not left_out:
+        return ""
+    return (f" {len(left_out)} older results are left out, made with other settings or without their run "
+            f"folder to check them against (`{left_out[0]}`{', ...' if len(left_out) > 1 else ''}): the "
+            "command below reruns them.")
 
 
 def regenerate_command(manifest: dict[str, Any], folder: Path, results_dir: Path, out: Path) -> str:
@@ -90,7 +112,7 @@ def build_report(results_dir: Path, out: Path) -> Path:
         # two folders of one experiment (e.g. one per robot) keep apart: raw results named by folder
         raw = manifest["experiment"] if names.count(manifest["experiment"]) == 1 else folder.name
         experiment = get_experiment(manifest["experiment"])
-        payloads = read_results(folder)
+        payloads, left_out = current_results(folder, experiment, manifest)
         summary = experiment.summarise(payloads)
         command = regenerate_command(manifest, folder, Path(results_dir), out)
         wall_s = sum(p["wall_s"] for p in payloads)
@@ -98,7 +120,7 @@ def build_report(results_dir: Path, out: Path) -> Path:
         title = experiment.title if raw == experiment.name else f"{experiment.title} — `{folder.name}`"
         lines += [f"## {title}", "",
                   f"{len(payloads)} jobs ({mode}), {wall_s / 60:.1f} CPU-minutes in total "
-                  f"(sum of job wall-clock). Raw results: `results/{raw}.json`.", "",
+                  f"(sum of job wall-clock). Raw results: `results/{raw}.json`." + _left_out_note(left_out), "",
                   experiment.render(summary, figures if raw == experiment.name else figures / raw, command), ""]
         (out / "results" / f"{raw}.json").write_text(
             json.dumps({"manifest": manifest, "summary": summary, "jobs": payloads}, indent=1))
