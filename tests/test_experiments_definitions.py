@@ -2,6 +2,8 @@
 
 import dataclasses
 import json
+import pickle
+from pathlib import Path
 
 import pytest
 
@@ -75,6 +77,8 @@ def test_every_training_job_of_every_experiment_checks_its_settings(name):
             for job in stage]
     training = [job for job in jobs if job.task is not kinematics_job]
     assert training and all(job.check is not None for job in training)
+    restored = pickle.loads(pickle.dumps(training[0]))  # worker processes and Ray receive jobs pickled
+    assert restored.check(restored.params, Path("no-such-run"), Path("no-such-jobs")) is False
 
 
 def test_a_finetune_stopped_before_its_first_checkpoint_starts_again_from_its_init_weights(tmp_path, monkeypatch):

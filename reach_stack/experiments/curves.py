@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Mapping
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -11,7 +12,7 @@ import numpy as np
 
 from reach_stack.experiments import tables
 from reach_stack.experiments.budgets import TrainBudget, quick_budget
-from reach_stack.experiments.training import is_current, train_and_measure
+from reach_stack.experiments.training import run_is_current, train_and_measure
 from reach_stack.train import TrainConfig
 
 FULL_BUDGET = TrainBudget(steps=30_000, eval_episodes=20)
@@ -32,11 +33,6 @@ def curve_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]
 def curve_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
     """Train one run and keep its curve."""
     return train_and_measure(*curve_run(params), run_dir)
-
-
-def curve_current(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> bool:
-    """Whether a curve job's run folder was trained with the settings the job would use now."""
-    return is_current(*curve_run(params), run_dir)
 
 
 def group_curves(results: list[dict[str, Any]], label_of: Any) -> dict[str, Any]:
@@ -76,3 +72,7 @@ def _nan(value: float | None) -> float:
 
 def _list(values: np.ndarray) -> list[float | None]:
     return [float(v) if np.isfinite(v) else None for v in values]
+
+
+CURVE_CHECK = partial(run_is_current, curve_run)
+"""The check of a curve job (`grid.Job.check`): its run was made with the settings it would use now."""

@@ -44,8 +44,8 @@ default escapes them) and from the earlier-stage runs there are now."""
 class Job:
     """One cell of a sweep: `task(params, run_dir, jobs_root)` run in its own folder `jobs/<name>`.
 
-    `task` (and `check`, when given) are module-level functions, so a job pickles by reference into
-    worker processes.
+    `task` and `check` (when given) are module-level functions or `functools.partial`s of them, so a
+    job pickles by reference into worker processes.
     """
 
     name: str
@@ -71,13 +71,13 @@ def is_finished(root: Path, job: Job) -> bool:
     """Whether `job` has a result of this code version, these parameters and current settings."""
     result = read_result(job_dir(root, job))
     return (result is not None and result.get("code_version") == code_version()
-            and result.get("params") == _as_json(job.params) and _is_current(root, job))
+            and result.get("params") == as_json(job.params) and _is_current(root, job))
 
 
 def is_stale(root: Path, job: Job) -> bool:
     """Whether `job`'s folder holds a result of other parameters or settings (the job's definition changed)."""
     result = read_result(job_dir(root, job))
-    return result is not None and (result.get("params") != _as_json(job.params) or not _is_current(root, job))
+    return result is not None and (result.get("params") != as_json(job.params) or not _is_current(root, job))
 
 
 def _is_current(root: Path, job: Job) -> bool:
@@ -85,9 +85,10 @@ def _is_current(root: Path, job: Job) -> bool:
     return job.check is None or job.check(job.params, job_dir(root, job), Path(root) / JOBS_DIR)
 
 
-def _as_json(params: Mapping[str, Any]) -> Any:
-    """`params` as they read back from result.json (tuples become lists, ...)."""
-    return json.loads(json.dumps(dict(params), default=_plain))
+def as_json(value: Any) -> Any:
+    """`value` as it reads back from a JSON file such as result.json (tuples become lists, numpy
+    scalars plain numbers, ...)."""
+    return json.loads(json.dumps(value, default=_plain))
 
 
 def write_result(run_dir: Path, job: Job, result: Mapping[str, Any], wall_s: float) -> Path:
@@ -175,6 +176,13 @@ class SweepOptions:
         """Plain form for the manifest."""
         return {"robots": list(self.robots), "seeds": self.seeds, "quick": self.quick,
                 "levels": None if self.levels is None else list(self.levels)}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> SweepOptions:
+        """Inverse of `to_dict` (a manifest's options)."""
+        levels = data.get("levels")
+        return cls(robots=tuple(data["robots"]), seeds=int(data["seeds"]), quick=bool(data.get("quick")),
+                   levels=None if levels is None else tuple(levels))
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from reach_stack.experiments import tables
-from reach_stack.experiments.curves import budget_for, curve_current, curve_job, group_curves
+from reach_stack.experiments.curves import CURVE_CHECK, budget_for, curve_job, group_curves
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
 
 NETWORKS: tuple[str, ...] = ("drl1", "drl2")
@@ -16,7 +16,7 @@ def stages(options: SweepOptions) -> list[list[Job]]:
     """One run per robot x network x seed, same preset and budget."""
     budget = budget_for(options.quick).to_dict()
     return [[Job(f"{robot}/{arch}/s{seed}", curve_job,
-                 {"robot": robot, "arch": arch, "seed": seed, "budget": budget}, check=curve_current)
+                 {"robot": robot, "arch": arch, "seed": seed, "budget": budget}, check=CURVE_CHECK)
              for robot in options.robots for arch in NETWORKS for seed in range(options.seeds)]]
 
 

@@ -54,10 +54,7 @@ def current_results(folder: Path, experiment: Experiment, manifest: dict[str, An
                     ) -> tuple[list[dict[str, Any]], list[str]]:
     """The folder's results of jobs that are finished now (this code version, parameters and settings:
     `grid.is_finished`), and the names of the results left out (made otherwise, or unverifiable)."""
-    options = manifest["options"]
-    levels = options.get("levels")
-    sweep = SweepOptions(robots=tuple(options["robots"]), seeds=int(options["seeds"]),
-                         quick=bool(options.get("quick")), levels=None if levels is None else tuple(levels))
+    sweep = SweepOptions.from_dict(manifest["options"])
     current = {job.name for stage in experiment.stages(sweep) for job in stage if is_finished(folder, job)}
     payloads = read_results(folder)
     return ([p for p in payloads if p["job"] in current],

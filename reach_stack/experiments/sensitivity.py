@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +26,7 @@ from reach_stack.actions import ActionSet, make_action_set
 from reach_stack.experiments import tables
 from reach_stack.experiments.budgets import TrainBudget, quick_budget
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
-from reach_stack.experiments.training import is_current, train_and_measure
+from reach_stack.experiments.training import run_is_current, train_and_measure
 from reach_stack.lattice import ActionLattice, solve
 from reach_stack.rewards import get_reward
 from reach_stack.targets import TargetConfig, fixed_target
@@ -164,11 +165,6 @@ def drl_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[s
     return train_and_measure(*drl_run(params), run_dir)
 
 
-def drl_current(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> bool:
-    """Whether a DRL job's run folder was trained with the settings the job would use now."""
-    return is_current(*drl_run(params), run_dir)
-
-
 def stages(options: SweepOptions) -> list[list[Job]]:
     """One stage: the kinematic jobs first (cheap, deterministic), so that a sweep stopped part-way
     still reports every level's IK/FK, calibration and floors, then the DRL grid
@@ -181,7 +177,7 @@ def stages(options: SweepOptions) -> list[list[Job]]:
     # seed-major: a sweep stopped part-way has the same number of seeds in (nearly) every cell
     drl = [Job(f"{robot}/x{level:.2f}/drl-{reward}-{action_set}/s{seed}", drl_job,
                {"robot": robot, "level": level, "reward": reward, "action_set": action_set, "seed": seed,
-                "budget": budget.to_dict()}, check=drl_current)
+                "budget": budget.to_dict()}, check=partial(run_is_current, drl_run))
            for seed in range(options.seeds) for robot in options.robots for level in levels
            for reward in REWARDS for action_set in ACTION_SETS]
     return [kinematics + drl]

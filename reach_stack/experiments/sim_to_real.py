@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Mapping
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +23,7 @@ from reach_stack.experiments import tables
 from reach_stack.experiments.budgets import TrainBudget, quick_budget
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
 from reach_stack.experiments.sensitivity import NOMINAL_FIXED, ik_fk_error_m, target_of
-from reach_stack.experiments.training import TRAIN_DIR, is_current, train_and_measure
+from reach_stack.experiments.training import TRAIN_DIR, run_is_current, train_and_measure
 from reach_stack.policy_files import greedy_policy
 from reach_stack.train import TrainConfig
 from robots.catalogue import get_robot
@@ -50,11 +51,6 @@ def nominal_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> di
     return train_and_measure(*nominal_run(params), run_dir)
 
 
-def nominal_current(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> bool:
-    """Whether a nominal job's run folder was trained with the settings it would use now."""
-    return is_current(*nominal_run(params), run_dir)
-
-
 def finetune_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
     """A transfer job's fine-tune on the scaled sim arm, target where the nominal arm's was."""
     budget = TrainBudget.from_dict(params["budget"])
@@ -67,7 +63,7 @@ def transfer_current(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) 
     """Whether a transfer job's fine-tune was trained with the settings it would use now, from the
     nominal policy its nominal job holds now (a rerun nominal makes its transfers stale)."""
     recorded = Path(run_dir) / NOMINAL_STAMP
-    return (is_current(*finetune_run(params), run_dir) and recorded.is_file()
+    return (run_is_current(finetune_run, params, run_dir, jobs_root) and recorded.is_file()
             and recorded.read_text().strip() == nominal_checksum(jobs_root, params))
 
 
@@ -120,8 +116,8 @@ def stages(options: SweepOptions) -> list[list[Job]]:
     for robot in options.robots:
         for seed in range(options.seeds):
             name = f"{robot}/nominal/s{seed}"
-            first.append(Job(name, nominal_job, {"robot": robot, "seed": seed,
-                                                 "budget": plan["nominal"].to_dict()}, check=nominal_current))
+            first.append(Job(name, nominal_job, {"robot": robot, "seed": seed, "budget": plan["nominal"].to_dict()},
+                             check=partial(run_is_current, nominal_run)))
             second += [Job(f"{robot}/x{level:.2f}/s{seed}", transfer_job,
                            {"robot": robot, "level": level, "seed": seed, "nominal_job": name,
                             "episodes": plan["episodes"], "budget": plan["finetune"].to_dict()},

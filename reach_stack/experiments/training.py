@@ -22,6 +22,7 @@ import numpy as np
 from policies.presets import AgentConfig
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.experiments.errors import JobInterruptedError
+from reach_stack.experiments.grid import as_json
 from reach_stack.runs import RunFolder
 from reach_stack.targets import TargetConfig
 from reach_stack.train import TrainConfig, Trainer, reach_config, resolve_agent_config
@@ -34,8 +35,8 @@ ROLLOUT_SEED = 7_000_001  # the greedy rollout's episode seed (fixed targets do 
 
 def run_definition(config: TrainConfig, agent_overrides: Mapping[str, Any]) -> dict[str, Any]:
     """The resolved settings a run of `config` with `agent_overrides` trains with (plain JSON types)."""
-    return _plain({"train": asdict(config), "agent": resolve_agent_config(config, agent_overrides).to_dict(),
-                   "env": asdict(reach_config(config))})
+    return as_json({"train": asdict(config), "agent": resolve_agent_config(config, agent_overrides).to_dict(),
+                    "env": asdict(reach_config(config))})
 
 
 def stored_definition(train_dir: Path) -> dict[str, Any] | None:
@@ -45,8 +46,8 @@ def stored_definition(train_dir: Path) -> dict[str, Any] | None:
         stored = json.loads((Path(train_dir) / "config.json").read_text())
         env = dict(stored["env"])
         env["target"] = TargetConfig(**env["target"])
-        return _plain({"train": asdict(TrainConfig(**stored["train"])),
-                       "agent": AgentConfig(**stored["agent"]).to_dict(), "env": asdict(ReachConfig(**env))})
+        return as_json({"train": asdict(TrainConfig(**stored["train"])),
+                        "agent": AgentConfig(**stored["agent"]).to_dict(), "env": asdict(ReachConfig(**env))})
     except (OSError, ValueError, KeyError, TypeError):
         return None
 
@@ -56,9 +57,14 @@ def is_current(config: TrainConfig, agent_overrides: Mapping[str, Any], run_dir:
     return stored_definition(Path(run_dir) / TRAIN_DIR) == run_definition(config, agent_overrides)
 
 
-def _plain(value: Any) -> Any:
-    """`value` as it reads back from JSON (tuples become lists)."""
-    return json.loads(json.dumps(value))
+RunFn = Callable[[Mapping[str, Any]], tuple[TrainConfig, Mapping[str, Any]]]
+"""Job parameters -> (the TrainConfig, the agent overrides) of the job's training run."""
+
+
+def run_is_current(run: RunFn, params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> bool:
+    """A job check (`grid.CheckFn`, as `functools.partial(run_is_current, run)`): whether the job's
+    training run was made with the settings `run(params)` gives now."""
+    return is_current(*run(params), run_dir)
 
 
 def greedy_rollout(env: ReachEnv, policy: Callable[[np.ndarray], int], seed: int = ROLLOUT_SEED) -> dict[str, Any]:
