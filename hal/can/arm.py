@@ -98,7 +98,7 @@ class CanArmConfig:
 class CanArmStats:
     """Counters of the CAN backend (read them any time; they only grow)."""
 
-    frames_received: int = 0
+    frames_received: int = 0  # counted after the frame is handled, so the other counters already show it
     feedback_accepted: int = 0
     ignored_frames: int = 0  # not addressed to us (other ids, remote or extended frames)
     decode_errors: int = 0  # addressed to a feedback id but not a valid frame of one of our motors
@@ -462,6 +462,9 @@ class CanArm(Arm):
                 except Exception:  # a frame must never stop the receive loop
                     log.exception("unexpected error handling a CAN frame")
                     self.stats.count("decode_errors")
+                finally:
+                    # counted once handled: whoever sees the count change also sees the frame's outcome
+                    self.stats.count("frames_received")
 
     def _count_bus_error(self, what: str) -> None:
         self._bus_error_run += 1
@@ -470,7 +473,6 @@ class CanArm(Arm):
                                 "termination and bitrate")
 
     def _on_frame(self, msg: can.Message) -> None:
-        self.stats.count("frames_received")
         if msg.is_error_frame:
             self.stats.count("error_frames")
             self._count_bus_error("error frame")
@@ -581,12 +583,13 @@ class CanArm(Arm):
             log.warning("stop frame not sent: %s", exc)
 
     def _report_clamp(self, joint: str, motor_id: int, fields: tuple[str, ...]) -> None:
-        self.stats.count("codec_clamps")
-        self.last_codec_clamp = CodecClamp(joint, motor_id, fields)
+        # the count goes last: a thread that sees it change also sees the warning and the record
         if (joint, fields) not in self._warned_clamps:
             self._warned_clamps.add((joint, fields))
             log.warning("joint '%s' (motor id %d): command field(s) %s clamped to the motor model's range",
                         joint, motor_id, ", ".join(fields))
+        self.last_codec_clamp = CodecClamp(joint, motor_id, fields)
+        self.stats.count("codec_clamps")
 
 
 _STOP_ACTIONS: dict[str, Callable[[CanArm], None]] = {
