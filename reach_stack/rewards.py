@@ -5,6 +5,9 @@
   return-maximising policy circles the target (see `reach_stack.lattice`).
 - `distance` (default): r = clip((d_prev - d) / scale, -1, 1). Its undiscounted return
   telescopes to the distance gained, so the optimum ends at the target.
+- `log-distance`: r = clip(log((d_prev + f) / (d + f)), -1, 1), f = 2 mm. Scale-free: halving the
+  distance earns the same at 40 cm as at 1 cm, so the last millimetres of a precise reach count as much
+  as the first decimetres (the `distance` reward pays 0.1 for a 5 mm gain). `scale` is not used.
 A success bonus is added by the env when configured, for any reward.
 """
 
@@ -30,7 +33,17 @@ def distance_change_reward(d_prev_m: float, d_m: float, scale_m: float) -> float
     return float(np.clip((d_prev_m - d_m) / scale_m, -1.0, 1.0))
 
 
-REWARDS: dict[str, RewardFn] = {"paper": sign_reward, "distance": distance_change_reward}
+LOG_FLOOR_M = 0.002
+"""Added to both distances of the log reward [m]: keeps it finite at the target."""
+
+
+def log_distance_reward(d_prev_m: float, d_m: float, scale_m: float) -> float:
+    """Log-ratio of the distances (each plus LOG_FLOOR_M), clipped to [-1, 1]; `scale_m` is ignored."""
+    return float(np.clip(np.log((d_prev_m + LOG_FLOOR_M) / (d_m + LOG_FLOOR_M)), -1.0, 1.0))
+
+
+REWARDS: dict[str, RewardFn] = {"paper": sign_reward, "distance": distance_change_reward,
+                                "log-distance": log_distance_reward}
 
 
 def get_reward(name: str) -> RewardFn:

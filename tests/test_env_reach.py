@@ -10,6 +10,7 @@ from gymnasium.utils.env_checker import check_env
 import reach_stack
 from reach_stack.env import ReachEnv
 from reach_stack.errors import ReachError, UnknownNameError
+from reach_stack.rewards import LOG_FLOOR_M, get_reward
 from reach_stack.targets import LATTICE_STEP_DEG, TargetConfig
 from robots.dh import dh_ee_position
 from robots.kinematics import Kinematics
@@ -127,6 +128,32 @@ def test_distance_reward_is_the_clipped_distance_gain(scale_m):
         assert np.any(np.abs(rewards) == 1.0)
     else:  # graded, not a sign
         assert np.any((np.abs(rewards) < 0.99) & (np.abs(rewards) > 0.01))
+
+
+def test_log_distance_reward_is_the_log_ratio_of_the_distances_in_the_env():
+    env = make(reward="log-distance", terminate_on_success=False)
+    try:
+        _, info = env.reset(seed=5)
+        rewards = []
+        for a in MIXED_ACTIONS:
+            d_prev = info["distance_m"]
+            _, reward, _, _, info = env.step(a)
+            expected = np.clip(np.log((d_prev + LOG_FLOOR_M) / (info["distance_m"] + LOG_FLOOR_M)), -1.0, 1.0)
+            assert reward == pytest.approx(expected, abs=1e-12)
+            rewards.append(reward)
+    finally:
+        env.close()
+    assert min(rewards) < 0 < max(rewards)
+
+
+def test_log_distance_reward_pays_halving_the_distance_alike_far_and_near():
+    log_reward = get_reward("log-distance")
+    far, near = log_reward(0.40, 0.20, 0.05), log_reward(0.0098, 0.0039, 0.05)  # (40 -> 20) vs (~1 -> ~0.4 cm)
+    assert far == pytest.approx(np.log(0.402 / 0.202))
+    assert near == pytest.approx(far, rel=0.01)
+    assert get_reward("distance")(0.0098, 0.0039, 0.05) < far / 5  # what the linear reward pays near the target
+    assert log_reward(0.0, 0.5, 0.05) == -1.0 and log_reward(0.5, 0.0, 0.05) == 1.0  # clipped, finite at 0
+    assert log_reward(0.1, 0.1, 0.05) == 0.0
 
 
 def test_paper_reward_is_the_sign_of_the_distance_change():

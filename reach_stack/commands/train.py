@@ -110,7 +110,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--targets", default="random", help="target mode: fixed, random or lattice")
     parser.add_argument("--action-set", default="auto",
                         help="paper, fine, paper+noop, fine+noop; auto = fine for random targets, else paper")
-    parser.add_argument("--reward", default="distance", help="distance (default) or paper (the sign reward)")
+    parser.add_argument("--reward", default="distance",
+                        help="distance (default), paper (the sign reward) or log-distance (scale-free, for "
+                             "precise finishes)")
     parser.add_argument("--steps", type=positive_int, default=30_000, help="env steps in total (default 30000)")
     parser.add_argument("--seed", type=nonneg_int, default=0, help="the one seed of the run (default 0)")
     parser.add_argument("--link-scale", type=positive_float, default=1.0, help="scale all link lengths (default 1.0)")
