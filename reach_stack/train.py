@@ -160,7 +160,10 @@ class TrainResult:
 
 
 class Trainer:
-    """Trains one DQN agent in one sim env and keeps its run folder up to date."""
+    """Trains one DQN agent in one sim env and keeps its run folder up to date.
+
+    `progress`: a live progress bar on stderr when it is a terminal (never in a log file).
+    """
 
     def __init__(self, config: TrainConfig, out: str | Path, resume: bool = False,
                  agent_overrides: dict[str, Any] | None = None, progress: bool = True) -> None:
@@ -257,7 +260,8 @@ class Trainer:
         reached_at: int | None = None
         interrupted = False
         restore_sigterm = _sigterm_interrupts()
-        bar = tqdm(total=cfg.steps, initial=agent.env_steps, disable=not self.progress, unit="step",
+        # disable=None: tqdm shows the bar on a terminal only, so a log file keeps the evaluation lines readable
+        bar = tqdm(total=cfg.steps, initial=agent.env_steps, disable=None if self.progress else True, unit="step",
                    dynamic_ncols=True, desc=f"train {cfg.robot}/{cfg.targets}")
         try:
             while agent.env_steps < cfg.steps:
