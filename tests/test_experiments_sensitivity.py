@@ -153,6 +153,21 @@ def test_a_table_with_equal_seed_counts_says_it_once(tmp_path) -> None:
     assert "3 seeds per cell" in text and "(n=" not in text
 
 
+def test_the_goals_name_the_levels_that_miss_and_those_the_fine_floor_rules_out() -> None:
+    from reach_stack.experiments.tables import mean_std, sensitivity_goals
+
+    rows = [{"robot": "puma560", "level": 1.05, "ik_fk_cm": 4.4, "floor_paper_cm": 0.86, "floor_fine_cm": 0.45,
+             "drl": {"distance/paper": mean_std([0.86]), "distance/fine": mean_std([0.40])}},
+            {"robot": "puma560", "level": 1.10, "ik_fk_cm": 8.9, "floor_paper_cm": 1.64, "floor_fine_cm": 0.55,
+             "drl": {"distance/paper": mean_std([2.50]), "distance/fine": mean_std([1.20])}}]
+    lines = sensitivity_goals(rows).splitlines()
+    paper = next(line for line in lines if "DRL distance/paper" in line)
+    fine = next(line for line in lines if "DRL distance/fine" in line)
+    assert "NOT met (x1.10: 2.50 cm)" in paper and "x1.05" not in paper  # 0.86 <= 0.86 + 0.5
+    assert "NOT met (x1.10: 1.20 cm)" in fine and "floor is above 0.5 cm at x1.10 (0.55 cm)" in fine
+    assert "x1.05" not in fine
+
+
 def test_the_sweep_runs_every_kinematics_job_first_and_the_drl_jobs_seed_by_seed() -> None:
     from reach_stack.experiments.grid import SweepOptions
     from reach_stack.experiments.sensitivity import stages

@@ -9,6 +9,8 @@ from typing import Any
 import matplotlib
 import numpy as np
 
+from reach_stack.train import TrainConfig
+
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
@@ -99,7 +101,8 @@ CALIBRATED_GOAL_CM = 0.2
 
 
 def sensitivity_goals(rows: list[dict[str, Any]]) -> str:
-    """The issue's goals for one robot, each marked met or not met from the numbers."""
+    """The issue's goals for one robot, each marked met or not met from the numbers, with the levels that
+    miss and, for the fine set, the levels where the set's own floor already exceeds the goal."""
     def mark(ok: bool) -> str:
         return "met" if ok else "NOT met"
 
@@ -108,17 +111,29 @@ def sensitivity_goals(rows: list[dict[str, Any]]) -> str:
     lines = [f"- IK/FK error grows with the scale: {mark(all(b > a for a, b in zip(ik, ik[1:], strict=False)))}",
              f"- calibrated IK/FK <= {CALIBRATED_GOAL_CM} cm: {mark(all(c <= CALIBRATED_GOAL_CM for c in calibrated))}"]
     for variant in sorted({key for r in rows for key in r["drl"]}):
-        action_set = variant.split("/")[1]
-        floor_key = "floor_paper_cm" if action_set == "paper" else None
+        fine = variant.split("/")[1] != "paper"
 
-        def bound(r: dict[str, Any], floor_key: str | None = floor_key) -> float:
-            return (r.get(floor_key) or 0.0) + GOAL_MARGIN_CM if floor_key else GOAL_MARGIN_CM
+        def bound(r: dict[str, Any], fine: bool = fine) -> float:
+            return GOAL_MARGIN_CM if fine else (r.get("floor_paper_cm") or 0.0) + GOAL_MARGIN_CM
 
         cells = [r for r in rows if variant in r["drl"]]
-        ok = all(r["drl"][variant]["mean"] <= bound(r) for r in cells)
-        target = "the paper set's floor + 0.5 cm" if floor_key else "0.5 cm"
-        lines.append(f"- DRL {variant} <= {target} at every level: {mark(ok)}")
-    return "Goals:\n\n" + "\n".join(lines) + "\n"
+        misses = [f"x{r['level']:.2f}: {r['drl'][variant]['mean']:.2f} cm" for r in cells
+                  if r["drl"][variant]["mean"] > bound(r)]
+        target = f"{GOAL_MARGIN_CM} cm" if fine else f"the paper set's floor + {GOAL_MARGIN_CM} cm"
+        line = f"- DRL {variant} <= {target} at every level: {mark(not misses)}"
+        if misses:
+            line += f" ({', '.join(misses)})"
+        unreachable = [f"x{r['level']:.2f} ({r['floor_fine_cm']:.2f} cm)" for r in cells
+                       if fine and (r.get("floor_fine_cm") or 0.0) > GOAL_MARGIN_CM]
+        if unreachable:
+            line += f"; the fine set's floor is above {GOAL_MARGIN_CM} cm at {', '.join(unreachable)}: no policy " \
+                    "with these actions can meet it there"
+        lines.append(line)
+    threshold_cm = 100 * TrainConfig().success_threshold_m
+    return ("Goals:\n\n" + "\n".join(lines) + "\n\n"
+            f"DRL episodes end on success (final distance < {threshold_cm:g} cm, in training and in the measured "
+            "rollout), so nothing rewards a DRL policy for going closer than that; the fine-set goal asks for more "
+            "than the episodes pay for.\n")
 
 
 def _plot_sensitivity(rows: list[dict[str, Any]], variants: list[str], path: Path, robot: str) -> Path:
