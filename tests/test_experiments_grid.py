@@ -45,6 +45,29 @@ def test_each_job_writes_its_own_result_with_the_code_version(tmp_path):
     assert all(r["code_version"] == code_version() for r in results)
 
 
+def busy_task(params, run_dir, jobs_root):
+    import time
+
+    t0 = time.process_time()
+    while time.process_time() - t0 < params["cpu_s"]:
+        pass
+    time.sleep(params["sleep_s"])
+    return {}
+
+
+def test_a_result_keeps_the_jobs_cpu_time_apart_from_its_wall_clock_and_the_report_sums_it(tmp_path):
+    from reach_stack.experiments.report import compute_note
+
+    root = open_results(tmp_path / "r", "unit", {"quick": True})
+    run_jobs([Job("cell/busy", busy_task, {"cpu_s": 0.3, "sleep_s": 0.4})], root)
+    (payload,) = read_results(root)
+    assert 0.3 <= payload["cpu_s"] < payload["wall_s"] - 0.3  # the sleep is wall-clock, not CPU
+    older = {"wall_s": 120.0}  # a result from before CPU time was kept
+    note = compute_note([payload, older])
+    assert f"{payload['cpu_s'] / 60:.1f} CPU-minutes" in note and "2.0 wall-clock minutes for 1 jobs" in note
+    assert "wall-clock" not in compute_note([payload])
+
+
 def test_a_failing_job_is_reported_and_the_others_still_run(tmp_path):
     root = open_results(tmp_path / "r", "unit", {"quick": True})
     outcomes = {o.name: o for o in run_jobs(_jobs(1, 2, 3, fail=(2,)), root)}

@@ -91,10 +91,14 @@ def as_json(value: Any) -> Any:
     return json.loads(json.dumps(value, default=_plain))
 
 
-def write_result(run_dir: Path, job: Job, result: Mapping[str, Any], wall_s: float) -> Path:
-    """Write the job's result.json atomically (with its parameters, code version and wall time [s])."""
+def write_result(run_dir: Path, job: Job, result: Mapping[str, Any], wall_s: float,
+                 cpu_s: float | None = None) -> Path:
+    """Write the job's result.json atomically (with its parameters, code version, wall time and the CPU
+    time of the process that ran it [s]; the CPU time does not count while the machine runs other work)."""
     payload = {"job": job.name, "params": dict(job.params), "code_version": code_version(),
                "wall_s": round(wall_s, 3), "result": dict(result)}
+    if cpu_s is not None:
+        payload["cpu_s"] = round(cpu_s, 3)
     return atomic_write_text(Path(run_dir) / RESULT, json.dumps(payload, indent=2, default=_plain))
 
 

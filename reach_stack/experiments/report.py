@@ -61,6 +61,20 @@ def current_results(folder: Path, experiment: Experiment, manifest: dict[str, An
             sorted(p["job"] for p in payloads if p["job"] not in current))
 
 
+def compute_note(payloads: list[dict[str, Any]]) -> str:
+    """The compute the jobs took: CPU-minutes where result.json has the job's CPU time, else wall-clock
+    minutes (results from before CPU time was kept; inflated when other work shared the cores)."""
+    cpu = [p["cpu_s"] for p in payloads if "cpu_s" in p]
+    wall_only = [p["wall_s"] for p in payloads if "cpu_s" not in p]
+    parts = []
+    if cpu:
+        parts.append(f"{sum(cpu) / 60:.1f} CPU-minutes in total ({len(cpu)} jobs' process CPU time)")
+    if wall_only:
+        parts.append(f"{sum(wall_only) / 60:.1f} wall-clock minutes for {len(wall_only)} jobs without a CPU time "
+                     "(older results; wall-clock counts the time other work shared the cores)")
+    return "; ".join(parts) if parts else "no compute recorded"
+
+
 def _left_out_note(left_out: list[str]) -> str:
     if not left_out:
         return ""
@@ -112,12 +126,11 @@ def build_report(results_dir: Path, out: Path) -> Path:
         payloads, left_out = current_results(folder, experiment, manifest)
         summary = experiment.summarise(payloads)
         command = regenerate_command(manifest, folder, Path(results_dir), out)
-        wall_s = sum(p["wall_s"] for p in payloads)
         mode = "quick" if manifest["options"].get("quick") else "full budget"
         title = experiment.title if raw == experiment.name else f"{experiment.title} — `{folder.name}`"
         lines += [f"## {title}", "",
-                  f"{len(payloads)} jobs ({mode}), {wall_s / 60:.1f} CPU-minutes in total "
-                  f"(sum of job wall-clock). Raw results: `results/{raw}.json`." + _left_out_note(left_out), "",
+                  f"{len(payloads)} jobs ({mode}), {compute_note(payloads)}. Raw results: `results/{raw}.json`."
+                  + _left_out_note(left_out), "",
                   experiment.render(summary, figures if raw == experiment.name else figures / raw, command), ""]
         (out / "results" / f"{raw}.json").write_text(
             json.dumps({"manifest": manifest, "summary": summary, "jobs": payloads}, indent=1))

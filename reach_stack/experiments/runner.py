@@ -59,7 +59,7 @@ def execute(job: Job, root: Path) -> JobOutcome:
     """Run one job in its folder and write its result.json; exceptions become a failed outcome."""
     run_dir = job_dir(root, job)
     run_dir.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     try:
         # trainings print their evaluations: into the job's log, so the CLI's stdout stays its own (--json)
         with (run_dir / JOB_LOG).open("a") as job_log, contextlib.redirect_stdout(job_log):
@@ -71,7 +71,8 @@ def execute(job: Job, root: Path) -> JobOutcome:
         (run_dir / "error.txt").write_text(traceback.format_exc())
         return JobOutcome(job.name, "failed", time.perf_counter() - t0, error=text)
     wall_s = time.perf_counter() - t0
-    write_result(run_dir, job, result, wall_s)
+    # a process runs one job at a time (in a pool worker, or the sweep itself with --jobs 1): its CPU time is the job's
+    write_result(run_dir, job, result, wall_s, cpu_s=time.process_time() - cpu0)
     return JobOutcome(job.name, "done", wall_s, payload=read_result(run_dir))
 
 
