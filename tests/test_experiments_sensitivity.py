@@ -79,13 +79,16 @@ def test_quick_sensitivity_for_one_robot_and_level_runs_every_job(quick_sweep):
     out, code, _ = quick_sweep
     assert code == 0
     results = sorted(out.glob("jobs/**/result.json"))
-    assert len(results) == 5  # kinematics + 2 rewards x 2 action sets
+    assert len(results) == 6  # kinematics + 2 rewards x 2 action sets + the precise job
     drl = [json.loads(p.read_text()) for p in results if "drl-" in str(p)]
     assert {(d["params"]["reward"], d["params"]["action_set"]) for d in drl} == {
-        ("distance", "paper"), ("distance", "fine"), ("paper", "paper"), ("paper", "fine")}
+        ("distance", "paper"), ("distance", "fine"), ("paper", "paper"), ("paper", "fine"), ("log-distance", "fine")}
     for d in drl:
         assert d["code_version"]
-        assert d["result"]["env_steps"] == d["params"]["budget"]["steps"]
+        if "stop_at_success" in d["params"]:  # the precise job may stop at its first greedy success
+            assert 0 < d["result"]["env_steps"] <= d["params"]["budget"]["steps"]
+        else:
+            assert d["result"]["env_steps"] == d["params"]["budget"]["steps"]
         assert (out / "jobs" / d["job"] / "train" / "checkpoints" / "latest.pt").is_file()
         assert d["result"]["rollout"]["final_distance_cm"] >= 0
 
@@ -97,7 +100,7 @@ def test_a_restarted_sweep_skips_the_finished_jobs(quick_sweep, capsys):
     assert main(["experiment", "sensitivity", "--quick", "--robot", "puma560", "--levels", "1.1", "--out",
                  str(out), "--json"]) == 0
     printed = json.loads(capsys.readouterr().out)
-    assert printed["jobs"] == {"done": 0, "skipped": 5, "failed": 0}
+    assert printed["jobs"] == {"done": 0, "skipped": 6, "failed": 0}
     assert {p: p.stat().st_mtime_ns for p in out.glob("jobs/**/result.json")} == stamps
     row = printed["summary"]["rows"][0]
     assert row["ik_fk_cm"] > 5 * row["calibrated_ik_fk_cm"]["mean"]
@@ -113,7 +116,8 @@ def test_report_puts_our_numbers_beside_the_papers_and_labels_quick_runs(quick_s
     assert figure.is_file() and figure.stat().st_size > 1000
     assert "Regenerate: `reach-stack experiment sensitivity --robot puma560" in report
     raw = json.loads((tmp_path / "docs" / "results" / "sensitivity.json").read_text())
-    assert len(raw["jobs"]) == 5 and raw["manifest"]["options"]["quick"] is True
+    assert len(raw["jobs"]) == 6 and raw["manifest"]["options"]["quick"] is True
+    assert "DRL log-distance/fine" in report and "within 1 mm of the fine set's floor" in report
 
 
 def test_report_refuses_results_of_mixed_code_versions(quick_sweep, tmp_path, capsys):
@@ -168,6 +172,22 @@ def test_the_goals_name_the_levels_that_miss_and_those_the_fine_floor_rules_out(
     assert "x1.05" not in fine
 
 
+def test_the_precise_job_succeeds_only_within_a_millimetre_of_the_fine_floor_and_trains_that_way(tmp_path) -> None:
+    from reach_stack.experiments.grid import SweepOptions
+    from reach_stack.experiments.sensitivity import PRECISE_BUDGET, drl_run, fine_floor_m, stages
+
+    (jobs,) = stages(SweepOptions(robots=("puma560",), seeds=1, levels=(1.05,), quick=False))
+    (precise,) = [job for job in jobs if "log-distance" in job.name]
+    floor_m = fine_floor_m("puma560", 1.05)
+    assert 0.003 < floor_m < 0.006  # the 1-degree lattice misses this target by millimetres
+    assert precise.params["success_threshold_m"] == pytest.approx(floor_m + 0.001, abs=1e-6)
+    config, _ = drl_run(precise.params)
+    assert (config.reward, config.action_set, config.stop_at_success) == ("log-distance", "fine", 1.0)
+    assert config.success_threshold_m == precise.params["success_threshold_m"] and config.steps == PRECISE_BUDGET.steps
+    others = [drl_run(job.params)[0] for job in jobs if "drl-" in job.name and job is not precise]
+    assert len(others) == 4 and all(c.success_threshold_m == 0.02 and c.stop_at_success is None for c in others)
+
+
 def test_the_sweep_runs_every_kinematics_job_first_and_the_drl_jobs_seed_by_seed() -> None:
     from reach_stack.experiments.grid import SweepOptions
     from reach_stack.experiments.sensitivity import stages
@@ -176,4 +196,4 @@ def test_the_sweep_runs_every_kinematics_job_first_and_the_drl_jobs_seed_by_seed
     kinematics, drl = jobs[:5], jobs[5:]
     assert [job.name.split("/")[-1] for job in kinematics] == ["kinematics"] * 5
     seeds = [job.params["seed"] for job in drl]
-    assert seeds == sorted(seeds) and len(drl) == 3 * 5 * 4
+    assert seeds == sorted(seeds) and len(drl) == 3 * 5 * 5

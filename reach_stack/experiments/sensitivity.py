@@ -7,7 +7,10 @@ Per robot and link-scale level, against the fixed target of the NOMINAL arm:
 - lattice floors: the best final error the action set allows within an episode (search), and the
   DP-optimal final error under each reward (reach_stack.lattice);
 - DRL error: a fixed-target policy trained on the scaled arm, its greedy final error, for each
-  reward x action set, one job per seed.
+  reward x action set, one job per seed. Those episodes end on success at 2 cm, so nothing pays
+  them to finish closer; a fifth variant, `log-distance/fine` ("precise"), asks for the fine set's
+  best: the scale-free log-distance reward, episodes that succeed only within PRECISE_MARGIN_M of
+  the fine set's floor, and training that stops at its first greedy success (PRECISE_BUDGET at most).
 """
 
 from __future__ import annotations
@@ -42,6 +45,13 @@ ACTION_SETS: tuple[str, ...] = ("paper", "fine")
 NOMINAL_FIXED = "fixed"  # a fixed point in space: the nominal arm's fixed target
 FULL_BUDGET = TrainBudget(steps=20_000)
 QUICK_BUDGET = quick_budget(300)
+PRECISE_REWARD, PRECISE_ACTION_SET = "log-distance", "fine"
+PRECISE_MARGIN_M = 0.001  # success within 1 mm of the best final error the fine set allows
+PRECISE_BUDGET = TrainBudget(steps=40_000)
+PRECISE_NOTE = (f"`{PRECISE_REWARD}/{PRECISE_ACTION_SET}`: the log-distance reward, episodes succeed (and end) "
+                f"within {1000 * PRECISE_MARGIN_M:g} mm of the fine set's floor, training stops at its first "
+                f"greedy success (at most {PRECISE_BUDGET.steps} env steps); the other variants' episodes end at "
+                "2 cm and train 20000 steps.")
 # the paper's Table 2 [cm]: link scale -> (DRL error, IK/FK error)
 PAPER_TABLE2_CM: dict[float, tuple[float, float]] = {1.05: (0.04, 2.39), 1.10: (0.09, 6.29),
                                                      1.15: (0.03, 10.52), 1.20: (0.10, 13.95)}
@@ -153,11 +163,37 @@ def kinematics_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) ->
 
 
 def drl_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
-    """A DRL job's training run: a fixed-target policy on the scaled arm (config, agent overrides)."""
+    """A DRL job's training run: a fixed-target policy on the scaled arm (config, agent overrides).
+    A precise job's params also carry its success threshold [m] and stop-at-success fraction."""
     budget = TrainBudget.from_dict(params["budget"])
+    extra = {key: params[key] for key in ("success_threshold_m", "stop_at_success") if key in params}
     config = budget.train_config(robot=params["robot"], targets=NOMINAL_FIXED, action_set=params["action_set"],
-                                 reward=params["reward"], seed=params["seed"], link_scale=params["level"])
+                                 reward=params["reward"], seed=params["seed"], link_scale=params["level"], **extra)
     return config, budget.agent
+
+
+def fine_floor_m(robot: str, level: float) -> float:
+    """The fine set's floor [m] on `robot` with links x`level`, against the study's target."""
+    nominal = get_robot(robot)
+    true_arm = nominal if level == 1.0 else scaled(nominal, level)
+    fine = make_action_set("fine", len(true_arm.policy_joints))
+    return local_floor_m(true_arm, target_of(nominal), fine, KinematicSettings())
+
+
+def drl_jobs(robot: str, level: float, seed: int, quick: bool) -> list[Job]:
+    """One cell's DRL jobs for one seed: reward x action set at the 2 cm threshold, then the precise job."""
+    budget = QUICK_BUDGET if quick else FULL_BUDGET
+    cell = {"robot": robot, "level": level, "seed": seed}
+    jobs = [Job(f"{robot}/x{level:.2f}/drl-{reward}-{action_set}/s{seed}", drl_job,
+                {**cell, "reward": reward, "action_set": action_set, "budget": budget.to_dict()},
+                check=partial(run_is_current, drl_run))
+            for reward in REWARDS for action_set in ACTION_SETS]
+    precise = {**cell, "reward": PRECISE_REWARD, "action_set": PRECISE_ACTION_SET,
+               "success_threshold_m": round(fine_floor_m(robot, level) + PRECISE_MARGIN_M, 6),
+               "stop_at_success": 1.0, "budget": (QUICK_BUDGET if quick else PRECISE_BUDGET).to_dict()}
+    jobs.append(Job(f"{robot}/x{level:.2f}/drl-{PRECISE_REWARD}-{PRECISE_ACTION_SET}/s{seed}", drl_job, precise,
+                    check=partial(run_is_current, drl_run)))
+    return jobs
 
 
 def drl_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
@@ -169,17 +205,13 @@ def stages(options: SweepOptions) -> list[list[Job]]:
     """One stage: the kinematic jobs first (cheap, deterministic), so that a sweep stopped part-way
     still reports every level's IK/FK, calibration and floors, then the DRL grid
     robot x level x reward x action set x seed (a failed kinematics job does not hold it back)."""
-    budget = QUICK_BUDGET if options.quick else FULL_BUDGET
     levels = options.levels or LEVELS
     kinematics = [Job(f"{robot}/x{level:.2f}/kinematics", kinematics_job,
                       {"robot": robot, "level": level, "seeds": options.seeds})
                   for robot in options.robots for level in levels]
     # seed-major: a sweep stopped part-way has the same number of seeds in (nearly) every cell
-    drl = [Job(f"{robot}/x{level:.2f}/drl-{reward}-{action_set}/s{seed}", drl_job,
-               {"robot": robot, "level": level, "reward": reward, "action_set": action_set, "seed": seed,
-                "budget": budget.to_dict()}, check=partial(run_is_current, drl_run))
-           for seed in range(options.seeds) for robot in options.robots for level in levels
-           for reward in REWARDS for action_set in ACTION_SETS]
+    drl = [job for seed in range(options.seeds) for robot in options.robots for level in levels
+           for job in drl_jobs(robot, level, seed, options.quick)]
     return [kinematics + drl]
 
 
@@ -200,7 +232,7 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
         row["drl"] = {key: tables.mean_std(values) for key, values in sorted(row["drl"].items())}
         paper = PAPER_TABLE2_CM.get(round(row["level"], 2))
         row["paper_cm"] = None if paper is None else {"drl": paper[0], "ik_fk": paper[1]}
-    return {"rows": [rows[k] for k in sorted(rows)]}
+    return {"rows": [rows[k] for k in sorted(rows)], "notes": [PRECISE_NOTE]}
 
 
 def render(summary: dict[str, Any], figures: Path, command: str) -> str:

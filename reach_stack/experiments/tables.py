@@ -89,8 +89,9 @@ def sensitivity_section(summary: dict[str, Any], figures: Path, command: str) ->
                          f"{fmt(dp.get('distance'))} / {fmt(dp.get('paper'))}",
                          *[fmt(r["drl"].get(v), show_n=show_n) for v in variants], fmt(paper.get("drl"))])
         path = _plot_sensitivity(rows, variants, figures / f"sensitivity_{robot}.png", robot)
+        notes = "".join(f" {note}" for note in summary.get("notes", []))
         parts.append(f"### {robot}\n\nFinal Euclidean error in cm (DRL: mean ± std over seeds, {seeds}; "
-                     "variants are reward/action set).\n\n" + markdown_table(header, body) + "\n\n"
+                     f"variants are reward/action set).{notes}\n\n" + markdown_table(header, body) + "\n\n"
                      + sensitivity_goals(rows) + "\n"
                      + figure_block(path, f"Final error vs link scale, {robot}", command))
     return "\n".join(parts)
@@ -131,9 +132,8 @@ def sensitivity_goals(rows: list[dict[str, Any]]) -> str:
         lines.append(line)
     threshold_cm = 100 * TrainConfig().success_threshold_m
     return ("Goals:\n\n" + "\n".join(lines) + "\n\n"
-            f"DRL episodes end on success (final distance < {threshold_cm:g} cm, in training and in the measured "
-            "rollout), so nothing rewards a DRL policy for going closer than that; the fine-set goal asks for more "
-            "than the episodes pay for.\n")
+            f"The reward/action-set variants' episodes end on success (final distance < {threshold_cm:g} cm, in "
+            "training and in the measured rollout), so nothing pays those policies to go closer than that.\n")
 
 
 def _plot_sensitivity(rows: list[dict[str, Any]], variants: list[str], path: Path, robot: str) -> Path:
