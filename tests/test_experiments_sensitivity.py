@@ -170,6 +170,18 @@ def test_the_goals_name_the_levels_that_miss_and_those_the_fine_floor_rules_out(
     assert "NOT met (x1.10: 2.50 cm)" in paper and "x1.05" not in paper  # 0.86 <= 0.86 + 0.5
     assert "NOT met (x1.10: 1.20 cm)" in fine and "floor is above 0.5 cm at x1.10 (0.55 cm)" in fine
     assert "x1.05" not in fine
+    assert "optimum" not in paper  # no DP numbers given: nothing claimed about them
+
+
+def test_the_sign_reward_goal_says_where_its_own_optimum_misses_the_bound() -> None:
+    from reach_stack.experiments.tables import mean_std, sensitivity_goals
+
+    rows = [{"robot": "rv6sl", "level": level, "ik_fk_cm": level, "floor_paper_cm": 0.0, "floor_fine_cm": 0.0,
+             "dp_final_paper_set_cm": {"distance": 0.0, "paper": dp},
+             "drl": {"paper/paper": mean_std([drl])}} for level, dp, drl in ((1.0, 5.57, 7.9), (1.05, 0.0, 0.2))]
+    (line,) = [line for line in sensitivity_goals(rows).splitlines() if "DRL paper/paper" in line]
+    assert "NOT met (x1.00: 7.90 cm)" in line and "optimum (DP) ends beyond the bound at x1.00 (5.57 cm)" in line
+    assert "x1.05" not in line
 
 
 def test_the_precise_job_succeeds_only_within_a_millimetre_of_the_fine_floor_and_trains_that_way(tmp_path) -> None:

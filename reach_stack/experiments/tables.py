@@ -129,6 +129,12 @@ def sensitivity_goals(rows: list[dict[str, Any]]) -> str:
         if unreachable:
             line += f"; the fine set's floor is above {GOAL_MARGIN_CM} cm at {', '.join(unreachable)}: no policy " \
                     "with these actions can meet it there"
+        reward = variant.split("/")[0]
+        off_optimum = [f"x{r['level']:.2f} ({r['dp_final_paper_set_cm'][reward]:.2f} cm)" for r in cells
+                       if not fine and (r.get("dp_final_paper_set_cm") or {}).get(reward, 0.0) > bound(r)]
+        if off_optimum:
+            line += f"; the {reward} reward's own optimum (DP) ends beyond the bound at {', '.join(off_optimum)}: " \
+                    "a policy that maximises it misses there"
         lines.append(line)
     threshold_cm = 100 * TrainConfig().success_threshold_m
     return ("Goals:\n\n" + "\n".join(lines) + "\n\n"
