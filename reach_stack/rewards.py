@@ -5,9 +5,10 @@
   return-maximising policy circles the target (see `reach_stack.lattice`).
 - `distance` (default): r = clip((d_prev - d) / scale, -1, 1). Its undiscounted return
   telescopes to the distance gained, so the optimum ends at the target.
-- `log-distance`: r = clip(log((d_prev + f) / (d + f)), -1, 1), f = 2 mm. Scale-free: halving the
-  distance earns the same at 40 cm as at 1 cm, so the last millimetres of a precise reach count as much
-  as the first decimetres (the `distance` reward pays 0.1 for a 5 mm gain). `scale` is not used.
+- `log-distance`: r = clip(log((d_prev + f) / (d + f)), -1, 1), f = 2 mm. Nearly scale-free: halving
+  the distance earns 0.69 from 40 cm, 0.61 from 2 cm and 0.54 from 1 cm, so the last millimetres of a
+  precise reach count nearly as much as the first decimetres (the `distance` reward pays 1.0, 0.2 and
+  0.1 for those). `scale` is not used.
 A success bonus is added by the env when configured, for any reward.
 """
 

@@ -146,12 +146,12 @@ def test_log_distance_reward_is_the_log_ratio_of_the_distances_in_the_env():
     assert min(rewards) < 0 < max(rewards)
 
 
-def test_log_distance_reward_pays_halving_the_distance_alike_far_and_near():
-    log_reward = get_reward("log-distance")
-    far, near = log_reward(0.40, 0.20, 0.05), log_reward(0.0098, 0.0039, 0.05)  # (40 -> 20) vs (~1 -> ~0.4 cm)
-    assert far == pytest.approx(np.log(0.402 / 0.202))
-    assert near == pytest.approx(far, rel=0.01)
-    assert get_reward("distance")(0.0098, 0.0039, 0.05) < far / 5  # what the linear reward pays near the target
+def test_log_distance_reward_pays_halving_the_distance_nearly_alike_far_and_near():
+    log_reward, linear = get_reward("log-distance"), get_reward("distance")
+    far, near = log_reward(0.40, 0.20, 0.05), log_reward(0.02, 0.01, 0.05)  # 40 -> 20 cm against 2 -> 1 cm
+    assert far == pytest.approx(np.log(0.402 / 0.202)) and near == pytest.approx(np.log(0.022 / 0.012))
+    assert near > 0.85 * far
+    assert linear(0.02, 0.01, 0.05) < 0.25 * linear(0.40, 0.20, 0.05)  # the linear reward pays a fifth near it
     assert log_reward(0.0, 0.5, 0.05) == -1.0 and log_reward(0.5, 0.0, 0.05) == 1.0  # clipped, finite at 0
     assert log_reward(0.1, 0.1, 0.05) == 0.0
 

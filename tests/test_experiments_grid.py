@@ -68,6 +68,20 @@ def test_a_result_keeps_the_jobs_cpu_time_apart_from_its_wall_clock_and_the_repo
     assert "wall-clock" not in compute_note([payload])
 
 
+def test_a_narrower_sweep_keeps_the_folders_widest_options_in_its_manifest(tmp_path):
+    from reach_stack.experiments.grid import read_manifest
+
+    wide = {"robots": ["puma560"], "seeds": 3, "quick": True, "levels": [1.05, 1.1]}
+    open_results(tmp_path / "r", "unit", wide)
+    root = open_results(tmp_path / "r", "unit", {"robots": ["rv6sl"], "seeds": 1, "quick": True, "levels": [1.2]})
+    assert read_manifest(root)["options"] == {"robots": ["puma560", "rv6sl"], "seeds": 3, "quick": True,
+                                              "levels": [1.05, 1.1, 1.2]}
+    open_results(root, "unit", {"robots": ["rv6sl"], "seeds": 1, "quick": True, "levels": None})
+    assert read_manifest(root)["options"]["levels"] is None  # the experiment's own levels cover all
+    open_results(root, "unit", {"robots": ["rv6sl"], "seeds": 1, "quick": True, "levels": [1.2]}, rerun=True)
+    assert read_manifest(root)["options"]["seeds"] == 1  # --rerun starts over
+
+
 def test_a_failing_job_is_reported_and_the_others_still_run(tmp_path):
     root = open_results(tmp_path / "r", "unit", {"quick": True})
     outcomes = {o.name: o for o in run_jobs(_jobs(1, 2, 3, fail=(2,)), root)}

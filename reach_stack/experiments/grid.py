@@ -113,8 +113,10 @@ def open_results(root: Path, experiment: str, options: Mapping[str, Any], rerun:
     """Prepare results folder `root` for `experiment` and return it.
 
     A new folder gets a manifest. An existing one must be of the same experiment and code version;
-    `rerun` clears its jobs and starts over. Raises VersionMismatchError naming both versions, or
-    ExperimentError when the folder holds another experiment or cannot be written.
+    its manifest then keeps the widest options of its sweeps (`widest_options`), so a run with fewer
+    seeds or levels does not hide the results of an earlier, wider one from the report. `rerun` clears
+    its jobs and starts over. Raises VersionMismatchError naming both versions, or ExperimentError when
+    the folder holds another experiment or cannot be written.
     """
     root = Path(root)
     manifest = read_manifest(root)
@@ -132,6 +134,7 @@ def open_results(root: Path, experiment: str, options: Mapping[str, Any], rerun:
                 f"{root} holds {kinds[bool(manifest['options'].get('quick'))]} results; this run is "
                 f"{kinds[bool(options.get('quick'))]}: never mixed. Choose another --out, or pass --rerun "
                 "to replace them")
+        options = widest_options(manifest.get("options", {}), options)
     if rerun and (root / JOBS_DIR).exists():
         shutil.rmtree(root / JOBS_DIR)
     try:
@@ -141,6 +144,20 @@ def open_results(root: Path, experiment: str, options: Mapping[str, Any], rerun:
     except OSError as exc:
         raise ExperimentError(f"cannot write results folder {root}: {exc.strerror}; choose a writable --out") from exc
     return root
+
+
+def widest_options(stored: Mapping[str, Any], new: Mapping[str, Any]) -> dict[str, Any]:
+    """`new` widened by what a folder's earlier sweeps covered: the most seeds, every robot, every level
+    (None, the experiment's own levels, covers all)."""
+    merged = {**stored, **new}
+    if "seeds" in stored and "seeds" in new:
+        merged["seeds"] = max(int(stored["seeds"]), int(new["seeds"]))
+    if "robots" in stored and "robots" in new:
+        merged["robots"] = list(dict.fromkeys([*stored["robots"], *new["robots"]]))
+    if "levels" in stored and "levels" in new:
+        both = (stored["levels"], new["levels"])
+        merged["levels"] = None if None in both else sorted({*both[0], *both[1]})
+    return merged
 
 
 def read_manifest(root: Path) -> dict[str, Any] | None:

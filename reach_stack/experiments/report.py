@@ -63,12 +63,14 @@ def current_results(folder: Path, experiment: Experiment, manifest: dict[str, An
 
 def compute_note(payloads: list[dict[str, Any]]) -> str:
     """The compute the jobs took: CPU-minutes where result.json has the job's CPU time, else wall-clock
-    minutes (results from before CPU time was kept; inflated when other work shared the cores)."""
+    minutes (results from before CPU time was kept; inflated when other work shared the cores). Both
+    count the session that finished a job: the part of an interrupted job before its resume is not in."""
     cpu = [p["cpu_s"] for p in payloads if "cpu_s" in p]
     wall_only = [p["wall_s"] for p in payloads if "cpu_s" not in p]
     parts = []
     if cpu:
-        parts.append(f"{sum(cpu) / 60:.1f} CPU-minutes in total ({len(cpu)} jobs' process CPU time)")
+        parts.append(f"{sum(cpu) / 60:.1f} CPU-minutes in total ({len(cpu)} jobs' process CPU time, from the "
+                     "start or resume that finished each)")
     if wall_only:
         parts.append(f"{sum(wall_only) / 60:.1f} wall-clock minutes for {len(wall_only)} jobs without a CPU time "
                      "(older results; wall-clock counts the time other work shared the cores)")

@@ -50,8 +50,8 @@ PRECISE_MARGIN_M = 0.001  # success within 1 mm of the best final error the fine
 PRECISE_BUDGET = TrainBudget(steps=40_000)
 PRECISE_NOTE = (f"`{PRECISE_REWARD}/{PRECISE_ACTION_SET}`: the log-distance reward, episodes succeed (and end) "
                 f"within {1000 * PRECISE_MARGIN_M:g} mm of the fine set's floor, training stops at its first "
-                f"greedy success (at most {PRECISE_BUDGET.steps} env steps); the other variants' episodes end at "
-                "2 cm and train 20000 steps.")
+                f"greedy success (at most {PRECISE_BUDGET.steps} env steps in full runs); the other variants' "
+                f"episodes end at 2 cm and train {FULL_BUDGET.steps} steps.")
 # the paper's Table 2 [cm]: link scale -> (DRL error, IK/FK error)
 PAPER_TABLE2_CM: dict[float, tuple[float, float]] = {1.05: (0.04, 2.39), 1.10: (0.09, 6.29),
                                                      1.15: (0.03, 10.52), 1.20: (0.10, 13.95)}
@@ -189,6 +189,7 @@ def drl_jobs(robot: str, level: float, seed: int, quick: bool) -> list[Job]:
                 check=partial(run_is_current, drl_run))
             for reward in REWARDS for action_set in ACTION_SETS]
     precise = {**cell, "reward": PRECISE_REWARD, "action_set": PRECISE_ACTION_SET,
+               # a lattice search over FK positions: deterministic far below the 1 um this rounds to
                "success_threshold_m": round(fine_floor_m(robot, level) + PRECISE_MARGIN_M, 6),
                "stop_at_success": 1.0, "budget": (QUICK_BUDGET if quick else PRECISE_BUDGET).to_dict()}
     jobs.append(Job(f"{robot}/x{level:.2f}/drl-{PRECISE_REWARD}-{PRECISE_ACTION_SET}/s{seed}", drl_job, precise,
@@ -204,7 +205,8 @@ def drl_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[s
 def stages(options: SweepOptions) -> list[list[Job]]:
     """One stage: the kinematic jobs first (cheap, deterministic), so that a sweep stopped part-way
     still reports every level's IK/FK, calibration and floors, then the DRL grid
-    robot x level x reward x action set x seed (a failed kinematics job does not hold it back)."""
+    seed x robot x level x (reward x action set, then the precise job) (a failed kinematics job does
+    not hold it back)."""
     levels = options.levels or LEVELS
     kinematics = [Job(f"{robot}/x{level:.2f}/kinematics", kinematics_job,
                       {"robot": robot, "level": level, "seeds": options.seeds})
@@ -232,7 +234,9 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
         row["drl"] = {key: tables.mean_std(values) for key, values in sorted(row["drl"].items())}
         paper = PAPER_TABLE2_CM.get(round(row["level"], 2))
         row["paper_cm"] = None if paper is None else {"drl": paper[0], "ik_fk": paper[1]}
-    return {"rows": [rows[k] for k in sorted(rows)], "notes": [PRECISE_NOTE]}
+    precise = f"{PRECISE_REWARD}/{PRECISE_ACTION_SET}"
+    notes = [PRECISE_NOTE] if any(precise in row["drl"] for row in rows.values()) else []
+    return {"rows": [rows[k] for k in sorted(rows)], "notes": notes}
 
 
 def render(summary: dict[str, Any], figures: Path, command: str) -> str:

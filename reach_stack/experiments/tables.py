@@ -138,8 +138,9 @@ def sensitivity_goals(rows: list[dict[str, Any]]) -> str:
         lines.append(line)
     threshold_cm = 100 * TrainConfig().success_threshold_m
     return ("Goals:\n\n" + "\n".join(lines) + "\n\n"
-            f"The reward/action-set variants' episodes end on success (final distance < {threshold_cm:g} cm, in "
-            "training and in the measured rollout), so nothing pays those policies to go closer than that.\n")
+            f"The four variants of the paper and distance rewards end their episodes on success (final distance < "
+            f"{threshold_cm:g} cm, in training and in the measured rollout), so nothing pays those policies to go "
+            "closer than that.\n")
 
 
 def _plot_sensitivity(rows: list[dict[str, Any]], variants: list[str], path: Path, robot: str) -> Path:
