@@ -279,6 +279,12 @@ class DQNAgent:
         """Copy the online weights into the target network."""
         self.target.load_state_dict(self.online.state_dict())
 
+    def forget_owed_updates(self) -> None:
+        """Drop the updates owed to replay data that is gone (a resume without the saved replay); updates
+        start again once the new buffer holds `learning_starts` transitions."""
+        self._owed_updates = 0
+        self._steps_since_owed = 0
+
     # -- state ---------------------------------------------------------------------------------
 
     def training_state(self) -> dict[str, Any]:

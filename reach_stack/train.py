@@ -222,10 +222,13 @@ class Trainer:
         if not self.run.training_state.is_file():
             log.warning("no training state in %s yet: starting from step 0", self.run.path)
             return
-        if self.run.replay_state.is_file():
+        replay_saved = self.run.replay_state.is_file()
+        if replay_saved:
             self.agent.replay = load_replay(self.run.replay_state)
         meta = load_training_state(self.run.training_state, self.agent,
                                    expect={"robot": self.config.robot, "network": self.agent_config.network})
+        if not replay_saved:  # save_replay=False: the buffer refills from empty before updates resume
+            self.agent.forget_owed_updates()
         self.best_success = float(meta.extra.get("best_success", -1.0))
         self._set_threshold(float(meta.extra.get("success_threshold_m", self.config.success_threshold_m)))
         self.wall_offset_s = float(meta.extra.get("wall_s", 0.0))

@@ -79,6 +79,36 @@ def test_ctrl_c_saves_the_run_and_resume_finishes_it(tiny_training, tmp_path):
     assert load_checkpoint(out / "checkpoints" / "latest.pt").metadata.env_steps == 300
 
 
+def test_a_run_saved_without_its_replay_resumes_refilling_the_buffer_before_it_updates(tiny_training, tmp_path):
+    out = tmp_path / "run"
+    trainer = Trainer(tiny_training.config(save_replay=False), out, agent_overrides=tiny_training.agent,
+                      progress=False)
+    real_update, calls = trainer.agent.update, [0]
+
+    def update_or_interrupt():
+        calls[0] += 1
+        if calls[0] == 5:  # Ctrl-C inside an update: the update is still owed when the state is saved
+            raise KeyboardInterrupt
+        return real_update()
+
+    trainer.agent.update = update_or_interrupt
+    try:
+        result = trainer.run_training()
+    finally:
+        trainer.close()
+    assert result.interrupted and not (out / "state" / "replay.npz").exists()
+    stored = torch.load(out / "state" / "training.pt", map_location="cpu", weights_only=True)
+    assert stored["state"]["counters"]["owed_updates"] > 0
+    updates_before = stored["state"]["counters"]["updates"]
+
+    resumed, done = _resume(out, tiny_training)  # an empty buffer: the owed update has nothing to sample
+    assert not done.interrupted and done.env_steps == 300
+    cfg = resumed.agent_config
+    refill = max(cfg.learning_starts, cfg.batch_size)
+    updates_after_resume = resumed.agent.updates - updates_before
+    assert 0 < updates_after_resume <= (300 - result.env_steps - refill + 1) // cfg.train_freq * cfg.gradient_steps + 1
+
+
 def test_a_killed_run_resumes_from_its_last_checkpoint_dropping_later_rows(tiny_training, tmp_path):
     out = tmp_path / "run"
     trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)
