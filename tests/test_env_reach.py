@@ -108,21 +108,26 @@ def test_same_seed_same_run_and_a_different_seed_differs():
 MIXED_ACTIONS = [0, 0, 1, 2, 3, 3, 4, 5, 5, 1, 0, 2]
 
 
-@pytest.mark.parametrize("scale_m", [0.05, 0.005])
-def test_distance_reward_is_the_clipped_distance_gain(scale_m):
-    env = make(reward="distance", reward_scale_m=scale_m, terminate_on_success=False)
+def _rollout_rewards(expected, **env_kw) -> np.ndarray:
+    """Rewards of MIXED_ACTIONS from seed 5, each checked against expected(d_prev [m], d [m])."""
+    env = make(terminate_on_success=False, **env_kw)
     try:
         _, info = env.reset(seed=5)
         rewards = []
         for a in MIXED_ACTIONS:
             d_prev = info["distance_m"]
             _, reward, _, _, info = env.step(a)
-            expected = np.clip((d_prev - info["distance_m"]) / scale_m, -1.0, 1.0)
-            assert reward == pytest.approx(expected, abs=1e-12)
+            assert reward == pytest.approx(expected(d_prev, info["distance_m"]), abs=1e-12)
             rewards.append(reward)
     finally:
         env.close()
-    rewards = np.array(rewards)
+    return np.array(rewards)
+
+
+@pytest.mark.parametrize("scale_m", [0.05, 0.005])
+def test_distance_reward_is_the_clipped_distance_gain(scale_m):
+    rewards = _rollout_rewards(lambda d_prev, d: np.clip((d_prev - d) / scale_m, -1.0, 1.0),
+                               reward="distance", reward_scale_m=scale_m)
     assert np.any(rewards > 0) and np.any(rewards < 0)
     if scale_m < 0.01:  # 5 deg moves the hand by centimetres: clipped
         assert np.any(np.abs(rewards) == 1.0)
@@ -131,19 +136,10 @@ def test_distance_reward_is_the_clipped_distance_gain(scale_m):
 
 
 def test_log_distance_reward_is_the_log_ratio_of_the_distances_in_the_env():
-    env = make(reward="log-distance", terminate_on_success=False)
-    try:
-        _, info = env.reset(seed=5)
-        rewards = []
-        for a in MIXED_ACTIONS:
-            d_prev = info["distance_m"]
-            _, reward, _, _, info = env.step(a)
-            expected = np.clip(np.log((d_prev + LOG_FLOOR_M) / (info["distance_m"] + LOG_FLOOR_M)), -1.0, 1.0)
-            assert reward == pytest.approx(expected, abs=1e-12)
-            rewards.append(reward)
-    finally:
-        env.close()
-    assert min(rewards) < 0 < max(rewards)
+    rewards = _rollout_rewards(
+        lambda d_prev, d: np.clip(np.log((d_prev + LOG_FLOOR_M) / (d + LOG_FLOOR_M)), -1.0, 1.0),
+        reward="log-distance")
+    assert rewards.min() < 0 < rewards.max()
 
 
 def test_log_distance_reward_pays_halving_the_distance_nearly_alike_far_and_near():
