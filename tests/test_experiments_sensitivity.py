@@ -200,6 +200,29 @@ def test_the_precise_job_succeeds_only_within_a_millimetre_of_the_fine_floor_and
     assert len(others) == 4 and all(c.success_threshold_m == 0.02 and c.stop_at_success is None for c in others)
 
 
+def test_a_precise_job_that_stops_at_its_first_greedy_success_counts_as_finished(tmp_path) -> None:
+    from functools import partial
+
+    from reach_stack.experiments.budgets import QUICK_AGENT, TrainBudget
+    from reach_stack.experiments.grid import Job, open_results, read_results
+    from reach_stack.experiments.runner import run_jobs
+    from reach_stack.experiments.sensitivity import drl_job, drl_run
+    from reach_stack.experiments.training import run_is_current
+
+    budget = TrainBudget(steps=300, epoch_steps=75, eval_every_steps=75, checkpoint_every_steps=75,
+                         agent=QUICK_AGENT)
+    params = {"robot": "puma560", "level": 1.05, "seed": 0, "reward": "log-distance", "action_set": "fine",
+              "success_threshold_m": 2.0, "stop_at_success": 1.0, "budget": budget.to_dict()}  # 2 m: any pose
+    job = Job("puma560/x1.05/drl-log-distance-fine/s0", drl_job, params, check=partial(run_is_current, drl_run))
+    root = open_results(tmp_path / "r", "sensitivity", {"quick": True})
+    (first,) = run_jobs([job], root)
+    assert first.status == "done"
+    (payload,) = read_results(root)
+    assert payload["result"]["env_steps"] == 75 and payload["result"]["rollout"]["success"]  # stopped early
+    (again,) = run_jobs([job], root)
+    assert again.status == "skipped"  # not resumed towards the 300-step budget
+
+
 def test_the_sweep_runs_every_kinematics_job_first_and_the_drl_jobs_seed_by_seed() -> None:
     from reach_stack.experiments.grid import SweepOptions
     from reach_stack.experiments.sensitivity import stages
