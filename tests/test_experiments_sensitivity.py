@@ -173,6 +173,14 @@ def test_the_goals_name_the_levels_that_miss_and_those_the_fine_floor_rules_out(
     assert "optimum" not in paper  # no DP numbers given: nothing claimed about them
 
 
+def test_a_level_without_its_floor_is_not_judged_against_a_floor_of_zero() -> None:
+    from reach_stack.experiments.tables import mean_std, sensitivity_goals
+
+    rows = [{"robot": "puma560", "level": 1.05, "drl": {"distance/paper": mean_std([0.86])}}]  # no kinematics
+    (line,) = [line for line in sensitivity_goals(rows).splitlines() if "DRL distance/paper" in line]
+    assert "NOT met" in line and "not judged at x1.05: no floor there yet" in line and "0.86 cm" not in line
+
+
 def test_the_sign_reward_goal_says_where_its_own_optimum_misses_the_bound() -> None:
     from reach_stack.experiments.tables import mean_std, sensitivity_goals
 

@@ -117,13 +117,17 @@ def sensitivity_goals(rows: list[dict[str, Any]]) -> str:
         def bound(r: dict[str, Any], fine: bool = fine) -> float:
             return GOAL_MARGIN_CM if fine else (r.get("floor_paper_cm") or 0.0) + GOAL_MARGIN_CM
 
-        cells = [r for r in rows if variant in r["drl"]]
+        # a paper-set bound needs the level's floor: without its kinematics result the level is not judged
+        cells = [r for r in rows if variant in r["drl"] and (fine or r.get("floor_paper_cm") is not None)]
+        unjudged = [f"x{r['level']:.2f}" for r in rows if variant in r["drl"] and r not in cells]
         misses = [f"x{r['level']:.2f}: {r['drl'][variant]['mean']:.2f} cm" for r in cells
                   if r["drl"][variant]["mean"] > bound(r)]
         target = f"{GOAL_MARGIN_CM} cm" if fine else f"the paper set's floor + {GOAL_MARGIN_CM} cm"
-        line = f"- DRL {variant} <= {target} at every level: {mark(not misses)}"
+        line = f"- DRL {variant} <= {target} at every level: {mark(not misses and not unjudged)}"
         if misses:
             line += f" ({', '.join(misses)})"
+        if unjudged:
+            line += f"; not judged at {', '.join(unjudged)}: no floor there yet (its kinematics job is not current)"
         unreachable = [f"x{r['level']:.2f} ({r['floor_fine_cm']:.2f} cm)" for r in cells
                        if fine and (r.get("floor_fine_cm") or 0.0) > GOAL_MARGIN_CM]
         if unreachable:
