@@ -51,7 +51,7 @@ PRECISE_BUDGET = TrainBudget(steps=40_000)
 PRECISE_NOTE = (f"`{PRECISE_REWARD}/{PRECISE_ACTION_SET}`: the log-distance reward, episodes succeed (and end) "
                 f"within {1000 * PRECISE_MARGIN_M:g} mm of the fine set's floor, training stops at its first "
                 f"greedy success (at most {PRECISE_BUDGET.steps} env steps in full runs); the other variants' "
-                f"episodes end at 2 cm and train {FULL_BUDGET.steps} steps.")
+                f"episodes end at {100 * TrainConfig().success_threshold_m:g} cm and train {FULL_BUDGET.steps} steps.")
 # the paper's Table 2 [cm]: link scale -> (DRL error, IK/FK error)
 PAPER_TABLE2_CM: dict[float, tuple[float, float]] = {1.05: (0.04, 2.39), 1.10: (0.09, 6.29),
                                                      1.15: (0.03, 10.52), 1.20: (0.10, 13.95)}
