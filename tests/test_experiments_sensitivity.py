@@ -79,13 +79,14 @@ def test_quick_sensitivity_for_one_robot_and_level_runs_every_job(quick_sweep):
     out, code, _ = quick_sweep
     assert code == 0
     results = sorted(out.glob("jobs/**/result.json"))
-    assert len(results) == 6  # kinematics + 2 rewards x 2 action sets + the precise job
+    assert len(results) == 7  # kinematics + 2 rewards x 2 action sets + the 2 precise jobs
     drl = [json.loads(p.read_text()) for p in results if "drl-" in str(p)]
     assert {(d["params"]["reward"], d["params"]["action_set"]) for d in drl} == {
-        ("distance", "paper"), ("distance", "fine"), ("paper", "paper"), ("paper", "fine"), ("log-distance", "fine")}
+        ("distance", "paper"), ("distance", "fine"), ("paper", "paper"), ("paper", "fine"), ("log-distance", "fine"),
+        ("log-distance", "paper")}
     for d in drl:
         assert d["code_version"]
-        if "stop_at_success" in d["params"]:  # the precise job may stop at its first greedy success
+        if "stop_at_success" in d["params"]:  # a precise job may stop at its first greedy success
             assert 0 < d["result"]["env_steps"] <= d["params"]["budget"]["steps"]
         else:
             assert d["result"]["env_steps"] == d["params"]["budget"]["steps"]
@@ -100,7 +101,7 @@ def test_a_restarted_sweep_skips_the_finished_jobs(quick_sweep, capsys):
     assert main(["experiment", "sensitivity", "--quick", "--robot", "puma560", "--levels", "1.1", "--out",
                  str(out), "--json"]) == 0
     printed = json.loads(capsys.readouterr().out)
-    assert printed["jobs"] == {"done": 0, "skipped": 6, "failed": 0}
+    assert printed["jobs"] == {"done": 0, "skipped": 7, "failed": 0}
     assert {p: p.stat().st_mtime_ns for p in out.glob("jobs/**/result.json")} == stamps
     row = printed["summary"]["rows"][0]
     assert row["ik_fk_cm"] > 5 * row["calibrated_ik_fk_cm"]["mean"]
@@ -116,8 +117,9 @@ def test_report_puts_our_numbers_beside_the_papers_and_labels_quick_runs(quick_s
     assert figure.is_file() and figure.stat().st_size > 1000
     assert "Regenerate: `reach-stack experiment sensitivity --robot puma560" in report
     raw = json.loads((tmp_path / "docs" / "results" / "sensitivity.json").read_text())
-    assert len(raw["jobs"]) == 6 and raw["manifest"]["options"]["quick"] is True
-    assert "DRL log-distance/fine" in report and "within 1 mm of the fine set's floor" in report
+    assert len(raw["jobs"]) == 7 and raw["manifest"]["options"]["quick"] is True
+    assert "DRL log-distance/fine" in report and "DRL log-distance/paper" in report
+    assert "within 1 mm of that action set's floor" in report
 
 
 def test_report_refuses_results_of_mixed_code_versions(quick_sweep, tmp_path, capsys):
@@ -192,20 +194,30 @@ def test_the_sign_reward_goal_says_where_its_own_optimum_misses_the_bound() -> N
     assert "x1.05" not in line
 
 
-def test_the_precise_job_succeeds_only_within_a_millimetre_of_the_fine_floor_and_trains_that_way(tmp_path) -> None:
+@pytest.mark.parametrize(("action_set", "floor_range_m"), [("fine", (0.003, 0.006)), ("paper", (0.006, 0.012))])
+def test_a_precise_job_succeeds_only_within_a_millimetre_of_its_action_sets_floor_and_trains_that_way(
+        action_set, floor_range_m) -> None:
     from reach_stack.experiments.grid import SweepOptions
-    from reach_stack.experiments.sensitivity import PRECISE_BUDGET, drl_run, fine_floor_m, stages
+    from reach_stack.experiments.sensitivity import PRECISE_BUDGET, drl_run, floor_m, stages
 
     (jobs,) = stages(SweepOptions(robots=("puma560",), seeds=1, levels=(1.05,), quick=False))
-    (precise,) = [job for job in jobs if "log-distance" in job.name]
-    floor_m = fine_floor_m("puma560", 1.05)
-    assert 0.003 < floor_m < 0.006  # the 1-degree lattice misses this target by millimetres
-    assert precise.params["success_threshold_m"] == pytest.approx(floor_m + 0.001, abs=1e-6)
+    (precise,) = [job for job in jobs if job.name.endswith(f"drl-log-distance-{action_set}/s0")]
+    floor = floor_m("puma560", 1.05, action_set)
+    assert floor_range_m[0] < floor < floor_range_m[1]  # neither lattice holds this target exactly
+    assert precise.params["success_threshold_m"] == pytest.approx(floor + 0.001, abs=1e-6)
     config, _ = drl_run(precise.params)
-    assert (config.reward, config.action_set, config.stop_at_success) == ("log-distance", "fine", 1.0)
+    assert (config.reward, config.action_set, config.stop_at_success) == ("log-distance", action_set, 1.0)
     assert config.success_threshold_m == precise.params["success_threshold_m"] and config.steps == PRECISE_BUDGET.steps
-    others = [drl_run(job.params)[0] for job in jobs if "drl-" in job.name and job is not precise]
+    others = [drl_run(job.params)[0] for job in jobs if "drl-" in job.name and "log-distance" not in job.name]
     assert len(others) == 4 and all(c.success_threshold_m == 0.02 and c.stop_at_success is None for c in others)
+
+
+def test_the_floor_columns_and_the_precise_thresholds_come_from_the_same_search() -> None:
+    from reach_stack.experiments.sensitivity import floor_m, kinematics_job
+
+    numbers = kinematics_job({"robot": "rv6sl", "level": 1.1, "seeds": 1}, None, None)
+    assert 100 * floor_m("rv6sl", 1.1, "paper") == pytest.approx(numbers["floor_paper_cm"], abs=1e-9)
+    assert 100 * floor_m("rv6sl", 1.1, "fine") == pytest.approx(numbers["floor_fine_cm"], abs=1e-9)
 
 
 def test_a_precise_job_that_stops_at_its_first_greedy_success_counts_as_finished(tmp_path) -> None:
@@ -239,4 +251,4 @@ def test_the_sweep_runs_every_kinematics_job_first_and_the_drl_jobs_seed_by_seed
     kinematics, drl = jobs[:5], jobs[5:]
     assert [job.name.split("/")[-1] for job in kinematics] == ["kinematics"] * 5
     seeds = [job.params["seed"] for job in drl]
-    assert seeds == sorted(seeds) and len(drl) == 3 * 5 * 5
+    assert seeds == sorted(seeds) and len(drl) == 3 * 5 * 6  # seeds x levels x (4 variants + 2 precise)

@@ -8,15 +8,16 @@ Per robot and link-scale level, against the fixed target of the NOMINAL arm:
   DP-optimal final error under each reward (reach_stack.lattice);
 - DRL error: a fixed-target policy trained on the scaled arm, its greedy final error, for each
   reward x action set, one job per seed. Those episodes end on success at 2 cm, so nothing pays
-  them to finish closer; a fifth variant, `log-distance/fine` ("precise"), asks for the fine set's
-  best: the scale-free log-distance reward, episodes that succeed only within PRECISE_MARGIN_M of
-  the fine set's floor, and training that stops at its first greedy success (PRECISE_BUDGET at most).
+  them to finish closer; two more variants, `log-distance/fine` and `log-distance/paper`
+  ("precise"), ask for each action set's best: the scale-free log-distance reward, episodes that
+  succeed only within PRECISE_MARGIN_M of that set's floor, and training that stops at its first
+  greedy success (PRECISE_BUDGET at most).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -30,7 +31,7 @@ from reach_stack.experiments import tables
 from reach_stack.experiments.budgets import TrainBudget, quick_budget
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
 from reach_stack.experiments.training import run_is_current, train_and_measure
-from reach_stack.lattice import ActionLattice, solve
+from reach_stack.lattice import ActionLattice, LatticeSolution, solve
 from reach_stack.rewards import get_reward
 from reach_stack.targets import TargetConfig, fixed_target
 from reach_stack.train import TrainConfig
@@ -45,12 +46,14 @@ ACTION_SETS: tuple[str, ...] = ("paper", "fine")
 NOMINAL_FIXED = "fixed"  # a fixed point in space: the nominal arm's fixed target
 FULL_BUDGET = TrainBudget(steps=20_000)
 QUICK_BUDGET = quick_budget(300)
-PRECISE_REWARD, PRECISE_ACTION_SET = "log-distance", "fine"
-PRECISE_MARGIN_M = 0.001  # success within 1 mm of the best final error the fine set allows
+PRECISE_REWARD = "log-distance"
+PRECISE_ACTION_SETS: tuple[str, ...] = ("fine", "paper")
+PRECISE_MARGIN_M = 0.001  # success within 1 mm of the best final error the action set allows
 PRECISE_BUDGET = TrainBudget(steps=40_000)
-PRECISE_NOTE = (f"`{PRECISE_REWARD}/{PRECISE_ACTION_SET}`: the log-distance reward, episodes succeed (and end) "
-                f"within {1000 * PRECISE_MARGIN_M:g} mm of the fine set's floor, training stops at its first "
-                f"greedy success (at most {PRECISE_BUDGET.steps} env steps in full runs); the other variants' "
+PRECISE_VARIANTS: tuple[str, ...] = tuple(f"{PRECISE_REWARD}/{s}" for s in PRECISE_ACTION_SETS)
+PRECISE_NOTE = (f"{' and '.join(f'`{v}`' for v in PRECISE_VARIANTS)}: the log-distance reward, episodes succeed "
+                f"(and end) within {1000 * PRECISE_MARGIN_M:g} mm of that action set's floor, training stops at its "
+                f"first greedy success (at most {PRECISE_BUDGET.steps} env steps in full runs); the other variants' "
                 f"episodes end at {100 * TrainConfig().success_threshold_m:g} cm and train {FULL_BUDGET.steps} steps.")
 # the paper's Table 2 [cm]: link scale -> (DRL error, IK/FK error)
 PAPER_TABLE2_CM: dict[float, tuple[float, float]] = {1.05: (0.04, 2.39), 1.10: (0.09, 6.29),
@@ -134,15 +137,36 @@ def local_floor_m(true_arm: RobotDescription, target_m: np.ndarray, actions: Act
     return float(distances[box.valid & reachable].min())
 
 
+def paper_set_optimum(true_arm: RobotDescription, target_m: np.ndarray, settings: KinematicSettings,
+                      reward: str) -> LatticeSolution:
+    """The paper set's lattice around home, solved by DP under `reward`."""
+    paper = make_action_set("paper", len(true_arm.policy_joints))
+    lattice = ActionLattice(true_arm, paper, settings.paper_radius_steps)
+    return solve(lattice, target_m, get_reward(reward), gamma=0.95, horizon=settings.horizon,
+                 success_threshold_m=settings.success_threshold_m)
+
+
+def paper_floor_m(true_arm: RobotDescription, target_m: np.ndarray, settings: KinematicSettings) -> float:
+    """Best final error [m] the paper set allows within the horizon (any reward's DP gives the same floor)."""
+    return paper_set_optimum(true_arm, target_m, settings, "distance").floor_distance_m
+
+
+def fine_floor_of(true_arm: RobotDescription, target_m: np.ndarray, settings: KinematicSettings) -> float:
+    """Best final error [m] the fine set allows near the IK solution (`local_floor_m`)."""
+    fine = make_action_set("fine", len(true_arm.policy_joints))
+    return local_floor_m(true_arm, target_m, fine, settings)
+
+
+FloorFn = Callable[[RobotDescription, np.ndarray, KinematicSettings], float]
+FLOORS: dict[str, FloorFn] = {"paper": paper_floor_m, "fine": fine_floor_of}
+"""Action set -> its floor [m] (true arm, target, settings): the report's floor columns and the precise jobs'."""
+
+
 def lattice_numbers(true_arm: RobotDescription, target_m: np.ndarray, settings: KinematicSettings) -> dict[str, Any]:
     """Floors of both action sets [cm] and the paper set's DP-optimal final error under each reward."""
-    paper = make_action_set("paper", len(true_arm.policy_joints))
-    fine = make_action_set("fine", len(true_arm.policy_joints))
-    lattice = ActionLattice(true_arm, paper, settings.paper_radius_steps)
-    optimum = {reward: solve(lattice, target_m, get_reward(reward), gamma=0.95, horizon=settings.horizon,
-                             success_threshold_m=settings.success_threshold_m) for reward in REWARDS}
+    optimum = {reward: paper_set_optimum(true_arm, target_m, settings, reward) for reward in REWARDS}
     return {"floor_paper_cm": 100 * optimum["distance"].floor_distance_m,
-            "floor_fine_cm": 100 * local_floor_m(true_arm, target_m, fine, settings),
+            "floor_fine_cm": 100 * fine_floor_of(true_arm, target_m, settings),
             "dp_final_paper_set_cm": {reward: 100 * sol.final_distance_m for reward, sol in optimum.items()}}
 
 
@@ -172,28 +196,28 @@ def drl_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
     return config, budget.agent
 
 
-def fine_floor_m(robot: str, level: float) -> float:
-    """The fine set's floor [m] on `robot` with links x`level`, against the study's target."""
+def floor_m(robot: str, level: float, action_set: str) -> float:
+    """The action set's floor [m] on `robot` with links x`level`, against the study's target."""
     nominal = get_robot(robot)
     true_arm = nominal if level == 1.0 else scaled(nominal, level)
-    fine = make_action_set("fine", len(true_arm.policy_joints))
-    return local_floor_m(true_arm, target_of(nominal), fine, KinematicSettings())
+    return FLOORS[action_set](true_arm, target_of(nominal), KinematicSettings())
 
 
 def drl_jobs(robot: str, level: float, seed: int, quick: bool) -> list[Job]:
-    """One cell's DRL jobs for one seed: reward x action set at the 2 cm threshold, then the precise job."""
+    """One cell's DRL jobs for one seed: reward x action set at the 2 cm threshold, then the precise jobs."""
     budget = QUICK_BUDGET if quick else FULL_BUDGET
     cell = {"robot": robot, "level": level, "seed": seed}
     jobs = [Job(f"{robot}/x{level:.2f}/drl-{reward}-{action_set}/s{seed}", drl_job,
                 {**cell, "reward": reward, "action_set": action_set, "budget": budget.to_dict()},
                 check=partial(run_is_current, drl_run))
             for reward in REWARDS for action_set in ACTION_SETS]
-    precise = {**cell, "reward": PRECISE_REWARD, "action_set": PRECISE_ACTION_SET,
-               # a lattice search over FK positions: deterministic far below the 1 um this rounds to
-               "success_threshold_m": round(fine_floor_m(robot, level) + PRECISE_MARGIN_M, 6),
-               "stop_at_success": 1.0, "budget": (QUICK_BUDGET if quick else PRECISE_BUDGET).to_dict()}
-    jobs.append(Job(f"{robot}/x{level:.2f}/drl-{PRECISE_REWARD}-{PRECISE_ACTION_SET}/s{seed}", drl_job, precise,
-                    check=partial(run_is_current, drl_run)))
+    for action_set in PRECISE_ACTION_SETS:
+        precise = {**cell, "reward": PRECISE_REWARD, "action_set": action_set,
+                   # lattice searches over FK positions: deterministic far below the 1 um this rounds to
+                   "success_threshold_m": round(floor_m(robot, level, action_set) + PRECISE_MARGIN_M, 6),
+                   "stop_at_success": 1.0, "budget": (QUICK_BUDGET if quick else PRECISE_BUDGET).to_dict()}
+        jobs.append(Job(f"{robot}/x{level:.2f}/drl-{PRECISE_REWARD}-{action_set}/s{seed}", drl_job, precise,
+                        check=partial(run_is_current, drl_run)))
     return jobs
 
 
@@ -205,7 +229,7 @@ def drl_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[s
 def stages(options: SweepOptions) -> list[list[Job]]:
     """One stage: the kinematic jobs first (cheap, deterministic), so that a sweep stopped part-way
     still reports every level's IK/FK, calibration and floors, then the DRL grid
-    seed x robot x level x (reward x action set, then the precise job) (a failed kinematics job does
+    seed x robot x level x (reward x action set, then the precise jobs) (a failed kinematics job does
     not hold it back)."""
     levels = options.levels or LEVELS
     kinematics = [Job(f"{robot}/x{level:.2f}/kinematics", kinematics_job,
@@ -234,8 +258,7 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
         row["drl"] = {key: tables.mean_std(values) for key, values in sorted(row["drl"].items())}
         paper = PAPER_TABLE2_CM.get(round(row["level"], 2))
         row["paper_cm"] = None if paper is None else {"drl": paper[0], "ik_fk": paper[1]}
-    precise = f"{PRECISE_REWARD}/{PRECISE_ACTION_SET}"
-    notes = [PRECISE_NOTE] if any(precise in row["drl"] for row in rows.values()) else []
+    notes = [PRECISE_NOTE] if any(v in row["drl"] for row in rows.values() for v in PRECISE_VARIANTS) else []
     return {"rows": [rows[k] for k in sorted(rows)], "notes": notes}
 
 
