@@ -259,15 +259,15 @@ class Trainer:
         with_aux = agent.aux_dim > 0
         aux = aux_target(info) if with_aux else None
         epoch = _EpochStats()
-        last_eval: dict[str, Any] = {}
-        reached_at: int | None = None
+        last_eval: dict[str, Any] = self._goal_met_when_saved()
+        reached_at: int | None = agent.env_steps if last_eval else None
         interrupted = False
         restore_sigterm = _sigterm_interrupts()
         # disable=None: tqdm shows the bar on a terminal only, so a log file keeps the evaluation lines readable
         bar = tqdm(total=cfg.steps, initial=agent.env_steps, disable=None if self.progress else True, unit="step",
                    dynamic_ncols=True, desc=f"train {cfg.robot}/{cfg.targets}")
         try:
-            while agent.env_steps < cfg.steps:
+            while reached_at is None and agent.env_steps < cfg.steps:
                 action = agent.act(obs, agent.env_steps)
                 next_obs, reward, terminated, truncated, info = self.env.step(action)
                 aux_next = aux_target(info) if with_aux else None
@@ -301,10 +301,7 @@ class Trainer:
                     bar.write(f"step {step}: eval success {last_eval['success_rate']:.0%}, final distance "
                               f"{last_eval['final_distance_cm_mean']:.1f} cm (median "
                               f"{last_eval['final_distance_cm_median']:.1f})")
-                    goal = cfg.stop_at_success
-                    final = cfg.success_threshold_final_m
-                    at_final = final is None or self.threshold_m <= final  # a curriculum stops at its end only
-                    if goal is not None and at_final and last_eval["success_rate"] >= goal and reached_at is None:
+                    if self._meets_goal(last_eval["success_rate"]):
                         reached_at = step
                         break
                 if step % cfg.checkpoint_every_steps == 0:
@@ -334,6 +331,26 @@ class Trainer:
             self._tb.close()
         return TrainResult(self.run.path, agent.env_steps, wall, train_wall, last_eval,
                            self.best_success, reached_at, interrupted)
+
+    def _meets_goal(self, success_rate: float) -> bool:
+        """Whether an evaluation's success rate meets `stop_at_success` (a curriculum stops at its end only)."""
+        goal, final = self.config.stop_at_success, self.config.success_threshold_final_m
+        at_final = final is None or self.threshold_m <= final
+        return goal is not None and at_final and success_rate >= goal
+
+    def _goal_met_when_saved(self) -> dict[str, Any]:
+        """The restored run's last evaluation when it was made at the saved step and met the goal, else {}.
+
+        A run saved right after it stopped at its goal, and resumed before its caller had the result,
+        trains no further. Evaluations after the saved step were dropped on restore.
+        """
+        rows = self.evals.rows()
+        if not rows or int(float(rows[-1]["step"])) != self.agent.env_steps:
+            return {}
+        last = rows[-1]
+        summary = {key: float(value or "nan") for key, value in last.items()
+                   if key not in ("step", "wall_s", "train_wall_s")}
+        return summary if self._meets_goal(summary["success_rate"]) else {}
 
     def _evaluate(self, step: int, wall_s: float, train_wall_s: float) -> dict[str, Any]:
         result = evaluate(self.greedy_policy, self.eval_env, self.config.eval_episodes,

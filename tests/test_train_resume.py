@@ -109,6 +109,23 @@ def test_a_run_saved_without_its_replay_resumes_refilling_the_buffer_before_it_u
     assert 0 < updates_after_resume <= (300 - result.env_steps - refill + 1) // cfg.train_freq * cfg.gradient_steps + 1
 
 
+def test_a_run_that_stopped_at_its_goal_trains_no_further_when_resumed(tiny_training, tmp_path):
+    out = tmp_path / "run"
+    goal = {"stop_at_success": 1.0, "success_threshold_m": 2.0}  # 2 m: the first evaluation succeeds
+    result, _ = tiny_training.train(out, **goal)
+    assert result.reached_goal_at_step == 150 and result.env_steps == 150
+    rows_before = (out / "metrics.csv").read_text(), (out / "eval.csv").read_text()
+
+    trainer = Trainer(tiny_training.config(steps=300, **goal), out, resume=True, progress=False)
+    try:
+        again = trainer.run_training()
+    finally:
+        trainer.close()
+    assert again.reached_goal_at_step == 150 and again.env_steps == 150
+    assert again.last_eval["success_rate"] == 1.0
+    assert ((out / "metrics.csv").read_text(), (out / "eval.csv").read_text()) == rows_before
+
+
 def test_a_killed_run_resumes_from_its_last_checkpoint_dropping_later_rows(tiny_training, tmp_path):
     out = tmp_path / "run"
     trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)
