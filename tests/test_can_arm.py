@@ -345,6 +345,30 @@ def test_send_failures_are_retried_then_fault_the_arm(monkeypatch: pytest.Monkey
             arm.send_joint_delta(np.zeros(6))
 
 
+def test_on_a_failing_bus_stop_frames_try_every_motor_once_per_period_without_retries(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    with rig() as (arm, _, _):
+        tries: list[tuple[int, float | None]] = []
+
+        def broken(msg: can.Message, timeout: float | None = None) -> None:
+            tries.append((msg.arbitration_id, timeout))
+            raise can.CanOperationError("No buffer space available")
+
+        monkeypatch.setattr(arm.bus, "send", broken)
+        assert wait_for(lambda: arm.status is ArmStatus.FAULT, 2.0)
+        time.sleep(2 * PERIOD_S)
+        start = len(tries)
+        time.sleep(20 * PERIOD_S)
+        stop_tries = tries[start:]
+        motors = [jm.motor_id for jm in arm.joint_map.joints]
+        assert len(stop_tries) >= 2 * len(motors)
+        first = [motor for motor, _ in stop_tries].index(motors[0])
+        rounds = [stop_tries[i:i + len(motors)] for i in range(first, len(stop_tries) - len(motors) + 1,
+                                                                len(motors))]
+        assert all([motor for motor, _ in r] == motors for r in rounds)  # each motor once per round, in order
+        assert all(timeout <= PERIOD_S / len(motors) + 1e-12 for _, timeout in stop_tries)
+
+
 def test_error_frames_in_a_row_fault_the_arm() -> None:
     with rig(feedback_timeout_s=60.0, max_bus_errors=20) as (arm, mock, _):
         silence_all(mock)

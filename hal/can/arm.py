@@ -526,23 +526,28 @@ class CanArm(Arm):
             self._request_fault(f"motor id {jm.motor_id} (joint '{jm.joint}') reports it is disabled")
 
     # ------------------------------------------------------------------ sending
-    def _send(self, arbitration_id: int, data: bytes) -> None:
-        """Send one frame, retrying with exponential back-off. Raises _SendFailed after the last try."""
+    def _send(self, arbitration_id: int, data: bytes, retries: int | None = None,
+              timeout_s: float | None = None) -> None:
+        """Send one frame, retrying with exponential back-off. Raises _SendFailed after the last try.
+
+        retries: None for `send_retries`; timeout_s: how long one try may wait for the bus [s] (None: a period).
+        """
         bus = self._bus
         if bus is None:
             raise _SendFailed("bus closed")
         cfg = self.can_config
+        retries = cfg.send_retries if retries is None else retries
         msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
-        for attempt in range(cfg.send_retries + 1):
+        for attempt in range(retries + 1):
             try:
-                bus.send(msg, timeout=self._period_s)
+                bus.send(msg, timeout=self._period_s if timeout_s is None else timeout_s)
                 return
             except (can.CanError, OSError) as exc:
                 self.stats.count("send_failures")
                 last = exc
-                if attempt < cfg.send_retries:
+                if attempt < retries:
                     time.sleep(cfg.send_backoff_s * 2**attempt)
-        raise _SendFailed(f"sending to motor id {arbitration_id} failed {cfg.send_retries + 1} times "
+        raise _SendFailed(f"sending to motor id {arbitration_id} failed {retries + 1} times "
                           f"(last: {last}); the bus may be off or its buffer full")
 
     def _send_special(self, kind: Special, quiet: bool = False) -> None:
@@ -576,8 +581,10 @@ class CanArm(Arm):
             self._send_stop(jm.motor_id, codec.encode_command(MotorCommand(float(p), 0.0, cfg.kp, cfg.kd)).data)
 
     def _send_stop(self, motor_id: int, data: bytes) -> None:
+        # one try, a share of the period each: stop frames go out again every period, and retrying one
+        # motor on a failing bus would keep the others' stop frames (and the front's lock) waiting
         try:
-            self._send(motor_id, data)
+            self._send(motor_id, data, retries=0, timeout_s=self._period_s / len(self.joint_map.joints))
             self.stats.count("stop_frames_sent")
         except _SendFailed as exc:
             log.warning("stop frame not sent: %s", exc)
