@@ -79,13 +79,17 @@ def test_sim_to_real_deploys_nominal_and_finetuned_policies_on_a_scaled_mock_can
     printed = json.loads(capsys.readouterr().out)
     assert printed["jobs"]["done"] == 2  # the nominal run, then one level's transfer
     [row] = printed["summary"]["rows"]
-    assert row["level"] == 1.1 and row["finetune_steps"] > 0
+    assert row["level"] == 1.1 and row["seeds"] == 1 and 0 < row["finetune_steps"]["mean"] <= row["finetune_budget"]
+    assert 0.0 <= row["nominal_reached"] <= 1.0 and row["floor_fine_cm"] > 0.0
     assert abs(row["ik_fk_cm"] - 8.87) < 0.05  # the open-loop baseline beside it (sensitivity table, x1.10)
     transfer = json.loads(next((tmp_path / "sim-to-real").glob("jobs/puma560/x1.10/**/result.json")).read_text())
     for which in ("nominal_policy", "finetuned_policy"):
         episode = transfer["result"][which]
         assert len(episode["final_distance_cm"]) == 1 and not episode["ended_by"][0].startswith("fault")
-    assert transfer["result"]["finetune"]["env_steps"] == transfer["params"]["budget"]["steps"]
+    assert 0 < transfer["result"]["finetune"]["env_steps"] <= transfer["params"]["budget"]["steps"]
+    floor_m = row["floor_fine_cm"] / 100  # the fine-tune asks for that level's floor, like the precise variant
+    assert transfer["params"]["reward"] == "log-distance" and transfer["params"]["stop_at_success"] == 1.0
+    assert transfer["params"]["success_threshold_m"] == pytest.approx(floor_m + 0.001, abs=1e-6)
 
     # a retrained nominal policy makes the transfers measured on the old one stale: they run again
     from policies.checkpoint import load_checkpoint, save_checkpoint

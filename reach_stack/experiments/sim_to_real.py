@@ -1,10 +1,13 @@
 """Sim-to-"real": the nominal-model policy deployed through the CAN backend to mock arms with scaled
 links, beside the same policy fine-tuned on each scaled arm (in simulation) and deployed again.
 
-Stage 1 trains the nominal policy per robot and seed (fixed target, fine action set). Stage 2, per
-level: deploy it on the scaled mock arm (`reach_stack.deploy`, backend "can", mock motors on a
-virtual bus, pybullet plant with the scaled links), fine-tune it from its weights on the scaled
-sim arm with the target where the nominal arm's was, deploy the fine-tuned policy.
+Stage 1 trains the nominal policy per robot and seed (fixed target, fine action set) the way the
+sensitivity study's precise variant trains: the log-distance reward, success only within
+PRECISE_MARGIN_M of the fine set's floor, training that stops at its first greedy success. Stage 2,
+per level: deploy it on the scaled mock arm (`reach_stack.deploy`, backend "can", mock motors on a
+virtual bus, pybullet plant with the scaled links), fine-tune it from its weights on the scaled sim
+arm with the target where the nominal arm's was (same recipe, that level's floor, a short budget),
+deploy the fine-tuned policy. The report counts deployed episodes that end within REACHED_CM.
 """
 
 from __future__ import annotations
@@ -22,7 +25,14 @@ from reach_stack.deploy import DeployConfig, deploy_env, open_backend, run_episo
 from reach_stack.experiments import tables
 from reach_stack.experiments.budgets import TrainBudget, quick_budget
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
-from reach_stack.experiments.sensitivity import NOMINAL_FIXED, ik_fk_error_m, target_of
+from reach_stack.experiments.sensitivity import (
+    NOMINAL_FIXED,
+    PRECISE_MARGIN_M,
+    PRECISE_REWARD,
+    floor_m,
+    ik_fk_error_m,
+    target_of,
+)
 from reach_stack.experiments.training import TRAIN_DIR, run_is_current, train_and_measure
 from reach_stack.policy_files import greedy_policy
 from reach_stack.train import TrainConfig
@@ -33,16 +43,33 @@ from robots.files import atomic_write_text
 ACTION_SET = "fine"
 LEVELS: tuple[float, ...] = (1.05, 1.10, 1.15, 1.20)
 QUICK_LEVELS: tuple[float, ...] = (1.10,)
-FULL = {"nominal": TrainBudget(steps=20_000), "finetune": TrainBudget(steps=5_000), "episodes": 5}
+FULL = {"nominal": TrainBudget(steps=40_000),
+        "finetune": TrainBudget(steps=10_000, eval_every_steps=1_000, checkpoint_every_steps=1_000), "episodes": 5}
 QUICK = {"nominal": quick_budget(300), "finetune": quick_budget(100), "episodes": 1}
 NOMINAL_STAMP = "nominal.sha256"  # in a transfer job's folder: the nominal weights it started from
 FINETUNE_EPSILON_START = 0.2  # the fine-tune starts from a policy that reaches: explore a little, not from 1.0
+REACHED_CM = 2.0  # a deployed episode that ends this close counts as reached (the random-target success)
+
+
+RECIPE_NOTE = (f"Both policies train like the sensitivity study's precise variant: the {PRECISE_REWARD} reward, "
+               f"success only within {1000 * PRECISE_MARGIN_M:g} mm of the fine set's floor on that arm, training "
+               "that stops at its first greedy success (in full runs the nominal at most "
+               f"{FULL['nominal'].steps} env steps, the fine-tune at most {FULL['finetune'].steps}, "
+               f"from the nominal weights with epsilon from {FINETUNE_EPSILON_START}).")
+
+
+def precise_params(robot: str, level: float) -> dict[str, Any]:
+    """Training settings of the precise recipe at one level: reward, success threshold [m], stop at success."""
+    return {"reward": PRECISE_REWARD, "success_threshold_m": round(floor_m(robot, level, ACTION_SET)
+                                                                    + PRECISE_MARGIN_M, 6),
+            "stop_at_success": 1.0}
 
 
 def nominal_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
     """The nominal-model policy's training run (fixed target, fine action set): config, agent overrides."""
     budget = TrainBudget.from_dict(params["budget"])
-    config = budget.train_config(robot=params["robot"], targets="fixed", action_set=ACTION_SET, seed=params["seed"])
+    config = budget.train_config(robot=params["robot"], targets="fixed", action_set=ACTION_SET, seed=params["seed"],
+                                 **_recipe(params))
     return config, budget.agent
 
 
@@ -55,8 +82,13 @@ def finetune_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, A
     """A transfer job's fine-tune on the scaled sim arm, target where the nominal arm's was."""
     budget = TrainBudget.from_dict(params["budget"])
     config = budget.train_config(robot=params["robot"], targets=NOMINAL_FIXED, action_set=ACTION_SET,
-                                 seed=params["seed"], link_scale=params["level"])
+                                 seed=params["seed"], link_scale=params["level"], **_recipe(params))
     return config, {**budget.agent, "epsilon_start": FINETUNE_EPSILON_START}
+
+
+def _recipe(params: Mapping[str, Any]) -> dict[str, Any]:
+    """The job's reward, success threshold and stop-at-success (see `precise_params`)."""
+    return {key: params[key] for key in ("reward", "success_threshold_m", "stop_at_success")}
 
 
 def transfer_current(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> bool:
@@ -116,11 +148,13 @@ def stages(options: SweepOptions) -> list[list[Job]]:
     for robot in options.robots:
         for seed in range(options.seeds):
             name = f"{robot}/nominal/s{seed}"
-            first.append(Job(name, nominal_job, {"robot": robot, "seed": seed, "budget": plan["nominal"].to_dict()},
+            first.append(Job(name, nominal_job, {"robot": robot, "seed": seed, "budget": plan["nominal"].to_dict(),
+                                                 **precise_params(robot, 1.0)},
                              check=partial(run_is_current, nominal_run)))
             second += [Job(f"{robot}/x{level:.2f}/s{seed}", transfer_job,
                            {"robot": robot, "level": level, "seed": seed, "nominal_job": name,
-                            "episodes": plan["episodes"], "budget": plan["finetune"].to_dict()},
+                            "episodes": plan["episodes"], "budget": plan["finetune"].to_dict(),
+                            **precise_params(robot, level)},
                            check=transfer_current)
                        for level in levels]
     return [first, second]
@@ -137,14 +171,21 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
         def pooled(which: str, key: str, payloads=payloads) -> list[float]:
             return [float(v) for p in payloads for v in p["result"][which][key]]
 
-        rows.append({"robot": robot, "level": level,
-                     "nominal_cm": tables.mean_std(pooled("nominal_policy", "final_distance_cm")),
-                     "nominal_success": float(np.mean(pooled("nominal_policy", "success"))),
-                     "finetuned_cm": tables.mean_std(pooled("finetuned_policy", "final_distance_cm")),
-                     "finetuned_success": float(np.mean(pooled("finetuned_policy", "success"))),
-                     "finetune_steps": payloads[0]["params"]["budget"]["steps"],
+        nominal, tuned = pooled("nominal_policy", "final_distance_cm"), pooled("finetuned_policy", "final_distance_cm")
+        rows.append({"robot": robot, "level": level, "seeds": len(payloads),
+                     "floor_fine_cm": 100 * floor_m(robot, level, ACTION_SET),
+                     "nominal_cm": tables.mean_std(nominal), "nominal_reached": _reached(nominal),
+                     "finetuned_cm": tables.mean_std(tuned), "finetuned_reached": _reached(tuned),
+                     "finetune_steps": tables.mean_std([float(p["result"]["finetune"]["env_steps"])
+                                                        for p in payloads]),
+                     "finetune_budget": payloads[0]["params"]["budget"]["steps"],
                      "ik_fk_cm": _ik_fk_cm(robot, level)})
-    return {"rows": rows}
+    return {"rows": rows, "reached_cm": REACHED_CM, "recipe": RECIPE_NOTE}
+
+
+def _reached(final_cm: list[float]) -> float:
+    """Fraction of deployed episodes that ended within REACHED_CM."""
+    return float(np.mean([d < REACHED_CM for d in final_cm]))
 
 
 def _ik_fk_cm(robot: str, level: float) -> float:

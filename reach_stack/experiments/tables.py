@@ -212,11 +212,15 @@ def _plot_curves(groups: list[dict[str, Any]], path: Path, title: str) -> Path:
 
 def sim_to_real_section(summary: dict[str, Any], figures: Path, command: str) -> str:
     """Nominal policy on scaled mock CAN arms beside the fine-tuned one, per robot and level."""
-    header = ["robot", "link scale", "IK/FK, nominal model (cm)", "nominal policy on mock CAN arm (cm)", "success",
-              "fine-tuned policy on mock CAN arm (cm)", "success", "fine-tune steps"]
-    body = [[r["robot"], f"{r['level']:.2f}", fmt(r.get("ik_fk_cm")), fmt(r["nominal_cm"]), fmt(r["nominal_success"]),
-             fmt(r["finetuned_cm"]), fmt(r["finetuned_success"]), str(r["finetune_steps"])]
+    reached = f"< {summary['reached_cm']:g} cm"
+    header = ["robot", "link scale", "seeds", "IK/FK, nominal model (cm)", "fine-set floor (cm)",
+              "nominal policy on mock CAN arm (cm)", reached, "fine-tuned policy on mock CAN arm (cm)", reached,
+              "fine-tune env steps (budget)"]
+    body = [[r["robot"], f"{r['level']:.2f}", str(r["seeds"]), fmt(r.get("ik_fk_cm")), fmt(r["floor_fine_cm"]),
+             fmt(r["nominal_cm"]), fmt(r["nominal_reached"]), fmt(r["finetuned_cm"]), fmt(r["finetuned_reached"]),
+             f"{fmt(r['finetune_steps'], digits=0)} ({r['finetune_budget']})"]
             for r in summary["rows"]]
     return ("Final error in cm of deployed episodes through the CAN backend (mock motors, pybullet plant "
-            "with scaled links); std over the episodes. IK/FK: the open-loop baseline on the same arm "
-            "(IK on the nominal model, FK of the scaled arm).\n\n" + markdown_table(header, body) + "\n")
+            "with scaled links); std over the episodes of every seed. IK/FK: the open-loop baseline on the "
+            f"same arm (IK on the nominal model, FK of the scaled arm). {summary['recipe']}\n\n"
+            + markdown_table(header, body) + "\n")
