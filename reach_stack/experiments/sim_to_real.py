@@ -41,7 +41,7 @@ from robots.description import scaled
 from robots.files import atomic_write_text
 
 ACTION_SET = "fine"
-LEVELS: tuple[float, ...] = (1.05, 1.10, 1.15, 1.20)
+LEVELS: tuple[float, ...] = (1.0, 1.05, 1.10, 1.15, 1.20)  # at 1.0 the only gap is the CAN backend
 QUICK_LEVELS: tuple[float, ...] = (1.10,)
 FULL = {"nominal": TrainBudget(steps=40_000),
         "finetune": TrainBudget(steps=10_000, eval_every_steps=1_000, checkpoint_every_steps=1_000), "episodes": 5}
