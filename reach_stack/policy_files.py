@@ -47,8 +47,13 @@ def load_policy(spec: str, robot: str) -> Checkpoint:
 
 
 def policy_env_config(metadata: CheckpointMetadata, targets: str) -> ReachConfig:
-    """The task settings a policy acts in: its action set and observation (joint input or not), `targets`."""
-    return ReachConfig(action_set=metadata.action_set, targets=targets, joint_input=metadata.joint_dim > 0)
+    """The task settings a policy acts in: its action set, observation (joint input or not) and the
+    success threshold it was trained to (episodes end there; the env's default for files without one),
+    with `targets`."""
+    trained = metadata.extra.get("success_threshold_m")
+    threshold = {} if trained is None else {"success_threshold_m": float(trained)}
+    return ReachConfig(action_set=metadata.action_set, targets=targets, joint_input=metadata.joint_dim > 0,
+                       **threshold)
 
 
 def greedy_policy(checkpoint: Checkpoint, threads: int | None = None) -> Callable[[Any], int]:

@@ -344,12 +344,15 @@ class Trainer:
         A run saved right after it stopped at its goal, and resumed before its caller had the result,
         trains no further. Evaluations after the saved step were dropped on restore.
         """
+        if self.config.stop_at_success is None:
+            return {}
         rows = self.evals.rows()
-        if not rows or int(float(rows[-1]["step"])) != self.agent.env_steps:
+        if not rows or int(float(rows[-1]["step"])) != self.agent.env_steps or not rows[-1]["success_rate"]:
             return {}
         last = rows[-1]
-        summary = {key: float(value or "nan") for key, value in last.items()
-                   if key not in ("step", "wall_s", "train_wall_s")}
+        summary: dict[str, Any] = {key: float(value) if value else None for key, value in last.items()
+                                   if key not in ("step", "wall_s", "train_wall_s")}
+        summary["episodes"] = self.config.eval_episodes
         return summary if self._meets_goal(summary["success_rate"]) else {}
 
     def _evaluate(self, step: int, wall_s: float, train_wall_s: float) -> dict[str, Any]:

@@ -348,24 +348,25 @@ def test_send_failures_are_retried_then_fault_the_arm(monkeypatch: pytest.Monkey
 def test_on_a_failing_bus_stop_frames_try_every_motor_once_per_period_without_retries(
         monkeypatch: pytest.MonkeyPatch) -> None:
     with rig() as (arm, _, _):
-        tries: list[tuple[int, float | None]] = []
+        tries: list[tuple[int, float | None, float]] = []
 
         def broken(msg: can.Message, timeout: float | None = None) -> None:
-            tries.append((msg.arbitration_id, timeout))
+            tries.append((msg.arbitration_id, timeout, time.perf_counter()))
             raise can.CanOperationError("No buffer space available")
 
         monkeypatch.setattr(arm.bus, "send", broken)
         assert wait_for(lambda: arm.status is ArmStatus.FAULT, 2.0)
         time.sleep(2 * PERIOD_S)
-        start = len(tries)
+        t0 = time.perf_counter()
         time.sleep(20 * PERIOD_S)
-        stop_tries = tries[start:]
+        t1 = time.perf_counter()
+        stop_tries = [(motor, timeout) for motor, timeout, t in list(tries) if t0 <= t <= t1]
         motors = [jm.motor_id for jm in arm.joint_map.joints]
-        assert len(stop_tries) >= 2 * len(motors)
         first = [motor for motor, _ in stop_tries].index(motors[0])
         rounds = [stop_tries[i:i + len(motors)] for i in range(first, len(stop_tries) - len(motors) + 1,
                                                                 len(motors))]
-        assert all([motor for motor, _ in r] == motors for r in rounds)  # each motor once per round, in order
+        assert len(rounds) >= 2 and all([motor for motor, _ in r] == motors for r in rounds)  # each once, in order
+        assert len(stop_tries) <= ((t1 - t0) / PERIOD_S + 2) * len(motors)  # one round per period, no more
         assert all(timeout <= PERIOD_S / len(motors) + 1e-12 for _, timeout in stop_tries)
 
 

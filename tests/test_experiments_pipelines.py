@@ -152,3 +152,22 @@ def test_a_report_leaves_out_results_made_with_other_settings_and_says_so(result
     assert "1 older results are left out" in report and "puma560/drl2/s0" in report
     raw = json.loads((tmp_path / "docs" / "results" / "networks.json").read_text())
     assert [job["job"] for job in raw["jobs"]] == ["puma560/drl1/s0"]
+
+
+def test_the_sim_to_real_table_counts_episodes_within_2_cm_and_the_fine_tune_steps_used(tmp_path):
+    from reach_stack.experiments.sim_to_real import render, summarise
+
+    def payload(seed: int, nominal_cm: list[float], tuned_cm: list[float], steps: int) -> dict:
+        params = {"robot": "puma560", "level": 1.1, "seed": seed, "budget": {"steps": 10_000}}
+        result = {"nominal_policy": {"final_distance_cm": nominal_cm},
+                  "finetuned_policy": {"final_distance_cm": tuned_cm}, "finetune": {"env_steps": steps}}
+        return {"params": params, "result": result}
+
+    nominal = {"params": {"robot": "puma560", "seed": 0, "budget": {"steps": 40_000}}, "result": {}}
+    summary = summarise([nominal, payload(0, [3.0, 1.0], [0.6, 0.6], 2000), payload(1, [2.5, 2.5], [0.6, 2.4], 4000)])
+    (row,) = summary["rows"]
+    assert row["seeds"] == 2 and row["nominal_reached"] == 0.25 and row["finetuned_reached"] == 0.75
+    assert row["finetune_steps"]["mean"] == 3000 and row["finetune_budget"] == 10_000
+    assert 0.5 < row["floor_fine_cm"] < 0.6  # the sensitivity table's fine floor at x1.10
+    table = render(summary, tmp_path, "reach-stack experiment sim-to-real")
+    assert "share < 2 cm" in table and "| puma560 | 1.10 | 2 |" in table and "3000 ± 1000 (10000)" in table

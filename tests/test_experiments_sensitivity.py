@@ -2,6 +2,7 @@
 
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -215,7 +216,7 @@ def test_a_precise_job_succeeds_only_within_a_millimetre_of_its_action_sets_floo
 def test_the_floor_columns_and_the_precise_thresholds_come_from_the_same_search() -> None:
     from reach_stack.experiments.sensitivity import floor_m, kinematics_job
 
-    numbers = kinematics_job({"robot": "rv6sl", "level": 1.1, "seeds": 1}, None, None)
+    numbers = kinematics_job({"robot": "rv6sl", "level": 1.1, "seeds": 1}, Path("unused"), Path("unused"))
     assert 100 * floor_m("rv6sl", 1.1, "paper") == pytest.approx(numbers["floor_paper_cm"], abs=1e-9)
     assert 100 * floor_m("rv6sl", 1.1, "fine") == pytest.approx(numbers["floor_fine_cm"], abs=1e-9)
 

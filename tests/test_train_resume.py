@@ -126,6 +126,21 @@ def test_a_run_that_stopped_at_its_goal_trains_no_further_when_resumed(tiny_trai
     assert ((out / "metrics.csv").read_text(), (out / "eval.csv").read_text()) == rows_before
 
 
+def test_a_run_that_has_not_met_its_goal_keeps_training_when_resumed(tiny_training, tmp_path):
+    out = tmp_path / "run"
+    goal = {"stop_at_success": 1.0, "success_threshold_m": 1e-9}  # 1 nm: never met
+    result, _ = tiny_training.train(out, steps=150, **goal)
+    assert result.reached_goal_at_step is None and result.env_steps == 150
+
+    trainer = Trainer(tiny_training.config(steps=300, **goal), out, resume=True, progress=False)
+    try:
+        again = trainer.run_training()
+    finally:
+        trainer.close()
+    assert again.reached_goal_at_step is None and again.env_steps == 300
+    assert _steps(out / "eval.csv") == [150, 300]
+
+
 def test_a_killed_run_resumes_from_its_last_checkpoint_dropping_later_rows(tiny_training, tmp_path):
     out = tmp_path / "run"
     trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)

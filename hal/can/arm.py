@@ -68,6 +68,7 @@ class CanArmConfig:
     stop_mode: "disable" (drives go limp) or "hold" (hold the measured position with kp/kd).
     kp [N·m/rad] / kd [N·m·s/rad]: MIT gains of position commands (motor side).
     send_retries / send_backoff_s: retries of a failed send, the first wait doubling each time [s].
+        Stop frames are not retried: they go out again every period, one try per motor.
     max_feedback_age_s: feedback older than this when read is stale and dropped [s].
     max_bus_errors: error frames / receive errors in a row that fault the arm.
     recv_poll_s: receive timeout per loop turn (bounds how fast close() stops the thread) [s].
@@ -584,7 +585,7 @@ class CanArm(Arm):
         # one try, a share of the period each: stop frames go out again every period, and retrying one
         # motor on a failing bus would keep the others' stop frames (and the front's lock) waiting
         try:
-            self._send(motor_id, data, retries=0, timeout_s=self._period_s / len(self.joint_map.joints))
+            self._send(motor_id, data, retries=0, timeout_s=self._period_s / max(1, len(self.joint_map.joints)))
             self.stats.count("stop_frames_sent")
         except _SendFailed as exc:
             log.warning("stop frame not sent: %s", exc)

@@ -17,6 +17,7 @@ Per robot and link-scale level, against the fixed target of the NOMINAL arm:
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import partial
@@ -51,13 +52,18 @@ PRECISE_ACTION_SETS: tuple[str, ...] = ("fine", "paper")
 PRECISE_MARGIN_M = 0.001  # success within 1 mm of the best final error the action set allows
 PRECISE_BUDGET = TrainBudget(steps=40_000)
 PRECISE_VARIANTS: tuple[str, ...] = tuple(f"{PRECISE_REWARD}/{s}" for s in PRECISE_ACTION_SETS)
-PRECISE_NOTE = (f"{' and '.join(f'`{v}`' for v in PRECISE_VARIANTS)}: the log-distance reward, episodes succeed "
-                f"(and end) within {1000 * PRECISE_MARGIN_M:g} mm of that action set's floor, training stops at its "
-                f"first greedy success (at most {PRECISE_BUDGET.steps} env steps in full runs); the other variants' "
-                f"episodes end at {100 * TrainConfig().success_threshold_m:g} cm and train {FULL_BUDGET.steps} steps.")
+
 # the paper's Table 2 [cm]: link scale -> (DRL error, IK/FK error)
 PAPER_TABLE2_CM: dict[float, tuple[float, float]] = {1.05: (0.04, 2.39), 1.10: (0.09, 6.29),
                                                      1.15: (0.03, 10.52), 1.20: (0.10, 13.95)}
+
+
+def precise_note(variants: list[str]) -> str:
+    """The report's note on the precise `variants` (those with results) beside the 2 cm ones."""
+    return (f"{' and '.join(f'`{v}`' for v in variants)}: the log-distance reward, episodes succeed (and end) "
+            f"within {1000 * PRECISE_MARGIN_M:g} mm of that action set's floor, training stops at its first greedy "
+            f"success (at most {PRECISE_BUDGET.steps} env steps in full runs); the other variants' episodes end at "
+            f"{100 * TrainConfig().success_threshold_m:g} cm and train {FULL_BUDGET.steps} steps.")
 
 
 def nominal_fixed_target(desc: RobotDescription, cfg: TargetConfig, rng: np.random.Generator) -> np.ndarray:
@@ -158,15 +164,15 @@ def fine_floor_of(true_arm: RobotDescription, target_m: np.ndarray, settings: Ki
 
 
 FloorFn = Callable[[RobotDescription, np.ndarray, KinematicSettings], float]
-FLOORS: dict[str, FloorFn] = {"paper": paper_floor_m, "fine": fine_floor_of}
+FLOORS: Mapping[str, FloorFn] = {"paper": paper_floor_m, "fine": fine_floor_of}
 """Action set -> its floor [m] (true arm, target, settings): the report's floor columns and the precise jobs'."""
 
 
 def lattice_numbers(true_arm: RobotDescription, target_m: np.ndarray, settings: KinematicSettings) -> dict[str, Any]:
     """Floors of both action sets [cm] and the paper set's DP-optimal final error under each reward."""
     optimum = {reward: paper_set_optimum(true_arm, target_m, settings, reward) for reward in REWARDS}
-    return {"floor_paper_cm": 100 * optimum["distance"].floor_distance_m,
-            "floor_fine_cm": 100 * fine_floor_of(true_arm, target_m, settings),
+    floors = {f"floor_{name}_cm": 100 * FLOORS[name](true_arm, target_m, settings) for name in ACTION_SETS}
+    return {**floors,
             "dp_final_paper_set_cm": {reward: 100 * sol.final_distance_m for reward, sol in optimum.items()}}
 
 
@@ -196,6 +202,7 @@ def drl_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
     return config, budget.agent
 
 
+@functools.cache  # a sweep asks once per seed; the paper set's DP takes ~0.4 s
 def floor_m(robot: str, level: float, action_set: str) -> float:
     """The action set's floor [m] on `robot` with links x`level`, against the study's target."""
     nominal = get_robot(robot)
@@ -258,8 +265,8 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
         row["drl"] = {key: tables.mean_std(values) for key, values in sorted(row["drl"].items())}
         paper = PAPER_TABLE2_CM.get(round(row["level"], 2))
         row["paper_cm"] = None if paper is None else {"drl": paper[0], "ik_fk": paper[1]}
-    notes = [PRECISE_NOTE] if any(v in row["drl"] for row in rows.values() for v in PRECISE_VARIANTS) else []
-    return {"rows": [rows[k] for k in sorted(rows)], "notes": notes}
+    present = [v for v in PRECISE_VARIANTS if any(v in row["drl"] for row in rows.values())]
+    return {"rows": [rows[k] for k in sorted(rows)], "notes": [precise_note(present)] if present else []}
 
 
 def render(summary: dict[str, Any], figures: Path, command: str) -> str:

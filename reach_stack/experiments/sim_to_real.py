@@ -2,7 +2,7 @@
 links, beside the same policy fine-tuned on each scaled arm (in simulation) and deployed again.
 
 Stage 1 trains the nominal policy per robot and seed (fixed target, fine action set) the way the
-sensitivity study's precise variant trains: the log-distance reward, success only within
+sensitivity study's precise variant `log-distance/fine` trains: the log-distance reward, success only within
 PRECISE_MARGIN_M of the fine set's floor, training that stops at its first greedy success. Stage 2,
 per level: deploy it on the scaled mock arm (`reach_stack.deploy`, backend "can", mock motors on a
 virtual bus, pybullet plant with the scaled links), fine-tune it from its weights on the scaled sim
@@ -51,11 +51,14 @@ FINETUNE_EPSILON_START = 0.2  # the fine-tune starts from a policy that reaches:
 REACHED_CM = 2.0  # a deployed episode that ends this close counts as reached (the random-target success)
 
 
-RECIPE_NOTE = (f"Both policies train like the sensitivity study's precise variant: the {PRECISE_REWARD} reward, "
+RECIPE_NOTE = (f"Both policies train like the sensitivity study's `{PRECISE_REWARD}/{ACTION_SET}` variant: the "
+               f"{PRECISE_REWARD} reward, "
                f"success only within {1000 * PRECISE_MARGIN_M:g} mm of the fine set's floor on that arm, training "
                "that stops at its first greedy success (in full runs the nominal at most "
                f"{FULL['nominal'].steps} env steps, the fine-tune at most {FULL['finetune'].steps}, "
-               f"from the nominal weights with epsilon from {FINETUNE_EPSILON_START}).")
+               f"from the nominal weights with epsilon from {FINETUNE_EPSILON_START}, evaluated every "
+               f"{FULL['finetune'].eval_every_steps} steps, so that is the fewest it can report). Deployed "
+               "episodes end at the threshold the policy was trained to, or after 75 steps.")
 
 
 def precise_params(robot: str, level: float) -> dict[str, Any]:
@@ -161,7 +164,8 @@ def stages(options: SweepOptions) -> list[list[Job]]:
 
 
 def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
-    """Per robot and level: mean final error [cm] and success of both policies on the mock arm."""
+    """Per robot and level: final error [cm] of both policies on the mock arm (mean ± std over the episodes of
+    every seed), the share of episodes within REACHED_CM, the fine set's floor and the fine-tune's env steps."""
     cells: dict[tuple[str, float], list[dict[str, Any]]] = {}
     for payload in results:
         if "level" in payload["params"]:

@@ -212,7 +212,7 @@ def _plot_curves(groups: list[dict[str, Any]], path: Path, title: str) -> Path:
 
 def sim_to_real_section(summary: dict[str, Any], figures: Path, command: str) -> str:
     """Nominal policy on scaled mock CAN arms beside the fine-tuned one, per robot and level."""
-    reached = f"< {summary['reached_cm']:g} cm"
+    reached = f"share < {summary['reached_cm']:g} cm"
     header = ["robot", "link scale", "seeds", "IK/FK, nominal model (cm)", "fine-set floor (cm)",
               "nominal policy on mock CAN arm (cm)", reached, "fine-tuned policy on mock CAN arm (cm)", reached,
               "fine-tune env steps (budget)"]
