@@ -77,6 +77,21 @@ def test_epsilon_policy_takes_random_actions_at_the_given_rate_and_none_at_zero(
         epsilon_policy(always_zero, 6, -0.1)
 
 
+def test_a_policy_acts_in_episodes_that_end_at_the_threshold_it_was_trained_to(tiny_run):
+    import dataclasses
+
+    from policies.checkpoint import load_checkpoint
+    from reach_stack.env import ReachConfig
+    from reach_stack.policy_files import policy_env_config
+
+    out, _, _ = tiny_run
+    meta = load_checkpoint(out / "checkpoints" / "latest.pt").metadata
+    precise = dataclasses.replace(meta, extra={**meta.extra, "success_threshold_m": 0.0055})
+    assert policy_env_config(precise, "fixed").success_threshold_m == 0.0055
+    older = dataclasses.replace(meta, extra={})  # a file that does not say: the env's default
+    assert policy_env_config(older, "fixed").success_threshold_m == ReachConfig().success_threshold_m
+
+
 def test_eval_refuses_a_policy_for_another_robot_naming_what_differs(tiny_run, tmp_path, capsys):
     run_dir, _, _ = tiny_run
     assert main(["eval", "--policy", str(run_dir), "--robot", "rv6sl", "--episodes", "1", "--out",
