@@ -100,14 +100,19 @@ def solve(
             break
         s = nxt[s, policy[t, s]]
         path.append(d[s])
-    reachable = _reachable_within(lattice, horizon)
     return LatticeSolution(
         final_distance_m=float(path[-1]),
         min_distance_on_path_m=float(min(path)),
-        floor_distance_m=float(d[reachable].min()),
+        floor_distance_m=floor_distance_m(lattice, target_m, horizon),
         optimal_return=float(values[0, lattice.home_index]),
         path_distances_m=np.asarray(path),
     )
+
+
+def floor_distance_m(lattice: ActionLattice, target_m: np.ndarray, horizon: int = 75) -> float:
+    """Best distance [m] to `target_m` of any lattice pose reachable from home within `horizon` moves."""
+    d = np.linalg.norm(lattice.positions_m - np.asarray(target_m), axis=1)
+    return float(d[_reachable_within(lattice, horizon)].min())
 
 
 def _reachable_within(lattice: ActionLattice, horizon: int) -> np.ndarray:

@@ -32,7 +32,7 @@ from reach_stack.experiments import tables
 from reach_stack.experiments.budgets import TrainBudget, quick_budget
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
 from reach_stack.experiments.training import run_is_current, train_and_measure
-from reach_stack.lattice import ActionLattice, LatticeSolution, solve
+from reach_stack.lattice import ActionLattice, floor_distance_m, solve
 from reach_stack.rewards import get_reward
 from reach_stack.targets import TargetConfig, fixed_target
 from reach_stack.train import TrainConfig
@@ -143,18 +143,14 @@ def local_floor_m(true_arm: RobotDescription, target_m: np.ndarray, actions: Act
     return float(distances[box.valid & reachable].min())
 
 
-def paper_set_optimum(true_arm: RobotDescription, target_m: np.ndarray, settings: KinematicSettings,
-                      reward: str) -> LatticeSolution:
-    """The paper set's lattice around home, solved by DP under `reward`."""
-    paper = make_action_set("paper", len(true_arm.policy_joints))
-    lattice = ActionLattice(true_arm, paper, settings.paper_radius_steps)
-    return solve(lattice, target_m, get_reward(reward), gamma=0.95, horizon=settings.horizon,
-                 success_threshold_m=settings.success_threshold_m)
+def paper_lattice(true_arm: RobotDescription, settings: KinematicSettings) -> ActionLattice:
+    """The paper set's lattice around home, `paper_radius_steps` steps each way."""
+    return ActionLattice(true_arm, make_action_set("paper", len(true_arm.policy_joints)), settings.paper_radius_steps)
 
 
 def paper_floor_m(true_arm: RobotDescription, target_m: np.ndarray, settings: KinematicSettings) -> float:
-    """Best final error [m] the paper set allows within the horizon (any reward's DP gives the same floor)."""
-    return paper_set_optimum(true_arm, target_m, settings, "distance").floor_distance_m
+    """Best final error [m] the paper set allows within the horizon."""
+    return floor_distance_m(paper_lattice(true_arm, settings), target_m, settings.horizon)
 
 
 def fine_floor_of(true_arm: RobotDescription, target_m: np.ndarray, settings: KinematicSettings) -> float:
@@ -170,7 +166,9 @@ FLOORS: Mapping[str, FloorFn] = {"paper": paper_floor_m, "fine": fine_floor_of}
 
 def lattice_numbers(true_arm: RobotDescription, target_m: np.ndarray, settings: KinematicSettings) -> dict[str, Any]:
     """Floors of both action sets [cm] and the paper set's DP-optimal final error under each reward."""
-    optimum = {reward: paper_set_optimum(true_arm, target_m, settings, reward) for reward in REWARDS}
+    lattice = paper_lattice(true_arm, settings)
+    optimum = {reward: solve(lattice, target_m, get_reward(reward), gamma=0.95, horizon=settings.horizon,
+                             success_threshold_m=settings.success_threshold_m) for reward in REWARDS}
     floors = {f"floor_{name}_cm": 100 * FLOORS[name](true_arm, target_m, settings) for name in ACTION_SETS}
     return {**floors,
             "dp_final_paper_set_cm": {reward: 100 * sol.final_distance_m for reward, sol in optimum.items()}}
@@ -202,12 +200,21 @@ def drl_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
     return config, budget.agent
 
 
-@functools.cache  # a sweep asks once per seed; the paper set's DP takes ~0.4 s
+@functools.cache  # a sweep asks once per seed and level; building a lattice takes a moment
 def floor_m(robot: str, level: float, action_set: str) -> float:
     """The action set's floor [m] on `robot` with links x`level`, against the study's target."""
     nominal = get_robot(robot)
     true_arm = nominal if level == 1.0 else scaled(nominal, level)
     return FLOORS[action_set](true_arm, target_of(nominal), KinematicSettings())
+
+
+def precise_recipe(robot: str, level: float, action_set: str) -> dict[str, Any]:
+    """TrainConfig fields of the precise recipe on one arm: the log-distance reward, success within
+    PRECISE_MARGIN_M of the action set's floor [m], training that stops at its first greedy success."""
+    # lattice searches over FK positions: deterministic far below the 1 um this rounds to
+    return {"reward": PRECISE_REWARD, "success_threshold_m": round(floor_m(robot, level, action_set)
+                                                                    + PRECISE_MARGIN_M, 6),
+            "stop_at_success": 1.0}
 
 
 def drl_jobs(robot: str, level: float, seed: int, quick: bool) -> list[Job]:
@@ -219,10 +226,8 @@ def drl_jobs(robot: str, level: float, seed: int, quick: bool) -> list[Job]:
                 check=partial(run_is_current, drl_run))
             for reward in REWARDS for action_set in ACTION_SETS]
     for action_set in PRECISE_ACTION_SETS:
-        precise = {**cell, "reward": PRECISE_REWARD, "action_set": action_set,
-                   # lattice searches over FK positions: deterministic far below the 1 um this rounds to
-                   "success_threshold_m": round(floor_m(robot, level, action_set) + PRECISE_MARGIN_M, 6),
-                   "stop_at_success": 1.0, "budget": (QUICK_BUDGET if quick else PRECISE_BUDGET).to_dict()}
+        precise = {**cell, "action_set": action_set, **precise_recipe(robot, level, action_set),
+                   "budget": (QUICK_BUDGET if quick else PRECISE_BUDGET).to_dict()}
         jobs.append(Job(f"{robot}/x{level:.2f}/drl-{PRECISE_REWARD}-{action_set}/s{seed}", drl_job, precise,
                         check=partial(run_is_current, drl_run)))
     return jobs

@@ -22,6 +22,7 @@ import numpy as np
 
 from policies.checkpoint import checksum, load_checkpoint
 from reach_stack.deploy import DeployConfig, deploy_env, open_backend, run_episode
+from reach_stack.env import ReachConfig
 from reach_stack.experiments import tables
 from reach_stack.experiments.budgets import TrainBudget, quick_budget
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
@@ -31,6 +32,7 @@ from reach_stack.experiments.sensitivity import (
     PRECISE_REWARD,
     floor_m,
     ik_fk_error_m,
+    precise_recipe,
     target_of,
 )
 from reach_stack.experiments.training import TRAIN_DIR, run_is_current, train_and_measure
@@ -48,9 +50,7 @@ FULL = {"nominal": TrainBudget(steps=40_000),
 QUICK = {"nominal": quick_budget(300), "finetune": quick_budget(100), "episodes": 1}
 NOMINAL_STAMP = "nominal.sha256"  # in a transfer job's folder: the nominal weights it started from
 FINETUNE_EPSILON_START = 0.2  # the fine-tune starts from a policy that reaches: explore a little, not from 1.0
-REACHED_CM = 2.0  # a deployed episode that ends this close counts as reached (the random-target success)
-
-
+REACHED_CM = 100 * TrainConfig().success_threshold_m  # a deployed episode ending this close counts as reached
 RECIPE_NOTE = (f"Both policies train like the sensitivity study's `{PRECISE_REWARD}/{ACTION_SET}` variant: the "
                f"{PRECISE_REWARD} reward, "
                f"success only within {1000 * PRECISE_MARGIN_M:g} mm of the fine set's floor on that arm, training "
@@ -58,14 +58,7 @@ RECIPE_NOTE = (f"Both policies train like the sensitivity study's `{PRECISE_REWA
                f"{FULL['nominal'].steps} env steps, the fine-tune at most {FULL['finetune'].steps}, "
                f"from the nominal weights with epsilon from {FINETUNE_EPSILON_START}, evaluated every "
                f"{FULL['finetune'].eval_every_steps} steps, so that is the fewest it can report). Deployed "
-               "episodes end at the threshold the policy was trained to, or after 75 steps.")
-
-
-def precise_params(robot: str, level: float) -> dict[str, Any]:
-    """Training settings of the precise recipe at one level: reward, success threshold [m], stop at success."""
-    return {"reward": PRECISE_REWARD, "success_threshold_m": round(floor_m(robot, level, ACTION_SET)
-                                                                    + PRECISE_MARGIN_M, 6),
-            "stop_at_success": 1.0}
+               f"episodes end at the threshold the policy was trained to, or after {ReachConfig().max_steps} steps.")
 
 
 def nominal_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
@@ -90,7 +83,7 @@ def finetune_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, A
 
 
 def _recipe(params: Mapping[str, Any]) -> dict[str, Any]:
-    """The job's reward, success threshold and stop-at-success (see `precise_params`)."""
+    """The job's reward, success threshold and stop-at-success (`sensitivity.precise_recipe`)."""
     return {key: params[key] for key in ("reward", "success_threshold_m", "stop_at_success")}
 
 
@@ -152,12 +145,12 @@ def stages(options: SweepOptions) -> list[list[Job]]:
         for seed in range(options.seeds):
             name = f"{robot}/nominal/s{seed}"
             first.append(Job(name, nominal_job, {"robot": robot, "seed": seed, "budget": plan["nominal"].to_dict(),
-                                                 **precise_params(robot, 1.0)},
+                                                 **precise_recipe(robot, 1.0, ACTION_SET)},
                              check=partial(run_is_current, nominal_run)))
             second += [Job(f"{robot}/x{level:.2f}/s{seed}", transfer_job,
                            {"robot": robot, "level": level, "seed": seed, "nominal_job": name,
                             "episodes": plan["episodes"], "budget": plan["finetune"].to_dict(),
-                            **precise_params(robot, level)},
+                            **precise_recipe(robot, level, ACTION_SET)},
                            check=transfer_current)
                        for level in levels]
     return [first, second]
