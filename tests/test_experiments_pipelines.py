@@ -157,17 +157,19 @@ def test_a_report_leaves_out_results_made_with_other_settings_and_says_so(result
 def test_the_sim_to_real_table_counts_episodes_within_2_cm_and_the_fine_tune_steps_used(tmp_path):
     from reach_stack.experiments.sim_to_real import render, summarise
 
-    def payload(seed: int, nominal_cm: list[float], tuned_cm: list[float], steps: int) -> dict:
+    def payload(seed: int, nominal_cm: list[float], tuned_cm: list[float], steps: int, faults: int = 0) -> dict:
         params = {"robot": "puma560", "level": 1.1, "seed": seed, "budget": {"steps": 10_000}}
         result = {"nominal_policy": {"final_distance_cm": nominal_cm},
-                  "finetuned_policy": {"final_distance_cm": tuned_cm}, "finetune": {"env_steps": steps}}
+                  "finetuned_policy": {"final_distance_cm": tuned_cm, "faults": [{"episode": 0}] * faults},
+                  "finetune": {"env_steps": steps}}
         return {"params": params, "result": result}
 
     nominal = {"params": {"robot": "puma560", "seed": 0, "budget": {"steps": 40_000}}, "result": {}}
-    summary = summarise([nominal, payload(0, [3.0, 1.0], [0.6, 0.6], 2000), payload(1, [2.5, 2.5], [0.6, 2.4], 4000)])
+    summary = summarise([nominal, payload(0, [3.0, 1.0], [0.6, 0.6], 2000),
+                         payload(1, [2.5, 2.5], [0.6, 2.4], 4000, faults=2)])
     (row,) = summary["rows"]
     assert row["seeds"] == 2 and row["nominal_reached"] == 0.25 and row["finetuned_reached"] == 0.75
-    assert row["finetune_steps"]["mean"] == 3000 and row["finetune_budget"] == 10_000
+    assert row["finetune_steps"]["mean"] == 3000 and row["finetune_budget"] == 10_000 and row["faults_rerun"] == 2
     assert 0.5 < row["floor_fine_cm"] < 0.6  # the sensitivity table's fine floor at x1.10
     table = render(summary, tmp_path, "reach-stack experiment sim-to-real")
-    assert "share < 2 cm" in table and "| puma560 | 1.10 | 2 |" in table and "3000 ± 1000 (10000)" in table
+    assert "share < 2 cm" in table and "| puma560 | 1.10 | 2 |" in table and "3000 ± 1000 (10000) | 2 |" in table

@@ -19,3 +19,7 @@ class RayUnavailableError(ExperimentError):
 
 class JobInterruptedError(ExperimentError):
     """A job's training stopped early (Ctrl-C, SIGTERM): saved, not finished; a rerun resumes it."""
+
+
+class DeploymentFaultError(ExperimentError):
+    """A deployed episode that kept faulting after its reruns: the job fails rather than count it."""

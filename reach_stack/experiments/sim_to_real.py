@@ -20,12 +20,13 @@ from typing import Any
 
 import numpy as np
 
-from policies.checkpoint import checksum, load_checkpoint
+from policies.checkpoint import CheckpointMetadata, checksum, load_checkpoint
 from reach_stack.deploy import DeployConfig, deploy_env, open_backend, run_episode
-from reach_stack.env import ReachConfig
+from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.experiments import tables
 from reach_stack.experiments.budgets import TrainBudget, quick_budget
-from reach_stack.experiments.grid import Experiment, Job, SweepOptions
+from reach_stack.experiments.errors import DeploymentFaultError
+from reach_stack.experiments.grid import Experiment, Job, SweepOptions, read_result
 from reach_stack.experiments.sensitivity import (
     NOMINAL_FIXED,
     PRECISE_MARGIN_M,
@@ -39,7 +40,7 @@ from reach_stack.experiments.training import TRAIN_DIR, run_is_current, train_an
 from reach_stack.policy_files import greedy_policy
 from reach_stack.train import TrainConfig
 from robots.catalogue import get_robot
-from robots.description import scaled
+from robots.description import RobotDescription, scaled
 from robots.files import atomic_write_text
 
 ACTION_SET = "fine"
@@ -49,6 +50,7 @@ FULL = {"nominal": TrainBudget(steps=40_000),
         "finetune": TrainBudget(steps=10_000, eval_every_steps=1_000, checkpoint_every_steps=1_000), "episodes": 5}
 QUICK = {"nominal": quick_budget(300), "finetune": quick_budget(100), "episodes": 1}
 NOMINAL_STAMP = "nominal.sha256"  # in a transfer job's folder: the nominal weights it started from
+FAULT_RETRIES = 2  # reruns of a deployed episode that a fault ended (then the job fails)
 FINETUNE_EPSILON_START = 0.2  # the fine-tune starts from a policy that reaches: explore a little, not from 1.0
 REACHED_CM = 100 * TrainConfig().success_threshold_m  # a deployed episode ending this close counts as reached
 RECIPE_NOTE = (f"Both policies train like the sensitivity study's `{PRECISE_REWARD}/{ACTION_SET}` variant: the "
@@ -89,10 +91,13 @@ def _recipe(params: Mapping[str, Any]) -> dict[str, Any]:
 
 def transfer_current(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> bool:
     """Whether a transfer job's fine-tune was trained with the settings it would use now, from the
-    nominal policy its nominal job holds now (a rerun nominal makes its transfers stale)."""
+    nominal policy its nominal job holds now (a rerun nominal makes its transfers stale), and without a
+    faulted episode among its numbers."""
     recorded = Path(run_dir) / NOMINAL_STAMP
+    result = read_result(Path(run_dir))
     return (run_is_current(finetune_run, params, run_dir, jobs_root) and recorded.is_file()
-            and recorded.read_text().strip() == nominal_checksum(jobs_root, params))
+            and recorded.read_text().strip() == nominal_checksum(jobs_root, params)
+            and not (result is not None and _faulted(result.get("result", {}))))
 
 
 def nominal_checksum(jobs_root: Path, params: Mapping[str, Any]) -> str:
@@ -106,19 +111,50 @@ def nominal_checkpoint(jobs_root: Path, params: Mapping[str, Any]) -> Path:
     return Path(jobs_root) / params["nominal_job"] / TRAIN_DIR / "checkpoints" / "latest.pt"
 
 
-def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: int, seed: int) -> dict[str, Any]:
-    """Episodes of a policy on a mock CAN arm whose links are `level` x nominal; errors [cm] per episode."""
+def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: int, seed: int,
+                   retries: int = FAULT_RETRIES) -> dict[str, Any]:
+    """Episodes of a policy on a mock CAN arm whose links are `level` x nominal; errors [cm] per episode.
+
+    A fault stops the arm and ends its episode (`deploy.run_episode`); such an episode measures the fault,
+    not the policy's reach, so it is run again on a freshly opened arm, at most `retries` times, and its
+    faults are kept under "faults". Raises DeploymentFaultError when an episode still faults after that.
+    """
     checkpoint = load_checkpoint(checkpoint_path, expect={"robot": robot})
     policy = greedy_policy(checkpoint, threads=1)
     model = get_robot(robot)
-    arm, scene = open_backend(model, DeployConfig(backend="can", mock=True, link_scale=level))
-    env = deploy_env(arm, scene, checkpoint.metadata, "fixed")
+    open_env = partial(_mock_can_env, model, level, checkpoint.metadata)
+    env, reports, faults = open_env(), [], []
     try:
-        reports = [run_episode(env, policy, seed=seed + ep, target_m=target_of(model)) for ep in range(episodes)]
+        for ep in range(episodes):
+            report = run_episode(env, policy, seed=seed + ep, target_m=target_of(model))
+            while report.ended_by.startswith("fault"):
+                faults.append({"episode": ep, "ended_by": report.ended_by})
+                if sum(f["episode"] == ep for f in faults) > retries:
+                    raise DeploymentFaultError(
+                        f"episode {ep} on the x{level:.2f} mock arm faulted {retries + 1} times, last: "
+                        f"{report.ended_by}; a loaded or paused machine starves the mock motors' feedback: "
+                        "rerun the sweep on a quieter machine")
+                env.close()
+                env = open_env()
+                report = run_episode(env, policy, seed=seed + ep, target_m=target_of(model))
+            reports.append(report)
     finally:
         env.close()
     return {"final_distance_cm": [100 * r.final_distance_m for r in reports],
-            "success": [r.success for r in reports], "ended_by": [r.ended_by for r in reports]}
+            "success": [r.success for r in reports], "ended_by": [r.ended_by for r in reports], "faults": faults}
+
+
+def _mock_can_env(model: RobotDescription, level: float, metadata: CheckpointMetadata) -> ReachEnv:
+    """A freshly opened mock CAN arm with links `level` x nominal, in the env the policy file asks for."""
+    arm, scene = open_backend(model, DeployConfig(backend="can", mock=True, link_scale=level))
+    return deploy_env(arm, scene, metadata, "fixed")
+
+
+def _faulted(payload: Mapping[str, Any]) -> bool:
+    """Whether a transfer result counts an episode that a fault ended (results from before the rerun of
+    faulted episodes): its numbers are not the policy's."""
+    return any(str(reason).startswith("fault") for which in ("nominal_policy", "finetuned_policy")
+               for reason in payload.get(which, {}).get("ended_by", []))
 
 
 def transfer_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
@@ -158,7 +194,8 @@ def stages(options: SweepOptions) -> list[list[Job]]:
 
 def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
     """Per robot and level: final error [cm] of both policies on the mock arm (mean ± std over the episodes of
-    every seed), the share of episodes within REACHED_CM, the fine set's floor and the fine-tune's env steps."""
+    every seed), the share of episodes within REACHED_CM, the fine set's floor, the fine-tune's env steps and
+    how many deployed episodes a fault ended and were run again."""
     cells: dict[tuple[str, float], list[dict[str, Any]]] = {}
     for payload in results:
         if "level" in payload["params"]:
@@ -176,6 +213,8 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
                      "finetune_steps": tables.mean_std([float(p["result"]["finetune"]["env_steps"])
                                                         for p in payloads]),
                      "finetune_budget": payloads[0]["params"]["budget"]["steps"],
+                     "faults_rerun": sum(len(p["result"][which].get("faults", [])) for p in payloads
+                                         for which in ("nominal_policy", "finetuned_policy")),
                      "ik_fk_cm": _ik_fk_cm(robot, level)})
     return {"rows": rows, "reached_cm": REACHED_CM, "recipe": RECIPE_NOTE}
 

@@ -1,0 +1,76 @@
+"""Deployed sim-to-real episodes that a fault ends are run again on a fresh arm, never averaged in."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import pytest
+
+from reach_stack.deploy import EpisodeReport
+from reach_stack.experiments import sim_to_real
+from reach_stack.experiments.errors import DeploymentFaultError
+
+FAULT = "fault: settle() refused: the arm is in FAULT (feedback watchdog)"
+
+
+class FakeEnv:
+    def __init__(self, opened: list[FakeEnv]) -> None:
+        self.closed = False
+        opened.append(self)
+
+    def close(self) -> None:
+        self.closed = True
+
+
+@pytest.fixture
+def deploy(monkeypatch):
+    """deploy_on_mock with episodes scripted by `ended_by` (one entry per run_episode call)."""
+    opened: list[FakeEnv] = []
+
+    def run(ended_by: list[str], episodes: int = 2, retries: int = 2) -> dict:
+        script = iter(ended_by)
+
+        def fake_episode(env, policy, seed, target_m):
+            assert not env.closed, "an episode ran on a closed arm"
+            reason = next(script)
+            return EpisodeReport(0.5 if reason.startswith("fault") else 0.01, False, 3, reason)
+
+        monkeypatch.setattr(sim_to_real, "load_checkpoint", lambda path, expect: SimpleNamespace(metadata=None))
+        monkeypatch.setattr(sim_to_real, "greedy_policy", lambda checkpoint, threads: None)
+        monkeypatch.setattr(sim_to_real, "_mock_can_env", lambda model, level, metadata: FakeEnv(opened))
+        monkeypatch.setattr(sim_to_real, "run_episode", fake_episode)
+        return sim_to_real.deploy_on_mock("policy.pt", "puma560", 1.1, episodes, seed=0, retries=retries)
+
+    return run, opened
+
+
+def test_a_faulted_episode_is_run_again_on_a_fresh_arm_and_kept_out_of_the_errors(deploy):
+    run, opened = deploy
+    result = run(["step limit", FAULT, "reached"])
+    assert result["final_distance_cm"] == [1.0, 1.0]  # the faulted attempt's 50 cm is not among them
+    assert result["ended_by"] == ["step limit", "reached"]
+    assert result["faults"] == [{"episode": 1, "ended_by": FAULT}]
+    assert len(opened) == 2 and all(env.closed for env in opened)
+
+
+def test_an_episode_that_keeps_faulting_fails_the_job_with_what_to_do(deploy):
+    run, opened = deploy
+    with pytest.raises(DeploymentFaultError, match="faulted 3 times.*quieter machine"):
+        run([FAULT, FAULT, FAULT], episodes=1, retries=2)
+    assert all(env.closed for env in opened)
+
+
+def test_a_transfer_result_that_counted_a_faulted_episode_is_measured_again(tmp_path, monkeypatch):
+    monkeypatch.setattr(sim_to_real, "run_is_current", lambda *args: True)
+    monkeypatch.setattr(sim_to_real, "nominal_checksum", lambda jobs_root, params: "abc")
+    (tmp_path / sim_to_real.NOMINAL_STAMP).write_text("abc\n")
+
+    def write(ended_by: list[str]) -> None:
+        result = {"nominal_policy": {"ended_by": ["step limit"]}, "finetuned_policy": {"ended_by": ended_by}}
+        (tmp_path / "result.json").write_text(json.dumps({"result": result}))
+
+    write(["reached", "step limit"])
+    assert sim_to_real.transfer_current({}, tmp_path, tmp_path)
+    write(["reached", FAULT])
+    assert not sim_to_real.transfer_current({}, tmp_path, tmp_path)
