@@ -19,9 +19,12 @@ def results(tmp_path_factory):
     return out
 
 
-def test_networks_runs_both_networks_and_keeps_their_reward_curves(results):
+def test_networks_runs_both_networks_on_random_and_fixed_targets_and_keeps_their_reward_curves(results):
     payloads = [json.loads(p.read_text()) for p in (results / "networks").glob("jobs/**/result.json")]
-    assert sorted(p["params"]["arch"] for p in payloads) == ["drl1", "drl2"]
+    assert sorted((p["params"]["arch"], p["params"].get("targets", "random")) for p in payloads) == [
+        ("drl1", "fixed"), ("drl1", "random"), ("drl2", "fixed"), ("drl2", "random")]
+    fixed = [p for p in payloads if p["params"].get("targets") == "fixed"]
+    assert {p["job"] for p in fixed} == {"puma560/fixed-target/drl1/s0", "puma560/fixed-target/drl2/s0"}
     for p in payloads:
         curve = p["result"]["curve"]
         assert len(curve) == p["params"]["budget"]["steps"] // p["params"]["budget"]["epoch_steps"]
@@ -31,10 +34,12 @@ def test_networks_runs_both_networks_and_keeps_their_reward_curves(results):
 def test_report_draws_the_curves_with_their_regenerate_command(results, tmp_path):
     assert main(["report", "--results", str(results), "--out", str(tmp_path)]) == 0
     report = (tmp_path / "report.md").read_text()
-    for figure in ("networks.png", "robots.png"):
+    for figure in ("networks.png", "networks-fixed-target.png", "robots.png"):
         assert (tmp_path / "figures" / figure).stat().st_size > 1000
         assert f"figures/{figure}" in report
     assert "puma560 DRL1" in report and "puma560 DRL2" in report and "| rv6sl |" in report
+    assert "**Random targets.**" in report and "**The paper's fixed target.**" in report
+    assert report.count("within one spread of each other") == 2  # one check per task
     assert "reach-stack experiment robots --robot rv6sl --seeds 1 --quick" in report
 
 
@@ -151,7 +156,8 @@ def test_a_report_leaves_out_results_made_with_other_settings_and_says_so(result
     report = (tmp_path / "docs" / "report.md").read_text()
     assert "1 older results are left out" in report and "puma560/drl2/s0" in report
     raw = json.loads((tmp_path / "docs" / "results" / "networks.json").read_text())
-    assert [job["job"] for job in raw["jobs"]] == ["puma560/drl1/s0"]
+    assert sorted(job["job"] for job in raw["jobs"]) == [
+        "puma560/drl1/s0", "puma560/fixed-target/drl1/s0", "puma560/fixed-target/drl2/s0"]
 
 
 def test_the_sim_to_real_table_counts_episodes_within_2_cm_and_the_fine_tune_steps_used(tmp_path):

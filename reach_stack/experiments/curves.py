@@ -25,9 +25,11 @@ def budget_for(quick: bool) -> TrainBudget:
 
 
 def curve_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
-    """A curve job's training run (robot, arch, seed; the default task and preset): config, agent overrides."""
+    """A curve job's training run (robot, arch, seed, and targets when given: otherwise the default task;
+    the default preset): config, agent overrides."""
     budget = TrainBudget.from_dict(params["budget"])
-    return budget.train_config(robot=params["robot"], arch=params["arch"], seed=params["seed"]), budget.agent
+    targets = {"targets": params["targets"]} if "targets" in params else {}
+    return budget.train_config(robot=params["robot"], arch=params["arch"], seed=params["seed"], **targets), budget.agent
 
 
 def curve_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
