@@ -224,6 +224,12 @@ def save_training_state(path: str | os.PathLike[str], agent: DQNAgent, metadata:
     return _torch_save(path, payload)
 
 
+def read_training_metadata(path: str | os.PathLike[str]) -> CheckpointMetadata:
+    """The metadata of a `save_training_state` file, without restoring an agent (e.g. to find the replay
+    file saved with it before `load_training_state`). Raises CheckpointError for a bad file."""
+    return CheckpointMetadata.from_dict(_torch_load(path, TRAINING_FORMAT).get("metadata") or {})
+
+
 def load_training_state(path: str | os.PathLike[str], agent: DQNAgent,
                         expect: Mapping[str, Any] | None = None) -> CheckpointMetadata:
     """Restore `agent` from `save_training_state`; returns the stored metadata.

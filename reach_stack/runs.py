@@ -6,7 +6,8 @@ Layout of a run folder:
     metrics.csv            one row per 500-step epoch (average reward, success, loss, speed)
     eval.csv               one row per evaluation (success rate, final distances)
     checkpoints/latest.pt  the newest policy; best.pt the best evaluated one
-    state/                 training state + replay buffer for --resume (written atomically)
+    state/                 training state + the replay buffer saved with it, for --resume (each written
+                           atomically; the state names its replay file, replay-<env steps>.npz)
     reward_curve.png       average reward per epoch (the paper's Fig. 1), success rate
     eval_summary.json      the final evaluation
 """
@@ -23,6 +24,15 @@ from typing import Any
 
 from reach_stack.errors import ReachError
 from robots.files import atomic_write_text
+
+
+def replay_name(env_steps: int) -> str:
+    """The file name of the replay buffer saved with the training state of `env_steps`."""
+    return f"replay-{env_steps}.npz"
+
+
+LEGACY_REPLAY = "replay.npz"
+"""The replay file of runs saved before the training state named its replay file."""
 
 
 class RunFolder:
@@ -73,9 +83,14 @@ class RunFolder:
     def training_state(self) -> Path:
         return self.path / "state" / "training.pt"
 
-    @property
-    def replay_state(self) -> Path:
-        return self.path / "state" / "replay.npz"
+    def replay_file(self, name: str) -> Path:
+        """A replay file in the state folder (`replay_name` gives the name of the one saved at a step)."""
+        return self.path / "state" / name
+
+    def replay_files(self) -> list[Path]:
+        """Every replay file in the state folder (the current one and any left by an interrupted save)."""
+        return sorted((self.path / "state").glob("replay*.npz"))
+
 
     # config
     def write_config(self, config: Mapping[str, Any]) -> None:

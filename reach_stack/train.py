@@ -28,6 +28,7 @@ from policies.checkpoint import (
     CheckpointMetadata,
     load_replay,
     load_training_state,
+    read_training_metadata,
     save_checkpoint,
     save_replay,
     save_training_state,
@@ -39,7 +40,7 @@ from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.errors import ReachError
 from reach_stack.evaluate import EvalResult, evaluate
 from reach_stack.plots import plot_reward_curve
-from reach_stack.runs import CsvLog, RunFolder
+from reach_stack.runs import LEGACY_REPLAY, CsvLog, RunFolder, replay_name
 from robots.catalogue import get_robot
 from robots.description import RobotDescription, scaled
 
@@ -54,6 +55,7 @@ CURRICULUM_PROMOTE = 0.8  # an epoch with this training success rate tightens th
 CURRICULUM_FACTOR = 0.8  # ... by this factor, down to TrainConfig.success_threshold_final_m
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never share seeds with training episodes
 AUX_DIM = 3
+REPLAY_KEY = "replay_file"  # training-state metadata: the replay file saved with it (None: none)
 AUX_SCALE_M = 0.1  # auxiliary targets in decimetres: offsets of up to ~1 m stay O(1) for the MSE
 
 
@@ -222,12 +224,12 @@ class Trainer:
         if not self.run.training_state.is_file():
             log.warning("no training state in %s yet: starting from step 0", self.run.path)
             return
-        replay_saved = self.run.replay_state.is_file()
-        if replay_saved:
-            self.agent.replay = load_replay(self.run.replay_state)
+        replay = self._saved_replay()
+        if replay is not None:
+            self.agent.replay = load_replay(replay)
         meta = load_training_state(self.run.training_state, self.agent,
                                    expect={"robot": self.config.robot, "network": self.agent_config.network})
-        if not replay_saved:  # save_replay=False: the buffer refills from empty before updates resume
+        if replay is None:  # the buffer refills from empty before updates resume
             self.agent.forget_owed_updates()
         self.best_success = float(meta.extra.get("best_success", -1.0))
         self._set_threshold(float(meta.extra.get("success_threshold_m", self.config.success_threshold_m)))
@@ -238,14 +240,36 @@ class Trainer:
         # transitions of the episode cut by the interruption must not be stitched to the new one
         self.agent.replay.end_episode(0)
 
+    def _saved_replay(self) -> Path | None:
+        """The replay file saved with the training state (None: saved without one, or it is gone)."""
+        extra = read_training_metadata(self.run.training_state).extra
+        name = extra.get(REPLAY_KEY, LEGACY_REPLAY)  # a state without the key predates replay names
+        path = None if name is None else self.run.replay_file(name)
+        if path is not None and not path.is_file():
+            if name != LEGACY_REPLAY:
+                log.warning("the replay file %s saved with the training state is missing: resuming with an "
+                            "empty buffer", path)
+            return None
+        return path
+
     def save(self, wall_s: float, train_wall_s: float) -> None:
-        """Write latest policy, training state and (optionally) replay, each atomically."""
+        """Write the replay (optionally), the training state naming it, and the latest policy, each atomically.
+
+        The replay file is named for its step and written first; older ones are removed only once the
+        new state is on disk, so a kill at any moment leaves a state and the replay saved with it.
+        """
         self.wall_offset_s, self.train_wall_offset_s = wall_s, train_wall_s
         meta = self._metadata()
+        replay = None
         if self.config.save_replay:
-            save_replay(self.run.replay_state, self.agent.replay)
-        save_training_state(self.run.training_state, self.agent, meta)
+            replay = save_replay(self.run.replay_file(replay_name(self.agent.env_steps)), self.agent.replay)
+        named = {**meta.extra, REPLAY_KEY: None if replay is None else replay.name}
+        state_meta = dataclasses.replace(meta, extra=named)
+        save_training_state(self.run.training_state, self.agent, state_meta)
         save_checkpoint(self.run.latest_checkpoint, self.agent.online.state_dict(), meta)
+        for stale in self.run.replay_files():
+            if stale != replay:
+                stale.unlink(missing_ok=True)
 
     # ------------------------------------------------------------------ loop
     def run_training(self) -> TrainResult:

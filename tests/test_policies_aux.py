@@ -136,7 +136,7 @@ def test_a_run_with_the_aux_loss_stores_offsets_resumes_and_ships_pixel_only_wei
         assert np.all(np.linalg.norm(stored, axis=1) > 0)
     finally:
         trainer.close()
-    assert load_replay(out / "state" / "replay.npz").aux_dim == 3
+    assert load_replay(out / "state" / "replay-150.npz").aux_dim == 3
     resumed = Trainer(tiny_training.config(steps=300), out, resume=True, progress=False)
     try:
         assert resumed.run_training().env_steps == 300

@@ -69,7 +69,8 @@ def test_ctrl_c_saves_the_run_and_resume_finishes_it(tiny_training, tmp_path):
     assert result.interrupted and result.env_steps == 130
     assert _stored_env_steps(out / "state" / "training.pt") == 130  # saved at the interrupt, not at step 100
     assert load_checkpoint(out / "checkpoints" / "latest.pt").metadata.env_steps == 130
-    assert len(load_replay(out / "state" / "replay.npz")) == 130
+    assert [p.name for p in (out / "state").glob("replay*.npz")] == ["replay-130.npz"]  # older ones removed
+    assert len(load_replay(out / "state" / "replay-130.npz")) == 130
 
     resumed, done = _resume(out, tiny_training)
     assert not done.interrupted and done.env_steps == 300
@@ -77,6 +78,53 @@ def test_ctrl_c_saves_the_run_and_resume_finishes_it(tiny_training, tmp_path):
     assert _steps(out / "metrics.csv") == [50, 100, 150, 200, 250, 300]
     assert _steps(out / "eval.csv") == [150, 300]
     assert load_checkpoint(out / "checkpoints" / "latest.pt").metadata.env_steps == 300
+
+
+def test_a_kill_after_the_replay_write_but_before_the_state_write_resumes_from_a_matching_pair(
+        tiny_training, tmp_path):
+    out = tmp_path / "run"
+    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)
+    _fail_env_step_at(trainer, 131, KeyboardInterrupt())
+    try:
+        trainer.run_training()
+    finally:
+        trainer.close()
+    # the next save got as far as its replay file when the process was killed (bytes that no load accepts)
+    (out / "state" / "replay-260.npz").write_bytes(b"a newer replay than the training state")
+
+    resumed = Trainer(tiny_training.config(steps=300), out, resume=True, progress=False)
+    try:
+        assert resumed.agent.env_steps == 130 and len(resumed.agent.replay) == 130  # the pair saved together
+        assert resumed.run_training().env_steps == 300
+    finally:
+        resumed.close()
+    assert [p.name for p in (out / "state").glob("replay*.npz")] == ["replay-300.npz"]
+
+
+def test_a_run_saved_before_replay_files_were_named_resumes_with_its_replay(tiny_training, tmp_path):
+    from policies.checkpoint import save_training_state
+    from reach_stack.train import REPLAY_KEY
+
+    out = tmp_path / "run"
+    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)
+    _fail_env_step_at(trainer, 131, KeyboardInterrupt())
+    try:
+        trainer.run_training()
+        # rewrite the run as an older reach-stack saved it: state/replay.npz, a state that names no file
+        (out / "state" / "replay-130.npz").rename(out / "state" / "replay.npz")
+        meta = trainer._metadata()
+        assert REPLAY_KEY not in meta.extra
+        save_training_state(out / "state" / "training.pt", trainer.agent, meta)
+    finally:
+        trainer.close()
+
+    resumed = Trainer(tiny_training.config(steps=300), out, resume=True, progress=False)
+    try:
+        assert len(resumed.agent.replay) == 130
+        assert resumed.run_training().env_steps == 300
+    finally:
+        resumed.close()
+    assert [p.name for p in (out / "state").glob("replay*.npz")] == ["replay-300.npz"]
 
 
 def test_a_run_saved_without_its_replay_resumes_refilling_the_buffer_before_it_updates(tiny_training, tmp_path):
@@ -96,7 +144,7 @@ def test_a_run_saved_without_its_replay_resumes_refilling_the_buffer_before_it_u
         result = trainer.run_training()
     finally:
         trainer.close()
-    assert result.interrupted and not (out / "state" / "replay.npz").exists()
+    assert result.interrupted and not list((out / "state").glob("replay*.npz"))
     stored = torch.load(out / "state" / "training.pt", map_location="cpu", weights_only=True)
     assert stored["state"]["counters"]["owed_updates"] > 0
     updates_before = stored["state"]["counters"]["updates"]
@@ -184,7 +232,7 @@ def test_sigkill_after_the_first_checkpoint_then_resume_via_cli(tmp_path, capsys
     checkpoint_steps = load_checkpoint(latest, expect={"robot": "puma560"}).metadata.env_steps
     state_steps = _stored_env_steps(out / "state" / "training.pt")
     assert checkpoint_steps % 100 == 0 and state_steps % 100 == 0 and 100 <= checkpoint_steps < 400
-    assert len(load_replay(out / "state" / "replay.npz")) == state_steps
+    assert len(load_replay(out / "state" / f"replay-{state_steps}.npz")) == state_steps  # saved as a set
 
     assert main(_train_argv(out, 400, "--resume")) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
