@@ -18,6 +18,7 @@ import csv
 import io
 import json
 import os
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,9 @@ def replay_name(env_steps: int) -> str:
 
 LEGACY_REPLAY = "replay.npz"
 """The replay file of runs saved before the training state named its replay file."""
+
+REPLAY_NAME = re.compile(r"replay(-\d+)?\.npz")
+"""The names a run's replay files have (`replay_name`, LEGACY_REPLAY): nothing else is read or removed."""
 
 
 class RunFolder:
@@ -83,13 +87,19 @@ class RunFolder:
     def training_state(self) -> Path:
         return self.path / "state" / "training.pt"
 
-    def replay_file(self, name: str) -> Path:
-        """A replay file in the state folder (`replay_name` gives the name of the one saved at a step)."""
+    def replay_file(self, name: object) -> Path:
+        """The replay file `name` in the state folder (`replay_name` gives the one saved at a step).
+        Raises ReachError for anything but a replay file name (a state file that was edited)."""
+        if not isinstance(name, str) or not REPLAY_NAME.fullmatch(name):
+            raise ReachError(f"the training state in {self.path / 'state'} names the replay file {name!r}, "
+                                 "which is not a replay file name; the state was altered: delete the state "
+                                 "folder to train this run again from its start")
         return self.path / "state" / name
 
     def replay_files(self) -> list[Path]:
         """Every replay file in the state folder (the current one and any left by an interrupted save)."""
-        return sorted((self.path / "state").glob("replay*.npz"))
+        folder = self.path / "state"
+        return sorted(p for p in folder.glob("replay*.npz") if REPLAY_NAME.fullmatch(p.name))
 
 
     # config

@@ -194,6 +194,7 @@ class Trainer:
         self.threshold_m = config.success_threshold_m  # the curriculum's current success threshold
         self.wall_offset_s = 0.0
         self.train_wall_offset_s = 0.0
+        self._state_replay: str | None = None  # the replay file the training state on disk names
         if resume:
             self._restore()
         else:
@@ -225,6 +226,7 @@ class Trainer:
             log.warning("no training state in %s yet: starting from step 0", self.run.path)
             return
         replay = self._saved_replay()
+        self._state_replay = None if replay is None else replay.name
         if replay is not None:
             self.agent.replay = load_replay(replay)
         meta = load_training_state(self.run.training_state, self.agent,
@@ -264,8 +266,13 @@ class Trainer:
         if self.config.save_replay:
             replay = save_replay(self.run.replay_file(replay_name(self.agent.env_steps)), self.agent.replay)
         named = {**meta.extra, REPLAY_KEY: None if replay is None else replay.name}
-        state_meta = dataclasses.replace(meta, extra=named)
-        save_training_state(self.run.training_state, self.agent, state_meta)
+        try:
+            save_training_state(self.run.training_state, self.agent, dataclasses.replace(meta, extra=named))
+        except BaseException:
+            if replay is not None and replay.name != self._state_replay:  # no state names it: don't keep it
+                replay.unlink(missing_ok=True)
+            raise
+        self._state_replay = named[REPLAY_KEY]
         save_checkpoint(self.run.latest_checkpoint, self.agent.online.state_dict(), meta)
         for stale in self.run.replay_files():
             if stale != replay:

@@ -25,6 +25,13 @@ def test_networks_runs_both_networks_on_random_and_fixed_targets_and_keeps_their
         ("drl1", "fixed"), ("drl1", "random"), ("drl2", "fixed"), ("drl2", "random")]
     fixed = [p for p in payloads if p["params"].get("targets") == "fixed"]
     assert {p["job"] for p in fixed} == {"puma560/fixed-target/drl1/s0", "puma560/fixed-target/drl2/s0"}
+    # the random-target jobs keep the names and parameters their finished full-budget results were made with
+    from reach_stack.experiments.curves import QUICK_BUDGET
+
+    random = [p for p in payloads if p not in fixed]
+    assert {p["job"] for p in random} == {"puma560/drl1/s0", "puma560/drl2/s0"}
+    assert all(set(p["params"]) == {"robot", "arch", "seed", "budget"} for p in random)
+    assert all(p["params"]["budget"] == QUICK_BUDGET.to_dict() for p in random)
     for p in payloads:
         curve = p["result"]["curve"]
         assert len(curve) == p["params"]["budget"]["steps"] // p["params"]["budget"]["epoch_steps"]

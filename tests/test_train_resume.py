@@ -83,12 +83,7 @@ def test_ctrl_c_saves_the_run_and_resume_finishes_it(tiny_training, tmp_path):
 def test_a_kill_after_the_replay_write_but_before_the_state_write_resumes_from_a_matching_pair(
         tiny_training, tmp_path):
     out = tmp_path / "run"
-    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)
-    _fail_env_step_at(trainer, 131, KeyboardInterrupt())
-    try:
-        trainer.run_training()
-    finally:
-        trainer.close()
+    _interrupted_run(tiny_training, out)
     # the next save got as far as its replay file when the process was killed (bytes that no load accepts)
     (out / "state" / "replay-260.npz").write_bytes(b"a newer replay than the training state")
 
@@ -102,21 +97,14 @@ def test_a_kill_after_the_replay_write_but_before_the_state_write_resumes_from_a
 
 
 def test_a_run_saved_before_replay_files_were_named_resumes_with_its_replay(tiny_training, tmp_path):
-    from policies.checkpoint import save_training_state
     from reach_stack.train import REPLAY_KEY
 
     out = tmp_path / "run"
-    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)
-    _fail_env_step_at(trainer, 131, KeyboardInterrupt())
-    try:
-        trainer.run_training()
-        # rewrite the run as an older reach-stack saved it: state/replay.npz, a state that names no file
-        (out / "state" / "replay-130.npz").rename(out / "state" / "replay.npz")
-        meta = trainer._metadata()
-        assert REPLAY_KEY not in meta.extra
-        save_training_state(out / "state" / "training.pt", trainer.agent, meta)
-    finally:
-        trainer.close()
+    trainer = _interrupted_run(tiny_training, out)
+    # rewrite the run as an older reach-stack saved it: state/replay.npz, a state that names no file
+    (out / "state" / "replay-130.npz").rename(out / "state" / "replay.npz")
+    assert REPLAY_KEY not in trainer._metadata().extra
+    _restate(trainer, out)
 
     resumed = Trainer(tiny_training.config(steps=300), out, resume=True, progress=False)
     try:
@@ -125,6 +113,70 @@ def test_a_run_saved_before_replay_files_were_named_resumes_with_its_replay(tiny
     finally:
         resumed.close()
     assert [p.name for p in (out / "state").glob("replay*.npz")] == ["replay-300.npz"]
+
+
+def _interrupted_run(tiny_training, out: Path) -> Trainer:
+    """A run stopped by Ctrl-C at step 130 (saved there), its trainer closed and returned."""
+    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)
+    _fail_env_step_at(trainer, 131, KeyboardInterrupt())
+    try:
+        trainer.run_training()
+    finally:
+        trainer.close()
+    return trainer
+
+
+def _restate(trainer: Trainer, out: Path, **extra) -> None:
+    """Rewrite the run's training state with `extra` in its metadata (as an older or altered file)."""
+    from policies.checkpoint import save_training_state
+
+    meta = trainer._metadata()
+    save_training_state(out / "state" / "training.pt", trainer.agent,
+                        type(meta)(**{**meta.to_dict(), "extra": {**meta.extra, **extra}}))
+
+
+def test_a_state_whose_replay_file_is_gone_resumes_with_an_empty_buffer_and_says_so(tiny_training, tmp_path, caplog):
+    out = tmp_path / "run"
+    _interrupted_run(tiny_training, out)
+    (out / "state" / "replay-130.npz").unlink()
+    resumed = Trainer(tiny_training.config(steps=300), out, resume=True, progress=False)
+    try:
+        assert resumed.agent.env_steps == 130 and len(resumed.agent.replay) == 0
+        assert "replay-130.npz saved with the training state is missing" in caplog.text
+        assert resumed.run_training().env_steps == 300
+    finally:
+        resumed.close()
+
+
+def test_a_state_naming_a_replay_outside_its_folder_is_refused_with_what_to_do(tiny_training, tmp_path):
+    out = tmp_path / "run"
+    trainer = _interrupted_run(tiny_training, out)
+    _restate(trainer, out, replay_file="../../elsewhere.npz")
+    with pytest.raises(ReachError, match="not a replay file name.*delete the state folder"):
+        Trainer(tiny_training.config(steps=300), out, resume=True, progress=False)
+
+
+def test_a_failed_state_write_leaves_the_last_state_and_its_replay_and_no_other(tiny_training, tmp_path, monkeypatch):
+    import reach_stack.train as train_module
+
+    out = tmp_path / "run"
+    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)
+    real_save, calls = train_module.save_training_state, [0]
+
+    def save_or_fail(*args, **kwargs):
+        calls[0] += 1
+        if calls[0] == 2:  # the checkpoint after the first: the disk is full
+            raise OSError(28, "No space left on device")
+        return real_save(*args, **kwargs)
+
+    monkeypatch.setattr(train_module, "save_training_state", save_or_fail)
+    try:
+        with pytest.raises(OSError, match="No space"):
+            trainer.run_training()
+    finally:
+        trainer.close()
+    first = _stored_env_steps(out / "state" / "training.pt")
+    assert [p.name for p in (out / "state").glob("replay*.npz")] == [f"replay-{first}.npz"]
 
 
 def test_a_run_saved_without_its_replay_resumes_refilling_the_buffer_before_it_updates(tiny_training, tmp_path):

@@ -1,12 +1,13 @@
 """DRL1 vs DRL2 (the paper's Fig. 1 left): average-reward curves over seeds, final success, wall-clock.
 
 The paper does not say which task its Fig. 1 trained on; its other experiments keep the target fixed.
-The two networks are compared on both: continuous random targets (where the engineering of issue 4 is)
-and the paper's fixed target, each with its own figure and spread check.
+The two networks are compared on both: continuous random targets (the harder task, where perception of
+the target decides) and the paper's fixed target, each with its own figure and spread check.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -14,6 +15,7 @@ from typing import Any
 from reach_stack.experiments import tables
 from reach_stack.experiments.budgets import TrainBudget, quick_budget
 from reach_stack.experiments.curves import CURVE_CHECK, budget_for, curve_job, group_curves
+from reach_stack.experiments.errors import ExperimentError
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
 
 NETWORKS: tuple[str, ...] = ("drl1", "drl2")
@@ -40,9 +42,13 @@ TASKS: dict[str, Task] = {
 }
 
 
-def task_of(params: dict[str, Any]) -> str:
-    """The TASKS key of a job's parameters."""
-    return next(name for name, task in TASKS.items() if task.targets == params.get("targets"))
+def task_of(params: Mapping[str, Any]) -> str:
+    """The TASKS key of a job's parameters. Raises ExperimentError for targets no task has."""
+    by_targets = {task.targets: name for name, task in TASKS.items()}
+    if params.get("targets") not in by_targets:
+        raise ExperimentError(f"a networks job with targets {params.get('targets')!r} belongs to no task "
+                              f"({', '.join(TASKS)}): its results folder is from other code; use another --out")
+    return by_targets[params.get("targets")]
 
 
 def stages(options: SweepOptions) -> list[list[Job]]:

@@ -13,13 +13,14 @@ deploy the fine-tuned policy. The report counts deployed episodes that end withi
 from __future__ import annotations
 
 import shutil
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from hal.errors import HalError
 from policies.checkpoint import CheckpointMetadata, checksum, load_checkpoint
 from reach_stack.deploy import DeployConfig, deploy_env, open_backend, run_episode
 from reach_stack.env import ReachConfig, ReachEnv
@@ -116,38 +117,60 @@ def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: in
     """Episodes of a policy on a mock CAN arm whose links are `level` x nominal; errors [cm] per episode.
 
     A fault stops the arm and ends its episode (`deploy.run_episode`); such an episode measures the fault,
-    not the policy's reach, so it is run again on a freshly opened arm, at most `retries` times, and its
-    faults are kept under "faults". Raises DeploymentFaultError when an episode still faults after that.
+    not the policy's reach, so it is run again on a freshly opened arm, at most `retries` times. Each fault,
+    and each arm that did not come up, is kept under "faults". Raises DeploymentFaultError when an
+    episode still faults after that.
     """
     checkpoint = load_checkpoint(checkpoint_path, expect={"robot": robot})
     policy = greedy_policy(checkpoint, threads=1)
     model = get_robot(robot)
     open_env = partial(_mock_can_env, model, level, checkpoint.metadata)
-    env, reports, faults = open_env(), [], []
+    env: ReachEnv | None = None
+    reports, faults = [], []
     try:
         for ep in range(episodes):
-            report = run_episode(env, policy, seed=seed + ep, target_m=target_of(model))
-            while report.ended_by.startswith("fault"):
-                faults.append({"episode": ep, "ended_by": report.ended_by})
-                if sum(f["episode"] == ep for f in faults) > retries:
-                    raise DeploymentFaultError(
-                        f"episode {ep} on the x{level:.2f} mock arm faulted {retries + 1} times, last: "
-                        f"{report.ended_by}; a loaded or paused machine starves the mock motors' feedback: "
-                        "rerun the sweep on a quieter machine")
-                env.close()
-                env = open_env()
-                report = run_episode(env, policy, seed=seed + ep, target_m=target_of(model))
-            reports.append(report)
+            for _ in range(retries + 1):
+                if env is None:
+                    env, reason = _try_open(open_env)
+                if env is not None:
+                    report = run_episode(env, policy, seed=seed + ep, target_m=target_of(model))
+                    if not report.ended_by.startswith("fault"):
+                        reports.append(report)
+                        break
+                    reason = report.ended_by
+                    env.close()  # a faulted arm: the next attempt opens a fresh one
+                    env = None
+                faults.append({"episode": ep, "ended_by": reason})
+            else:
+                raise DeploymentFaultError(
+                    f"episode {ep} on the x{level:.2f} mock arm faulted {retries + 1} times, last: {reason}; "
+                    "a loaded or paused machine starves the mock motors' feedback: rerun the sweep on a "
+                    "quieter machine (finished jobs are kept)")
     finally:
-        env.close()
+        if env is not None:
+            env.close()
     return {"final_distance_cm": [100 * r.final_distance_m for r in reports],
             "success": [r.success for r in reports], "ended_by": [r.ended_by for r in reports], "faults": faults}
 
 
+def _try_open(open_env: Callable[[], ReachEnv]) -> tuple[ReachEnv | None, str]:
+    """(a freshly opened env, "") or (None, why it did not open): the load that faulted the last arm can
+    keep a new one from answering in time."""
+    try:
+        return open_env(), ""
+    except HalError as exc:
+        return None, f"fault: the mock arm did not come up: {exc}"
+
+
 def _mock_can_env(model: RobotDescription, level: float, metadata: CheckpointMetadata) -> ReachEnv:
-    """A freshly opened mock CAN arm with links `level` x nominal, in the env the policy file asks for."""
+    """A freshly opened mock CAN arm with links `level` x nominal, in the env the policy file asks for.
+    Raises HalError when the arm does not come up (the arm is closed again if the env cannot be built)."""
     arm, scene = open_backend(model, DeployConfig(backend="can", mock=True, link_scale=level))
-    return deploy_env(arm, scene, metadata, "fixed")
+    try:
+        return deploy_env(arm, scene, metadata, "fixed")
+    except BaseException:
+        arm.close()
+        raise
 
 
 def _faulted(payload: Mapping[str, Any]) -> bool:
@@ -195,7 +218,7 @@ def stages(options: SweepOptions) -> list[list[Job]]:
 def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
     """Per robot and level: final error [cm] of both policies on the mock arm (mean ± std over the episodes of
     every seed), the share of episodes within REACHED_CM, the fine set's floor, the fine-tune's env steps and
-    how many deployed episodes a fault ended and were run again."""
+    how many deployed attempts a fault ended and were run again."""
     cells: dict[tuple[str, float], list[dict[str, Any]]] = {}
     for payload in results:
         if "level" in payload["params"]:

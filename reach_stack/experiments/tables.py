@@ -215,7 +215,7 @@ def sim_to_real_section(summary: dict[str, Any], figures: Path, command: str) ->
     reached = f"share < {summary['reached_cm']:g} cm"
     header = ["robot", "link scale", "seeds", "IK/FK, nominal model (cm)", "fine-set floor (cm)",
               "nominal policy on mock CAN arm (cm)", reached, "fine-tuned policy on mock CAN arm (cm)", reached,
-              "fine-tune env steps (budget)", "faulted episodes (rerun)"]
+              "fine-tune env steps (budget)", "fault reruns"]
     body = [[r["robot"], f"{r['level']:.2f}", str(r["seeds"]), fmt(r.get("ik_fk_cm")), fmt(r["floor_fine_cm"]),
              fmt(r["nominal_cm"]), fmt(r["nominal_reached"]), fmt(r["finetuned_cm"]), fmt(r["finetuned_reached"]),
              f"{fmt(r['finetune_steps'], digits=0)} ({r['finetune_budget']})", str(r.get("faults_rerun", 0))]
@@ -223,6 +223,6 @@ def sim_to_real_section(summary: dict[str, Any], figures: Path, command: str) ->
     return ("Final error in cm of deployed episodes through the CAN backend (mock motors, pybullet plant "
             "with scaled links); std over the episodes of every seed. IK/FK: the open-loop baseline on the "
             f"same arm (IK on the nominal model, FK of the scaled arm). {summary['recipe']} An episode that a "
-            "fault ended (the arm stops) is run again on a fresh arm and counted in the last column, not in the "
-            "errors.\n\n"
+            "fault ended (the arm stops) is run again on a fresh arm; the last column counts these reruns, whose "
+            "faulted attempts never enter the errors.\n\n"
             + markdown_table(header, body) + "\n")
