@@ -1,0 +1,77 @@
+"""Checkpoint averaging: one policy whose weights are the mean of several checkpoints' weights.
+
+Late checkpoints of one DQN run sit close together in weight space, and each greedy policy has its own
+noisy Q-value errors near the goal (two-action cycles 2-3 cm from the target, docs/tuning.md). The
+mean of their weights (a "model soup" of one run, as in stochastic weight averaging) smooths those
+errors: on puma560 and rv6sl the mean of a run's best and last checkpoints reached the target more
+often than either on every fresh seed set tried (docs/results/pretrained.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import torch
+
+from policies.checkpoint import Checkpoint, CheckpointMetadata, checksum
+from policies.errors import CheckpointError
+
+MUST_MATCH: tuple[str, ...] = ("robot", "action_set", "n_actions", "network", "link_scale", "observation")
+"""Metadata fields that every averaged checkpoint must share: the mean is one policy for one setup."""
+
+AVERAGED_KEY = "averaged_from"  # metadata.extra: [{"env_steps", "checksum"}] of the checkpoints averaged
+PER_CHECKPOINT_EXTRA: tuple[str, ...] = ("best_success",)
+"""metadata.extra keys that describe one checkpoint's own evaluation: not true of the mean, so dropped."""
+
+
+def average_checkpoints(checkpoints: Sequence[Checkpoint]) -> Checkpoint:
+    """The checkpoint whose floating-point weights are the element-wise mean of `checkpoints`' weights.
+
+    Its metadata is the first checkpoint's, with `env_steps` the largest of them,
+    extra["averaged_from"] naming each source (env steps, weights checksum) and no PER_CHECKPOINT_EXTRA.
+    Raises CheckpointError for fewer than two checkpoints, a metadata field of MUST_MATCH that differs,
+    or weights of other names, shapes or dtypes (another network).
+    """
+    if len(checkpoints) < 2:
+        raise CheckpointError(f"averaging needs at least two checkpoints, got {len(checkpoints)}")
+    first = checkpoints[0]
+    for i, other in enumerate(checkpoints[1:], start=2):
+        _check_compatible(first, other, i)
+    weights = {name: _mean([c.weights[name] for c in checkpoints]) for name in first.weights}
+    sources = [{"env_steps": c.metadata.env_steps, "checksum": checksum(c.weights)} for c in checkpoints]
+    extra = {k: v for k, v in first.metadata.extra.items() if k not in PER_CHECKPOINT_EXTRA}
+    metadata = dataclasses.replace(first.metadata, env_steps=max(c.metadata.env_steps for c in checkpoints),
+                                   extra={**extra, AVERAGED_KEY: sources})
+    return Checkpoint(weights=weights, metadata=metadata)
+
+
+def _check_compatible(first: Checkpoint, other: Checkpoint, position: int) -> None:
+    """Raise CheckpointError naming what differs between the first checkpoint and the one at `position`."""
+    a, b = first.metadata.to_dict(), other.metadata.to_dict()
+    differ = [f"{k}: {a[k]!r} against {b[k]!r}" for k in MUST_MATCH if a[k] != b[k]]
+    if differ:
+        raise CheckpointError(f"checkpoint {position} was made for another setup than the first, so their weights "
+                              f"cannot be averaged ({'; '.join(differ)}); average checkpoints of one run")
+    shapes = {k: (v.shape, v.dtype) for k, v in first.weights.items()}
+    if shapes != {k: (v.shape, v.dtype) for k, v in other.weights.items()}:
+        raise CheckpointError(f"checkpoint {position} has other weights (names, shapes or dtypes) than the "
+                              "first; average checkpoints of one network")
+
+
+def _mean(tensors: list[torch.Tensor]) -> torch.Tensor:
+    """The mean of same-shape tensors in float64, in their dtype; integer tensors (counters) must agree."""
+    if not tensors[0].is_floating_point():
+        if any(not torch.equal(tensors[0], t) for t in tensors[1:]):
+            raise CheckpointError("integer-valued weights differ between the checkpoints; they cannot be averaged")
+        return tensors[0].clone()
+    return torch.stack([t.double() for t in tensors]).mean(dim=0).to(tensors[0].dtype)
+
+
+def describe(metadata: CheckpointMetadata) -> str:
+    """'the mean of N checkpoints (env steps a, b)', or '' for a checkpoint that is not an average."""
+    sources = metadata.extra.get(AVERAGED_KEY) or []
+    if not sources:
+        return ""
+    steps = ", ".join(str(s["env_steps"]) for s in sources)
+    return f"the mean of {len(sources)} checkpoints (env steps {steps})"
