@@ -17,12 +17,15 @@ from typing import IO
 def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None]) -> Path:
     """Write a file via `write(fileobj)`: temp file in the same folder, fsync, os.replace, fsync folder.
 
-    Creates missing parent folders. Raises OSError (with the path) when the folder is not writable.
+    The file gets the permissions a plain `open(path, "w")` would give it (0o666 less the umask), not
+    mkstemp's owner-only 0o600, so run folders and policy files stay readable by whoever may read the
+    folder. Creates missing parent folders. Raises OSError (with the path) when the folder is not writable.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.chmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
@@ -33,6 +36,13 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None
         raise
     _fsync_dir(path.parent)
     return path
+
+
+def _umask() -> int:
+    """The process's umask (os.umask can only be read by setting it, so it is set straight back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:

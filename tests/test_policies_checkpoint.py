@@ -219,3 +219,14 @@ def test_damaged_replay_file_is_refused(tmp_path: Path) -> None:
     np.savez_compressed(tmp_path / "other.npz", x=np.zeros(3))
     with pytest.raises(CheckpointError, match="not a reach-stack-replay"):
         load_replay(tmp_path / "other.npz")
+
+
+def test_written_files_get_the_permissions_of_a_plain_open_not_owner_only(tmp_path: Path) -> None:
+    import os
+
+    old = os.umask(0o022)
+    try:
+        path = save_checkpoint(tmp_path / "shared.pt", {}, META)
+    finally:
+        os.umask(old)
+    assert path.stat().st_mode & 0o777 == 0o644  # readable by the group and others, like torch.save's file
