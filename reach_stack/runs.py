@@ -92,15 +92,14 @@ class RunFolder:
         Raises ReachError for anything but a replay file name (a state file that was edited)."""
         if not isinstance(name, str) or not REPLAY_NAME.fullmatch(name):
             raise ReachError(f"the training state in {self.path / 'state'} names the replay file {name!r}, "
-                                 "which is not a replay file name; the state was altered: delete the state "
-                                 "folder to train this run again from its start")
+                             "which is not a replay file name; the state was altered: delete the state "
+                             "folder to train this run again from its start")
         return self.path / "state" / name
 
     def replay_files(self) -> list[Path]:
         """Every replay file in the state folder (the current one and any left by an interrupted save)."""
         folder = self.path / "state"
         return sorted(p for p in folder.glob("replay*.npz") if REPLAY_NAME.fullmatch(p.name))
-
 
     # config
     def write_config(self, config: Mapping[str, Any]) -> None:
