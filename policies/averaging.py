@@ -4,7 +4,8 @@ Late checkpoints of one DQN run sit close together in weight space, and each gre
 noisy Q-value errors near the goal (two-action cycles 2-3 cm from the target, docs/tuning.md). The
 mean of their weights (a "model soup" of one run, as in stochastic weight averaging) smooths those
 errors: on puma560 and rv6sl the mean of a run's best and last checkpoints reached the target more
-often than either on every fresh seed set tried (docs/results/pretrained.md).
+often than the best checkpoint alone on 9 of 10 fresh seed sets, as often on the tenth
+(docs/results/pretrained.md).
 """
 
 from __future__ import annotations
