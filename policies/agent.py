@@ -95,6 +95,9 @@ class DQNAgent:
         self._memory_format = torch.channels_last if config.channels_last else torch.contiguous_format
         self.online.to(memory_format=self._memory_format)
         self.target: QNetwork = copy.deepcopy(self.online).requires_grad_(False)
+        # the policy that is evaluated and saved: an average of the online weights (acting explores with online)
+        self.ema: QNetwork | None = (copy.deepcopy(self.online).requires_grad_(False) if config.ema_decay > 0
+                                     else None)
         self.optimizer = torch.optim.Adam(self._trained_parameters(), lr=config.lr, eps=config.adam_eps,
                                           fused=True)
         self.explore_rng = np.random.default_rng(explore_seq)
@@ -115,23 +118,35 @@ class DQNAgent:
         c = self.config
         return linear_epsilon(step, c.epsilon_start, c.epsilon_end, c.epsilon_decay_steps)
 
-    def q_values(self, obs: np.ndarray | dict[str, np.ndarray]) -> np.ndarray:
-        """Online-network Q-values `(B, n_actions)` for `(4, 84, 84)` or `(B, 4, 84, 84)` uint8 obs
-        (for joint input: a dict of those "pixels" and "joints" `(joint_dim,)` or `(B, joint_dim)`).
+    @property
+    def policy_net(self) -> QNetwork:
+        """The network that is evaluated and saved as the policy: the weight average when
+        `ema_decay` > 0, else the online network."""
+        return self.online if self.ema is None else self.ema
+
+    def q_values(self, obs: np.ndarray | dict[str, np.ndarray], network: QNetwork | None = None) -> np.ndarray:
+        """Q-values `(B, n_actions)` of `network` (default: the online one) for `(4, 84, 84)` or
+        `(B, 4, 84, 84)` uint8 obs (for joint input: a dict of those "pixels" and "joints" `(joint_dim,)`
+        or `(B, joint_dim)`).
 
         Raises ObservationError for bad input, NonFiniteError for NaN/inf outputs.
         """
         pixels, joints = split_observation(obs, self.joint_dim)
         batch = torch.from_numpy(pixels).contiguous(memory_format=self._memory_format)
+        net = self.online if network is None else network
         with torch.inference_mode():
-            q = self.online(batch, joints=None if joints is None else torch.from_numpy(joints))
+            q = net(batch, joints=None if joints is None else torch.from_numpy(joints))
         if not torch.isfinite(q).all():
             raise NonFiniteError(
                 "the policy network produced NaN/inf Q-values; reload the last good checkpoint")
         return q.numpy()
 
+    def policy_action(self, obs: np.ndarray | dict[str, np.ndarray]) -> int:
+        """The greedy action of the policy network (`policy_net`) for one observation."""
+        return int(self.q_values(obs, self.policy_net).argmax(axis=1)[0])
+
     def act(self, obs: np.ndarray | dict[str, np.ndarray], step: int, greedy: bool = False) -> int:
-        """An epsilon-greedy action for one observation (greedy=True: no exploration)."""
+        """An epsilon-greedy action of the online network for one observation (greedy=True: no exploration)."""
         pixels, joints = split_observation(obs, self.joint_dim)
         batch = pixels if joints is None else {"pixels": pixels, "joints": joints}
         return int(self.act_batch(batch, step, greedy)[0])
@@ -229,6 +244,7 @@ class DQNAgent:
         self.optimizer.step()
         self.updates += 1
         self._update_target()
+        self._update_ema()
         stats = {"loss": loss.item(), "q_mean": q.mean().item(), "grad_norm": grad_norm.item()}
         if aux_loss is not None:
             stats["aux_loss"] = aux_loss.item()
@@ -275,6 +291,14 @@ class DQNAgent:
         elif self.updates % c.target_update_interval == 0:
             self.sync_target()
 
+    def _update_ema(self) -> None:
+        """Move the policy average toward the online weights: ema = decay * ema + (1 - decay) * online."""
+        if self.ema is None:
+            return
+        with torch.no_grad():
+            for e, o in zip(self.ema.parameters(), self.online.parameters(), strict=True):
+                e.lerp_(o, 1.0 - self.config.ema_decay)
+
     def sync_target(self) -> None:
         """Copy the online weights into the target network."""
         self.target.load_state_dict(self.online.state_dict())
@@ -294,6 +318,7 @@ class DQNAgent:
             "online": self.online.state_dict(),
             "target": self.target.state_dict(),
             **({"aux_head": self.aux_head.state_dict()} if self.aux_head is not None else {}),
+            **({"ema": self.ema.state_dict()} if self.ema is not None else {}),
             "optimizer": self.optimizer.state_dict(),
             "config": self.config.to_dict(),
             "n_actions": self.n_actions,
@@ -337,6 +362,8 @@ class DQNAgent:
         self.target.load_state_dict(state["target"])
         if self.aux_head is not None:
             self.aux_head.load_state_dict(state["aux_head"])
+        if self.ema is not None:
+            self.ema.load_state_dict(state["ema"])
         self.optimizer.load_state_dict(state["optimizer"])
         counters = state["counters"]
         self.env_steps, self.updates, self.episodes = (counters["env_steps"], counters["updates"],

@@ -62,6 +62,7 @@ class AgentConfig:
     bf16_autocast: bool = False  # updates: bfloat16 autocast of conv trunk + hidden fc (head stays fp32)
     augment_shift_px: int = 0  # DrQ-style random shift of sampled observations by up to this many pixels
     aux_weight: float = 0.0  # weight of the auxiliary MSE on the features (0: off); target: tool-to-target offset
+    ema_decay: float = 0.0  # the policy is a Polyak average of the online weights, this decay per update (0: off)
 
     def __post_init__(self) -> None:
         _check(self.network in list_networks(), "network", self.network,
@@ -81,6 +82,7 @@ class AgentConfig:
             _check(0.0 <= getattr(self, name) <= 1.0, name, getattr(self, name), "in [0, 1]")
         _check(0 <= self.augment_shift_px <= 16, "augment_shift_px", self.augment_shift_px, "in 0..16")
         _check(self.aux_weight >= 0.0, "aux_weight", self.aux_weight, ">= 0")
+        _check(0.0 <= self.ema_decay < 1.0, "ema_decay", self.ema_decay, "in [0, 1)")
         _check(self.epsilon_decay_steps >= 0, "epsilon_decay_steps", self.epsilon_decay_steps, ">= 0")
         _check(self.num_threads is None or self.num_threads >= 1, "num_threads", self.num_threads,
                ">= 1 or None")

@@ -50,7 +50,9 @@ EPOCH_FIELDS = ["step", "epoch", "episodes", "avg_reward_per_step", "avg_episode
                 "final_distance_cm", "epsilon", "loss", "q_mean", "updates", "wall_s", "steps_per_s", "aux_loss"]
 EVAL_FIELDS = ["step", "wall_s", "train_wall_s", "success_rate", "final_distance_cm_mean",
                "final_distance_cm_median", "final_distance_cm_p90", "mean_return", "mean_episode_length",
-               "success_threshold_cm"]
+               "success_threshold_cm", "online_success_rate", "online_final_distance_cm_mean"]
+"""eval.csv columns. With `ema_decay` the policy evaluated is the weight average; the online network is
+evaluated on the same episodes too (the online_ columns; empty without ema_decay)."""
 CURRICULUM_PROMOTE = 0.8  # an epoch with this training success rate tightens the threshold ...
 CURRICULUM_FACTOR = 0.8  # ... by this factor, down to TrainConfig.success_threshold_final_m
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never share seeds with training episodes
@@ -273,7 +275,7 @@ class Trainer:
                 replay.unlink(missing_ok=True)
             raise
         self._state_replay = named[REPLAY_KEY]
-        save_checkpoint(self.run.latest_checkpoint, self.agent.online.state_dict(), meta)
+        save_checkpoint(self.run.latest_checkpoint, self.agent.policy_net.state_dict(), meta)
         for stale in self.run.replay_files():
             if stale != replay:
                 stale.unlink(missing_ok=True)
@@ -391,11 +393,21 @@ class Trainer:
                           seed=self.config.seed + EVAL_SEED_OFFSET)
         summary = {**result.summary(), "success_threshold_cm": round(100 * self.threshold_m, 3)}
         self.evals.append({"step": step, "wall_s": round(wall_s, 2), "train_wall_s": round(train_wall_s, 2),
-                           **summary})
+                           **summary, **self._online_eval()})
         if summary["success_rate"] > self.best_success:
             self.best_success = summary["success_rate"]
-            save_checkpoint(self.run.best_checkpoint, self.agent.online.state_dict(), self._metadata())
+            save_checkpoint(self.run.best_checkpoint, self.agent.policy_net.state_dict(), self._metadata())
         return summary
+
+    def _online_eval(self) -> dict[str, float]:
+        """With a weight-averaged policy: the online network's success and mean final distance [cm] on the
+        same evaluation episodes (how much the average buys); {} without one."""
+        if self.agent.ema is None:
+            return {}
+        online = evaluate(lambda obs: self.agent.act(obs, self.agent.env_steps, greedy=True), self.eval_env,
+                          self.config.eval_episodes, seed=self.config.seed + EVAL_SEED_OFFSET).summary()
+        return {"online_success_rate": online["success_rate"],
+                "online_final_distance_cm_mean": online["final_distance_cm_mean"]}
 
     def _set_threshold(self, threshold_m: float) -> None:
         """Use `threshold_m` [m] as the success threshold of both envs (the curriculum's current one)."""
@@ -404,8 +416,8 @@ class Trainer:
             env.set_success_threshold(threshold_m)
 
     def greedy_policy(self, obs: np.ndarray) -> int:
-        """The current greedy action for one observation."""
-        return self.agent.act(obs, self.agent.env_steps, greedy=True)
+        """The current policy's greedy action for one observation (the weight average with ema_decay)."""
+        return self.agent.policy_action(obs)
 
     def _tb_scalars(self, row: dict[str, Any], step: int) -> None:
         if self._tb is None:

@@ -231,3 +231,27 @@ def test_observe_batch_counts_each_env_and_keeps_streams_apart() -> None:
         obs = nxt
     assert agent.env_steps == 20 and agent.episodes == 2 and len(agent.replay) == 20
     assert updates == agent.updates == (20 - 8 + 1) // 2  # accrual from the 8th stored transition
+
+
+def test_the_weight_averaged_policy_follows_the_online_weights_by_its_decay():
+    agent = DQNAgent(dataclasses.replace(TINY, ema_decay=0.9), 3, seed=0)
+    fill(agent, 40)
+    expected = {k: v.clone() for k, v in agent.ema.state_dict().items()}
+    for _ in range(3):
+        agent.update()
+        online = agent.online.state_dict()
+        expected = {k: 0.9 * expected[k] + 0.1 * online[k] for k in expected}
+    for k, v in agent.policy_net.state_dict().items():
+        assert torch.allclose(v, expected[k], atol=1e-6)
+    assert not torch.equal(agent.policy_net.state_dict()["trunk.0.weight"], agent.online.state_dict()["trunk.0.weight"])
+    obs = random_obs(np.random.default_rng(1))
+    assert agent.policy_action(obs) == int(agent.q_values(obs, agent.ema).argmax())
+
+
+def test_without_a_decay_the_policy_is_the_online_network_and_the_decay_must_be_below_one():
+    agent = DQNAgent(TINY, 3, seed=0)
+    assert agent.ema is None and agent.policy_net is agent.online
+    from policies.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="ema_decay"):
+        AgentConfig(ema_decay=1.0)

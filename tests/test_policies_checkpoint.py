@@ -168,13 +168,15 @@ def play(agent: DQNAgent, env: ChainEnv, obs: np.ndarray, steps: int) -> tuple[l
     return actions, obs
 
 
-def test_resumed_agent_continues_identically(tmp_path: Path) -> None:
-    reference = DQNAgent(TINY, 2, seed=11)
+@pytest.mark.parametrize("ema_decay", [0.0, 0.95])
+def test_resumed_agent_continues_identically(tmp_path: Path, ema_decay: float) -> None:
+    config = dataclasses.replace(TINY, ema_decay=ema_decay)
+    reference = DQNAgent(config, 2, seed=11)
     env = ChainEnv(5)
     first, obs = play(reference, env, env.reset(), 60)
     rest, _ = play(reference, env, obs, 60)
 
-    interrupted = DQNAgent(TINY, 2, seed=11)
+    interrupted = DQNAgent(config, 2, seed=11)
     env = ChainEnv(5)
     first_again, obs = play(interrupted, env, env.reset(), 60)
     assert first_again == first
@@ -183,13 +185,14 @@ def test_resumed_agent_continues_identically(tmp_path: Path) -> None:
     save_replay(tmp_path / "replay.npz", interrupted.replay)
     del interrupted
 
-    resumed = DQNAgent(TINY, 2, seed=999)  # the seed is overwritten by the saved RNG states
+    resumed = DQNAgent(config, 2, seed=999)  # the seed is overwritten by the saved RNG states
     resumed.replay = load_replay(tmp_path / "replay.npz")
     assert load_training_state(tmp_path / "state.pt", resumed, expect={"robot": "puma560"}) == META
     rest_again, _ = play(resumed, env, obs, 60)
     assert rest_again == rest
     assert resumed.updates == reference.updates and resumed.env_steps == reference.env_steps == 120
-    for a, b in ((resumed.online, reference.online), (resumed.target, reference.target)):
+    for a, b in ((resumed.online, reference.online), (resumed.target, reference.target),
+                 (resumed.policy_net, reference.policy_net)):
         assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values(),
                                                      strict=True))
 

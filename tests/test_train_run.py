@@ -104,3 +104,27 @@ def test_another_seed_gives_another_run(tiny_run, tiny_training, tmp_path):
     first = [r["avg_reward_per_step"] for r in _rows(run_dir / "metrics.csv")[:2]]
     other = [r["avg_reward_per_step"] for r in _rows(tmp_path / "seed1" / "metrics.csv")]
     assert first != other
+
+
+def test_a_weight_averaged_policy_is_saved_and_evaluated_beside_the_online_network(tiny_run, tiny_training, tmp_path):
+    from reach_stack.train import Trainer
+
+    out = tmp_path / "ema"
+    trainer = Trainer(tiny_training.config(), out, agent_overrides={**tiny_training.agent, "ema_decay": 0.9},
+                      progress=False)
+    try:
+        trainer.run_training()
+        policy = {k: v.clone() for k, v in trainer.agent.policy_net.state_dict().items()}
+        online = trainer.agent.online.state_dict()
+    finally:
+        trainer.close()
+    saved = load_checkpoint(out / "checkpoints" / "latest.pt").weights
+    assert all(torch.equal(saved[k], policy[k]) for k in policy)
+    assert not torch.equal(saved["trunk.0.weight"], online["trunk.0.weight"])
+    with (out / "eval.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert rows and all(row["online_success_rate"] != "" for row in rows)
+    # the online network learns exactly as it does without the average (same seed): acting never uses it
+    with (tiny_run[0] / "metrics.csv").open(newline="") as f, (out / "metrics.csv").open(newline="") as g:
+        plain, averaged = list(csv.DictReader(f)), list(csv.DictReader(g))
+    assert [r["loss"] for r in averaged] == [r["loss"] for r in plain]
