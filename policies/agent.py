@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import copy
 import random
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -98,6 +99,8 @@ class DQNAgent:
         # the policy that is evaluated and saved: an average of the online weights (acting explores with online)
         self.ema: QNetwork | None = (copy.deepcopy(self.online).requires_grad_(False) if config.ema_decay > 0
                                      else None)
+        if self.ema is not None and any(True for _ in self.online.buffers()):
+            raise ConfigError(f"ema_decay averages parameters only, but network {config.network!r} has buffers")
         self.optimizer = torch.optim.Adam(self._trained_parameters(), lr=config.lr, eps=config.adam_eps,
                                           fused=True)
         self.explore_rng = np.random.default_rng(explore_seq)
@@ -142,7 +145,8 @@ class DQNAgent:
         return q.numpy()
 
     def policy_action(self, obs: np.ndarray | dict[str, np.ndarray]) -> int:
-        """The greedy action of the policy network (`policy_net`) for one observation."""
+        """The greedy action of the policy network (`policy_net`) for one observation.
+        Raises ObservationError for bad input, NonFiniteError for NaN/inf Q-values."""
         return int(self.q_values(obs, self.policy_net).argmax(axis=1)[0])
 
     def act(self, obs: np.ndarray | dict[str, np.ndarray], step: int, greedy: bool = False) -> int:
@@ -292,12 +296,23 @@ class DQNAgent:
             self.sync_target()
 
     def _update_ema(self) -> None:
-        """Move the policy average toward the online weights: ema = decay * ema + (1 - decay) * online."""
+        """Move the policy average toward the online weights: ema = d * ema + (1 - d) * online, with
+        d = min(ema_decay, (1 + updates) / (10 + updates)): the warm-up keeps early averages from holding
+        on to the random initial weights (the average spans about a tenth of the updates so far, at most
+        1 / (1 - ema_decay) updates)."""
         if self.ema is None:
             return
+        decay = min(self.config.ema_decay, (1 + self.updates) / (10 + self.updates))
         with torch.no_grad():
             for e, o in zip(self.ema.parameters(), self.online.parameters(), strict=True):
-                e.lerp_(o, 1.0 - self.config.ema_decay)
+                e.lerp_(o, 1.0 - decay)
+
+    def load_weights(self, weights: Mapping[str, torch.Tensor]) -> None:
+        """Start from a policy's weights (a state dict): the online, target and averaged networks all get
+        them (a fine-tune). Raises RuntimeError (torch) for weights of another network."""
+        for net in (self.online, self.target, self.ema):
+            if net is not None:
+                net.load_state_dict(weights)
 
     def sync_target(self) -> None:
         """Copy the online weights into the target network."""

@@ -62,7 +62,8 @@ class AgentConfig:
     bf16_autocast: bool = False  # updates: bfloat16 autocast of conv trunk + hidden fc (head stays fp32)
     augment_shift_px: int = 0  # DrQ-style random shift of sampled observations by up to this many pixels
     aux_weight: float = 0.0  # weight of the auxiliary MSE on the features (0: off); target: tool-to-target offset
-    ema_decay: float = 0.0  # the policy is a Polyak average of the online weights, this decay per update (0: off)
+    ema_decay: float = 0.0  # the policy is a Polyak average of the online weights: decay per update after a
+    # warm-up (0: off; 0.9998 averages over at most ~5000 updates = 20k env steps at train_freq 4)
 
     def __post_init__(self) -> None:
         _check(self.network in list_networks(), "network", self.network,

@@ -219,6 +219,7 @@ class Trainer:
             observation={**OBSERVATION_SPEC.to_dict(), **({"joints": self.joint_dim} if self.joint_dim else {})},
             extra={"targets": self.config.targets, "reward": self.config.reward, "seed": self.config.seed,
                    "best_success": self.best_success, "success_threshold_m": self.threshold_m,
+                   "ema_decay": self.agent_config.ema_decay,
                    "wall_s": self.wall_offset_s,
                    "train_wall_s": self.train_wall_offset_s},
         )

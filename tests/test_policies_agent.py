@@ -233,14 +233,15 @@ def test_observe_batch_counts_each_env_and_keeps_streams_apart() -> None:
     assert updates == agent.updates == (20 - 8 + 1) // 2  # accrual from the 8th stored transition
 
 
-def test_the_weight_averaged_policy_follows_the_online_weights_by_its_decay():
-    agent = DQNAgent(dataclasses.replace(TINY, ema_decay=0.9), 3, seed=0)
+def test_the_weight_averaged_policy_follows_the_online_weights_by_its_warmed_up_decay():
+    agent = DQNAgent(dataclasses.replace(TINY, ema_decay=0.3), 3, seed=0)
     fill(agent, 40)
     expected = {k: v.clone() for k, v in agent.ema.state_dict().items()}
-    for _ in range(3):
+    for update in range(1, 5):
         agent.update()
         online = agent.online.state_dict()
-        expected = {k: 0.9 * expected[k] + 0.1 * online[k] for k in expected}
+        decay = min(0.3, (1 + update) / (10 + update))  # 0.18, 0.25, 0.3, 0.3: the warm-up, then ema_decay
+        expected = {k: decay * expected[k] + (1 - decay) * online[k] for k in expected}
     for k, v in agent.policy_net.state_dict().items():
         assert torch.allclose(v, expected[k], atol=1e-6)
     assert not torch.equal(agent.policy_net.state_dict()["trunk.0.weight"], agent.online.state_dict()["trunk.0.weight"])

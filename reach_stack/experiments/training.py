@@ -118,8 +118,7 @@ def train_and_measure(config: TrainConfig, agent_overrides: Mapping[str, Any], r
     trainer = Trainer(config, train_dir, resume=resume, agent_overrides=dict(agent_overrides), progress=False)
     try:
         if init_weights is not None and not resume:
-            trainer.agent.online.load_state_dict(init_weights)
-            trainer.agent.target.load_state_dict(init_weights)
+            trainer.agent.load_weights(init_weights)
         result = trainer.run_training()
         if result.interrupted:  # a result.json now would mark a half-trained job as finished
             raise JobInterruptedError(f"training stopped at step {result.env_steps} of {config.steps}; "
