@@ -15,35 +15,42 @@ from collections.abc import Sequence
 
 import torch
 
-from policies.checkpoint import Checkpoint, CheckpointMetadata, checksum
+from policies.checkpoint import Checkpoint, CheckpointMetadata, checksum, code_version
 from policies.errors import CheckpointError
 
 MUST_MATCH: tuple[str, ...] = ("robot", "action_set", "n_actions", "network", "link_scale", "observation")
 """Metadata fields that every averaged checkpoint must share: the mean is one policy for one setup."""
 
 AVERAGED_KEY = "averaged_from"  # metadata.extra: [{"env_steps", "checksum"}] of the checkpoints averaged
-PER_CHECKPOINT_EXTRA: tuple[str, ...] = ("best_success",)
-"""metadata.extra keys that describe one checkpoint's own evaluation: not true of the mean, so dropped."""
+PER_CHECKPOINT_EXTRA: tuple[str, ...] = ("best_success", "wall_s", "train_wall_s")
+"""metadata.extra keys that describe one checkpoint (its evaluation, the time to it): not true of the mean."""
+
+SAME_RUN_EXTRA: tuple[str, ...] = ("seed", "targets", "reward", "success_threshold_m")
+"""metadata.extra keys that checkpoints of one run share (where both have them): another seed's weights do
+not line up with these, and eval/deploy read the threshold."""
 
 
 def average_checkpoints(checkpoints: Sequence[Checkpoint]) -> Checkpoint:
     """The checkpoint whose floating-point weights are the element-wise mean of `checkpoints`' weights.
 
-    Its metadata is the first checkpoint's, with `env_steps` the largest of them,
+    Its metadata is the first checkpoint's, with `env_steps` the largest of them, this code version,
     extra["averaged_from"] naming each source (env steps, weights checksum) and no PER_CHECKPOINT_EXTRA.
-    Raises CheckpointError for fewer than two checkpoints, a metadata field of MUST_MATCH that differs,
-    or weights of other names, shapes or dtypes (another network).
+    Raises CheckpointError for fewer than two checkpoints, the same weights twice, a MUST_MATCH field or
+    SAME_RUN_EXTRA key that differs (another setup or run), or weights of other names, shapes or dtypes.
     """
     if len(checkpoints) < 2:
         raise CheckpointError(f"averaging needs at least two checkpoints, got {len(checkpoints)}")
+    sums = [checksum(c.weights) for c in checkpoints]
+    if len(set(sums)) < len(sums):
+        raise CheckpointError("the same weights are named twice; average different checkpoints of one run")
     first = checkpoints[0]
     for i, other in enumerate(checkpoints[1:], start=2):
         _check_compatible(first, other, i)
     weights = {name: _mean([c.weights[name] for c in checkpoints]) for name in first.weights}
-    sources = [{"env_steps": c.metadata.env_steps, "checksum": checksum(c.weights)} for c in checkpoints]
+    sources = [{"env_steps": c.metadata.env_steps, "checksum": s} for c, s in zip(checkpoints, sums, strict=True)]
     extra = {k: v for k, v in first.metadata.extra.items() if k not in PER_CHECKPOINT_EXTRA}
     metadata = dataclasses.replace(first.metadata, env_steps=max(c.metadata.env_steps for c in checkpoints),
-                                   extra={**extra, AVERAGED_KEY: sources})
+                                   code_version=code_version(), extra={**extra, AVERAGED_KEY: sources})
     return Checkpoint(weights=weights, metadata=metadata)
 
 
@@ -51,13 +58,18 @@ def _check_compatible(first: Checkpoint, other: Checkpoint, position: int) -> No
     """Raise CheckpointError naming what differs between the first checkpoint and the one at `position`."""
     a, b = first.metadata.to_dict(), other.metadata.to_dict()
     differ = [f"{k}: {a[k]!r} against {b[k]!r}" for k in MUST_MATCH if a[k] != b[k]]
+    ea, eb = first.metadata.extra, other.metadata.extra
+    differ += [f"{k}: {ea[k]!r} against {eb[k]!r}" for k in SAME_RUN_EXTRA if k in ea and k in eb and ea[k] != eb[k]]
     if differ:
-        raise CheckpointError(f"checkpoint {position} was made for another setup than the first, so their weights "
-                              f"cannot be averaged ({'; '.join(differ)}); average checkpoints of one run")
-    shapes = {k: (v.shape, v.dtype) for k, v in first.weights.items()}
-    if shapes != {k: (v.shape, v.dtype) for k, v in other.weights.items()}:
-        raise CheckpointError(f"checkpoint {position} has other weights (names, shapes or dtypes) than the "
-                              "first; average checkpoints of one network")
+        raise CheckpointError(f"checkpoint {position} is not from the first one's run, so their weights cannot be "
+                              f"averaged ({'; '.join(differ)}); average checkpoints of one run")
+    shapes = {k: (tuple(v.shape), v.dtype) for k, v in first.weights.items()}
+    other_shapes = {k: (tuple(v.shape), v.dtype) for k, v in other.weights.items()}
+    if shapes != other_shapes:
+        name = next(k for k in sorted({*shapes, *other_shapes}) if shapes.get(k) != other_shapes.get(k))
+        raise CheckpointError(f"checkpoint {position} has other weights than the first (first difference: "
+                              f"{name!r}, {shapes.get(name)} against {other_shapes.get(name)}); average "
+                              "checkpoints of one network")
 
 
 def _mean(tensors: list[torch.Tensor]) -> torch.Tensor:

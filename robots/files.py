@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
+import secrets
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO
@@ -17,15 +17,15 @@ from typing import IO
 def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None]) -> Path:
     """Write a file via `write(fileobj)`: temp file in the same folder, fsync, os.replace, fsync folder.
 
-    The file gets the permissions a plain `open(path, "w")` would give it (0o666 less the umask), not
-    mkstemp's owner-only 0o600, so run folders and policy files stay readable by whoever may read the
-    folder. Creates missing parent folders. Raises OSError (with the path) when the folder is not writable.
+    The temp file is created with mode 0o666, so the kernel applies the umask (and any default ACL) as
+    for a plain `open(path, "w")`: run folders and policy files stay readable by whoever may read the
+    folder (mkstemp would make them owner-only). Creates missing parent folders. Raises OSError (with
+    the path) when the folder is not writable.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = _create_temp(path)
     try:
-        os.chmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
@@ -38,11 +38,15 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None
     return path
 
 
-def _umask() -> int:
-    """The process's umask (os.umask can only be read by setting it, so it is set straight back)."""
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
+def _create_temp(path: Path) -> tuple[int, Path]:
+    """A new, exclusively created temp file beside `path`: (open descriptor, its path)."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
+    while True:
+        tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
+        try:
+            return os.open(tmp, flags, 0o666), tmp
+        except FileExistsError:
+            continue
 
 
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:

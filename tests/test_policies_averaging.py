@@ -41,16 +41,24 @@ def test_the_average_holds_the_mean_weights_and_names_its_sources():
 
 @pytest.mark.parametrize(("changes", "named"), [({"robot": "rv6sl"}, "robot: 'puma560' against 'rv6sl'"),
                                                  ({"action_set": "paper"}, "action_set"),
-                                                 ({"link_scale": 1.05}, "link_scale")])
-def test_checkpoints_of_another_setup_are_refused_naming_what_differs(changes, named):
+                                                 ({"link_scale": 1.05}, "link_scale"),
+                                                 ({"extra": {**META.extra, "seed": 1}}, "seed: 0 against 1"),
+                                                 ({"extra": {**META.extra, "success_threshold_m": 0.01}},
+                                                  "success_threshold_m")])
+def test_checkpoints_of_another_setup_or_run_are_refused_naming_what_differs(changes, named):
     with pytest.raises(CheckpointError, match=named):
         average_checkpoints([_checkpoint(0), _checkpoint(1, **changes)])
+
+
+def test_the_same_weights_twice_are_refused():
+    with pytest.raises(CheckpointError, match="named twice"):
+        average_checkpoints([_checkpoint(0), _checkpoint(0, env_steps=300_000)])
 
 
 def test_another_network_or_a_single_checkpoint_is_refused():
     other = _checkpoint(1)
     other = Checkpoint(weights=get_network("drl2", 12).state_dict(), metadata=other.metadata)
-    with pytest.raises(CheckpointError, match="other weights"):
+    with pytest.raises(CheckpointError, match="other weights than the first .first difference"):
         average_checkpoints([_checkpoint(0), other])
     with pytest.raises(CheckpointError, match="at least two"):
         average_checkpoints([_checkpoint(0)])

@@ -224,12 +224,16 @@ def test_damaged_replay_file_is_refused(tmp_path: Path) -> None:
         load_replay(tmp_path / "other.npz")
 
 
-def test_written_files_get_the_permissions_of_a_plain_open_not_owner_only(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("umask", "mode"), [(0o022, 0o644), (0o027, 0o640), (0o077, 0o600)])
+def test_written_files_get_the_permissions_of_a_plain_open_under_the_umask(tmp_path: Path, umask: int,
+                                                                           mode: int) -> None:
     import os
 
-    old = os.umask(0o022)
+    old = os.umask(umask)
     try:
         path = save_checkpoint(tmp_path / "shared.pt", {}, META)
+        plain = tmp_path / "plain"
+        plain.write_bytes(b"")
     finally:
-        os.umask(old)
-    assert path.stat().st_mode & 0o777 == 0o644  # readable by the group and others, like torch.save's file
+        assert os.umask(old) == umask  # the write left the process's umask alone
+    assert path.stat().st_mode & 0o777 == mode == plain.stat().st_mode & 0o777

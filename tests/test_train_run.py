@@ -107,17 +107,29 @@ def test_another_seed_gives_another_run(tiny_run, tiny_training, tmp_path):
 
 
 def test_a_weight_averaged_policy_is_saved_and_evaluated_beside_the_online_network(tiny_run, tiny_training, tmp_path):
+    import reach_stack.train as train_module
     from reach_stack.train import Trainer
 
     out = tmp_path / "ema"
     trainer = Trainer(tiny_training.config(), out, agent_overrides={**tiny_training.agent, "ema_decay": 0.9},
                       progress=False)
+    real_save, best_saves = train_module.save_checkpoint, []
+
+    def save_and_check(path, weights, metadata):
+        if path == trainer.run.best_checkpoint:  # best.pt holds the average too, not the online net
+            policy = trainer.agent.policy_net.state_dict()
+            best_saves.append(all(torch.equal(weights[k], policy[k]) for k in policy))
+        return real_save(path, weights, metadata)
+
+    train_module.save_checkpoint = save_and_check
     try:
         trainer.run_training()
         policy = {k: v.clone() for k, v in trainer.agent.policy_net.state_dict().items()}
         online = trainer.agent.online.state_dict()
     finally:
+        train_module.save_checkpoint = real_save
         trainer.close()
+    assert best_saves and all(best_saves)
     saved = load_checkpoint(out / "checkpoints" / "latest.pt").weights
     assert all(torch.equal(saved[k], policy[k]) for k in policy)
     assert not torch.equal(saved["trunk.0.weight"], online["trunk.0.weight"])
