@@ -12,6 +12,7 @@ import json
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import can
@@ -141,7 +142,12 @@ def test_a_silent_motor_mid_episode_stops_the_arm_and_ends_the_episode_as_a_faul
         assert report.steps <= 3  # the policy was not stepped after the fault
         assert arm.status is ArmStatus.FAULT
         assert arm.stats.stop_frames_sent >= PUMA.n_joints
-        assert not any(m.enabled for m in arm.mock.motors)  # the stop frames disabled every drive
+        # the stop frames disable every drive; each mock drive handles its frames in its own thread, so the
+        # last one may still be in flight when the count is read: allow it a few control periods
+        deadline = time.monotonic() + 0.5
+        while any(m.enabled for m in arm.mock.motors) and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert not any(m.enabled for m in arm.mock.motors), [m.enabled for m in arm.mock.motors]
     finally:
         arm.close()
 
