@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from types import SimpleNamespace
 
 import pytest
@@ -77,18 +76,3 @@ def test_an_arm_that_does_not_come_up_after_a_fault_counts_as_one_more_fault(dep
     assert [f["ended_by"] for f in result["faults"]] == [
         FAULT, "fault: the mock arm did not come up: motor id(s) [1] did not answer within 0.5 s"]
     assert len(opened) == 2 and all(env.closed for env in opened)
-
-
-def test_a_transfer_result_that_counted_a_faulted_episode_is_measured_again(tmp_path, monkeypatch):
-    monkeypatch.setattr(sim_to_real, "run_is_current", lambda *args: True)
-    monkeypatch.setattr(sim_to_real, "nominal_checksum", lambda jobs_root, params: "abc")
-    (tmp_path / sim_to_real.NOMINAL_STAMP).write_text("abc\n")
-
-    def write(ended_by: list[str]) -> None:
-        result = {"nominal_policy": {"ended_by": ["step limit"]}, "finetuned_policy": {"ended_by": ended_by}}
-        (tmp_path / "result.json").write_text(json.dumps({"result": result}))
-
-    write(["reached", "step limit"])
-    assert sim_to_real.transfer_current({}, tmp_path, tmp_path)
-    write(["reached", FAULT])
-    assert not sim_to_real.transfer_current({}, tmp_path, tmp_path)

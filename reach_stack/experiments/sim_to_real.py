@@ -27,7 +27,7 @@ from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.experiments import tables
 from reach_stack.experiments.budgets import TrainBudget, quick_budget
 from reach_stack.experiments.errors import DeploymentFaultError
-from reach_stack.experiments.grid import Experiment, Job, SweepOptions, read_result
+from reach_stack.experiments.grid import Experiment, Job, SweepOptions
 from reach_stack.experiments.sensitivity import (
     NOMINAL_FIXED,
     PRECISE_MARGIN_M,
@@ -92,13 +92,10 @@ def _recipe(params: Mapping[str, Any]) -> dict[str, Any]:
 
 def transfer_current(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> bool:
     """Whether a transfer job's fine-tune was trained with the settings it would use now, from the
-    nominal policy its nominal job holds now (a rerun nominal makes its transfers stale), and without a
-    faulted episode among its numbers."""
+    nominal policy its nominal job holds now (a rerun nominal makes its transfers stale)."""
     recorded = Path(run_dir) / NOMINAL_STAMP
-    result = read_result(Path(run_dir))
     return (run_is_current(finetune_run, params, run_dir, jobs_root) and recorded.is_file()
-            and recorded.read_text().strip() == nominal_checksum(jobs_root, params)
-            and not (result is not None and _faulted(result.get("result", {}))))
+            and recorded.read_text().strip() == nominal_checksum(jobs_root, params))
 
 
 def nominal_checksum(jobs_root: Path, params: Mapping[str, Any]) -> str:
@@ -171,13 +168,6 @@ def _mock_can_env(model: RobotDescription, level: float, metadata: CheckpointMet
     except BaseException:
         arm.close()
         raise
-
-
-def _faulted(payload: Mapping[str, Any]) -> bool:
-    """Whether a transfer result counts an episode that a fault ended (results from before the rerun of
-    faulted episodes): its numbers are not the policy's."""
-    return any(str(reason).startswith("fault") for which in ("nominal_policy", "finetuned_policy")
-               for reason in payload.get(which, {}).get("ended_by", []))
 
 
 def transfer_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:

@@ -218,7 +218,7 @@ def sim_to_real_section(summary: dict[str, Any], figures: Path, command: str) ->
               "fine-tune env steps (budget)", "fault reruns"]
     body = [[r["robot"], f"{r['level']:.2f}", str(r["seeds"]), fmt(r.get("ik_fk_cm")), fmt(r["floor_fine_cm"]),
              fmt(r["nominal_cm"]), fmt(r["nominal_reached"]), fmt(r["finetuned_cm"]), fmt(r["finetuned_reached"]),
-             f"{fmt(r['finetune_steps'], digits=0)} ({r['finetune_budget']})", str(r.get("faults_rerun", 0))]
+             f"{fmt(r['finetune_steps'], digits=0)} ({r['finetune_budget']})", str(r["faults_rerun"])]
             for r in summary["rows"]]
     return ("Final error in cm of deployed episodes through the CAN backend (mock motors, pybullet plant "
             "with scaled links); std over the episodes of every seed. IK/FK: the open-loop baseline on the "
