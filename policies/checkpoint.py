@@ -16,6 +16,7 @@ import hashlib
 import importlib.metadata
 import math
 import os
+import shutil
 import zipfile
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, fields
@@ -136,7 +137,30 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None
     try:
         return _atomic_write(path, write)
     except OSError as exc:
-        raise CheckpointError(f"cannot write {path}: {exc.strerror or exc}; check the folder is writable") from exc
+        raise CheckpointError(f"cannot write {path}: {exc.strerror or exc}; {_write_advice(path)}") from exc
+    except RuntimeError as exc:
+        if not any(sign in str(exc) for sign in _TORCH_SHORT_WRITE):
+            raise
+        raise CheckpointError(f"cannot write {path}: {exc}; {_write_advice(path)}") from exc
+
+
+# How torch's zip writer reports a short write (a full disk); it may surface before the OSError of
+# the write underneath does.
+_TORCH_SHORT_WRITE = ("unexpected pos", "file write failed")
+
+
+def _write_advice(path: str | os.PathLike[str]) -> str:
+    """What to do after a failed write, with the free space of the disk that holds `path`."""
+    folder = Path(path).parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    try:
+        free_mb = shutil.disk_usage(folder).free / 1e6
+    except OSError:
+        return "check the folder is writable and its disk has free space, then run again"
+    return (f"its disk has {free_mb:.0f} MB free: check the folder is writable, free some space "
+            "(or choose another --out), then run again (a run continues with --resume; the files "
+            "written before are intact)")
 
 
 def _torch_save(path: str | os.PathLike[str], payload: dict[str, Any]) -> Path:

@@ -2,6 +2,7 @@
 
 import argparse
 import dataclasses
+import os
 from pathlib import Path
 
 import numpy as np
@@ -120,6 +121,44 @@ def test_failed_write_keeps_the_previous_file(saved) -> None:
         atomic_write(path, crash)
     assert path.read_bytes() == before
     assert not list(path.parent.glob(".*.tmp"))
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs Linux's /dev/full")
+@pytest.mark.parametrize("size", [0, 200_000], ids=["empty", "large"])
+def test_a_full_disk_is_a_checkpoint_error_that_keeps_the_previous_file(saved, monkeypatch, size: int) -> None:
+    import robots.files
+
+    path, _ = saved
+    before = path.read_bytes()
+    made: list[Path] = []
+
+    def temp_on_a_full_disk(target: Path) -> tuple[int, Path]:
+        fd, tmp = real_create_temp(target)
+        os.close(fd)
+        made.append(tmp)
+        return os.open("/dev/full", os.O_WRONLY), tmp  # every write fails with ENOSPC
+
+    real_create_temp = robots.files._create_temp
+    monkeypatch.setattr(robots.files, "_create_temp", temp_on_a_full_disk)
+    weights = {"w": torch.zeros(size)}
+    with pytest.raises(CheckpointError, match=r"cannot write .*MB free.*--resume") as info:
+        save_checkpoint(path, weights, META)
+    assert "No space left" in str(info.value) or "unexpected pos" in str(info.value)
+    assert path.read_bytes() == before
+    assert made and not any(tmp.exists() for tmp in made)
+
+
+def test_torchs_short_write_error_becomes_a_checkpoint_error_with_the_free_space(saved) -> None:
+    path, _ = saved
+    before = path.read_bytes()
+
+    def short_write(f) -> None:  # what torch.save raised on a CI machine whose disk had filled up
+        f.write(b"partial")
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 166464 vs 166416")
+
+    with pytest.raises(CheckpointError, match=r"unexpected pos .* MB free"):
+        atomic_write(path, short_write)
+    assert path.read_bytes() == before
 
 
 def test_unwritable_folder_is_a_checkpoint_error(tmp_path: Path) -> None:
