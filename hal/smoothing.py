@@ -37,6 +37,11 @@ log = logging.getLogger(__name__)
 
 # Float slack when comparing a planned extremum with a limit [rad]; ruckig's own accuracy.
 _PLAN_SLACK_RAD = 1e-9
+# How far a streamed setpoint of a plan that was checked inside may pass a limit before it is
+# hard-stopped [rad]: ruckig's step-by-step output strays a few 1e-9 rad beyond its analytic
+# extrema (seen: -1.8e-9 on a stop exactly at a limit). Such setpoints are clipped, not stopped;
+# one micro-radian is far below any encoder's resolution.
+_STREAM_SLACK_RAD = 1e-6
 # Relative margin that keeps a sanitised start state strictly inside ruckig's feasible region.
 _BOUNDARY_MARGIN = 1e-9
 # ruckig 0.19 throws on inputs exactly on a profile boundary, e.g. a rest-to-rest move of exactly
@@ -315,13 +320,17 @@ class JointSmoother:
         return np.clip(np.asarray(p, dtype=np.float64), self.lower, self.upper)
 
     def _hit_limit(self, p: np.ndarray) -> bool:
-        return bool(np.any((p < self.lower - _PLAN_SLACK_RAD) | (p > self.upper + _PLAN_SLACK_RAD)))
+        return bool(np.any(self._out_of_limits(p)))
+
+    def _out_of_limits(self, p: np.ndarray) -> np.ndarray:
+        """Per joint: whether a streamed position passed a limit by more than _STREAM_SLACK_RAD."""
+        return (p < self.lower - _STREAM_SLACK_RAD) | (p > self.upper + _STREAM_SLACK_RAD)
 
     def _stop_at_limits(
         self, p: np.ndarray, v: np.ndarray, a: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Hard-stop joints that passed a limit (v = a = 0 there), report it, and re-plan."""
-        out = (p < self.lower - _PLAN_SLACK_RAD) | (p > self.upper + _PLAN_SLACK_RAD)
+        out = self._out_of_limits(p)
         if not np.any(out):
             return p, v, a
         joints = np.flatnonzero(out).tolist()

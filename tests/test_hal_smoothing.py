@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from hal.errors import InvalidCommandError
@@ -99,6 +99,11 @@ def _run_until_done(sm: JointSmoother, rec: Recorder) -> None:
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(lim=limits(), start_frac=st.lists(st.floats(0.0, 1.0), min_size=3, max_size=3), evs=events)
+# found by CI: a stop exactly at the lower limit streamed -1.8e-9 rad, which was hard-stopped (a jerk jump)
+@example(lim=Limits(dt_s=0.004, lower=np.array([0.0, 0.0]), upper=np.array([1.0, 0.5]), vmax=np.array([1.0, 1.0]),
+                    amax=np.array([1.0, 3.0]), jmax=np.array([5.0, 27.0])),
+         start_frac=[0.0, 0.5, 0.0],
+         evs=[("goal", [1.0, -0.3, -0.3], 7), ("brake", [-0.3, -0.3, -0.3], 1), ("goal", [-0.3, -0.3, -0.3], 1)])
 def test_streamed_setpoints_respect_all_limits_and_reach_the_goal(lim, start_frac, evs):
     n = lim.lower.size
     span = lim.upper - lim.lower
