@@ -181,6 +181,8 @@ class Trainer:
             _warn_ignored_on_resume(config, stored["train"])
             config = TrainConfig(**{**stored["train"], "steps": config.steps})
             agent_config = AgentConfig(**stored["agent"])
+            if stored["train"].get("steps") != config.steps:  # extended (or shortened): a later resume keeps it
+                self.run.write_config({**stored, "train": {**stored["train"], "steps": config.steps}})
         else:
             agent_config = resolve_agent_config(config, agent_overrides)
         self.config, self.agent_config, self.progress = config, agent_config, progress
@@ -478,6 +480,14 @@ class _EpochStats:
             "updates": updates, "wall_s": round(wall_s, 2),
             "steps_per_s": round(len(self.rewards) / elapsed, 1) if elapsed > 0 else float("nan"),
         }
+
+
+def stored_steps(out: str | Path) -> int | None:
+    """The total env steps stored in the run folder `out` (None: no readable run config there)."""
+    try:
+        return int(RunFolder(Path(out)).read_config()["train"]["steps"])
+    except (OSError, ReachError, KeyError, TypeError, ValueError):
+        return None
 
 
 def _warn_ignored_on_resume(given: TrainConfig, stored: dict[str, Any]) -> None:

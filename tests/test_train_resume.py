@@ -286,11 +286,23 @@ def test_sigkill_after_the_first_checkpoint_then_resume_via_cli(tmp_path, capsys
     assert checkpoint_steps % 100 == 0 and state_steps % 100 == 0 and 100 <= checkpoint_steps < 400
     assert len(load_replay(out / "state" / f"replay-{state_steps}.npz")) == state_steps  # saved as a set
 
-    assert main(_train_argv(out, 400, "--resume")) == 0
+    # the command a user types: no --steps, so the run keeps its own total (400, not the default 30000)
+    assert main(["train", "--out", str(out), "--resume", "--no-progress", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["env_steps"] == 400 and not summary["interrupted"]
     assert _steps(out / "eval.csv") == [200, 400]
     assert load_checkpoint(latest).metadata.env_steps == 400
+
+
+def test_a_cli_resume_with_steps_extends_the_run_and_without_keeps_its_total(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(_train_argv(out, 200)) == 0
+    assert main(["train", "--out", str(out), "--resume", "--no-progress", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["env_steps"] == 200  # done: nothing to add
+    assert main(["train", "--out", str(out), "--resume", "--steps", "400", "--no-progress", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["env_steps"] == 400
+    assert _steps(out / "eval.csv") == [200, 400]
+    assert json.loads((out / "config.json").read_text())["train"]["steps"] == 400  # the next resume keeps it
 
 
 def test_nan_loss_stops_training_naming_the_last_good_checkpoint(tiny_training, tmp_path):

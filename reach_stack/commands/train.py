@@ -11,10 +11,14 @@ from reach_stack.cli_args import fraction, nonneg_int, positive_float, positive_
 
 def run(args: argparse.Namespace) -> int:
     """Train (or resume) one run and print where its outputs are."""
-    from reach_stack.train import TrainConfig, Trainer
+    from reach_stack.train import TrainConfig, Trainer, stored_steps
 
+    out = Path(args.out or f"runs/{args.robot}-{args.targets}-{args.arch}-{args.preset}-s{args.seed}")
+    steps = args.steps
+    if steps is None:  # a resumed run keeps its own total; a new one gets the default
+        steps = (stored_steps(out) if args.resume else None) or TrainConfig.steps
     config = TrainConfig(robot=args.robot, arch=args.arch, preset=args.preset, targets=args.targets,
-                         action_set=args.action_set, reward=args.reward, steps=args.steps, seed=args.seed,
+                         action_set=args.action_set, reward=args.reward, steps=steps, seed=args.seed,
                          link_scale=args.link_scale, eval_every_steps=args.eval_every,
                          eval_episodes=args.eval_episodes, checkpoint_every_steps=args.checkpoint_every,
                          stop_at_success=args.stop_at_success, success_bonus=args.success_bonus,
@@ -22,7 +26,6 @@ def run(args: argparse.Namespace) -> int:
                          success_threshold_final_m=None if args.threshold_curriculum_cm is None
                          else args.threshold_curriculum_cm / 100)
     _validate_names(config)
-    out = Path(args.out or f"runs/{args.robot}-{args.targets}-{args.arch}-{args.preset}-s{args.seed}")
     overrides = parse_agent_overrides(args.set)
     if args.threads is not None:
         overrides["num_threads"] = args.threads
@@ -113,7 +116,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--reward", default="distance",
                         help="distance (default), paper (the sign reward) or log-distance (scale-free, for "
                              "precise finishes)")
-    parser.add_argument("--steps", type=positive_int, default=30_000, help="env steps in total (default 30000)")
+    parser.add_argument("--steps", type=positive_int, default=None,
+                        help="env steps in total (default 30000; with --resume: the run's own total, or this "
+                             "many to extend or shorten it)")
     parser.add_argument("--seed", type=nonneg_int, default=0, help="the one seed of the run (default 0)")
     parser.add_argument("--link-scale", type=positive_float, default=1.0, help="scale all link lengths (default 1.0)")
     parser.add_argument("--eval-every", type=positive_int, default=2500, help="env steps between evaluations")
