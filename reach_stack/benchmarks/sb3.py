@@ -16,6 +16,7 @@ import logging
 import time
 
 from reach_stack.benchmarks.train import TASKS
+from reach_stack.cli_args import nonneg_int, positive_int
 from reach_stack.errors import ReachError
 
 
@@ -89,8 +90,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("sb3", help="Stable-Baselines3 DQN on the same task (needs the compare extra)")
     parser.add_argument("--task", choices=sorted(TASKS), default="fixed")
     parser.add_argument("--robot", default="puma560")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--steps", type=int, default=None, help="step budget (default: the task's)")
-    parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2, like ours)")
+    parser.add_argument("--seed", type=nonneg_int, default=0)
+    parser.add_argument("--steps", type=positive_int, default=None, help="step budget (default: the task's)")
+    parser.add_argument("--threads", type=positive_int, default=2, help="torch threads (default 2, like ours)")
     parser.add_argument("--json", action="store_true")
     parser.set_defaults(func=run)

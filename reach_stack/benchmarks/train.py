@@ -9,9 +9,13 @@ evaluation first met the goal; evaluation time is reported separately and exclud
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
+
+from reach_stack.cli_args import nonneg_int, positive_int
 
 TASKS = {
     "fixed": {"targets": "fixed", "goal": 1.0, "steps": 30_000, "eval_every": 1000, "eval_episodes": 1},
@@ -25,24 +29,29 @@ def run(args: argparse.Namespace) -> int:
     from reach_stack.train import TrainConfig, Trainer
 
     task = TASKS[args.task]
+    overrides = parse_agent_overrides(args.set)
+    if args.threads is not None:
+        overrides["num_threads"] = args.threads
     results = []
     for seed in args.seeds:
-        out = Path(args.out) / f"{args.task}-{args.robot}-s{seed}" if args.out else Path(tempfile.mkdtemp())
-        config = TrainConfig(robot=args.robot, targets=task["targets"], steps=args.steps or task["steps"],
-                             seed=seed, preset=args.preset, eval_every_steps=task["eval_every"],
-                             eval_episodes=task["eval_episodes"], checkpoint_every_steps=10_000,
-                             stop_at_success=task["goal"], success_bonus=args.success_bonus)
-        trainer = Trainer(config, out, agent_overrides=parse_agent_overrides(args.set), progress=not args.json)
-        try:
-            result = trainer.run_training()
-        finally:
-            trainer.close()
+        with _run_folder(args.out, f"{args.task}-{args.robot}-s{seed}") as out:
+            config = TrainConfig(robot=args.robot, targets=task["targets"], steps=args.steps or task["steps"],
+                                 seed=seed, preset=args.preset, eval_every_steps=task["eval_every"],
+                                 eval_episodes=task["eval_episodes"], checkpoint_every_steps=10_000,
+                                 stop_at_success=task["goal"], success_bonus=args.success_bonus,
+                                 joint_input=args.joint_input)
+            trainer = Trainer(config, out, agent_overrides=overrides, progress=not args.json)
+            try:
+                result = trainer.run_training()
+            finally:
+                trainer.close()
         results.append({
             "seed": seed, "reached_goal": result.reached_goal_at_step is not None,
             "steps_to_goal": result.reached_goal_at_step, "train_wall_s_to_goal": round(result.train_wall_s, 1),
             "wall_s_incl_eval": round(result.wall_s, 1),
             "steps_per_s": round(result.env_steps / max(result.train_wall_s, 1e-9), 1),
-            "last_eval_success": result.last_eval.get("success_rate"), "run_dir": str(result.run_dir),
+            "last_eval_success": result.last_eval.get("success_rate"),
+            "run_dir": str(result.run_dir) if args.out else None,
         })
     summary = {"task": args.task, "robot": args.robot, "preset": args.preset, "goal": task["goal"],
                "runs": results}
@@ -56,16 +65,30 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+@contextlib.contextmanager
+def _run_folder(out: str | None, name: str) -> Iterator[Path]:
+    """`out`/`name`, kept; or, without `out`, a temporary folder removed afterwards (a random-target
+    run's replay file alone is ~700 MB)."""
+    if out:
+        yield Path(out) / name
+        return
+    with tempfile.TemporaryDirectory(prefix=f"reach-stack-bench-{name}-") as tmp:
+        yield Path(tmp) / "run"
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `bench train`."""
     parser = subparsers.add_parser("train", help="time to an evaluation-success goal (fixed or random targets)")
     parser.add_argument("--task", choices=sorted(TASKS), default="fixed", help="fixed (100 %%) or random (95 %%)")
     parser.add_argument("--robot", default="puma560")
     parser.add_argument("--preset", default="fast")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="one run per seed (default 0)")
-    parser.add_argument("--steps", type=int, default=None, help="step budget (default: the task's)")
+    parser.add_argument("--seeds", type=nonneg_int, nargs="+", default=[0], help="one run per seed (default 0)")
+    parser.add_argument("--steps", type=positive_int, default=None, help="step budget (default: the task's)")
     parser.add_argument("--success-bonus", type=float, default=0.0)
+    parser.add_argument("--joint-input", action="store_true",
+                        help="the policy also reads its joint angles (the shipped policies' recipe)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="agent overrides")
-    parser.add_argument("--out", default=None, help="keep the run folders here (default: temporary)")
+    parser.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: the preset's)")
+    parser.add_argument("--out", default=None, help="keep the run folders here (default: temporary, removed)")
     parser.add_argument("--json", action="store_true")
     parser.set_defaults(func=run)
