@@ -25,7 +25,7 @@ from hal.types import ArmStatus
 from policies.checkpoint import CheckpointMetadata
 from reach_stack.env import ReachEnv
 from reach_stack.errors import ReachError, unknown
-from reach_stack.policy_files import policy_env_config
+from reach_stack.policy_files import policy_env_config, reset_policy
 from robots.description import RobotDescription
 
 log = logging.getLogger(__name__)
@@ -200,6 +200,7 @@ def run_episode(env: ReachEnv, policy: Callable[[np.ndarray], int], seed: int,
     info: dict[str, Any] = {"distance_m": float("nan"), "success": False}  # if the move home faults
     try:
         obs, info = env.reset(seed=seed, options=options)
+        reset_policy(policy)
         if record:
             frames.append(env.scene.render(240, 240))
         while True:

@@ -9,6 +9,7 @@ import numpy as np
 
 from reach_stack.env import ReachEnv
 from reach_stack.media import annotate
+from reach_stack.policy_files import reset_policy
 
 PolicyFn = Callable[[np.ndarray], int]
 """Maps one (4, 84, 84) uint8 observation to an action index."""
@@ -51,10 +52,12 @@ def evaluate(
     record_episodes: int = 0,
     record_size_px: int = 240,
 ) -> EvalResult:
-    """Run `episodes` greedy episodes; record RGB frames of the first `record_episodes`."""
+    """Run `episodes` episodes of `policy` (reset at each start if it has per-episode memory); record
+    RGB frames of the first `record_episodes`."""
     finals, successes, lengths, returns, videos = [], [], [], [], []
     for ep in range(episodes):
         obs, info = env.reset(seed=seed + ep)
+        reset_policy(policy)
         frames: list[np.ndarray] = []
         record = ep < record_episodes
         total, done, steps = 0.0, False, 0

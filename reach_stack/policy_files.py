@@ -12,7 +12,8 @@ import torch
 from policies.checkpoint import Checkpoint, CheckpointMetadata, load_checkpoint
 from policies.errors import NonFiniteError
 from policies.observation import split_observation
-from reach_stack.env import ReachConfig
+from policies.revisit import RevisitGuard, frame_key, joint_key
+from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.errors import ReachError
 
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
@@ -81,6 +82,32 @@ def greedy_policy(checkpoint: Checkpoint, threads: int | None = None) -> Callabl
     return policy
 
 
+def revisit_guarded(policy: Callable[[Any], int], env: ReachEnv) -> RevisitGuard:
+    """`policy` (from `greedy_policy`) behind a `policies.revisit.RevisitGuard`: in a state of the
+    episode it has already left, it takes the best action not yet taken from there.
+
+    States are the policy joints' angles, binned at half the smallest action step, for a joint-input
+    policy; the newest camera frame otherwise (exact: simulation only). The caller resets it at each
+    episode start (`evaluate` and `deploy.run_episode` do).
+    """
+    if not env.config.joint_input:
+        return RevisitGuard(policy.q_values, frame_key)  # type: ignore[attr-defined]
+    joints = list(env.description.policy_joints)
+    span = env.description.upper[joints] - env.description.lower[joints]
+    steps = np.abs(env.action_set.deltas_rad)
+    smallest = np.min(np.where(steps > 0, steps, np.inf), axis=0)
+    # observed joints span [-1, 1] over [lower, upper]: one step is 2 * step / span, half of it step / span
+    resolution = np.where(np.isfinite(smallest), smallest / span, 1.0)
+    return RevisitGuard(policy.q_values, joint_key(resolution))  # type: ignore[attr-defined]
+
+
+def reset_policy(policy: Callable[[Any], int]) -> None:
+    """Start a new episode for a policy with per-episode memory (a RevisitGuard); others have none."""
+    reset = getattr(policy, "reset", None)
+    if reset is not None:
+        reset()
+
+
 def epsilon_policy(policy: Callable[[np.ndarray], int], n_actions: int, epsilon: float,
                    seed: int = 0) -> Callable[[np.ndarray], int]:
     """`policy`, replaced by a uniformly random action with probability `epsilon` each step.
@@ -100,4 +127,5 @@ def epsilon_policy(policy: Callable[[np.ndarray], int], n_actions: int, epsilon:
         action = policy(obs)  # always evaluated: a NaN network still stops the episode
         return int(rng.integers(n_actions)) if rng.random() < epsilon else action
 
+    exploring.reset = lambda: reset_policy(policy)  # type: ignore[attr-defined]
     return exploring

@@ -38,3 +38,29 @@ def test_a_shipped_policy_is_refused_for_the_other_robot():
 
     with pytest.raises(CheckpointError, match="robot"):
         load_checkpoint(pretrained_path("puma560"), expect={"robot": "rv6sl"})
+
+
+# Random-target episode 600641: the shipped puma560 policy, greedy, ends 4.1 cm away in a loop; with
+# the revisit guard it reaches the target (found by scanning 600613..600652; docs/tuning.md, session 8)
+LOOPING_EPISODE = 600641
+
+
+def _eval_cli(tmp_path, *flags: str) -> None:
+    from reach_stack.cli import main
+
+    args = ["eval", "--robot", "puma560", "--episodes", "1", "--seed", str(LOOPING_EPISODE), "--record", "0",
+            "--out", str(tmp_path), "--json", *flags]
+    assert main(args) == 0
+
+
+def test_the_revisit_guard_gets_the_shipped_policy_out_of_a_loop_and_eval_applies_it_by_default(tmp_path, capsys):
+    import json
+
+    _eval_cli(tmp_path, "--no-revisit-guard")
+    greedy = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    _eval_cli(tmp_path)
+    guarded = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert not greedy["revisit_guard"] and "revised_actions" not in greedy
+    assert greedy["success_rate"] == 0.0 and greedy["mean_episode_length"] == 75  # looped to the step limit
+    assert guarded["revisit_guard"] and guarded["revised_actions"] >= 1
+    assert guarded["success_rate"] == 1.0 and guarded["final_distance_cm_mean"] < 2.0

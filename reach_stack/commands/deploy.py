@@ -25,7 +25,7 @@ def run(args: argparse.Namespace) -> int:
         run_supervised_episode,
     )
     from reach_stack.media import write_mp4
-    from reach_stack.policy_files import greedy_policy, load_policy, policy_env_config
+    from reach_stack.policy_files import greedy_policy, load_policy, policy_env_config, revisit_guarded
     from robots.catalogue import get_robot
 
     checkpoint = load_policy(args.policy, args.robot)  # refused here if it is for another robot
@@ -43,6 +43,7 @@ def run(args: argparse.Namespace) -> int:
     reports = []
     try:
         env = deploy_env(arm, scene, checkpoint.metadata, mode or "fixed")
+        guard = revisit_guarded(policy, env) if args.revisit_guard and args.fallback != "ik" else None
         supervisor = make_supervisor(env, policy.q_values) if args.fallback == "ik" else None
         if args.cut_camera_after is not None:
             arm.camera = CameraCut(arm.camera, args.cut_camera_after)
@@ -54,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
                     report = run_supervised_episode(env, supervisor, seed=args.seed + ep, target_m=target,
                                                     record=ep < args.record, status=status)
                 else:
-                    report = run_episode(env, policy, seed=args.seed + ep, target_m=target,
+                    report = run_episode(env, guard or policy, seed=args.seed + ep, target_m=target,
                                          record=ep < args.record, status=status)
                 reports.append(report)
                 if not args.json:
@@ -72,6 +73,8 @@ def run(args: argparse.Namespace) -> int:
         "success_rate": float(np.mean([r.success for r in reports])) if reports else 0.0,
         "final_distance_cm_mean": float(distances.mean() * 100) if reports else None,
         "faulted": any(r.ended_by.startswith("fault") for r in reports),
+        "revisit_guard": guard is not None,
+        "revised_actions": guard.revised_total if guard is not None else None,
         "video": str(write_mp4(frames, out / "deploy.mp4", fps=10)) if frames else None,
         "can_log": str(logged) if logged else None,
         "switches": [{"tick": e.tick, "to": e.target.value, "reason": e.reason} for e in supervisor.events]
@@ -143,6 +146,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "(camera lost, non-finite Q-values, no progress)")
     parser.add_argument("--cut-camera-after", type=positive_int, default=None, metavar="N",
                         help="fault injection: the camera fails after N frames")
+    parser.add_argument("--revisit-guard", action=argparse.BooleanOptionalAction, default=True,
+                        help="back in a state it has left before, the policy takes the best action not yet "
+                             "tried there instead of looping (default on; not with --fallback ik, whose "
+                             "supervisor drives greedily and hands over when progress stops)")
     parser.add_argument("--episodes", type=positive_int, default=3, help="episodes (default 3)")
     parser.add_argument("--seed", type=nonneg_int, default=777, help="seed of the first episode")
     parser.add_argument("--record", type=nonneg_int, default=1, help="episodes recorded to the MP4 (default 1)")

@@ -16,7 +16,13 @@ def run(args: argparse.Namespace) -> int:
     from reach_stack.env import ReachEnv
     from reach_stack.evaluate import evaluate
     from reach_stack.media import write_filmstrip, write_mp4
-    from reach_stack.policy_files import epsilon_policy, greedy_policy, load_policy, policy_env_config
+    from reach_stack.policy_files import (
+        epsilon_policy,
+        greedy_policy,
+        load_policy,
+        policy_env_config,
+        revisit_guarded,
+    )
     from robots.catalogue import get_robot
     from robots.description import scaled
 
@@ -29,13 +35,16 @@ def run(args: argparse.Namespace) -> int:
     env = ReachEnv(arm=SimArm(desc, ArmConfig(motion="direct")),
                    config=policy_env_config(meta, args.targets))
     try:
-        policy = epsilon_policy(greedy_policy(checkpoint), meta.n_actions, args.epsilon, seed=args.seed)
+        greedy = greedy_policy(checkpoint)
+        guard = revisit_guarded(greedy, env) if args.revisit_guard else None
+        policy = epsilon_policy(guard or greedy, meta.n_actions, args.epsilon, seed=args.seed)
         result = evaluate(policy, env, args.episodes, seed=args.seed,
                           record_episodes=min(args.record, args.episodes))
     finally:
         env.close()
     summary = {"policy": args.policy, "robot": args.robot, "targets": args.targets, "seed": args.seed,
-               "link_scale": scale, "epsilon": args.epsilon, **result.summary()}
+               "link_scale": scale, "epsilon": args.epsilon, "revisit_guard": args.revisit_guard,
+               **({"revised_actions": guard.revised_total} if guard else {}), **result.summary()}
     out = Path(args.out)
     if result.videos:
         frames = [f for video in result.videos for f in video]
@@ -44,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
-        policy_kind = "greedy" if args.epsilon == 0 else f"epsilon {args.epsilon:g}"
+        policy_kind = ("greedy" if args.epsilon == 0 else f"epsilon {args.epsilon:g}") + (
+            f", revisit guard ({guard.revised_total} actions revised)" if guard else "")
         print(f"{args.episodes} episodes, {args.robot}, {args.targets} targets, seed {args.seed}, {policy_kind}:")
         print(f"  success rate {summary['success_rate']:.1%} (final distance < 2 cm)")
         print(f"  final distance: mean {summary['final_distance_cm_mean']:.2f} cm, median "
@@ -65,6 +75,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--link-scale", type=positive_float, default=None, help="link scale of the evaluated arm")
     parser.add_argument("--epsilon", type=unit_float, default=0.0,
                         help="random-action probability per step (default 0: greedy; 0.05: DQN's eval protocol)")
+    parser.add_argument("--revisit-guard", action=argparse.BooleanOptionalAction, default=True,
+                        help="back in a state it has left before, take the best action not yet tried there "
+                             "instead of looping (default on; --no-revisit-guard: the plain greedy policy, as "
+                             "training evaluates it)")
     parser.add_argument("--record", type=nonneg_int, default=3, help="episodes recorded to the MP4 (default 3)")
     parser.add_argument("--out", default="eval_out", help="folder for eval.mp4 and filmstrip.png")
     parser.add_argument("--json", action="store_true", help="print one JSON object")

@@ -23,6 +23,7 @@ from policies.presets import AgentConfig
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.experiments.errors import JobInterruptedError
 from reach_stack.experiments.grid import as_json
+from reach_stack.policy_files import reset_policy
 from reach_stack.runs import RunFolder
 from reach_stack.targets import TargetConfig
 from reach_stack.train import TrainConfig, Trainer, reach_config, resolve_agent_config
@@ -70,6 +71,7 @@ def run_is_current(run: RunFn, params: Mapping[str, Any], run_dir: Path, jobs_ro
 def greedy_rollout(env: ReachEnv, policy: Callable[[np.ndarray], int], seed: int = ROLLOUT_SEED) -> dict[str, Any]:
     """One episode of `policy`: final and closest distance [cm], steps, success, the distance path [cm]."""
     obs, info = env.reset(seed=seed)
+    reset_policy(policy)
     path = [info["distance_m"]]
     done = False
     while not done:
