@@ -353,10 +353,16 @@ class DQNAgent:
 
     def load_training_state(self, state: dict[str, Any]) -> None:
         """Restore `training_state()` output. Raises PolicyError if it is for another setup."""
-        if state["n_actions"] != self.n_actions or _with_defaults(state["config"]) != self.config.to_dict():
+        if state["n_actions"] != self.n_actions:
+            raise PolicyError(f"training state is for {state['n_actions']} actions, this agent has {self.n_actions}; "
+                              "resume with the run's saved config")
+        stored, current = _with_defaults(state["config"]), self.config.to_dict()
+        differ = sorted(k for k in current if k not in RUNTIME_FIELDS and stored.get(k) != current[k])
+        if differ:
             raise PolicyError(
-                "training state is for another agent setup (config or n_actions differ); "
-                "resume with the run's saved config"
+                "training state is for another agent setup: "
+                + ", ".join(f"{k} saved {stored.get(k)!r}, here {current[k]!r}" for k in differ)
+                + "; resume with the run's saved config"
             )
         if (self.replay.n_step, self.replay.gamma) != (self.config.n_step, self.config.gamma):
             raise PolicyError(
@@ -401,6 +407,10 @@ class DQNAgent:
 def _row(obs: Any, i: int) -> Any:
     """Row `i` of a batch of observations (pixel arrays, or dicts of arrays)."""
     return {key: value[i] for key, value in obs.items()} if isinstance(obs, dict) else obs[i]
+
+
+# AgentConfig fields that do not change what is learned: a resumed run may set them anew
+RUNTIME_FIELDS = frozenset({"num_threads"})
 
 
 def _with_defaults(config: dict[str, Any]) -> dict[str, Any]:

@@ -18,16 +18,21 @@ import torch
 from policies.checkpoint import Checkpoint, CheckpointMetadata, checksum, code_version
 from policies.errors import CheckpointError
 
-MUST_MATCH: tuple[str, ...] = ("robot", "action_set", "n_actions", "network", "link_scale", "observation")
+MUST_MATCH: tuple[str, ...] = ("robot", "action_set", "n_actions", "network", "preset", "link_scale",
+                               "observation")
 """Metadata fields that every averaged checkpoint must share: the mean is one policy for one setup."""
 
 AVERAGED_KEY = "averaged_from"  # metadata.extra: [{"env_steps", "checksum"}] of the checkpoints averaged
 PER_CHECKPOINT_EXTRA: tuple[str, ...] = ("best_success", "wall_s", "train_wall_s")
 """metadata.extra keys that describe one checkpoint (its evaluation, the time to it): not true of the mean."""
 
-SAME_RUN_EXTRA: tuple[str, ...] = ("seed", "targets", "reward", "success_threshold_m")
+SAME_RUN_EXTRA: tuple[str, ...] = ("seed", "targets", "reward")
 """metadata.extra keys that checkpoints of one run share (where both have them): another seed's weights do
-not line up with these, and eval/deploy read the threshold."""
+not line up with these."""
+
+THRESHOLD_KEY = "success_threshold_m"
+"""metadata.extra: the success threshold eval/deploy judge by. A threshold curriculum tightens it during a
+run, so checkpoints of one run may differ: the mean keeps the tightest."""
 
 
 def average_checkpoints(checkpoints: Sequence[Checkpoint]) -> Checkpoint:
@@ -35,11 +40,15 @@ def average_checkpoints(checkpoints: Sequence[Checkpoint]) -> Checkpoint:
 
     Its metadata is the first checkpoint's, with `env_steps` the largest of them, this code version,
     extra["averaged_from"] naming each source (env steps, weights checksum) and no PER_CHECKPOINT_EXTRA.
-    Raises CheckpointError for fewer than two checkpoints, the same weights twice, a MUST_MATCH field or
-    SAME_RUN_EXTRA key that differs (another setup or run), or weights of other names, shapes or dtypes.
+    The success threshold is the tightest of theirs (a threshold curriculum tightens it within a run).
+    Raises CheckpointError for fewer than two checkpoints, NaN/inf weights, the same weights twice, a
+    MUST_MATCH field or SAME_RUN_EXTRA key that differs (another setup or run), or weights of other names,
+    shapes or dtypes.
     """
     if len(checkpoints) < 2:
         raise CheckpointError(f"averaging needs at least two checkpoints, got {len(checkpoints)}")
+    for i, c in enumerate(checkpoints, start=1):
+        _check_finite(c, i)
     sums = [checksum(c.weights) for c in checkpoints]
     if len(set(sums)) < len(sums):
         raise CheckpointError("the same weights are named twice; average different checkpoints of one run")
@@ -49,9 +58,21 @@ def average_checkpoints(checkpoints: Sequence[Checkpoint]) -> Checkpoint:
     weights = {name: _mean([c.weights[name] for c in checkpoints]) for name in first.weights}
     sources = [{"env_steps": c.metadata.env_steps, "checksum": s} for c, s in zip(checkpoints, sums, strict=True)]
     extra = {k: v for k, v in first.metadata.extra.items() if k not in PER_CHECKPOINT_EXTRA}
+    thresholds = [c.metadata.extra[THRESHOLD_KEY] for c in checkpoints if THRESHOLD_KEY in c.metadata.extra]
+    if thresholds:
+        extra[THRESHOLD_KEY] = min(thresholds)
     metadata = dataclasses.replace(first.metadata, env_steps=max(c.metadata.env_steps for c in checkpoints),
                                    code_version=code_version(), extra={**extra, AVERAGED_KEY: sources})
     return Checkpoint(weights=weights, metadata=metadata)
+
+
+def _check_finite(checkpoint: Checkpoint, position: int) -> None:
+    """Raise CheckpointError naming the first weight tensor of `checkpoint` with a NaN or inf."""
+    bad = next((k for k, v in checkpoint.weights.items() if v.is_floating_point() and not torch.isfinite(v).all()),
+               None)
+    if bad is not None:
+        raise CheckpointError(f"checkpoint {position} has NaN/inf weights ({bad!r}): it comes from a diverged "
+                              "run; average finite checkpoints (e.g. an earlier latest.pt or best.pt)")
 
 
 def _check_compatible(first: Checkpoint, other: Checkpoint, position: int) -> None:

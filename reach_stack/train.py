@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from hal.arm import ArmConfig
 from hal.sim.arm import SimArm
-from policies.agent import DQNAgent
+from policies.agent import RUNTIME_FIELDS, DQNAgent
 from policies.checkpoint import (
     CheckpointMetadata,
     load_replay,
@@ -137,9 +137,25 @@ def reach_config(config: TrainConfig) -> ReachConfig:
 def resolve_agent_config(config: TrainConfig, overrides: Mapping[str, Any] | None = None) -> AgentConfig:
     """The run's agent settings: its preset with its network and `overrides` (AgentConfig fields) applied.
 
-    Raises PolicyError for an unknown preset, or TypeError for an override AgentConfig lacks.
+    Raises PolicyError for an unknown preset, ReachError for a `network` override (the run's `arch` names
+    it), or TypeError for an override AgentConfig lacks.
     """
-    return dataclasses.replace(get_preset(config.preset), network=config.arch, **dict(overrides or {}))
+    overrides = dict(overrides or {})
+    if "network" in overrides:
+        raise ReachError(f"choose the network with --arch (TrainConfig.arch), not --set network={overrides['network']}")
+    return dataclasses.replace(get_preset(config.preset), network=config.arch, **overrides)
+
+
+def resume_agent_config(stored: Mapping[str, Any], overrides: Mapping[str, Any] | None = None) -> AgentConfig:
+    """A resumed run's agent settings: the stored ones, with `overrides` of runtime fields (torch threads)
+    applied and the others ignored with a logging WARNING naming them (they would change what is learned)."""
+    overrides = dict(overrides or {})
+    runtime = {k: v for k, v in overrides.items() if k in RUNTIME_FIELDS}
+    ignored = {k: v for k, v in overrides.items() if k not in RUNTIME_FIELDS and stored.get(k) != v}
+    if ignored:
+        log.warning("--resume keeps the run's agent settings; ignoring %s (stored: %s)", ignored,
+                    {k: stored.get(k) for k in ignored})
+    return dataclasses.replace(AgentConfig(**stored), **runtime)
 
 
 def make_env(config: TrainConfig, description: RobotDescription | None = None) -> ReachEnv:
@@ -175,16 +191,16 @@ class Trainer:
         self._hal_log = logging.getLogger("hal.arm")
         self._hal_log_level = self._hal_log.level
         self._hal_log.setLevel(logging.ERROR)
+        if not resume:  # a bad setting is refused before the run folder exists
+            agent_config = resolve_agent_config(config, agent_overrides)
         self.run = RunFolder.create(out, resume)
         if resume:
             stored = self.run.read_config()
             _warn_ignored_on_resume(config, stored["train"])
             config = TrainConfig(**{**stored["train"], "steps": config.steps})
-            agent_config = AgentConfig(**stored["agent"])
+            agent_config = resume_agent_config(stored["agent"], agent_overrides)
             if stored["train"].get("steps") != config.steps:  # extended (or shortened): a later resume keeps it
                 self.run.write_config({**stored, "train": {**stored["train"], "steps": config.steps}})
-        else:
-            agent_config = resolve_agent_config(config, agent_overrides)
         self.config, self.agent_config, self.progress = config, agent_config, progress
         self.description = robot_description(config)
         self.env = make_env(config, self.description)
@@ -229,6 +245,9 @@ class Trainer:
     def _restore(self) -> None:
         if not self.run.training_state.is_file():
             log.warning("no training state in %s yet: starting from step 0", self.run.path)
+            # rows logged before a crash that came before the first save would precede the new ones
+            self.metrics.truncate_after(0)
+            self.evals.truncate_after(0)
             return
         replay = self._saved_replay()
         self._state_replay = None if replay is None else replay.name

@@ -175,3 +175,19 @@ def test_deploy_missing_policy_file_is_refused(tmp_path, capsys, no_backend):
     assert _deploy(tmp_path / "nothing.pt", tmp_path) == 1
     assert "no checkpoint file" in capsys.readouterr().err
 
+
+
+def test_eval_reports_the_success_threshold_the_policy_was_trained_to(tiny_run, tmp_path, capsys):
+    import dataclasses
+
+    from policies.checkpoint import load_checkpoint, save_checkpoint
+
+    run_dir, _, _ = tiny_run
+    ckpt = load_checkpoint(run_dir / "checkpoints" / "best.pt")
+    precise = save_checkpoint(tmp_path / "precise.pt", ckpt.weights, dataclasses.replace(
+        ckpt.metadata, extra={**ckpt.metadata.extra, "success_threshold_m": 0.0055}))
+    assert _eval(precise, tmp_path, "--record", "0") == 0
+    assert json.loads(capsys.readouterr().out)["success_threshold_cm"] == 0.55
+    assert main(["eval", "--policy", str(precise), "--targets", "fixed", "--episodes", "1", "--record", "0",
+                 "--out", str(tmp_path)]) == 0
+    assert "(final distance < 0.55 cm, the policy's own threshold)" in capsys.readouterr().out

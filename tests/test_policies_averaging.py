@@ -43,11 +43,23 @@ def test_the_average_holds_the_mean_weights_and_names_its_sources():
                                                  ({"action_set": "paper"}, "action_set"),
                                                  ({"link_scale": 1.05}, "link_scale"),
                                                  ({"extra": {**META.extra, "seed": 1}}, "seed: 0 against 1"),
-                                                 ({"extra": {**META.extra, "success_threshold_m": 0.01}},
-                                                  "success_threshold_m")])
+                                                 ({"preset": "paper"}, "preset: 'fast' against 'paper'")])
 def test_checkpoints_of_another_setup_or_run_are_refused_naming_what_differs(changes, named):
     with pytest.raises(CheckpointError, match=named):
         average_checkpoints([_checkpoint(0), _checkpoint(1, **changes)])
+
+
+def test_checkpoints_of_one_threshold_curriculum_average_to_its_tightest_threshold():
+    tighter = _checkpoint(1, extra={**META.extra, "success_threshold_m": 0.0055})
+    mean = average_checkpoints([_checkpoint(0), tighter])
+    assert mean.metadata.extra["success_threshold_m"] == 0.0055
+
+
+def test_a_checkpoint_with_nan_weights_is_refused_naming_the_tensor():
+    diverged = _checkpoint(1)
+    diverged.weights["out.bias"][0] = float("nan")
+    with pytest.raises(CheckpointError, match=r"checkpoint 2 has NaN/inf weights \('out.bias'\)"):
+        average_checkpoints([_checkpoint(0), diverged])
 
 
 def test_the_same_weights_twice_are_refused():

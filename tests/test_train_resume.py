@@ -378,3 +378,72 @@ def test_unknown_names_are_refused_listing_the_valid_ones(tmp_path, capsys, opti
     err = capsys.readouterr().err
     assert value in err and all(name in err for name in listed), err
     assert not out.exists()  # refused before the run folder was made
+
+
+def test_a_resume_applies_new_torch_threads_and_names_the_agent_settings_it_ignores(tiny_training, tmp_path,
+                                                                                 caplog):
+    import logging
+
+    out = tmp_path / "run"
+    tiny_training.train(out, steps=100)
+    with caplog.at_level(logging.WARNING, logger="reach_stack.train"):
+        trainer = Trainer(tiny_training.config(steps=200), out, resume=True, progress=False,
+                          agent_overrides={"num_threads": 2, "lr": 1e-3})
+    try:
+        assert trainer.agent_config.num_threads == 2  # does not change what is learned: applied
+        assert trainer.agent_config.lr == 2.5e-4  # would: the stored one is kept ...
+        assert "ignoring {'lr': 0.001}" in caplog.text and "'lr': 0.00025" in caplog.text  # ... and said so
+        assert trainer.run_training().env_steps == 200
+    finally:
+        trainer.close()
+
+
+def test_a_training_state_of_another_setup_names_the_fields_that_differ(tiny_training, tmp_path):
+    import dataclasses
+
+    from policies.agent import DQNAgent
+    from policies.checkpoint import load_training_state
+    from policies.errors import PolicyError
+
+    out = tmp_path / "run"
+    tiny_training.train(out, steps=100)
+    trainer = Trainer(tiny_training.config(steps=100), out, resume=True, progress=False)
+    try:
+        other = DQNAgent(dataclasses.replace(trainer.agent_config, gamma=0.5, batch_size=16), trainer.agent.n_actions,
+                         aux_dim=trainer.agent.aux_dim)
+        with pytest.raises(PolicyError, match=r"batch_size saved 8, here 16, gamma saved 0.9, here 0.5"):
+            load_training_state(out / "state" / "training.pt", other)
+    finally:
+        trainer.close()
+
+
+def test_a_bad_agent_setting_is_refused_before_the_run_folder_is_made(tiny_training, tmp_path):
+    from policies.errors import ConfigError
+
+    out = tmp_path / "run"
+    with pytest.raises(ConfigError, match="lr"):
+        Trainer(tiny_training.config(), out, agent_overrides={**tiny_training.agent, "lr": 0.0}, progress=False)
+    assert not out.exists()
+    with pytest.raises(ReachError, match="--arch"):
+        Trainer(tiny_training.config(), out, agent_overrides={"network": "drl2"}, progress=False)
+    assert not out.exists()
+    assert tiny_training.train(out, steps=50)[0].env_steps == 50  # the same folder is then free for the run
+
+
+def test_a_crash_before_the_first_save_leaves_no_old_rows_after_the_resume(tiny_training, tmp_path):
+    out = tmp_path / "run"
+    config = tiny_training.config(checkpoint_every_steps=1000, eval_every_steps=50)
+    trainer = Trainer(config, out, agent_overrides=tiny_training.agent, progress=False)
+    _fail_env_step_at(trainer, 121, _Killed())
+    with pytest.raises(_Killed):
+        trainer.run_training()
+    trainer.close()
+    assert _steps(out / "eval.csv") == [50, 100] and not (out / "state" / "training.pt").exists()
+    resumed = Trainer(tiny_training.config(steps=150, checkpoint_every_steps=1000, eval_every_steps=50), out,
+                      resume=True, progress=False)
+    try:
+        resumed.run_training()
+    finally:
+        resumed.close()
+    assert _steps(out / "eval.csv") == [50, 100, 150]  # from step 0 again, not 50, 100, 50, 100, 150
+    assert _steps(out / "metrics.csv") == [50, 100, 150]

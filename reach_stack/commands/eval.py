@@ -43,7 +43,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         env.close()
     summary = {"policy": args.policy, "robot": args.robot, "targets": args.targets, "seed": args.seed,
-               "link_scale": scale, "epsilon": args.epsilon, "revisit_guard": args.revisit_guard,
+               "link_scale": scale, "success_threshold_cm": round(env.config.success_threshold_m * 100, 4),
+               "epsilon": args.epsilon, "revisit_guard": args.revisit_guard,
                **({"revised_actions": guard.revised_total} if guard else {}), **result.summary()}
     out = Path(args.out)
     if result.videos:
@@ -56,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
         policy_kind = ("greedy" if args.epsilon == 0 else f"epsilon {args.epsilon:g}") + (
             f", revisit guard ({guard.revised_total} actions revised)" if guard else "")
         print(f"{args.episodes} episodes, {args.robot}, {args.targets} targets, seed {args.seed}, {policy_kind}:")
-        print(f"  success rate {summary['success_rate']:.1%} (final distance < 2 cm)")
+        print(f"  success rate {summary['success_rate']:.1%} (final distance < {summary['success_threshold_cm']:g} cm, "
+              "the policy's own threshold)")
         print(f"  final distance: mean {summary['final_distance_cm_mean']:.2f} cm, median "
               f"{summary['final_distance_cm_median']:.2f} cm, p90 {summary['final_distance_cm_p90']:.2f} cm")
         if "video" in summary:
