@@ -82,23 +82,24 @@ def greedy_policy(checkpoint: Checkpoint, threads: int | None = None) -> Callabl
     return policy
 
 
-def revisit_guarded(policy: Callable[[Any], int], env: ReachEnv) -> RevisitGuard:
-    """`policy` (from `greedy_policy`) behind a `policies.revisit.RevisitGuard`: in a state of the
-    episode it has already left, it takes the best action not yet taken from there.
+def revisit_guarded(q_values: Callable[[Any], np.ndarray], env: ReachEnv) -> RevisitGuard:
+    """A greedy policy on `q_values(obs)` (e.g. `greedy_policy(...).q_values`) behind a
+    `policies.revisit.RevisitGuard`: in a state of the episode it has already left, it takes the best
+    action not yet taken from there.
 
     States are the policy joints' angles, binned at half the smallest action step, for a joint-input
     policy; the newest camera frame otherwise (exact: simulation only). The caller resets it at each
     episode start (`evaluate` and `deploy.run_episode` do).
     """
     if not env.config.joint_input:
-        return RevisitGuard(policy.q_values, frame_key)  # type: ignore[attr-defined]
+        return RevisitGuard(q_values, frame_key)
     joints = list(env.description.policy_joints)
     span = env.description.upper[joints] - env.description.lower[joints]
     steps = np.abs(env.action_set.deltas_rad)
     smallest = np.min(np.where(steps > 0, steps, np.inf), axis=0)
     # observed joints span [-1, 1] over [lower, upper]: one step is 2 * step / span, half of it step / span
     resolution = np.where(np.isfinite(smallest), smallest / span, 1.0)
-    return RevisitGuard(policy.q_values, joint_key(resolution))  # type: ignore[attr-defined]
+    return RevisitGuard(q_values, joint_key(resolution))
 
 
 def reset_policy(policy: Callable[[Any], int]) -> None:

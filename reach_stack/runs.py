@@ -124,6 +124,21 @@ class CsvLog:
         if not path.exists():
             with path.open("w", newline="") as f:
                 csv.writer(f).writerow(fields)
+        elif self._header() != fields:
+            # a run of an older version resumed: rewrite its rows under today's header (new columns empty),
+            # so that appended rows line up with the header
+            self._rewrite(self.rows())
+
+    def _header(self) -> list[str]:
+        with self.path.open(newline="") as f:
+            return next(csv.reader(f), [])
+
+    def _rewrite(self, rows: list[dict[str, str]]) -> None:
+        text = io.StringIO(newline="")
+        writer = csv.DictWriter(text, self.fields, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+        atomic_write_text(self.path, text.getvalue())
 
     def append(self, row: Mapping[str, Any]) -> None:
         """Add one row (missing fields empty) and flush it to disk."""
@@ -137,9 +152,4 @@ class CsvLog:
 
     def truncate_after(self, step: int) -> None:
         """Keep only rows with `step` <= step (after a resume from an older checkpoint)."""
-        kept = [r for r in self.rows() if int(float(r["step"])) <= step]
-        text = io.StringIO(newline="")
-        writer = csv.DictWriter(text, self.fields, extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows(kept)
-        atomic_write_text(self.path, text.getvalue())
+        self._rewrite([r for r in self.rows() if int(float(r["step"])) <= step])

@@ -40,6 +40,7 @@ from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.errors import ReachError
 from reach_stack.evaluate import EvalResult, evaluate
 from reach_stack.plots import plot_reward_curve
+from reach_stack.policy_files import revisit_guarded
 from reach_stack.runs import LEGACY_REPLAY, CsvLog, RunFolder, replay_name
 from robots.catalogue import get_robot
 from robots.description import RobotDescription, scaled
@@ -50,9 +51,13 @@ EPOCH_FIELDS = ["step", "epoch", "episodes", "avg_reward_per_step", "avg_episode
                 "final_distance_cm", "epsilon", "loss", "q_mean", "updates", "wall_s", "steps_per_s", "aux_loss"]
 EVAL_FIELDS = ["step", "wall_s", "train_wall_s", "success_rate", "final_distance_cm_mean",
                "final_distance_cm_median", "final_distance_cm_p90", "mean_return", "mean_episode_length",
-               "success_threshold_cm", "online_success_rate", "online_final_distance_cm_mean"]
+               "success_threshold_cm", "online_success_rate", "online_final_distance_cm_mean",
+               "guarded_success_rate", "guarded_final_distance_cm_mean"]
 """eval.csv columns. With `ema_decay` the policy evaluated is the weight average; the online network is
-evaluated on the same episodes too (the online_ columns; empty without ema_decay)."""
+evaluated on the same episodes too (the online_ columns; empty without ema_decay). The guarded_ columns:
+the same policy behind the revisit guard (policies/revisit.py), as `reach-stack eval` and `deploy` run it."""
+GOAL_POLICIES = ("greedy", "guarded")
+"""Which evaluation `stop_at_success` judges: the plain greedy policy, or the same behind the revisit guard."""
 CURRICULUM_PROMOTE = 0.8  # an epoch with this training success rate tightens the threshold ...
 CURRICULUM_FACTOR = 0.8  # ... by this factor, down to TrainConfig.success_threshold_final_m
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never share seeds with training episodes
@@ -89,6 +94,7 @@ class TrainConfig:
     eval_episodes: int = 20
     checkpoint_every_steps: int = 2_500
     stop_at_success: float | None = None
+    goal_policy: str = "greedy"  # the evaluation stop_at_success judges (GOAL_POLICIES)
     save_replay: bool = True
 
     def __post_init__(self) -> None:
@@ -100,6 +106,8 @@ class TrainConfig:
             raise ReachError(f"link scale must be positive, got {self.link_scale}")
         if self.stop_at_success is not None and not 0 < self.stop_at_success <= 1:
             raise ReachError(f"stop_at_success is a success rate in (0, 1], got {self.stop_at_success}")
+        if self.goal_policy not in GOAL_POLICIES:
+            raise ReachError(f"goal_policy must be one of {', '.join(GOAL_POLICIES)}, got {self.goal_policy!r}")
         final = self.success_threshold_final_m
         if final is not None and not 0 < final <= self.success_threshold_m:
             raise ReachError(f"the curriculum's final success threshold must be in (0, {self.success_threshold_m}] m, "
@@ -355,8 +363,9 @@ class Trainer:
                     eval_time += time.perf_counter() - t0
                     bar.write(f"step {step}: eval success {last_eval['success_rate']:.0%}, final distance "
                               f"{last_eval['final_distance_cm_mean']:.1f} cm (median "
-                              f"{last_eval['final_distance_cm_median']:.1f})")
-                    if self._meets_goal(last_eval["success_rate"]):
+                              f"{last_eval['final_distance_cm_median']:.1f}); behind the revisit guard "
+                              f"{last_eval['guarded_success_rate']:.0%}")
+                    if self._meets_goal(last_eval):
                         reached_at = step
                         break
                 if step % cfg.checkpoint_every_steps == 0:
@@ -387,11 +396,14 @@ class Trainer:
         return TrainResult(self.run.path, agent.env_steps, wall, train_wall, last_eval,
                            self.best_success, reached_at, interrupted)
 
-    def _meets_goal(self, success_rate: float) -> bool:
-        """Whether an evaluation's success rate meets `stop_at_success` (a curriculum stops at its end only)."""
+    def _meets_goal(self, summary: Mapping[str, Any]) -> bool:
+        """Whether an evaluation's success rate (of `goal_policy`) meets `stop_at_success` (a curriculum
+        stops at its end only)."""
         goal, final = self.config.stop_at_success, self.config.success_threshold_final_m
         at_final = final is None or self.threshold_m <= final
-        return goal is not None and at_final and success_rate >= goal
+        key = "guarded_success_rate" if self.config.goal_policy == "guarded" else "success_rate"
+        success = summary.get(key)
+        return goal is not None and at_final and success is not None and success >= goal
 
     def _goal_met_when_saved(self) -> dict[str, Any]:
         """The restored run's last evaluation when it was made at the saved step and met the goal, else {}.
@@ -408,18 +420,28 @@ class Trainer:
         summary: dict[str, Any] = {key: float(value) if value else None for key, value in last.items()
                                    if key not in ("step", "wall_s", "train_wall_s")}
         summary["episodes"] = self.config.eval_episodes
-        return summary if self._meets_goal(summary["success_rate"]) else {}
+        return summary if self._meets_goal(summary) else {}
 
     def _evaluate(self, step: int, wall_s: float, train_wall_s: float) -> dict[str, Any]:
         result = evaluate(self.greedy_policy, self.eval_env, self.config.eval_episodes,
                           seed=self.config.seed + EVAL_SEED_OFFSET)
-        summary = {**result.summary(), "success_threshold_cm": round(100 * self.threshold_m, 3)}
+        summary = {**result.summary(), "success_threshold_cm": round(100 * self.threshold_m, 3),
+                   **self._guarded_eval()}
         self.evals.append({"step": step, "wall_s": round(wall_s, 2), "train_wall_s": round(train_wall_s, 2),
                            **summary, **self._online_eval()})
         if summary["success_rate"] > self.best_success:
             self.best_success = summary["success_rate"]
             save_checkpoint(self.run.best_checkpoint, self.agent.policy_net.state_dict(), self._metadata())
         return summary
+
+    def _guarded_eval(self) -> dict[str, float]:
+        """The policy behind the revisit guard on the same evaluation episodes: success and mean final
+        distance [cm] (what `reach-stack eval` reports by default)."""
+        guard = revisit_guarded(lambda obs: self.agent.q_values(obs, self.agent.policy_net)[0], self.eval_env)
+        guarded = evaluate(guard, self.eval_env, self.config.eval_episodes,
+                           seed=self.config.seed + EVAL_SEED_OFFSET).summary()
+        return {"guarded_success_rate": guarded["success_rate"],
+                "guarded_final_distance_cm_mean": guarded["final_distance_cm_mean"]}
 
     def _online_eval(self) -> dict[str, float]:
         """With a weight-averaged policy: the online network's success and mean final distance [cm] on the

@@ -43,6 +43,9 @@ def test_metrics_csv_has_one_row_per_epoch_and_eval_csv_one_per_evaluation(tiny_
     evals = _rows(run_dir / "eval.csv")
     assert [int(r["step"]) for r in evals] == [150, 300]
     assert all(0.0 <= float(r["success_rate"]) <= 1.0 for r in evals)
+    # the same policy behind the revisit guard, on the same episodes
+    assert all(0.0 <= float(r["guarded_success_rate"]) <= 1.0 for r in evals)
+    assert all(float(r["guarded_final_distance_cm_mean"]) >= 0.0 for r in evals)
 
 
 def test_latest_and_best_checkpoints_load_with_the_run_metadata(tiny_run):
@@ -140,3 +143,34 @@ def test_a_weight_averaged_policy_is_saved_and_evaluated_beside_the_online_netwo
     with (tiny_run[0] / "metrics.csv").open(newline="") as f, (out / "metrics.csv").open(newline="") as g:
         plain, averaged = list(csv.DictReader(f)), list(csv.DictReader(g))
     assert [r["loss"] for r in averaged] == [r["loss"] for r in plain]
+
+
+@pytest.mark.parametrize(("goal_policy", "met"), [("greedy", False), ("guarded", True)])
+def test_the_success_goal_is_judged_on_the_chosen_policys_evaluation(tiny_training, tmp_path, goal_policy, met):
+    from reach_stack.train import Trainer
+
+    config = tiny_training.config(stop_at_success=0.9, goal_policy=goal_policy)
+    trainer = Trainer(config, tmp_path / "run", agent_overrides=tiny_training.agent, progress=False)
+    try:
+        assert trainer._meets_goal({"success_rate": 0.5, "guarded_success_rate": 0.95}) is met
+        assert trainer._meets_goal({"success_rate": 0.95, "guarded_success_rate": 0.5}) is not met
+    finally:
+        trainer.close()
+
+
+def test_an_unknown_goal_policy_is_refused_naming_the_valid_ones(tiny_training):
+    from reach_stack.errors import ReachError
+
+    with pytest.raises(ReachError, match="greedy, guarded"):
+        tiny_training.config(goal_policy="lucky")
+
+
+def test_a_csv_of_an_older_run_gets_todays_header_so_new_rows_line_up(tmp_path):
+    from reach_stack.runs import CsvLog
+
+    path = tmp_path / "eval.csv"
+    path.write_text("step,success_rate\n100,0.5\n")
+    log = CsvLog(path, ["step", "success_rate", "guarded_success_rate"])
+    log.append({"step": 200, "success_rate": 0.6, "guarded_success_rate": 0.9})
+    assert log.rows() == [{"step": "100", "success_rate": "0.5", "guarded_success_rate": ""},
+                          {"step": "200", "success_rate": "0.6", "guarded_success_rate": "0.9"}]

@@ -38,8 +38,8 @@ def run(args: argparse.Namespace) -> int:
             config = TrainConfig(robot=args.robot, targets=task["targets"], steps=args.steps or task["steps"],
                                  seed=seed, preset=args.preset, eval_every_steps=task["eval_every"],
                                  eval_episodes=task["eval_episodes"], checkpoint_every_steps=10_000,
-                                 stop_at_success=task["goal"], success_bonus=args.success_bonus,
-                                 joint_input=args.joint_input)
+                                 stop_at_success=task["goal"], goal_policy=args.goal_policy,
+                                 success_bonus=args.success_bonus, joint_input=args.joint_input)
             trainer = Trainer(config, out, agent_overrides=overrides, progress=not args.json)
             try:
                 result = trainer.run_training()
@@ -51,10 +51,11 @@ def run(args: argparse.Namespace) -> int:
             "wall_s_incl_eval": round(result.wall_s, 1),
             "steps_per_s": round(result.env_steps / max(result.train_wall_s, 1e-9), 1),
             "last_eval_success": result.last_eval.get("success_rate"),
+            "last_eval_guarded_success": result.last_eval.get("guarded_success_rate"),
             "run_dir": str(result.run_dir) if args.out else None,
         })
     summary = {"task": args.task, "robot": args.robot, "preset": args.preset, "goal": task["goal"],
-               "runs": results}
+               "goal_policy": args.goal_policy, "runs": results}
     if args.json:
         print(json.dumps(summary))
     else:
@@ -87,6 +88,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--success-bonus", type=float, default=0.0)
     parser.add_argument("--joint-input", action="store_true",
                         help="the policy also reads its joint angles (the shipped policies' recipe)")
+    parser.add_argument("--goal-policy", choices=["greedy", "guarded"], default="greedy",
+                        help="the evaluation the goal is judged on: the plain greedy policy (default) or the same "
+                             "behind the revisit guard, as `reach-stack eval` runs it (both are in eval.csv)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="agent overrides")
     parser.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: the preset's)")
     parser.add_argument("--out", default=None, help="keep the run folders here (default: temporary, removed)")

@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     reports = []
     try:
         env = deploy_env(arm, scene, checkpoint.metadata, mode or "fixed")
-        guard = revisit_guarded(policy, env) if args.revisit_guard and args.fallback != "ik" else None
+        guard = revisit_guarded(policy.q_values, env) if args.revisit_guard and args.fallback != "ik" else None
         supervisor = make_supervisor(env, policy.q_values) if args.fallback == "ik" else None
         if args.cut_camera_after is not None:
             arm.camera = CameraCut(arm.camera, args.cut_camera_after)

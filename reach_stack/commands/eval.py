@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
                    config=policy_env_config(meta, args.targets))
     try:
         greedy = greedy_policy(checkpoint)
-        guard = revisit_guarded(greedy, env) if args.revisit_guard else None
+        guard = revisit_guarded(greedy.q_values, env) if args.revisit_guard else None
         policy = epsilon_policy(guard or greedy, meta.n_actions, args.epsilon, seed=args.seed)
         result = evaluate(policy, env, args.episodes, seed=args.seed,
                           record_episodes=min(args.record, args.episodes))

@@ -21,7 +21,8 @@ def run(args: argparse.Namespace) -> int:
                          action_set=args.action_set, reward=args.reward, steps=steps, seed=args.seed,
                          link_scale=args.link_scale, eval_every_steps=args.eval_every,
                          eval_episodes=args.eval_episodes, checkpoint_every_steps=args.checkpoint_every,
-                         stop_at_success=args.stop_at_success, success_bonus=args.success_bonus,
+                         stop_at_success=args.stop_at_success, goal_policy=args.goal_policy,
+                         success_bonus=args.success_bonus,
                          success_threshold_m=args.success_threshold_cm / 100, joint_input=args.joint_input,
                          success_threshold_final_m=None if args.threshold_curriculum_cm is None
                          else args.threshold_curriculum_cm / 100)
@@ -126,6 +127,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--checkpoint-every", type=positive_int, default=2500, help="env steps between saves")
     parser.add_argument("--stop-at-success", type=fraction, default=None,
                         help="stop once greedy evaluation success reaches this fraction (e.g. 1.0)")
+    parser.add_argument("--goal-policy", choices=["greedy", "guarded"], default="greedy",
+                        help="--stop-at-success judges the plain greedy policy (default) or the same behind the "
+                             "revisit guard, as eval and deploy run it (eval.csv has both)")
     parser.add_argument("--success-bonus", type=float, default=0.0, help="reward added on success (default 0)")
     parser.add_argument("--success-threshold-cm", type=positive_float, default=2.0,
                         help="an episode succeeds (and ends) within this distance [cm] (default 2)")
