@@ -120,13 +120,19 @@ class _SilenceMotorAt:
         self.policy, self.arm_of, self.joint, self.step, self.calls = policy, arm_of, joint, step, 0
 
     def __call__(self, obs):
+        self._tick()
+        return self.policy(obs)
+
+    def q_values(self, obs):
+        """Counted too: the revisit guard (deploy's default) and the supervisor pick from the Q-values."""
+        self._tick()
+        return self.policy.q_values(obs)
+
+    def _tick(self) -> None:
         self.calls += 1
         if self.calls == self.step:
             mock = self.arm_of().mock
             mock.bus.set_silent(mock.joint_map.motor_ids[self.joint])
-        return self.policy(obs)
-
-    q_values = property(lambda self: self.policy.q_values)
 
 
 def test_a_silent_motor_mid_episode_stops_the_arm_and_ends_the_episode_as_a_fault(reaching_run):
