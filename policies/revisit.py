@@ -8,7 +8,7 @@ it has left before, it takes the best-valued action not yet tried from it (the g
 were tried). A state it sees for the first time gets the greedy action, so a policy that never
 loops is unchanged.
 
-What counts as "the same state" is the caller's `key(obs)`: see `joint_key` and `frame_key`.
+What counts as "the same state" is the caller's `key(obs)`: see `JointKey` and `frame_key`.
 Call `reset()` at the start of every episode; the memory is per episode.
 """
 
@@ -41,11 +41,31 @@ class RevisitGuard:
         self.q_values, self.key, self.memory = q_values, key, memory
         self._tried: OrderedDict[Hashable, set[int]] = OrderedDict()
         self.revised = self.revised_total = 0
+        # the last choice: (its state's tried set, the action, whether it was new there, whether revised)
+        self._last: tuple[set[int], int, bool, bool] | None = None
 
     def reset(self) -> None:
         """Forget every state: a new episode (another target) starts."""
         self._tried.clear()
         self.revised = 0
+        self._last = None
+        key_reset = getattr(self.key, "reset", None)
+        if key_reset is not None:
+            key_reset()
+
+    def taken_instead(self, action: int) -> None:
+        """The action last chosen was replaced (e.g. by epsilon exploration): record `action` as the one
+        taken from that state, so that a later visit may still take the chosen one."""
+        if self._last is None:
+            return
+        tried, chosen, was_new, was_revised = self._last
+        if was_new:
+            tried.discard(chosen)
+        tried.add(int(action))
+        if was_revised:
+            self.revised -= 1
+            self.revised_total -= 1
+        self._last = None
 
     def __call__(self, obs: Any) -> int:
         q = np.asarray(self.q_values(obs), dtype=np.float64)
@@ -58,6 +78,7 @@ class RevisitGuard:
         if action != greedy:
             self.revised += 1
             self.revised_total += 1
+        self._last = (tried, action, action not in tried, action != greedy)
         tried.add(action)
         return action
 
@@ -70,23 +91,35 @@ class RevisitGuard:
         return tried
 
 
-def joint_key(resolution: np.ndarray) -> KeyFn:
-    """A state key from a joint-input observation's `"joints"`, binned at `resolution` (per joint, in
-    the observation's units).
+class JointKey:
+    """A state key from a joint-input observation's `"joints"`: the pose in action steps from the episode's
+    first observation, rounded, `(k1, k2, ...)`.
 
-    Pick a resolution below the smallest action step: poses one step apart then never share a key,
-    and measurement noise (a real or mock arm settles within ~1 mrad) at most splits one pose into
-    two keys, which only makes the guard act later. Raises ConfigError for a non-positive resolution.
+    Discrete joint-step actions move the commanded pose on a lattice of `step` (per joint, in the
+    observation's units) around the start pose, so every visited pose is a whole number of steps from it.
+    Rounding there tolerates measurement noise of up to half a step (a real or mock arm settles within
+    ~1 mrad, a 1-degree step is 17 mrad) while poses one step apart never share a key. A pose held at a
+    joint limit rounds to the lattice pose nearest it, so repeating a clamped action is a revisit too.
+    `reset()` forgets the start pose (RevisitGuard.reset calls it). Raises ConfigError for a
+    non-positive step.
     """
-    resolution = np.asarray(resolution, dtype=np.float64)
-    if resolution.size == 0 or not np.all(np.isfinite(resolution)) or np.any(resolution <= 0):
-        raise ConfigError(f"joint key resolution must be positive per joint, got {resolution.tolist()}")
 
-    def key(obs: Any) -> Hashable:
+    def __init__(self, step: np.ndarray) -> None:
+        step = np.asarray(step, dtype=np.float64)
+        if step.size == 0 or not np.all(np.isfinite(step)) or np.any(step <= 0):
+            raise ConfigError(f"joint key step must be positive per joint, got {step.tolist()}")
+        self.step = step
+        self._origin: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """A new episode: the next observation is the new start pose."""
+        self._origin = None
+
+    def __call__(self, obs: Any) -> Hashable:
         joints = np.asarray(obs["joints"], dtype=np.float64)
-        return tuple(np.floor(joints / resolution).astype(np.int64).tolist())
-
-    return key
+        if self._origin is None:
+            self._origin = joints.copy()
+        return tuple(np.round((joints - self._origin) / self.step).astype(np.int64).tolist())
 
 
 def frame_key(obs: Any) -> Hashable:

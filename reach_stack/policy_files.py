@@ -12,7 +12,7 @@ import torch
 from policies.checkpoint import Checkpoint, CheckpointMetadata, load_checkpoint
 from policies.errors import NonFiniteError
 from policies.observation import split_observation
-from policies.revisit import RevisitGuard, frame_key, joint_key
+from policies.revisit import JointKey, RevisitGuard, frame_key
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.errors import ReachError
 
@@ -87,19 +87,23 @@ def revisit_guarded(q_values: Callable[[Any], np.ndarray], env: ReachEnv) -> Rev
     `policies.revisit.RevisitGuard`: in a state of the episode it has already left, it takes the best
     action not yet taken from there.
 
-    States are the policy joints' angles, binned at half the smallest action step, for a joint-input
-    policy; the newest camera frame otherwise (exact: simulation only). The caller resets it at each
-    episode start (`evaluate` and `deploy.run_episode` do).
+    States are the policy joints' poses in smallest action steps from the episode's start (`JointKey`)
+    for a joint-input policy; the newest camera frame otherwise (exact: simulation only). The caller
+    resets it at each episode start (`evaluate` and `deploy.run_episode` do).
     """
     if not env.config.joint_input:
         return RevisitGuard(q_values, frame_key)
+    return RevisitGuard(q_values, JointKey(observed_joint_step(env)))
+
+
+def observed_joint_step(env: ReachEnv) -> np.ndarray:
+    """The smallest action step of each policy joint in the units of the observed joints (which span
+    [-1, 1] over [lower, upper]: a step of d rad is 2 d / (upper - lower))."""
     joints = list(env.description.policy_joints)
     span = env.description.upper[joints] - env.description.lower[joints]
     steps = np.abs(env.action_set.deltas_rad)
     smallest = np.min(np.where(steps > 0, steps, np.inf), axis=0)
-    # observed joints span [-1, 1] over [lower, upper]: one step is 2 * step / span, half of it step / span
-    resolution = np.where(np.isfinite(smallest), smallest / span, 1.0)
-    return RevisitGuard(q_values, joint_key(resolution))
+    return np.where(np.isfinite(smallest), 2.0 * smallest / span, 1.0)
 
 
 def reset_policy(policy: Callable[[Any], int]) -> None:
@@ -126,7 +130,13 @@ def epsilon_policy(policy: Callable[[np.ndarray], int], n_actions: int, epsilon:
 
     def exploring(obs: np.ndarray) -> int:
         action = policy(obs)  # always evaluated: a NaN network still stops the episode
-        return int(rng.integers(n_actions)) if rng.random() < epsilon else action
+        if rng.random() >= epsilon:
+            return action
+        random_action = int(rng.integers(n_actions))
+        taken_instead = getattr(policy, "taken_instead", None)  # a RevisitGuard records what was done
+        if taken_instead is not None:
+            taken_instead(random_action)
+        return random_action
 
     exploring.reset = lambda: reset_policy(policy)  # type: ignore[attr-defined]
     return exploring

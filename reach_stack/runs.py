@@ -124,7 +124,11 @@ class CsvLog:
         if not path.exists():
             with path.open("w", newline="") as f:
                 csv.writer(f).writerow(fields)
-        elif self._header() != fields:
+        elif (header := self._header()) != fields:
+            if not set(header) <= set(fields):
+                raise ReachError(f"{path} has columns this version does not write "
+                                 f"({', '.join(sorted(set(header) - set(fields)))}): resume it with the version "
+                                 "that made it, or start a new run")
             # a run of an older version resumed: rewrite its rows under today's header (new columns empty),
             # so that appended rows line up with the header
             self._rewrite(self.rows())

@@ -207,8 +207,6 @@ class Trainer:
             _warn_ignored_on_resume(config, stored["train"])
             config = TrainConfig(**{**stored["train"], "steps": config.steps})
             agent_config = resume_agent_config(stored["agent"], agent_overrides)
-            if stored["train"].get("steps") != config.steps:  # extended (or shortened): a later resume keeps it
-                self.run.write_config({**stored, "train": {**stored["train"], "steps": config.steps}})
         self.config, self.agent_config, self.progress = config, agent_config, progress
         self.description = robot_description(config)
         self.env = make_env(config, self.description)
@@ -225,6 +223,7 @@ class Trainer:
         self._state_replay: str | None = None  # the replay file the training state on disk names
         if resume:
             self._restore()
+            self._store_new_total(stored)
         else:
             self.run.write_config({"train": asdict(config), "agent": agent_config.to_dict(),
                                    "env": asdict(self.env.config),
@@ -273,6 +272,16 @@ class Trainer:
         self.evals.truncate_after(self.agent.env_steps)
         # transitions of the episode cut by the interruption must not be stitched to the new one
         self.agent.replay.end_episode(0)
+
+    def _store_new_total(self, stored: dict[str, Any]) -> None:
+        """After a successful restore: a changed --steps total is stored for later resumes. Raises ReachError
+        for a total below the steps already done."""
+        done = self.agent.env_steps
+        if self.config.steps < done:
+            raise ReachError(f"the run in {self.run.path} has {done} env steps already: --steps must be at least "
+                             f"{done} (its stored total is {stored['train'].get('steps')})")
+        if stored["train"].get("steps") != self.config.steps:
+            self.run.write_config({**stored, "train": {**stored["train"], "steps": self.config.steps}})
 
     def _saved_replay(self) -> Path | None:
         """The replay file saved with the training state (None: saved without one, or it is gone)."""
@@ -401,9 +410,13 @@ class Trainer:
         stops at its end only)."""
         goal, final = self.config.stop_at_success, self.config.success_threshold_final_m
         at_final = final is None or self.threshold_m <= final
-        key = "guarded_success_rate" if self.config.goal_policy == "guarded" else "success_rate"
-        success = summary.get(key)
+        success = summary.get(self._goal_key)
         return goal is not None and at_final and success is not None and success >= goal
+
+    @property
+    def _goal_key(self) -> str:
+        """The evaluation column `goal_policy` names: what the goal and best.pt are judged on."""
+        return "guarded_success_rate" if self.config.goal_policy == "guarded" else "success_rate"
 
     def _goal_met_when_saved(self) -> dict[str, Any]:
         """The restored run's last evaluation when it was made at the saved step and met the goal, else {}.
@@ -429,8 +442,9 @@ class Trainer:
                    **self._guarded_eval()}
         self.evals.append({"step": step, "wall_s": round(wall_s, 2), "train_wall_s": round(train_wall_s, 2),
                            **summary, **self._online_eval()})
-        if summary["success_rate"] > self.best_success:
-            self.best_success = summary["success_rate"]
+        success = summary[self._goal_key]
+        if success > self.best_success:
+            self.best_success = success
             save_checkpoint(self.run.best_checkpoint, self.agent.policy_net.state_dict(), self._metadata())
         return summary
 

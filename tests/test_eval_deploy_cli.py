@@ -191,3 +191,11 @@ def test_eval_reports_the_success_threshold_the_policy_was_trained_to(tiny_run, 
     assert main(["eval", "--policy", str(precise), "--targets", "fixed", "--episodes", "1", "--record", "0",
                  "--out", str(tmp_path)]) == 0
     assert "(final distance < 0.55 cm, the policy's own threshold)" in capsys.readouterr().out
+
+
+def test_deploy_refuses_the_revisit_guard_with_the_ik_fallback_before_connecting(tiny_run, tmp_path, capsys,
+                                                                                no_backend):
+    run_dir, _, _ = tiny_run
+    assert main(["deploy", "--policy", str(run_dir), "--fallback", "ik", "--revisit-guard", "--out",
+                 str(tmp_path)]) == 1
+    assert "--revisit-guard does not apply with --fallback ik" in capsys.readouterr().err

@@ -83,6 +83,8 @@ def test_can_mock_deploy_succeeds_within_five_points_of_sim(sim_and_can):
     assert sim["success_rate"] > 0.0, "the policy never reaches in sim: the comparison would be vacuous"
     assert abs(can_mock["success_rate"] - sim["success_rate"]) <= SUCCESS_TOLERANCE, (sim, can_mock)
     assert can_mock["backend"] == "can+mock" and not can_mock["faulted"]
+    assert sim["revisit_guard"] and can_mock["revisit_guard"]  # deploy's default
+    assert isinstance(can_mock["revised_actions"], int) and can_mock["revised_actions"] >= 0
 
 
 def test_can_log_replays_with_python_can_and_holds_command_frames(sim_and_can):

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from policies.errors import ConfigError, NonFiniteError
-from policies.revisit import RevisitGuard, frame_key, joint_key
+from policies.revisit import JointKey, RevisitGuard, frame_key
 
 # a 1-D corridor: state x in 0..10, the target at 10; action 0 = step left, 1 = step right, 2 = stay.
 # This "policy" prefers left at x = 5 and right at x = 4: greedy loops 4 <-> 5 for ever.
@@ -31,7 +31,7 @@ def walk(policy, start: int = 3, steps: int = 30) -> list[int]:
 def test_greedy_loops_where_the_guard_gets_through():
     greedy = walk(lambda obs: int(corridor_q(obs).argmax()))
     assert greedy[-1] != 10 and greedy[-4:] == [4, 5, 4, 5]
-    guard = RevisitGuard(corridor_q, joint_key(np.array([0.5])))
+    guard = RevisitGuard(corridor_q, JointKey(np.array([1.0])))
     path = walk(guard)
     # back at 4 it tries left, then stay, each state's untried actions best first, until right at 5
     assert path == [3, 4, 5, 4, 3, 2, 3, 3, 4, 4, 5, 6, 7, 8, 9, 10]
@@ -39,13 +39,13 @@ def test_greedy_loops_where_the_guard_gets_through():
 
 
 def test_a_policy_that_never_revisits_a_state_is_unchanged():
-    guard = RevisitGuard(lambda obs: np.array([0.0, 1.0, -1.0]), joint_key(np.array([0.5])))
+    guard = RevisitGuard(lambda obs: np.array([0.0, 1.0, -1.0]), JointKey(np.array([1.0])))
     assert walk(guard) == list(range(3, 11))
     assert guard.revised == 0
 
 
 def test_reset_forgets_the_previous_episode():
-    guard = RevisitGuard(corridor_q, joint_key(np.array([0.5])))
+    guard = RevisitGuard(corridor_q, JointKey(np.array([1.0])))
     walk(guard)
     guard.reset()
     assert guard.revised == 0 and guard.revised_total == 5
@@ -54,7 +54,7 @@ def test_reset_forgets_the_previous_episode():
 
 
 def test_with_every_action_tried_it_falls_back_to_greedy():
-    guard = RevisitGuard(lambda obs: np.array([0.2, 0.9, 0.1]), joint_key(np.array([1.0])))
+    guard = RevisitGuard(lambda obs: np.array([0.2, 0.9, 0.1]), JointKey(np.array([1.0])))
     obs = {"joints": np.array([0.0])}
     assert [guard(obs) for _ in range(5)] == [1, 0, 2, 1, 1]
 
@@ -66,22 +66,38 @@ def test_nan_q_values_raise_like_the_greedy_policy():
 
 
 def test_memory_is_bounded_oldest_state_first():
-    guard = RevisitGuard(lambda obs: np.array([1.0, 0.0]), joint_key(np.array([1.0])), memory=2)
+    guard = RevisitGuard(lambda obs: np.array([1.0, 0.0]), JointKey(np.array([1.0])), memory=2)
     for x in (0.0, 1.0, 2.0):
         assert guard({"joints": np.array([x])}) == 0
     assert guard({"joints": np.array([0.0])}) == 0, "state 0 was forgotten: greedy again"
     assert guard({"joints": np.array([2.0])}) == 1, "state 2 is remembered: its greedy action was tried"
 
 
-@settings(max_examples=200, deadline=None)
-@given(base=st.floats(-0.95, 0.95), noise=st.floats(-0.2, 0.2), step=st.sampled_from([1, 2, 5]))
-def test_joint_keys_never_merge_poses_one_step_apart(base, noise, step):
-    # resolution = half the smallest step, as revisit_guarded builds it; noise up to a fifth of a step
-    smallest = 0.01
-    key = joint_key(np.array([smallest / 2]))
-    a = key({"joints": np.array([base])})
-    b = key({"joints": np.array([base + step * smallest + noise * smallest])})
-    assert a != b
+@settings(max_examples=300, deadline=None)
+@given(start=st.floats(-0.9, 0.9), steps=st.integers(-20, 20), noise=st.floats(-0.45, 0.45),
+       step=st.sampled_from([0.005, 0.0116, 0.05]))
+def test_joint_keys_count_steps_from_the_start_and_tolerate_noise_below_half_a_step(start, steps, noise, step):
+    key = JointKey(np.array([step]))
+    assert key({"joints": np.array([start])}) == (0,)  # the episode's first pose is the origin
+    assert key({"joints": np.array([start + (steps + noise) * step])}) == (steps,)
+    assert key({"joints": np.array([start + (steps + 1 + noise) * step])}) == (steps + 1,)  # one step on
+
+
+def test_a_new_episode_gets_a_new_origin():
+    key = JointKey(np.array([0.1, 0.1]))
+    assert key({"joints": np.array([0.3, -0.2])}) == (0, 0)
+    assert key({"joints": np.array([0.4, -0.2])}) == (1, 0)
+    key.reset()
+    assert key({"joints": np.array([0.4, -0.2])}) == (0, 0)
+
+
+def test_an_action_replaced_by_exploration_is_recorded_as_the_one_taken():
+    guard = RevisitGuard(lambda obs: np.array([0.2, 0.9, 0.1]), JointKey(np.array([1.0])))
+    obs = {"joints": np.array([0.0])}
+    assert guard(obs) == 1
+    guard.taken_instead(2)  # epsilon took action 2 instead of the greedy 1
+    assert guard(obs) == 1, "the greedy action was never taken from this state: it is still untried"
+    assert guard(obs) == 0 and guard.revised == 1
 
 
 def test_frame_key_depends_on_the_newest_frame_only():
@@ -93,9 +109,60 @@ def test_frame_key_depends_on_the_newest_frame_only():
     assert frame_key({"pixels": stack, "joints": np.zeros(3)}) == frame_key(stack)
 
 
-@pytest.mark.parametrize("resolution", [[0.0], [-1.0], [np.nan], []])
-def test_bad_settings_are_refused(resolution):
-    with pytest.raises(ConfigError, match="resolution"):
-        joint_key(np.array(resolution))
+@pytest.mark.parametrize("step", [[0.0], [-1.0], [np.nan], []])
+def test_bad_settings_are_refused(step):
+    with pytest.raises(ConfigError, match="step"):
+        JointKey(np.array(step))
     with pytest.raises(ConfigError, match="memory"):
         RevisitGuard(lambda obs: np.zeros(2), frame_key, memory=0)
+
+
+def test_the_envs_guard_keys_count_the_smallest_action_steps_of_each_joint():
+    from reach_stack.env import ReachConfig, ReachEnv
+    from reach_stack.policy_files import revisit_guarded
+
+    env = ReachEnv(robot="puma560", config=ReachConfig(joint_input=True, action_set="fine", targets="random"))
+    try:
+        guard = revisit_guarded(lambda obs: np.zeros(env.action_space.n), env)
+        deltas = np.rad2deg(env.action_set.deltas_rad)
+        plus_1deg_j1 = int(np.flatnonzero(np.isclose(deltas[:, 0], 1.0))[0])
+        plus_5deg_j2 = int(np.flatnonzero(np.isclose(deltas[:, 1], 5.0))[0])
+        obs, _ = env.reset(seed=3)
+        guard.reset()
+        assert guard.key(obs) == (0, 0, 0)
+        obs = env.step(plus_1deg_j1)[0]
+        assert guard.key(obs) == (1, 0, 0)
+        obs = env.step(plus_5deg_j2)[0]
+        assert guard.key(obs) == (1, 5, 0)
+        noisy = {**obs, "joints": obs["joints"] + 0.4 * guard.key.step}  # settling error below half a step
+        assert guard.key(noisy) == (1, 5, 0)
+    finally:
+        env.close()
+
+
+class _CountingPolicy:
+    def __init__(self) -> None:
+        self.resets = 0
+
+    def __call__(self, obs) -> int:
+        return 0
+
+    def reset(self) -> None:
+        self.resets += 1
+
+
+def test_every_episode_loop_resets_a_policy_with_memory_through_epsilon_too():
+    from reach_stack.deploy import run_episode
+    from reach_stack.env import ReachEnv
+    from reach_stack.evaluate import evaluate
+    from reach_stack.policy_files import epsilon_policy
+
+    env = ReachEnv(robot="puma560")
+    try:
+        counting = _CountingPolicy()
+        evaluate(epsilon_policy(counting, env.action_space.n, 0.5, seed=1), env, episodes=2, seed=0)
+        assert counting.resets == 2
+        run_episode(env, counting, seed=5)
+        assert counting.resets == 3
+    finally:
+        env.close()

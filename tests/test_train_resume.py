@@ -447,3 +447,11 @@ def test_a_crash_before_the_first_save_leaves_no_old_rows_after_the_resume(tiny_
         resumed.close()
     assert _steps(out / "eval.csv") == [50, 100, 150]  # from step 0 again, not 50, 100, 50, 100, 150
     assert _steps(out / "metrics.csv") == [50, 100, 150]
+
+
+def test_a_resume_to_fewer_steps_than_done_is_refused_and_keeps_the_stored_total(tiny_training, tmp_path):
+    out = tmp_path / "run"
+    tiny_training.train(out, steps=200)
+    with pytest.raises(ReachError, match="has 200 env steps already: --steps must be at least 200"):
+        Trainer(tiny_training.config(steps=100), out, resume=True, progress=False)
+    assert json.loads((out / "config.json").read_text())["train"]["steps"] == 200

@@ -174,3 +174,14 @@ def test_a_csv_of_an_older_run_gets_todays_header_so_new_rows_line_up(tmp_path):
     log.append({"step": 200, "success_rate": 0.6, "guarded_success_rate": 0.9})
     assert log.rows() == [{"step": "100", "success_rate": "0.5", "guarded_success_rate": ""},
                           {"step": "200", "success_rate": "0.6", "guarded_success_rate": "0.9"}]
+
+
+def test_a_csv_with_columns_this_version_does_not_write_is_refused_not_truncated(tmp_path):
+    from reach_stack.errors import ReachError
+    from reach_stack.runs import CsvLog
+
+    path = tmp_path / "eval.csv"
+    path.write_text("step,success_rate,from_the_future\n100,0.5,7\n")
+    with pytest.raises(ReachError, match="from_the_future"):
+        CsvLog(path, ["step", "success_rate"])
+    assert path.read_text() == "step,success_rate,from_the_future\n100,0.5,7\n"

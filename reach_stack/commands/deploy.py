@@ -24,6 +24,7 @@ def run(args: argparse.Namespace) -> int:
         run_episode,
         run_supervised_episode,
     )
+    from reach_stack.errors import ReachError
     from reach_stack.media import write_mp4
     from reach_stack.policy_files import greedy_policy, load_policy, policy_env_config, revisit_guarded
     from robots.catalogue import get_robot
@@ -38,12 +39,16 @@ def run(args: argparse.Namespace) -> int:
     target = None if mode else _target(args.target)
     # a bad target mode is refused before the backend connects: nothing moves
     policy_env_config(checkpoint.metadata, mode or "fixed").validate()
+    if args.revisit_guard and args.fallback == "ik":
+        raise ReachError("--revisit-guard does not apply with --fallback ik (its supervisor drives greedily and "
+                         "hands over when progress stops): drop one of them")
+    use_guard = args.fallback != "ik" if args.revisit_guard is None else args.revisit_guard
     policy = greedy_policy(checkpoint)
     arm, scene = open_backend(model, cfg)
     reports = []
     try:
         env = deploy_env(arm, scene, checkpoint.metadata, mode or "fixed")
-        guard = revisit_guarded(policy.q_values, env) if args.revisit_guard and args.fallback != "ik" else None
+        guard = revisit_guarded(policy.q_values, env) if use_guard else None
         supervisor = make_supervisor(env, policy.q_values) if args.fallback == "ik" else None
         if args.cut_camera_after is not None:
             arm.camera = CameraCut(arm.camera, args.cut_camera_after)
@@ -83,8 +88,10 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
+        driver = (f"revisit guard on ({guard.revised_total} actions revised)" if guard is not None
+                  else "IK fallback supervisor" if supervisor is not None else "plain greedy")
         print(f"{summary['backend']}: success {summary['success_rate']:.0%} over {len(reports)} episodes, "
-              f"mean final distance {summary['final_distance_cm_mean']:.2f} cm")
+              f"mean final distance {summary['final_distance_cm_mean']:.2f} cm; policy: {driver}")
         for event in summary["switches"]:
             print(f"  switch at tick {event['tick']} to {event['to']}: {event['reason']}")
         print(f"  video {summary['video']}" + (f", CAN log {summary['can_log']}" if summary["can_log"] else ""))
@@ -146,9 +153,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "(camera lost, non-finite Q-values, no progress)")
     parser.add_argument("--cut-camera-after", type=positive_int, default=None, metavar="N",
                         help="fault injection: the camera fails after N frames")
-    parser.add_argument("--revisit-guard", action=argparse.BooleanOptionalAction, default=True,
+    parser.add_argument("--revisit-guard", action=argparse.BooleanOptionalAction, default=None,
                         help="back in a state it has left before, the policy takes the best action not yet "
-                             "tried there instead of looping (default on; not with --fallback ik, whose "
+                             "tried there instead of looping (default on, off with --fallback ik, whose "
                              "supervisor drives greedily and hands over when progress stops)")
     parser.add_argument("--episodes", type=positive_int, default=3, help="episodes (default 3)")
     parser.add_argument("--seed", type=nonneg_int, default=777, help="seed of the first episode")
