@@ -449,23 +449,23 @@ class Trainer:
         return summary
 
     def _guarded_eval(self) -> dict[str, float]:
-        """The policy behind the revisit guard on the same evaluation episodes: success and mean final
-        distance [cm] (what `reach-stack eval` reports by default)."""
+        """The policy behind the revisit guard (what `reach-stack eval` runs by default)."""
         guard = revisit_guarded(lambda obs: self.agent.q_values(obs, self.agent.policy_net)[0], self.eval_env)
-        guarded = evaluate(guard, self.eval_env, self.config.eval_episodes,
-                           seed=self.config.seed + EVAL_SEED_OFFSET).summary()
-        return {"guarded_success_rate": guarded["success_rate"],
-                "guarded_final_distance_cm_mean": guarded["final_distance_cm_mean"]}
+        return self._on_the_eval_episodes(guard, "guarded")
 
     def _online_eval(self) -> dict[str, float]:
-        """With a weight-averaged policy: the online network's success and mean final distance [cm] on the
-        same evaluation episodes (how much the average buys); {} without one."""
+        """With a weight-averaged policy, the online network (how much the average buys); {} without one."""
         if self.agent.ema is None:
             return {}
-        online = evaluate(lambda obs: self.agent.act(obs, self.agent.env_steps, greedy=True), self.eval_env,
-                          self.config.eval_episodes, seed=self.config.seed + EVAL_SEED_OFFSET).summary()
-        return {"online_success_rate": online["success_rate"],
-                "online_final_distance_cm_mean": online["final_distance_cm_mean"]}
+        return self._on_the_eval_episodes(lambda obs: self.agent.act(obs, self.agent.env_steps, greedy=True),
+                                          "online")
+
+    def _on_the_eval_episodes(self, policy: Callable[[Any], int], prefix: str) -> dict[str, float]:
+        """`policy` on the evaluation's episodes: `{prefix}_success_rate` and `{prefix}_final_distance_cm_mean`."""
+        summary = evaluate(policy, self.eval_env, self.config.eval_episodes,
+                           seed=self.config.seed + EVAL_SEED_OFFSET).summary()
+        return {f"{prefix}_success_rate": summary["success_rate"],
+                f"{prefix}_final_distance_cm_mean": summary["final_distance_cm_mean"]}
 
     def _set_threshold(self, threshold_m: float) -> None:
         """Use `threshold_m` [m] as the success threshold of both envs (the curriculum's current one)."""
@@ -541,7 +541,7 @@ def stored_steps(out: str | Path) -> int | None:
     """The total env steps stored in the run folder `out` (None: no readable run config there)."""
     try:
         return int(RunFolder(Path(out)).read_config()["train"]["steps"])
-    except (OSError, ReachError, KeyError, TypeError, ValueError):
+    except (OSError, KeyError, TypeError, ValueError):  # ValueError: not JSON
         return None
 
 

@@ -29,9 +29,7 @@ def run(args: argparse.Namespace) -> int:
     from reach_stack.train import TrainConfig, Trainer
 
     task = TASKS[args.task]
-    overrides = parse_agent_overrides(args.set)
-    if args.threads is not None:
-        overrides["num_threads"] = args.threads
+    overrides = parse_agent_overrides(args.set, args.threads)
     results = []
     for seed in args.seeds:
         with _run_folder(args.out, f"{args.task}-{args.robot}-s{seed}") as out:

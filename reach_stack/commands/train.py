@@ -27,9 +27,7 @@ def run(args: argparse.Namespace) -> int:
                          success_threshold_final_m=None if args.threshold_curriculum_cm is None
                          else args.threshold_curriculum_cm / 100)
     _validate_names(config)
-    overrides = parse_agent_overrides(args.set)
-    if args.threads is not None:
-        overrides["num_threads"] = args.threads
+    overrides = parse_agent_overrides(args.set, args.threads)
     trainer = Trainer(config, out, resume=args.resume, progress=not args.no_progress, agent_overrides=overrides)
     try:
         result = trainer.run_training()
@@ -54,8 +52,9 @@ def run(args: argparse.Namespace) -> int:
     return 130 if result.interrupted else 0
 
 
-def parse_agent_overrides(items: list[str]) -> dict[str, object]:
-    """`KEY=VALUE` pairs for AgentConfig fields, converted to each field's type.
+def parse_agent_overrides(items: list[str], threads: int | None = None) -> dict[str, object]:
+    """`KEY=VALUE` pairs for AgentConfig fields, converted to each field's type, with `threads` (a
+    --threads flag) as num_threads when given.
 
     Raises ReachError naming the valid fields for an unknown key or a malformed value.
     """
@@ -84,6 +83,8 @@ def parse_agent_overrides(items: list[str]) -> dict[str, object]:
         except ValueError:
             raise ReachError(f"--set {key}: cannot read {text!r} as {type(current).__name__}") from None
         out[key] = value
+    if threads is not None:
+        out["num_threads"] = threads
     return out
 
 
@@ -118,8 +119,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="distance (default), paper (the sign reward) or log-distance (scale-free, for "
                              "precise finishes)")
     parser.add_argument("--steps", type=positive_int, default=None,
-                        help="env steps in total (default 30000; with --resume: the run's own total, or this "
-                             "many to extend or shorten it)")
+                        help="env steps in total (default 30000; with --resume: the run's own total, or a new "
+                             "total, not below the steps done)")
     parser.add_argument("--seed", type=nonneg_int, default=0, help="the one seed of the run (default 0)")
     parser.add_argument("--link-scale", type=positive_float, default=1.0, help="scale all link lengths (default 1.0)")
     parser.add_argument("--eval-every", type=positive_int, default=2500, help="env steps between evaluations")
