@@ -39,7 +39,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from policies.errors import ConfigError, NonFiniteError, PolicyError
-from policies.networks import QNetwork, get_network
+from policies.networks import QNetwork, get_network, scaled_pixels
 from policies.observation import split_observation
 from policies.presets import AgentConfig
 from policies.replay import Batch, ReplayBuffer
@@ -265,17 +265,17 @@ class DQNAgent:
         if self.config.augment_shift_px:
             shift = self.config.augment_shift_px
             obs_u8, next_u8 = random_shift(obs_u8, shift, self._aug_gen), random_shift(next_u8, shift, self._aug_gen)
-        obs = obs_u8.contiguous(memory_format=fmt)
-        next_obs = next_u8.contiguous(memory_format=fmt)
+        obs = scaled_pixels(obs_u8.contiguous(memory_format=fmt), bf16)
+        next_obs = scaled_pixels(next_u8.contiguous(memory_format=fmt), bf16)  # scaled once for both nets
         with torch.no_grad():
-            next_q_target = self.target(next_obs, bf16, batch.next_joints)
+            next_q_target = self.target.q_of_pixels(next_obs, bf16, batch.next_joints)
             if self.config.double_dqn:
-                best = self.online(next_obs, bf16, batch.next_joints).argmax(dim=1, keepdim=True)
+                best = self.online.q_of_pixels(next_obs, bf16, batch.next_joints).argmax(dim=1, keepdim=True)
                 next_value = next_q_target.gather(1, best).squeeze(1)
             else:
                 next_value = next_q_target.max(dim=1).values
             target = batch.returns + batch.discounts * next_value
-        features = self.online.features(obs, bf16, batch.joints)
+        features = self.online.features_of_pixels(obs, bf16, batch.joints)
         q = self.online.out(features)
         q_taken = q.gather(1, batch.actions[:, None]).squeeze(1)
         loss = F.smooth_l1_loss(q_taken, target, beta=self.config.huber_delta)

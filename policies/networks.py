@@ -27,6 +27,13 @@ from policies.observation import OBSERVATION_SPEC
 PIXEL_SCALE = 1.0 / 255.0
 
 
+def scaled_pixels(obs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
+    """uint8 (or 0..255) observations scaled to [0, 1], in bfloat16 when the trunk runs under bfloat16
+    autocast (the dtype autocast would cast them to anyway: one conversion instead of two), else float32.
+    Keeps the memory format."""
+    return obs.to(torch.bfloat16 if bf16 else torch.float32) * PIXEL_SCALE
+
+
 class QNetwork(nn.Module):
     """A conv trunk, one hidden fc layer and a linear output: uint8 `(B, 4, 84, 84)` -> float32 Q.
 
@@ -60,8 +67,14 @@ class QNetwork(nn.Module):
 
         Raises ConfigError when `joints` is missing (or given) against the network's joint_dim.
         """
+        return self.features_of_pixels(scaled_pixels(obs, bf16_autocast), bf16_autocast, joints)
+
+    def features_of_pixels(self, pixels: torch.Tensor, bf16_autocast: bool = False,
+                           joints: torch.Tensor | None = None) -> torch.Tensor:
+        """`features` of observations already scaled by `scaled_pixels` (so that one batch scaled once can
+        feed several networks)."""
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16_autocast):
-            flat = self.trunk(obs.float() * PIXEL_SCALE).flatten(1)
+            flat = self.trunk(pixels).flatten(1)
             if self.joint_dim == 0:
                 return self.hidden(self._with_joints(flat, joints)).float()
         # joint angles stay float32: bfloat16's 8-bit mantissa would round them to ~1 deg near the limits
@@ -72,6 +85,11 @@ class QNetwork(nn.Module):
         """Q-values `(B, n_actions)` float32 for a batch of uint8 (or float 0..255) observations
         (and their joint angles, for a network with joint input)."""
         return self.out(self.features(obs, bf16_autocast, joints))
+
+    def q_of_pixels(self, pixels: torch.Tensor, bf16_autocast: bool = False,
+                    joints: torch.Tensor | None = None) -> torch.Tensor:
+        """`forward` of observations already scaled by `scaled_pixels`."""
+        return self.out(self.features_of_pixels(pixels, bf16_autocast, joints))
 
     def _with_joints(self, flat: torch.Tensor, joints: torch.Tensor | None) -> torch.Tensor:
         if self.joint_dim == 0:

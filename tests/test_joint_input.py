@@ -198,9 +198,9 @@ class RecordingNetwork(torch.nn.Module):
         super().__init__()
         self.inner, self.seen = inner, []
 
-    def forward(self, obs, bf16_autocast=False, joints=None):
+    def q_of_pixels(self, pixels, bf16_autocast=False, joints=None):
         self.seen.append(joints)
-        return self.inner(obs, bf16_autocast, joints)
+        return self.inner.q_of_pixels(pixels, bf16_autocast, joints)
 
 
 def test_the_td_target_reads_the_next_observations_joints():

@@ -146,10 +146,12 @@ def test_render_uses_tiny_renderer_without_shadow_or_mask(scene, monkeypatch):
 
     monkeypatch.setattr(scene_module.p, "getCameraImage", spy)
     scene.render()
-    (kwargs,) = calls
-    assert kwargs["renderer"] == scene_module.p.ER_TINY_RENDERER
-    assert kwargs["shadow"] == 0
-    assert kwargs["flags"] & scene_module.p.ER_NO_SEGMENTATION_MASK
+    scene.render()
+    assert len(calls) == 3  # one image per frame, and the floor backdrop's once for the camera
+    for kwargs in calls:
+        assert kwargs["renderer"] == scene_module.p.ER_TINY_RENDERER
+        assert kwargs["shadow"] == 0
+        assert kwargs["flags"] & scene_module.p.ER_NO_SEGMENTATION_MASK
 
 
 def test_the_arm_is_in_view_and_moving_it_changes_the_picture():

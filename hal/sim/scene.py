@@ -1,7 +1,8 @@
 """The pybullet world of the sim backend: one arm, a floor, target spheres and a fixed camera.
 
-DIRECT mode (no GUI), TinyRenderer, no shadows and no segmentation mask, so an 84x84
-frame of primitive shapes costs about a millisecond. The scene is also the "plant"
+DIRECT mode (no GUI), TinyRenderer, no shadows and no segmentation mask, and the floor drawn once
+per camera as a backdrop (hal.sim.backdrop), so an 84x84 frame of primitive shapes costs under a
+millisecond. The scene is also the "plant"
 of the mock CAN arm: `set_joint_positions()` + `render()` is all the mock needs.
 Lengths in metres, angles in radians.
 """
@@ -14,6 +15,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from hal.errors import HalError
+from hal.sim.backdrop import FloorBackdrop, camera_image
 from hal.sim.quiet import connect_direct, disconnect, p
 from robots.description import RobotDescription
 from robots.urdf import urdf_file
@@ -67,6 +69,9 @@ class SceneConfig:
     ee_marker_rgba: RGBA | None = (0.1, 0.9, 0.3, 1.0)
     floor_rgba: RGBA = (0.42, 0.42, 0.42, 1.0)
     floor_half_extent_m: float = 2.5
+    # draw the floor once per camera, light and colour (hal.sim.backdrop: the same frames, each in half
+    # the time); False draws it in every frame, the reference the backdrop is tested against
+    floor_backdrop: bool = True
     gravity_m_s2: float = 9.81
     solver_iterations: int = 50
     physics_substeps: int = 4
@@ -101,6 +106,8 @@ class SimScene:
         # sub-steps: the position servos then hold the arm against gravity to ~0.1 mrad (1.5 without)
         p.setPhysicsEngineParameter(numSolverIterations=self.config.solver_iterations,
                                     numSubSteps=self.config.physics_substeps, physicsClientId=self._client)
+        self._backdrop = (FloorBackdrop(self.config.floor_half_extent_m, self.config.floor_rgba)
+                          if self.config.floor_backdrop else None)
         self._floor = self._make_floor()
         self._robot = -1
         self._load_robot(description)
@@ -119,9 +126,15 @@ class SimScene:
         extents = [half, half, 0.01]
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=extents, physicsClientId=self._client)
         vis = p.createVisualShape(
-            p.GEOM_BOX, halfExtents=extents, rgbaColor=self.config.floor_rgba, physicsClientId=self._client
+            p.GEOM_BOX, halfExtents=extents, rgbaColor=self._drawn_floor_rgba(self.config.floor_rgba),
+            physicsClientId=self._client,
         )
         return p.createMultiBody(0, col, vis, basePosition=[0, 0, -0.01], physicsClientId=self._client)
+
+    def _drawn_floor_rgba(self, rgba: RGBA) -> list[float]:
+        """The colour the scene's own floor is drawn in: invisible (alpha 0, which TinyRenderer skips) when
+        the backdrop draws it. A body without a visual shape would be drawn from its collision shape."""
+        return [*rgba[:3], 0.0] if self._backdrop is not None else list(rgba)
 
     def _make_ee_marker(self) -> int:
         vis = p.createVisualShape(
@@ -306,7 +319,9 @@ class SimScene:
 
     def set_floor_color(self, rgba: RGBA) -> None:
         """Colour the floor."""
-        p.changeVisualShape(self._floor, -1, rgbaColor=list(rgba), physicsClientId=self._client)
+        if self._backdrop is not None:
+            self._backdrop.set_color(rgba)
+        p.changeVisualShape(self._floor, -1, rgbaColor=self._drawn_floor_rgba(rgba), physicsClientId=self._client)
 
     def set_light(self, light: LightConfig) -> None:
         """Replace the light used by the next renders."""
@@ -325,17 +340,16 @@ class SimScene:
             p.resetBasePositionAndOrientation(self._ee_marker, self.ee_position().tolist(), [0, 0, 0, 1],
                                               physicsClientId=self._client)
         light = self.config.light
-        _, _, rgba, _, _ = p.getCameraImage(
-            w, h, self._view, projection, lightDirection=list(light.direction), lightColor=list(light.color),
-            lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse,
-            lightSpecularCoeff=light.specular, shadow=0, renderer=p.ER_TINY_RENDERER,
-            flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self._client,
-        )
-        return np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
+        rgb, depth = camera_image(self._client, w, h, self._view, projection, light)
+        if self._backdrop is None:
+            return rgb.copy()
+        return self._backdrop.composite(rgb, depth, self._view, projection, light)
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
         """Disconnect the pybullet client (idempotent)."""
+        if self._backdrop is not None:
+            self._backdrop.close()
         if self._client >= 0:
             disconnect(self._client)
             self._client = -1
