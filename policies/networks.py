@@ -28,10 +28,16 @@ PIXEL_SCALE = 1.0 / 255.0
 
 
 def scaled_pixels(obs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
-    """uint8 (or 0..255) observations scaled to [0, 1], in bfloat16 when the trunk runs under bfloat16
-    autocast (the dtype autocast would cast them to anyway: one conversion instead of two), else float32.
-    Keeps the memory format."""
-    return obs.to(torch.bfloat16 if bf16 else torch.float32) * PIXEL_SCALE
+    """uint8 (or 0..255) observations scaled to [0, 1]: float32, or bfloat16 for a trunk under bfloat16
+    autocast, cast once per batch instead of by autocast in every network it feeds. Keeps the memory format.
+
+    The bfloat16 values are those of scaling in float32 and casting (0..255 are exact in bfloat16, and
+    torch multiplies by the scalar in float32), so training is bit for bit what it was before this cast
+    moved here (tests/test_policies_networks.py checks all 256 values).
+    """
+    if bf16:
+        return obs.to(torch.bfloat16) * PIXEL_SCALE
+    return obs.float() * PIXEL_SCALE
 
 
 class QNetwork(nn.Module):

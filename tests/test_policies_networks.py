@@ -80,3 +80,13 @@ def test_networks_are_qnetworks_with_their_action_count() -> None:
     for name in list_networks():
         net = get_network(name, 7)
         assert isinstance(net, QNetwork) and net.n_actions == 7
+
+
+def test_bfloat16_pixels_equal_scaling_in_float32_then_casting():
+    from policies.networks import PIXEL_SCALE, scaled_pixels
+
+    every_value = torch.arange(256, dtype=torch.uint8).reshape(1, 4, 8, 8).contiguous(memory_format=torch.channels_last)
+    fast = scaled_pixels(every_value, bf16=True)
+    assert fast.dtype == torch.bfloat16 and fast.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(fast, (every_value.float() * PIXEL_SCALE).to(torch.bfloat16))
+    assert torch.equal(scaled_pixels(every_value), every_value.float() * PIXEL_SCALE)
