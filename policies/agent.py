@@ -40,6 +40,7 @@ from torch import nn
 
 from policies.errors import ConfigError, NonFiniteError, PolicyError
 from policies.networks import QNetwork, get_network, scaled_pixels
+from policies.numerics import flush_denormals
 from policies.observation import split_observation
 from policies.presets import AgentConfig
 from policies.replay import Batch, ReplayBuffer
@@ -72,7 +73,8 @@ class DQNAgent:
     seed: the one seed of the agent's randomness (network init, exploration, replay sampling).
     num_envs: replay streams, one per vectorised env (`observe_batch`).
     aux_dim: length of the auxiliary vector passed to `observe` (used when config.aux_weight > 0).
-    Calls torch.set_num_threads(config.num_threads) unless that is None (a process-wide setting).
+    Calls torch.set_num_threads(config.num_threads) unless that is None, and flushes subnormal floats to
+    zero (policies.numerics; both process-wide settings).
     Raises ConfigError when aux_weight > 0 but aux_dim is 0.
     """
 
@@ -86,6 +88,7 @@ class DQNAgent:
         self.n_actions = n_actions
         self.aux_dim = aux_dim if config.aux_weight > 0 else 0
         self.joint_dim = joint_dim
+        flush_denormals()  # before this process's first parallel op, so torch's worker threads inherit it
         if config.num_threads is not None:
             torch.set_num_threads(config.num_threads)
         init_seq, explore_seq, replay_seq = np.random.SeedSequence(seed).spawn(3)

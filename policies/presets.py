@@ -12,7 +12,8 @@ Presets:
   DQN, 3-step returns, epsilon 1.0 -> 0.05 over 10k env steps, updates every 4 env steps,
   target sync every 250 updates (= 1000 env steps), bfloat16 autocast in updates (~30 % faster
   on this machine's AMX-capable CPU; `reach-stack bench updates`), DrQ shifts of +-4 px, and the
-  auxiliary offset loss (aux_weight 1.0). Tuned on the real env (docs/tuning.md).
+  auxiliary offset loss (aux_weight 1.0); the policy evaluated and saved is a running average of the
+  online weights (ema_decay 0.9998; exploration uses the online net). Tuned on the real env (docs/tuning.md).
   The auxiliary loss needs a per-frame target vector: a DQNAgent built from `fast` needs `aux_dim`
   (the trainer gives the target's offset from the tool, `reach_stack.train.AUX_DIM` = 3 values), or
   `aux_weight=0` when there is none.
@@ -105,12 +106,13 @@ _PRESETS: dict[str, AgentConfig] = {
         target_update_interval=1000, epsilon_start=0.1, epsilon_end=0.1, epsilon_decay_steps=0,
     ),
     # tuned on random targets (docs/tuning.md): gamma 0.9, DrQ shifts and the auxiliary offset loss
-    # (aux_weight 1.0: +11 points on puma560 over 140k-230k steps, +22 on rv6sl over 100k-300k) learn fastest so far
+    # (aux_weight 1.0: +11 points on puma560 over 140k-230k steps, +22 on rv6sl over 100k-300k) learn fastest so far;
+    # the weight-averaged policy (ema_decay, session 9) is ahead of its online net on two seeds from 20k steps on
     "fast": AgentConfig(
         gamma=0.9, n_step=3, double_dqn=True, lr=2.5e-4, batch_size=32, replay_capacity=100_000,
         learning_starts=1000, train_freq=4, gradient_steps=1, update_mode="steps",
         target_update_interval=250, epsilon_start=1.0, epsilon_end=0.05, epsilon_decay_steps=10_000,
-        bf16_autocast=True, augment_shift_px=4, aux_weight=1.0,
+        bf16_autocast=True, augment_shift_px=4, aux_weight=1.0, ema_decay=0.9998,
     ),
 }
 DEFAULT_PRESET = "fast"

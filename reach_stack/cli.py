@@ -50,6 +50,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    from policies.numerics import flush_denormals
+
+    flush_denormals()  # first, so every torch worker thread of the process inherits it (policies/numerics.py)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

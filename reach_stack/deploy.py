@@ -26,7 +26,9 @@ from policies.checkpoint import CheckpointMetadata
 from reach_stack.env import ReachEnv
 from reach_stack.errors import ReachError, unknown
 from reach_stack.policy_files import policy_env_config, reset_policy
+from reach_stack.targets import fixed_target
 from robots.description import RobotDescription
+from robots.kinematics import Kinematics
 
 log = logging.getLogger(__name__)
 
@@ -295,3 +297,45 @@ def deploy_env(arm: Arm, scene: Any, metadata: CheckpointMetadata, targets: str)
     """The reaching env a policy needs (its action set and observation) over an already connected arm
     (smooth motion: real-time on CAN)."""
     return ReachEnv(arm=arm, scene=scene, config=policy_env_config(metadata, targets))
+
+
+def check_deploy_target(model: RobotDescription, cfg: DeployConfig, metadata: CheckpointMetadata,
+                        target_m: np.ndarray) -> str | None:
+    """Refuse a given target the policy cannot reach, before anything moves; a note when it lies outside
+    what the policy was trained on (None when inside).
+
+    The policy moves its policy joints only, the others stay at home, so its reach is what IK over those
+    joints, within their limits, gets for the arm's links (the model scaled by `cfg.link_scale`). Raises
+    ReachError when the closest tool position is farther from `target_m` [m] than the success threshold.
+    """
+    arm = _plant_description(model, cfg.link_scale)
+    config = policy_env_config(metadata, "random")
+    joints = list(arm.policy_joints)
+    result = Kinematics(arm).ik(target_m, joints=joints, tol_m=config.success_threshold_m / 10)
+    where = f"target {np.round(target_m, 3).tolist()} m"
+    if result.residual_m > config.success_threshold_m:
+        raise ReachError(
+            f"{where} is out of the policy's reach: its joints {[j + 1 for j in joints]} (the others at home) "
+            f"get the tool no closer than {result.residual_m * 100:.1f} cm, and it succeeds within "
+            f"{config.success_threshold_m * 100:.1f} cm; pick a point inside the arm's workspace, or --target random")
+    if metadata.extra.get("targets") == "fixed":
+        trained = fixed_target(arm, config.target, np.random.default_rng(0))
+        if np.linalg.norm(trained - target_m) <= config.success_threshold_m:
+            return None
+        return f"{where}: the policy was trained on one fixed target ({np.round(trained, 3).tolist()} m), not this one"
+    offsets_deg = np.degrees(result.q[joints] - arm.home[joints])
+    span_deg = np.asarray(config.target.span_deg)
+    if np.all(np.abs(offsets_deg) <= span_deg + 1e-6):
+        return None
+    offsets = np.round(offsets_deg, 1).tolist()
+    return (f"{where} is outside the region the policy was trained on (joint offsets {offsets} deg from home, "
+            f"trained within +-{span_deg.tolist()} deg): it may not reach it")
+
+
+def link_scale_note(metadata: CheckpointMetadata, arm_link_scale: float) -> str | None:
+    """A note when the arm's links differ from those the policy was trained on (None when they match)."""
+    if abs(metadata.link_scale - arm_link_scale) < 1e-9:
+        return None
+    return (f"the policy was trained on links x{metadata.link_scale:.2f}, the arm has x{arm_link_scale:.2f}: expect "
+            "centimetres of error (docs/results/report.md, sim-to-real); fine-tune it on the arm's links with "
+            "`reach-stack train --link-scale`")

@@ -26,6 +26,7 @@ from hal.sim.arm import SimArm
 from policies.agent import RUNTIME_FIELDS, DQNAgent
 from policies.checkpoint import (
     CheckpointMetadata,
+    load_checkpoint,
     load_replay,
     load_training_state,
     read_training_metadata,
@@ -33,7 +34,7 @@ from policies.checkpoint import (
     save_replay,
     save_training_state,
 )
-from policies.errors import NonFiniteError
+from policies.errors import NonFiniteError, PolicyError
 from policies.observation import OBSERVATION_SPEC
 from policies.presets import AgentConfig, get_preset
 from reach_stack.env import ReachConfig, ReachEnv
@@ -264,14 +265,27 @@ class Trainer:
                                    expect={"robot": self.config.robot, "network": self.agent_config.network})
         if replay is None:  # the buffer refills from empty before updates resume
             self.agent.forget_owed_updates()
-        self.best_success = float(meta.extra.get("best_success", -1.0))
         self._set_threshold(float(meta.extra.get("success_threshold_m", self.config.success_threshold_m)))
+        self.best_success = max(float(meta.extra.get("best_success", -1.0)), self._newer_best_success())
         self.wall_offset_s = float(meta.extra.get("wall_s", 0.0))
         self.train_wall_offset_s = float(meta.extra.get("train_wall_s", 0.0))
         self.metrics.truncate_after(self.agent.env_steps)
         self.evals.truncate_after(self.agent.env_steps)
         # transitions of the episode cut by the interruption must not be stitched to the new one
         self.agent.replay.end_episode(0)
+
+    def _newer_best_success(self) -> float:
+        """The success of a best.pt written after the state being resumed (-1 when there is none): an
+        evaluation between the last save and a SIGKILL. It stays the bar, so the resumed run replaces it
+        only with a better policy, never with a worse one judged "best" against the older state's bar."""
+        try:
+            meta = load_checkpoint(self.run.best_checkpoint).metadata
+        except PolicyError:  # none yet, or unreadable: nothing to keep
+            return -1.0
+        same_threshold = meta.extra.get("success_threshold_m") == self.threshold_m
+        if meta.env_steps <= self.agent.env_steps or not same_threshold:
+            return -1.0
+        return float(meta.extra.get("best_success", -1.0))
 
     def _store_new_total(self, stored: dict[str, Any]) -> None:
         """After a successful restore: a changed --steps total is stored for later resumes. Raises ReachError
@@ -357,7 +371,10 @@ class Trainer:
                 if step % cfg.epoch_steps == 0:
                     row = epoch.row(step, cfg.epoch_steps, agent.epsilon(step), agent.updates, wall)
                     self.metrics.append(row)
-                    tightened = cfg.next_threshold_m(self.threshold_m, row["success_rate"])
+                    tightened = self.threshold_m
+                    if len(epoch.rewards) == cfg.epoch_steps:  # a partial epoch (the first after resuming
+                        # mid-epoch) has too few episodes to judge the curriculum on
+                        tightened = cfg.next_threshold_m(self.threshold_m, row["success_rate"])
                     if tightened < self.threshold_m:
                         self._set_threshold(tightened)
                         self.best_success = -1.0  # "best" is judged at the tightest threshold reached

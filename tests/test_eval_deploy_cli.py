@@ -199,3 +199,61 @@ def test_deploy_refuses_the_revisit_guard_with_the_ik_fallback_before_connecting
     assert main(["deploy", "--policy", str(run_dir), "--fallback", "ik", "--revisit-guard", "--out",
                  str(tmp_path)]) == 1
     assert "--revisit-guard does not apply with --fallback ik" in capsys.readouterr().err
+
+
+def test_deploy_refuses_a_target_out_of_the_policys_reach_before_connecting(tiny_run, tmp_path, capsys, no_backend):
+    run_dir, _, _ = tiny_run
+    assert _deploy(run_dir, tmp_path, "--target", "3.0", "0.0", "1.0") == 1
+    err = capsys.readouterr().err
+    assert "out of the policy's reach" in err and "no closer than" in err and "cm" in err
+
+
+def _policy_metadata(run_dir, **extra):
+    import dataclasses
+
+    from policies.checkpoint import load_checkpoint
+
+    metadata = load_checkpoint(run_dir / "checkpoints" / "best.pt").metadata
+    return dataclasses.replace(metadata, extra={**metadata.extra, **extra})
+
+
+def test_a_target_outside_the_trained_region_gets_a_note_and_one_inside_none(tiny_run):
+    import numpy as np
+
+    from reach_stack.deploy import DeployConfig, check_deploy_target
+    from robots.catalogue import get_robot
+    from robots.workspace import ee_positions
+
+    model = get_robot("puma560")
+    metadata = _policy_metadata(tiny_run[0], targets="random")
+    pose = model.home.copy()
+    pose[:3] += np.radians([10.0, -10.0, 10.0])
+    inside = ee_positions(model, pose[None])[0]
+    assert check_deploy_target(model, DeployConfig(), metadata, inside) is None
+    pose[0] = model.home[0] + np.radians(90.0)  # J1 far beyond the +-40 deg trained span
+    note = check_deploy_target(model, DeployConfig(), metadata, ee_positions(model, pose[None])[0])
+    assert note is not None and "outside the region the policy was trained on" in note
+
+
+def test_a_fixed_target_policy_gets_a_note_for_any_other_target(tiny_run):
+    import numpy as np
+
+    from reach_stack.deploy import DeployConfig, check_deploy_target
+    from reach_stack.targets import TargetConfig, fixed_target
+    from robots.catalogue import get_robot
+
+    model = get_robot("puma560")
+    metadata = _policy_metadata(tiny_run[0])
+    assert metadata.extra["targets"] == "fixed"
+    trained = fixed_target(model, TargetConfig(), np.random.default_rng(0))
+    assert check_deploy_target(model, DeployConfig(), metadata, trained) is None
+    note = check_deploy_target(model, DeployConfig(), metadata, trained + np.array([0.0, 0.1, 0.0]))
+    assert note is not None and "one fixed target" in note
+
+
+def test_a_link_scale_other_than_the_policys_gets_a_note(tiny_run):
+    from reach_stack.deploy import link_scale_note
+
+    metadata = _policy_metadata(tiny_run[0])
+    assert link_scale_note(metadata, metadata.link_scale) is None
+    assert "trained on links x1.00, the arm has x1.10" in link_scale_note(metadata, 1.1)

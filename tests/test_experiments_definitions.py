@@ -9,7 +9,7 @@ import pytest
 
 from policies import presets
 from reach_stack.experiments import get_experiment, list_experiments
-from reach_stack.experiments.budgets import quick_budget
+from reach_stack.experiments.budgets import PINNED_AGENT, quick_budget
 from reach_stack.experiments.grid import SweepOptions
 from reach_stack.experiments.sensitivity import kinematics_job
 from reach_stack.experiments.training import TRAIN_DIR, is_current, stored_definition, train_and_measure
@@ -68,6 +68,18 @@ def test_a_run_made_with_other_settings_is_trained_again_not_resumed(trained, mo
     train_and_measure(config, BUDGET.agent, run_dir)
     assert RunFolder(run_dir / TRAIN_DIR).read_config()["agent"]["gamma"] == 0.5
     assert is_current(config, BUDGET.agent, run_dir)
+
+
+def test_a_run_made_before_fast_averaged_its_weights_stays_current_through_the_pin(tmp_path, monkeypatch):
+    assert presets.get_preset("fast").ema_decay > 0 and PINNED_AGENT["ema_decay"] == 0.0
+    config = BUDGET.train_config(robot="puma560", targets="fixed", seed=0)
+    fast = presets.get_preset("fast")
+    with monkeypatch.context() as before:  # the preset as it was when the experiments ran
+        before.setitem(presets._PRESETS, "fast", dataclasses.replace(fast, ema_decay=0.0))
+        train_and_measure(config, BUDGET.agent, tmp_path)
+    assert "ema_decay" not in BUDGET.to_dict()["agent"]  # job parameters unchanged: results stay finished
+    assert is_current(config, BUDGET.agent_overrides, tmp_path)
+    assert not is_current(config, BUDGET.agent, tmp_path)  # without the pin the preset's average would apply
 
 
 @pytest.mark.parametrize("name", list_experiments())

@@ -89,3 +89,34 @@ def test_stop_at_success_waits_for_the_curriculums_final_threshold(tiny_training
         trainer.close()
     assert result.last_eval["success_rate"] == 1.0
     assert result.reached_goal_at_step is None and result.env_steps == 200
+
+
+def test_the_partial_first_epoch_after_a_mid_epoch_resume_does_not_tighten_the_threshold(tiny_training, tmp_path):
+    # every episode succeeds within 2 m, so each full epoch (50 steps) tightens the threshold x0.8
+    changes = {"success_threshold_m": 2.0, "success_threshold_final_m": 0.5, "eval_every_steps": 50}
+    out = tmp_path / "run"
+    trainer = Trainer(tiny_training.config(steps=300, **changes), out, agent_overrides=tiny_training.agent,
+                      progress=False)
+    real_step, calls = trainer.env.step, [0]
+
+    def interrupt_at_126(action):
+        calls[0] += 1
+        if calls[0] == 126:
+            raise KeyboardInterrupt
+        return real_step(action)
+
+    trainer.env.step = interrupt_at_126
+    try:
+        assert trainer.run_training().env_steps == 125  # saved mid-epoch, after the epochs at 50 and 100
+        stopped_at = trainer.threshold_m
+    finally:
+        trainer.close()
+    resumed = Trainer(tiny_training.config(steps=300, **changes), out, resume=True, progress=False)
+    try:
+        resumed.run_training()
+    finally:
+        resumed.close()
+    with (out / "eval.csv").open(newline="") as f:
+        by_step = {int(row["step"]): float(row["success_threshold_cm"]) for row in csv.DictReader(f)}
+    assert by_step[150] == pytest.approx(100 * stopped_at)  # the 25-step epoch at 150 judged nothing
+    assert by_step[200] == pytest.approx(100 * stopped_at * CURRICULUM_FACTOR)  # the next full one did

@@ -455,3 +455,41 @@ def test_a_resume_to_fewer_steps_than_done_is_refused_and_keeps_the_stored_total
     with pytest.raises(ReachError, match="has 200 env steps already: --steps must be at least 200"):
         Trainer(tiny_training.config(steps=100), out, resume=True, progress=False)
     assert json.loads((out / "config.json").read_text())["train"]["steps"] == 200
+
+
+def _best_with(out: Path, env_steps: int, best_success: float) -> None:
+    """Rewrite best.pt as if it had been saved at `env_steps` with `best_success`."""
+    import dataclasses
+
+    from policies.checkpoint import save_checkpoint
+
+    best = load_checkpoint(out / "checkpoints" / "best.pt")
+    save_checkpoint(out / "checkpoints" / "best.pt", best.weights, dataclasses.replace(
+        best.metadata, env_steps=env_steps, extra={**best.metadata.extra, "best_success": best_success}))
+
+
+def test_a_best_policy_saved_after_the_resumed_state_stays_the_bar(tiny_training, tmp_path):
+    out = tmp_path / "run"
+    tiny_training.train(out)
+    state_steps = _stored_env_steps(out / "state" / "training.pt")
+    _best_with(out, state_steps + 50, 1.5)  # an evaluation between the last save and a SIGKILL
+    trainer = Trainer(tiny_training.config(steps=state_steps + 150), out, resume=True, progress=False)
+    try:
+        assert trainer.best_success == 1.5
+        trainer.run_training()
+    finally:
+        trainer.close()
+    # no success rate beats 1.5: the newer best.pt was not replaced by a policy judged against an older bar
+    assert load_checkpoint(out / "checkpoints" / "best.pt").metadata.env_steps == state_steps + 50
+
+
+def test_a_best_policy_older_than_the_resumed_state_does_not_set_the_bar(tiny_training, tmp_path):
+    out = tmp_path / "run"
+    tiny_training.train(out)
+    state = torch.load(out / "state" / "training.pt", map_location="cpu", weights_only=True)["metadata"]
+    _best_with(out, state["env_steps"] - 50, 1.5)
+    trainer = Trainer(tiny_training.config(steps=state["env_steps"] + 150), out, resume=True, progress=False)
+    try:
+        assert trainer.best_success == state["extra"]["best_success"]
+    finally:
+        trainer.close()

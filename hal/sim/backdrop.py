@@ -12,21 +12,23 @@ to the last bit (tests/test_hal_backdrop.py compares them with frames that draw 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hal.errors import HalError
 from hal.sim.quiet import connect_direct, disconnect, p
 
+if TYPE_CHECKING:  # the scene module imports this one
+    from hal.sim.scene import LightConfig
+
 RGBA = tuple[float, float, float, float]
 
 
 def camera_image(client: int, width_px: int, height_px: int, view: Sequence[float],
-                 projection: Sequence[float], light: object) -> tuple[np.ndarray, np.ndarray]:
+                 projection: Sequence[float], light: LightConfig) -> tuple[np.ndarray, np.ndarray]:
     """One TinyRenderer image of `client`'s bodies: (H x W x 3 uint8 RGB, H x W float32 depth in the
     renderer's [0, 1] buffer units, 1 where nothing was drawn). No shadow, no segmentation mask.
-
-    `light` is a hal.sim.scene.LightConfig (direction, color, ambient, diffuse, specular).
     """
     _, _, rgba, depth, _ = p.getCameraImage(
         width_px, height_px, list(view), list(projection), lightDirection=list(light.direction),
@@ -61,14 +63,14 @@ class FloorBackdrop:
         self._cache.clear()
 
     def composite(self, rgb: np.ndarray, depth: np.ndarray, view: Sequence[float], projection: Sequence[float],
-                  light: object) -> np.ndarray:
+                  light: LightConfig) -> np.ndarray:
         """The frame `rgb` (H x W x 3, with its `depth`) of the other bodies with the floor behind them:
         a new H x W x 3 uint8 array."""
         floor_rgb, floor_depth = self._layer(rgb.shape[1], rgb.shape[0], view, projection, light)
         return np.where((depth < floor_depth)[:, :, None], rgb, floor_rgb)
 
     def _layer(self, width_px: int, height_px: int, view: Sequence[float], projection: Sequence[float],
-               light: object) -> tuple[np.ndarray, np.ndarray]:
+               light: LightConfig) -> tuple[np.ndarray, np.ndarray]:
         key = (width_px, height_px, tuple(view), tuple(projection), light)
         layer = self._cache.get(key)
         if layer is None:

@@ -18,7 +18,9 @@ def run(args: argparse.Namespace) -> int:
         CameraCut,
         DeployConfig,
         can_logger,
+        check_deploy_target,
         deploy_env,
+        link_scale_note,
         make_supervisor,
         open_backend,
         run_episode,
@@ -37,8 +39,12 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     mode = args.target[0] if len(args.target) == 1 and not _is_number(args.target[0]) else None
     target = None if mode else _target(args.target)
-    # a bad target mode is refused before the backend connects: nothing moves
+    # a bad target mode, or a target out of reach, is refused before the backend connects: nothing moves
     policy_env_config(checkpoint.metadata, mode or "fixed").validate()
+    notes = [check_deploy_target(model, cfg, checkpoint.metadata, target) if target is not None else None,
+             link_scale_note(checkpoint.metadata, cfg.link_scale)]
+    for note in filter(None, notes):
+        print(f"note: {note}", file=sys.stderr)
     if args.revisit_guard and args.fallback == "ik":
         raise ReachError("--revisit-guard does not apply with --fallback ik (its supervisor drives greedily and "
                          "hands over when progress stops): drop one of them")

@@ -16,6 +16,13 @@ FULL_AGENT: Mapping[str, Any] = {"num_threads": 1, "aux_weight": 0.0}
 """AgentConfig overrides of the full runs. aux_weight is pinned at 0: the reported experiments were run
 before the `fast` preset turned the auxiliary loss on, and a job trained with other settings is rerun."""
 
+PINNED_AGENT: Mapping[str, Any] = {"ema_decay": 0.0}
+"""AgentConfig fields every experiment run keeps at the value it had when the reported results were made,
+whatever the `fast` preset says now. Unlike FULL_AGENT they are not in the job parameters (which would
+change every job's parameters, and so judge every finished result stale): they are applied when a run
+is defined, so a finished run's stored settings still match. Session 9 turned the weight average on in
+`fast`; every experiment ran without it."""
+
 QUICK_AGENT: Mapping[str, Any] = {"learning_starts": 50, "batch_size": 8, "replay_capacity": 2000,
                                   "epsilon_decay_steps": 200, "num_threads": 1, "aux_weight": 0.0}
 """AgentConfig overrides that let a run of a few hundred steps update at all (aux pinned as in the full runs)."""
@@ -31,6 +38,11 @@ class TrainBudget:
     eval_episodes: int = 1
     checkpoint_every_steps: int = 2_500
     agent: Mapping[str, Any] = field(default_factory=lambda: dict(FULL_AGENT))
+
+    @property
+    def agent_overrides(self) -> dict[str, Any]:
+        """The AgentConfig overrides a run of this budget trains with: the pinned fields, then `agent`."""
+        return {**PINNED_AGENT, **self.agent}
 
     def train_config(self, **fields: Any) -> TrainConfig:
         """A TrainConfig with this budget and the given run fields (robot, seed, link_scale, ...)."""

@@ -29,7 +29,8 @@ def curve_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]
     the default preset): config, agent overrides."""
     budget = TrainBudget.from_dict(params["budget"])
     targets = {"targets": params["targets"]} if "targets" in params else {}
-    return budget.train_config(robot=params["robot"], arch=params["arch"], seed=params["seed"], **targets), budget.agent
+    config = budget.train_config(robot=params["robot"], arch=params["arch"], seed=params["seed"], **targets)
+    return config, budget.agent_overrides
 
 
 def curve_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:

@@ -197,7 +197,7 @@ def drl_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
     extra = {key: params[key] for key in ("success_threshold_m", "stop_at_success") if key in params}
     config = budget.train_config(robot=params["robot"], targets=NOMINAL_FIXED, action_set=params["action_set"],
                                  reward=params["reward"], seed=params["seed"], link_scale=params["level"], **extra)
-    return config, budget.agent
+    return config, budget.agent_overrides
 
 
 @functools.cache  # a sweep asks once per seed and level; building a lattice takes a moment

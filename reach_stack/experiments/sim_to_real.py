@@ -69,7 +69,7 @@ def nominal_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, An
     budget = TrainBudget.from_dict(params["budget"])
     config = budget.train_config(robot=params["robot"], targets="fixed", action_set=ACTION_SET, seed=params["seed"],
                                  **_recipe(params))
-    return config, budget.agent
+    return config, budget.agent_overrides
 
 
 def nominal_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
@@ -82,7 +82,7 @@ def finetune_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, A
     budget = TrainBudget.from_dict(params["budget"])
     config = budget.train_config(robot=params["robot"], targets=NOMINAL_FIXED, action_set=ACTION_SET,
                                  seed=params["seed"], link_scale=params["level"], **_recipe(params))
-    return config, {**budget.agent, "epsilon_start": FINETUNE_EPSILON_START}
+    return config, {**budget.agent_overrides, "epsilon_start": FINETUNE_EPSILON_START}
 
 
 def _recipe(params: Mapping[str, Any]) -> dict[str, Any]:

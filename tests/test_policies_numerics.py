@@ -1,0 +1,24 @@
+"""Subnormal floats are flushed to zero once training has started (they make Adam ~7x slower)."""
+
+import subprocess
+import sys
+
+
+def test_an_agent_flushes_subnormals_in_its_process_and_torch_worker_threads():
+    # a fresh process: the flush must come before torch starts its worker threads to reach them
+    code = (
+        "import torch, dataclasses\n"
+        "from policies.agent import DQNAgent\n"
+        "from policies.presets import get_preset\n"
+        "tiny = torch.tensor([1e-39])\n"
+        "assert tiny.item() != 0.0  # subnormal float32 values exist before\n"
+        "DQNAgent(dataclasses.replace(get_preset('fast'), aux_weight=0.0, num_threads=2, learning_starts=32,"
+        " replay_capacity=200), 6)\n"
+        "assert (tiny * 1.0).item() == 0.0\n"
+        "big = torch.full((1 << 20,), 1e-39)\n"  # large enough to run on the worker threads
+        "assert torch.count_nonzero(big * 1.0).item() == 0\n"
+        "print('flushed')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "flushed" in done.stdout
