@@ -74,12 +74,12 @@ class DQNAgent:
     num_envs: replay streams, one per vectorised env (`observe_batch`).
     aux_dim: length of the auxiliary vector passed to `observe` (used when config.aux_weight > 0).
     Calls torch.set_num_threads(config.num_threads) unless that is None, and flushes subnormal floats to
-    zero (policies.numerics; both process-wide settings).
+    zero unless `flush_subnormals` is False (policies.numerics; both process-wide settings).
     Raises ConfigError when aux_weight > 0 but aux_dim is 0.
     """
 
     def __init__(self, config: AgentConfig, n_actions: int, *, seed: int = 0, num_envs: int = 1,
-                 aux_dim: int = 0, joint_dim: int = 0) -> None:
+                 aux_dim: int = 0, joint_dim: int = 0, flush_subnormals: bool = True) -> None:
         if config.aux_weight > 0 and aux_dim < 1:
             raise ConfigError("aux_weight > 0 (the fast preset's auxiliary loss) needs aux_dim >= 1, the length of "
                               "the per-frame auxiliary vector you will pass to observe(); without one, set "
@@ -88,7 +88,8 @@ class DQNAgent:
         self.n_actions = n_actions
         self.aux_dim = aux_dim if config.aux_weight > 0 else 0
         self.joint_dim = joint_dim
-        flush_denormals()  # before this process's first parallel op, so torch's worker threads inherit it
+        if flush_subnormals:  # before this process's first parallel op, so torch's worker threads inherit it
+            flush_denormals()
         if config.num_threads is not None:
             torch.set_num_threads(config.num_threads)
         init_seq, explore_seq, replay_seq = np.random.SeedSequence(seed).spawn(3)

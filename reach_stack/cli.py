@@ -52,7 +52,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     from policies.numerics import flush_denormals
 
-    flush_denormals()  # first, so every torch worker thread of the process inherits it (policies/numerics.py)
+    if not getattr(args, "keep_subnormals", False):  # first, so every torch worker thread inherits it
+        flush_denormals()  # (policies/numerics.py)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

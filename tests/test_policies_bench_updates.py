@@ -20,3 +20,25 @@ def test_bench_updates_reports_positive_timings_as_json(capsys) -> None:
                                                                        ("drl1", "nchw-bf16", 32)]
     for r in records:
         assert all(r[k] > 0 for k in ("update_ms", "act_ms", "fwd_inference_ms", "fwd_no_grad_ms", "sample_ms"))
+
+
+def test_bench_updates_of_a_saved_run_state_leaves_the_folder_as_it_was(tiny_training, tmp_path, capsys) -> None:
+    out = tmp_path / "run"
+    tiny_training.train(out)
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    capsys.readouterr()  # the training's own lines
+    threads = torch.get_num_threads()
+    try:
+        code = main(["bench", "updates", "--run", str(out), "--threads", "1", "--iters", "2", "--json"])
+    finally:
+        torch.set_num_threads(threads)
+    assert code == 0
+    record = json.loads(capsys.readouterr().out)
+    assert record["env_steps"] == 300 and record["subnormals_flushed"] is True
+    assert record["update_ms"] > 0 and record["adam_step_ms"] > 0 and 0 <= record["subnormal_moment_share"] <= 1
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == before
+
+
+def test_bench_updates_of_a_folder_without_a_state_says_what_to_pass(tmp_path, capsys) -> None:
+    assert main(["bench", "updates", "--run", str(tmp_path)]) == 1
+    assert "holds no training state" in capsys.readouterr().err

@@ -5,7 +5,9 @@ bfloat16 autocast of trunk + hidden layer) it times, as medians over `--iters` c
 `update_ms` (one DQNAgent.update: replay sampling, Double DQN target, backward, Adam),
 `act_ms` (one greedy DQNAgent.act, float32, under torch.inference_mode), and the bare batch-1
 forward under torch.inference_mode vs torch.no_grad (`fwd_inference_ms`, `fwd_no_grad_ms`).
-`--compile` adds torch.compile'd variants.
+`--compile` adds torch.compile'd variants. `--run DIR` times instead the updates of a run's saved
+training state on its saved replay (a late state has subnormal Adam moments: `--keep-subnormals` shows
+what they cost without the flush of policies/numerics.py).
 """
 
 from __future__ import annotations
@@ -16,16 +18,20 @@ import json
 import statistics
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
 from policies.agent import DQNAgent
+from policies.checkpoint import load_replay, load_training_state, read_training_metadata
 from policies.networks import list_networks
 from policies.observation import OBSERVATION_SPEC
-from policies.presets import get_preset
-from reach_stack.train import AUX_DIM
+from policies.presets import AgentConfig, get_preset
+from reach_stack.errors import ReachError
+from reach_stack.runs import LEGACY_REPLAY, RunFolder
+from reach_stack.train import AUX_DIM, REPLAY_KEY
 
 EPISODE_STEPS = 75
 WARMUP_CALLS = 5
@@ -50,6 +56,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--iters", type=int, default=30, help="timed calls per figure (default 30)")
     parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
     parser.add_argument("--compile", action="store_true", help="also time torch.compile'd networks")
+    parser.add_argument("--run", type=Path, default=None, metavar="DIR",
+                        help="time the updates of this run folder's saved training state and replay instead")
+    parser.add_argument("--keep-subnormals", action="store_true",
+                        help="do not flush subnormal floats to zero (the process default; see policies/numerics.py)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.set_defaults(func=run)
 
@@ -131,8 +141,56 @@ def _compiled_record(agent: DQNAgent, arch: str, batch: int, name: str, threads:
     return record
 
 
+def run_state_agent(run_dir: Path, threads: int, flush_subnormals: bool = True) -> DQNAgent:
+    """The agent of a run folder's saved training state, with its saved replay (the folder is only read).
+
+    Raises ReachError for a folder without a training state or replay, CheckpointError for a bad file.
+    """
+    folder = RunFolder(run_dir)
+    if not folder.training_state.is_file():
+        raise ReachError(f"{run_dir} holds no training state (state/training.pt): pass a run folder that has saved")
+    meta = read_training_metadata(folder.training_state)
+    replay_name = meta.extra.get(REPLAY_KEY, LEGACY_REPLAY)
+    if replay_name is None or not folder.replay_file(replay_name).is_file():
+        raise ReachError(f"{run_dir} was saved without its replay: there is nothing to sample updates from")
+    config = dataclasses.replace(AgentConfig(**folder.read_config()["agent"]), num_threads=threads)
+    agent = DQNAgent(config, meta.n_actions, aux_dim=AUX_DIM if config.aux_weight > 0 else 0,
+                     joint_dim=meta.joint_dim, flush_subnormals=flush_subnormals)
+    agent.replay = load_replay(folder.replay_file(replay_name))  # before the state: it restores the sampler
+    load_training_state(folder.training_state, agent)
+    return agent
+
+
+def measure_run_state(run_dir: Path, threads: int, iters: int, flush_subnormals: bool = True) -> dict[str, Any]:
+    """Update and Adam-step timings [ms] of a run's saved state, and the share of its Adam first moments
+    that are subnormal (below float32's smallest normal, 1.2e-38)."""
+    agent = run_state_agent(run_dir, threads, flush_subnormals)
+    moments = [s["exp_avg"] for s in agent.optimizer.state.values() if "exp_avg" in s]
+    tiny = torch.finfo(torch.float32).tiny
+    subnormal = sum(int(((m != 0) & (m.abs() < tiny)).sum()) for m in moments)
+    record = {"run": str(run_dir), "env_steps": agent.env_steps, "threads": threads,
+              "subnormals_flushed": flush_subnormals,
+              "subnormal_moment_share": round(subnormal / max(sum(m.numel() for m in moments), 1), 4),
+              "update_ms": _median_ms(agent.update, iters)}
+    # Adam steps on zero gradients: the moments keep decaying, as those of weights a ReLU keeps idle do
+    for p in agent._trained_parameters():
+        p.grad = torch.zeros_like(p)
+    record["adam_step_ms"] = _median_ms(agent.optimizer.step, iters)
+    return record
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry point of `bench updates`."""
+    if args.run is not None:
+        record = measure_run_state(args.run, args.threads, args.iters, not args.keep_subnormals)
+        if args.json:
+            print(json.dumps(record, indent=2))
+        else:
+            print(f"{record['run']} at {record['env_steps']} env steps, {args.threads} threads, subnormals "
+                  f"{'flushed' if record['subnormals_flushed'] else 'kept'}: update {record['update_ms']:.2f} ms, "
+                  f"Adam step {record['adam_step_ms']:.2f} ms; subnormal Adam moments "
+                  f"{100 * record['subnormal_moment_share']:.1f} %")
+        return 0
     archs = list_networks() if args.arch == "all" else [args.arch]
     records = measure_all(archs, args.batch, args.threads, args.iters, args.variants, args.compile)
     if args.json:
