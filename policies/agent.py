@@ -73,8 +73,9 @@ class DQNAgent:
     seed: the one seed of the agent's randomness (network init, exploration, replay sampling).
     num_envs: replay streams, one per vectorised env (`observe_batch`).
     aux_dim: length of the auxiliary vector passed to `observe` (used when config.aux_weight > 0).
-    Calls torch.set_num_threads(config.num_threads) unless that is None, and flushes subnormal floats to
-    zero unless `flush_subnormals` is False (policies.numerics; both process-wide settings).
+    Calls torch.set_num_threads(config.num_threads) unless that is None (process-wide), and flushes
+    subnormal floats to zero unless `flush_subnormals` is False: a setting of the calling thread, which
+    torch's worker threads share only if they start after it (policies.numerics).
     Raises ConfigError when aux_weight > 0 but aux_dim is 0.
     """
 

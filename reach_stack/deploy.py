@@ -323,7 +323,10 @@ def check_deploy_target(model: RobotDescription, cfg: DeployConfig, metadata: Ch
         if np.linalg.norm(trained - target_m) <= config.success_threshold_m:
             return None
         return f"{where}: the policy was trained on one fixed target ({np.round(trained, 3).tolist()} m), not this one"
-    offsets_deg = np.degrees(result.q[joints] - arm.home[joints])
+    # the branch nearest home (a random restart may have found a flipped one) says where the target lies
+    near_home = Kinematics(arm).ik(target_m, joints=joints, tol_m=config.success_threshold_m / 10, restarts=0)
+    q = near_home.q if near_home.residual_m <= config.success_threshold_m else result.q
+    offsets_deg = np.degrees(q[joints] - arm.home[joints])
     span_deg = np.asarray(config.target.span_deg)
     if np.all(np.abs(offsets_deg) <= span_deg + 1e-6):
         return None

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import signal
 import threading
 import time
@@ -218,6 +219,7 @@ class Trainer:
         self.metrics = CsvLog(self.run.path / "metrics.csv", EPOCH_FIELDS)
         self.evals = CsvLog(self.run.path / "eval.csv", EVAL_FIELDS)
         self.best_success = -1.0
+        self._best_kept_above_m = math.inf  # best.pt is not replaced while the threshold is above this [m]
         self.threshold_m = config.success_threshold_m  # the curriculum's current success threshold
         self.wall_offset_s = 0.0
         self.train_wall_offset_s = 0.0
@@ -266,7 +268,8 @@ class Trainer:
         if replay is None:  # the buffer refills from empty before updates resume
             self.agent.forget_owed_updates()
         self._set_threshold(float(meta.extra.get("success_threshold_m", self.config.success_threshold_m)))
-        self.best_success = max(float(meta.extra.get("best_success", -1.0)), self._newer_best_success())
+        newer_bar, self._best_kept_above_m = self._newer_best()
+        self.best_success = max(float(meta.extra.get("best_success", -1.0)), newer_bar)
         self.wall_offset_s = float(meta.extra.get("wall_s", 0.0))
         self.train_wall_offset_s = float(meta.extra.get("train_wall_s", 0.0))
         self.metrics.truncate_after(self.agent.env_steps)
@@ -274,18 +277,21 @@ class Trainer:
         # transitions of the episode cut by the interruption must not be stitched to the new one
         self.agent.replay.end_episode(0)
 
-    def _newer_best_success(self) -> float:
-        """The success of a best.pt written after the state being resumed (-1 when there is none): an
-        evaluation between the last save and a SIGKILL. It stays the bar, so the resumed run replaces it
-        only with a better policy, never with a worse one judged "best" against the older state's bar."""
+    def _newer_best(self) -> tuple[float, float]:
+        """What a best.pt written after the state being resumed (an evaluation between the last save and a
+        SIGKILL) asks of its successor: (the success to beat, the curriculum threshold [m] the run must be
+        at to replace it). So the resumed run replaces it only with a better policy, never with a worse one
+        judged "best" against the older state's bar; one judged at a tighter threshold than the state's is
+        kept until the run tightens to it (which resets the bar, as any tightening does). (-1, inf) when
+        there is no such file."""
         try:
             meta = load_checkpoint(self.run.best_checkpoint).metadata
         except PolicyError:  # none yet, or unreadable: nothing to keep
-            return -1.0
-        same_threshold = meta.extra.get("success_threshold_m") == self.threshold_m
-        if meta.env_steps <= self.agent.env_steps or not same_threshold:
-            return -1.0
-        return float(meta.extra.get("best_success", -1.0))
+            return -1.0, math.inf
+        if meta.env_steps <= self.agent.env_steps:
+            return -1.0, math.inf
+        judged_at = float(meta.extra.get("success_threshold_m", self.threshold_m))
+        return (float(meta.extra.get("best_success", -1.0)) if judged_at == self.threshold_m else -1.0), judged_at
 
     def _store_new_total(self, stored: dict[str, Any]) -> None:
         """After a successful restore: a changed --steps total is stored for later resumes. Raises ReachError
@@ -460,10 +466,14 @@ class Trainer:
         self.evals.append({"step": step, "wall_s": round(wall_s, 2), "train_wall_s": round(train_wall_s, 2),
                            **summary, **self._online_eval()})
         success = summary[self._goal_key]
-        if success > self.best_success:
+        if self._beats_best(success):
             self.best_success = success
             save_checkpoint(self.run.best_checkpoint, self.agent.policy_net.state_dict(), self._metadata())
         return summary
+
+    def _beats_best(self, success: float) -> bool:
+        """Whether an evaluation with this success rate replaces best.pt (see `_newer_best`)."""
+        return success > self.best_success and self.threshold_m <= self._best_kept_above_m
 
     def _guarded_eval(self) -> dict[str, float]:
         """The policy behind the revisit guard (what `reach-stack eval` runs by default)."""

@@ -257,3 +257,9 @@ def test_a_link_scale_other_than_the_policys_gets_a_note(tiny_run):
     metadata = _policy_metadata(tiny_run[0])
     assert link_scale_note(metadata, metadata.link_scale) is None
     assert "trained on links x1.00, the arm has x1.10" in link_scale_note(metadata, 1.1)
+
+
+def test_deploy_refuses_a_link_scale_for_a_real_can_arm_before_connecting(tiny_run, tmp_path, capsys, no_backend):
+    run_dir, _, _ = tiny_run
+    assert _deploy(run_dir, tmp_path, "--backend", "can", "--link-scale", "1.1") == 1
+    assert "--link-scale sets the links of a simulated arm" in capsys.readouterr().err

@@ -3,7 +3,13 @@
 import subprocess
 import sys
 
+import pytest
+import torch
 
+SUPPORTED = torch.backends.cpu.get_cpu_capability() != "DEFAULT"  # x86 SIMD: FTZ/DAZ exist
+
+
+@pytest.mark.skipif(not SUPPORTED, reason="no flush-to-zero mode on this CPU")
 def test_an_agent_flushes_subnormals_in_its_process_and_torch_worker_threads():
     # a fresh process: the flush must come before torch starts its worker threads to reach them
     code = (
@@ -17,6 +23,30 @@ def test_an_agent_flushes_subnormals_in_its_process_and_torch_worker_threads():
         "assert (tiny * 1.0).item() == 0.0\n"
         "big = torch.full((1 << 20,), 1e-39)\n"  # large enough to run on the worker threads
         "assert torch.count_nonzero(big * 1.0).item() == 0\n"
+        "print('flushed')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "flushed" in done.stdout
+
+
+@pytest.mark.skipif(not SUPPORTED, reason="no flush-to-zero mode on this CPU")
+def test_the_command_line_flushes_before_any_command_runs():
+    code = (
+        "import torch\n"
+        "import reach_stack.cli as cli\n"
+        "seen = []\n"
+        "def probe(args):\n"
+        "    big = torch.full((1 << 20,), 1e-39)\n"
+        "    seen.append(torch.count_nonzero(big * 1.0).item())\n"
+        "    return 0\n"
+        "parser = cli.build_parser()\n"
+        "cli.build_parser = lambda: parser\n"
+        "args = parser.parse_args(['robots'])\n"
+        "parser.parse_args = lambda argv=None: args\n"
+        "args.func = probe\n"
+        "torch.set_num_threads(2)\n"
+        "assert cli.main([]) == 0 and seen == [0], seen\n"
         "print('flushed')\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

@@ -457,15 +457,15 @@ def test_a_resume_to_fewer_steps_than_done_is_refused_and_keeps_the_stored_total
     assert json.loads((out / "config.json").read_text())["train"]["steps"] == 200
 
 
-def _best_with(out: Path, env_steps: int, best_success: float) -> None:
-    """Rewrite best.pt as if it had been saved at `env_steps` with `best_success`."""
+def _best_with(out: Path, env_steps: int, best_success: float, **extra) -> None:
+    """Rewrite best.pt as if it had been saved at `env_steps` with `best_success` (and `extra` metadata)."""
     import dataclasses
 
     from policies.checkpoint import save_checkpoint
 
     best = load_checkpoint(out / "checkpoints" / "best.pt")
     save_checkpoint(out / "checkpoints" / "best.pt", best.weights, dataclasses.replace(
-        best.metadata, env_steps=env_steps, extra={**best.metadata.extra, "best_success": best_success}))
+        best.metadata, env_steps=env_steps, extra={**best.metadata.extra, "best_success": best_success, **extra}))
 
 
 def test_a_best_policy_saved_after_the_resumed_state_stays_the_bar(tiny_training, tmp_path):
@@ -475,7 +475,7 @@ def test_a_best_policy_saved_after_the_resumed_state_stays_the_bar(tiny_training
     _best_with(out, state_steps + 50, 1.5)  # an evaluation between the last save and a SIGKILL
     trainer = Trainer(tiny_training.config(steps=state_steps + 150), out, resume=True, progress=False)
     try:
-        assert trainer.best_success == 1.5
+        assert trainer.best_success == 1.5 and not trainer._beats_best(1.0)
         trainer.run_training()
     finally:
         trainer.close()
@@ -491,5 +491,20 @@ def test_a_best_policy_older_than_the_resumed_state_does_not_set_the_bar(tiny_tr
     trainer = Trainer(tiny_training.config(steps=state["env_steps"] + 150), out, resume=True, progress=False)
     try:
         assert trainer.best_success == state["extra"]["best_success"]
+    finally:
+        trainer.close()
+
+
+def test_a_newer_best_policy_judged_at_a_tighter_threshold_is_kept_at_the_looser_one(tiny_training, tmp_path):
+    out = tmp_path / "run"
+    tiny_training.train(out)
+    state_steps = _stored_env_steps(out / "state" / "training.pt")
+    _best_with(out, state_steps + 50, 0.0, success_threshold_m=0.01)  # judged at 1 cm; the state is at 2 cm
+    trainer = Trainer(tiny_training.config(steps=state_steps + 150), out, resume=True, progress=False)
+    try:
+        assert trainer.threshold_m == 0.02
+        assert not trainer._beats_best(1.0)  # not even a perfect score at 2 cm replaces it
+        trainer._set_threshold(0.01)  # once the run is at its threshold, the usual bar applies
+        assert trainer._beats_best(1.0)
     finally:
         trainer.close()

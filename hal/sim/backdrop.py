@@ -65,7 +65,7 @@ class FloorBackdrop:
     def composite(self, rgb: np.ndarray, depth: np.ndarray, view: Sequence[float], projection: Sequence[float],
                   light: LightConfig) -> np.ndarray:
         """The frame `rgb` (H x W x 3, with its `depth`) of the other bodies with the floor behind them:
-        a new H x W x 3 uint8 array."""
+        a new H x W x 3 uint8 array. A pixel at exactly the floor's depth shows the floor."""
         floor_rgb, floor_depth = self._layer(rgb.shape[1], rgb.shape[0], view, projection, light)
         return np.where((depth < floor_depth)[:, :, None], rgb, floor_rgb)
 

@@ -348,8 +348,9 @@ class SimScene:
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
         """Disconnect the pybullet client (idempotent)."""
-        if self._backdrop is not None:
-            self._backdrop.close()
+        backdrop = getattr(self, "_backdrop", None)  # absent when the constructor failed before it
+        if backdrop is not None:
+            backdrop.close()
         if self._client >= 0:
             disconnect(self._client)
             self._client = -1

@@ -75,13 +75,14 @@ def _median_ms(call: Callable[[], object], iters: int) -> float:
     return statistics.median(times) * 1e3
 
 
-def _filled_agent(arch: str, batch: int, threads: int, options: dict[str, bool], seed: int) -> DQNAgent:
+def _filled_agent(arch: str, batch: int, threads: int, options: dict[str, bool], seed: int,
+                  flush_subnormals: bool = True) -> DQNAgent:
     """An agent whose replay holds FILL_STEPS random transitions (75-step episodes)."""
     config = dataclasses.replace(get_preset("fast"), network=arch, batch_size=batch, num_threads=threads,
                                  replay_capacity=FILL_STEPS + 2 * EPISODE_STEPS, learning_starts=batch,
                                  **options)
     aux_dim = AUX_DIM if config.aux_weight > 0 else 0  # the preset's auxiliary head costs its share too
-    agent = DQNAgent(config, N_ACTIONS, seed=seed, aux_dim=aux_dim)
+    agent = DQNAgent(config, N_ACTIONS, seed=seed, aux_dim=aux_dim, flush_subnormals=flush_subnormals)
     rng = np.random.default_rng(seed)
     frames = rng.integers(0, 256, size=(FILL_STEPS + 1, *OBSERVATION_SPEC.frame_shape), dtype=np.uint8)
     obs = np.repeat(frames[:1], OBSERVATION_SPEC.frames, axis=0)
@@ -114,13 +115,13 @@ def _measure(agent: DQNAgent, iters: int) -> dict[str, float]:
 
 
 def measure_all(archs: list[str], batches: list[int], threads: int, iters: int, variants: list[str],
-                with_compile: bool = False, seed: int = 0) -> list[dict[str, Any]]:
+                with_compile: bool = False, seed: int = 0, flush_subnormals: bool = True) -> list[dict[str, Any]]:
     """One record per (network, batch, variant): timings in ms."""
     records = []
     for arch in archs:
         for batch in batches:
             for name in variants:
-                agent = _filled_agent(arch, batch, threads, VARIANTS[name], seed)
+                agent = _filled_agent(arch, batch, threads, VARIANTS[name], seed, flush_subnormals)
                 records.append({"arch": arch, "batch": batch, "variant": name, "threads": threads,
                                 **_measure(agent, iters)})
                 if with_compile:
@@ -133,8 +134,9 @@ def _compiled_record(agent: DQNAgent, arch: str, batch: int, name: str, threads:
     record: dict[str, Any] = {"arch": arch, "batch": batch, "variant": f"{name}+compile", "threads": threads}
     torch._dynamo.config.recompile_limit = 64  # one graph per grad mode and input layout
     try:
-        agent.online.compile()
-        agent.target.compile()
+        agent.online.compile()  # forward: acting
+        for net in (agent.online, agent.target):  # the update's entry points (DQNAgent._loss)
+            net.features_of_pixels = torch.compile(net.features_of_pixels)
         record.update(_measure(agent, iters))
     except Exception as exc:  # compile needs a C++ toolchain; report instead of failing the bench
         record["error"] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
@@ -166,8 +168,8 @@ def measure_run_state(run_dir: Path, threads: int, iters: int, flush_subnormals:
     that are subnormal (below float32's smallest normal, 1.2e-38)."""
     agent = run_state_agent(run_dir, threads, flush_subnormals)
     moments = [s["exp_avg"] for s in agent.optimizer.state.values() if "exp_avg" in s]
-    tiny = torch.finfo(torch.float32).tiny
-    subnormal = sum(int(((m != 0) & (m.abs() < tiny)).sum()) for m in moments)
+    subnormal = sum(_subnormal_count(m) for m in moments)
+    # "flushed: False" is what was asked: a flush earlier in the process (a library caller) cannot be undone
     record = {"run": str(run_dir), "env_steps": agent.env_steps, "threads": threads,
               "subnormals_flushed": flush_subnormals,
               "subnormal_moment_share": round(subnormal / max(sum(m.numel() for m in moments), 1), 4),
@@ -179,9 +181,19 @@ def measure_run_state(run_dir: Path, threads: int, iters: int, flush_subnormals:
     return record
 
 
+def _subnormal_count(values: torch.Tensor) -> int:
+    """Subnormal entries of a float32 tensor, read from the bits (a float comparison would see them as zero
+    once subnormals are flushed): exponent bits all zero, mantissa not."""
+    bits = values.detach().contiguous().view(torch.int32)
+    return int((((bits & 0x7F800000) == 0) & ((bits & 0x007FFFFF) != 0)).sum())
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry point of `bench updates`."""
     if args.run is not None:
+        if args.compile or args.arch != "all" or args.batch != [32] or args.variants != list(VARIANTS):
+            raise ReachError("--run times the run's own network and settings: drop --arch, --batch, --variants "
+                             "and --compile")
         record = measure_run_state(args.run, args.threads, args.iters, not args.keep_subnormals)
         if args.json:
             print(json.dumps(record, indent=2))
@@ -192,7 +204,8 @@ def run(args: argparse.Namespace) -> int:
                   f"{100 * record['subnormal_moment_share']:.1f} %")
         return 0
     archs = list_networks() if args.arch == "all" else [args.arch]
-    records = measure_all(archs, args.batch, args.threads, args.iters, args.variants, args.compile)
+    records = measure_all(archs, args.batch, args.threads, args.iters, args.variants, args.compile,
+                          flush_subnormals=not args.keep_subnormals)
     if args.json:
         print(json.dumps(records, indent=2))
         return 0

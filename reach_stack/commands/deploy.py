@@ -45,6 +45,9 @@ def run(args: argparse.Namespace) -> int:
              link_scale_note(checkpoint.metadata, cfg.link_scale)]
     for note in filter(None, notes):
         print(f"note: {note}", file=sys.stderr)
+    if args.backend == "can" and not args.mock and args.link_scale != 1.0:
+        raise ReachError("--link-scale sets the links of a simulated arm (--backend sim, or --mock); a real arm has "
+                         "its own: drop it (calibrate them with `reach-stack calibrate kinematics`)")
     if args.revisit_guard and args.fallback == "ik":
         raise ReachError("--revisit-guard does not apply with --fallback ik (its supervisor drives greedily and "
                          "hands over when progress stops): drop one of them")
