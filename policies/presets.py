@@ -107,7 +107,8 @@ _PRESETS: dict[str, AgentConfig] = {
     ),
     # tuned on random targets (docs/tuning.md): gamma 0.9, DrQ shifts and the auxiliary offset loss
     # (aux_weight 1.0: +11 points on puma560 over 140k-230k steps, +22 on rv6sl over 100k-300k) learn fastest so far;
-    # the weight-averaged policy (ema_decay, session 9) is ahead of its online net on two seeds from 20k steps on
+    # the weight-averaged policy (ema_decay, on since session 9): ahead of its online net at 15 of 20 evaluations
+    # over 40k-135k (seed 0), ahead of a run without it at 20k-80k (seed 1), 95 % guarded at 115k steps (benchmark)
     "fast": AgentConfig(
         gamma=0.9, n_step=3, double_dqn=True, lr=2.5e-4, batch_size=32, replay_capacity=100_000,
         learning_starts=1000, train_freq=4, gradient_steps=1, update_mode="steps",

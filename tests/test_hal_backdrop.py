@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import numpy as np
 import pytest
 
@@ -10,11 +13,17 @@ from robots.catalogue import get_robot
 from robots.workspace import ee_positions, sample_joint_configurations
 
 
-def scene_pair(robot: str, **config) -> tuple[SimScene, SimScene]:
-    """The same scene twice: floor as a backdrop, floor drawn in every frame."""
+@contextlib.contextmanager
+def scene_pair(robot: str) -> Iterator[tuple[SimScene, SimScene]]:
+    """The same scene twice, the arm at home: floor as a backdrop, floor drawn in every frame."""
     description = get_robot(robot)
-    return (SimScene(description, SceneConfig(floor_backdrop=True, **config)),
-            SimScene(description, SceneConfig(floor_backdrop=False, **config)))
+    scenes = (SimScene(description, SceneConfig(floor_backdrop=True)),
+              SimScene(description, SceneConfig(floor_backdrop=False)))
+    try:
+        both(scenes, "set_joint_positions", description.home)
+        yield scenes
+    finally:
+        both(scenes, "close")
 
 
 def both(scenes: tuple[SimScene, SimScene], method: str, *args) -> None:
@@ -31,8 +40,7 @@ def assert_same_frames(scenes: tuple[SimScene, SimScene], **size) -> None:
 
 @pytest.mark.parametrize("robot", ["puma560", "rv6sl"])
 def test_frames_match_the_drawn_floor_at_random_poses_and_targets(robot):
-    scenes = scene_pair(robot)
-    try:
+    with scene_pair(robot) as scenes:
         rng = np.random.default_rng(3)
         poses = sample_joint_configurations(scenes[0].description, 25, rng)
         targets = ee_positions(scenes[0].description, sample_joint_configurations(scenes[0].description, 25, rng))
@@ -40,14 +48,10 @@ def test_frames_match_the_drawn_floor_at_random_poses_and_targets(robot):
             both(scenes, "set_joint_positions", q)
             both(scenes, "set_targets", target[None])
             assert_same_frames(scenes)
-    finally:
-        both(scenes, "close")
 
 
 def test_frames_match_after_camera_light_and_floor_colour_changes():
-    scenes = scene_pair("puma560")
-    try:
-        both(scenes, "set_joint_positions", scenes[0].description.home)
+    with scene_pair("puma560") as scenes:
         both(scenes, "set_targets", np.array([[0.4, -0.2, 0.3]]))
         base = scenes[0].render()
         for seed in range(3):  # domain randomisation: a new camera pose per episode
@@ -60,19 +64,13 @@ def test_frames_match_after_camera_light_and_floor_colour_changes():
         assert_same_frames(scenes)
         assert_same_frames(scenes, width_px=160, height_px=120)  # another size than the camera's
         assert np.any(scenes[0].render() != base)  # the changes did change the frame
-    finally:
-        both(scenes, "close")
 
 
 def test_bodies_below_the_floor_stay_hidden_behind_it():
-    scenes = scene_pair("puma560")
-    try:
-        both(scenes, "set_joint_positions", scenes[0].description.home)
+    with scene_pair("puma560") as scenes:
         ball = [s.add_visual_sphere(0.15, (1.0, 0.0, 0.0, 1.0)) for s in scenes]
         for s, body in zip(scenes, ball, strict=True):
             s.set_body_pose(body, np.array([0.5, 0.0, -0.3]))
         fast = scenes[0].render()
         assert_same_frames(scenes)
         assert not np.any((fast[..., 0] > 200) & (fast[..., 1] < 50))  # no red pixel shows through
-    finally:
-        both(scenes, "close")

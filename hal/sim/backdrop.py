@@ -71,7 +71,8 @@ class FloorBackdrop:
 
     def _layer(self, width_px: int, height_px: int, view: Sequence[float], projection: Sequence[float],
                light: LightConfig) -> tuple[np.ndarray, np.ndarray]:
-        key = (width_px, height_px, tuple(view), tuple(projection), light)
+        key = (width_px, height_px, tuple(view), tuple(projection), tuple(light.direction), tuple(light.color),
+               light.ambient, light.diffuse, light.specular)
         layer = self._cache.get(key)
         if layer is None:
             if len(self._cache) >= 8:  # a jittered camera makes a new key per episode: keep a few
