@@ -40,7 +40,7 @@ from torch import nn
 
 from policies.errors import ConfigError, NonFiniteError, PolicyError
 from policies.networks import QNetwork, get_network, scaled_pixels
-from policies.numerics import flush_denormals
+from policies.numerics import SWEEP_EVERY_UPDATES, optimizer_moments, zero_subnormals_
 from policies.observation import split_observation
 from policies.presets import AgentConfig
 from policies.replay import Batch, ReplayBuffer
@@ -73,14 +73,14 @@ class DQNAgent:
     seed: the one seed of the agent's randomness (network init, exploration, replay sampling).
     num_envs: replay streams, one per vectorised env (`observe_batch`).
     aux_dim: length of the auxiliary vector passed to `observe` (used when config.aux_weight > 0).
-    Calls torch.set_num_threads(config.num_threads) unless that is None (process-wide), and flushes
-    subnormal floats to zero unless `flush_subnormals` is False: a setting of the calling thread, which
-    torch's worker threads share only if they start after it (policies.numerics).
+    Calls torch.set_num_threads(config.num_threads) unless that is None (a process-wide setting).
+    sweep_subnormals: zero the subnormal entries of the optimizer state every few updates (slow arithmetic
+    otherwise; policies.numerics).
     Raises ConfigError when aux_weight > 0 but aux_dim is 0.
     """
 
     def __init__(self, config: AgentConfig, n_actions: int, *, seed: int = 0, num_envs: int = 1,
-                 aux_dim: int = 0, joint_dim: int = 0, flush_subnormals: bool = True) -> None:
+                 aux_dim: int = 0, joint_dim: int = 0, sweep_subnormals: bool = True) -> None:
         if config.aux_weight > 0 and aux_dim < 1:
             raise ConfigError("aux_weight > 0 (the fast preset's auxiliary loss) needs aux_dim >= 1, the length of "
                               "the per-frame auxiliary vector you will pass to observe(); without one, set "
@@ -89,8 +89,7 @@ class DQNAgent:
         self.n_actions = n_actions
         self.aux_dim = aux_dim if config.aux_weight > 0 else 0
         self.joint_dim = joint_dim
-        if flush_subnormals:  # before this process's first parallel op, so torch's worker threads inherit it
-            flush_denormals()
+        self.sweep_subnormals = sweep_subnormals
         if config.num_threads is not None:
             torch.set_num_threads(config.num_threads)
         init_seq, explore_seq, replay_seq = np.random.SeedSequence(seed).spawn(3)
@@ -252,6 +251,8 @@ class DQNAgent:
             raise NonFiniteError(f"non-finite gradient norm at update {self.updates}; training stopped")
         self.optimizer.step()
         self.updates += 1
+        if self.sweep_subnormals and self.updates % SWEEP_EVERY_UPDATES == 0:
+            zero_subnormals_(optimizer_moments(self.optimizer))
         self._update_target()
         self._update_ema()
         stats = {"loss": loss.item(), "q_mean": q.mean().item(), "grad_norm": grad_norm.item()}

@@ -1,21 +1,33 @@
-"""Process-wide floating-point settings of training.
+"""Keeping the optimizer's state out of the subnormal floats, where x86 arithmetic is slow.
 
 Adam's first moment of a weight whose gradient is zero (the fc weights of features that a ReLU keeps
 at zero) decays by beta1 = 0.9 per update, down through the subnormal range below 1.2e-38, where x86
-arithmetic takes a slow path: late in a random-target run a quarter of the moments are subnormal and
-one fused Adam step takes 5.6 ms instead of 0.8 (one update 17.5 ms instead of 13.2; docs/tuning.md,
-"Session 9"). Treating subnormals as zero changes only values below 1.2e-38 (float32) and
-2.2e-308 (float64).
+takes a slow path: late in a random-target run 55 % of the first moments were subnormal and one fused
+Adam step took 5.5 ms instead of 0.6 (docs/tuning.md, "Session 9"). The agent therefore sets the
+subnormal entries of its optimizer state to zero every few updates. A process-wide flush-to-zero mode
+would do it for free, but it changes the arithmetic of everything else in the process (numpy, the
+kinematics, the CAN codec; hypothesis refuses to run under it), so it is not used.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import torch
 
+SMALLEST_NORMAL = torch.finfo(torch.float32).tiny  # 1.18e-38
+SWEEP_EVERY_UPDATES = 16
+"""A moment decaying by 0.9 per update spends about 150 updates among the subnormals before it underflows
+to zero: sweeping every 16 keeps at most a tenth of them there, at a cost of ~0.1 ms per update."""
 
-def flush_denormals() -> bool:
-    """Flush subnormal floats to zero (x86 FTZ and DAZ) in the calling thread, and so in the torch worker
-    threads started after this call (a new thread inherits its creator's floating-point mode: call it
-    before the first parallel torch operation of the process). Returns False where the CPU has no such
-    mode (then nothing changes)."""
-    return bool(torch.set_flush_denormal(True))
+
+def zero_subnormals_(tensors: Iterable[torch.Tensor]) -> None:
+    """Set the subnormal entries of float32 `tensors` to zero, in place (0 has the sign of the entry)."""
+    for t in tensors:
+        t.masked_fill_(t.abs() < SMALLEST_NORMAL, 0.0)
+
+
+def optimizer_moments(optimizer: torch.optim.Optimizer) -> list[torch.Tensor]:
+    """The float32 running moments an optimizer keeps per parameter (Adam: exp_avg and exp_avg_sq)."""
+    return [v for state in optimizer.state.values() for k, v in state.items()
+            if k.startswith("exp_avg") and isinstance(v, torch.Tensor) and v.dtype == torch.float32]

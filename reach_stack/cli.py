@@ -50,10 +50,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    from policies.numerics import flush_denormals
-
-    if not getattr(args, "keep_subnormals", False):  # first, so every torch worker thread inherits it
-        flush_denormals()  # (policies/numerics.py)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

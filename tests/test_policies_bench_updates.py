@@ -34,7 +34,7 @@ def test_bench_updates_of_a_saved_run_state_leaves_the_folder_as_it_was(tiny_tra
         torch.set_num_threads(threads)
     assert code == 0
     record = json.loads(capsys.readouterr().out)
-    assert record["env_steps"] == 300 and record["subnormals_flushed"] is True
+    assert record["env_steps"] == 300 and record["subnormals_swept"] is True
     assert record["update_ms"] > 0 and record["adam_step_ms"] > 0 and 0 <= record["subnormal_moment_share"] <= 1
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == before
 

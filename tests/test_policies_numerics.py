@@ -1,55 +1,49 @@
-"""Subnormal floats are flushed to zero once training has started (they make Adam ~7x slower)."""
+"""The agent keeps its optimizer state out of the subnormal floats, without changing the process's arithmetic."""
 
-import subprocess
-import sys
+import dataclasses
 
-import pytest
+import numpy as np
 import torch
 
-SUPPORTED = torch.backends.cpu.get_cpu_capability() != "DEFAULT"  # x86 SIMD: FTZ/DAZ exist
+from policies.agent import DQNAgent
+from policies.numerics import SWEEP_EVERY_UPDATES, optimizer_moments, zero_subnormals_
+from policies.presets import get_preset
+
+SUBNORMAL = float(np.float32(1e-39))
 
 
-def assert_prints_flushed(code: str) -> None:
-    """Run `code` in a fresh Python (the flush must come before torch starts its worker threads)."""
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
-    assert "flushed" in done.stdout
+def test_zero_subnormals_clears_only_values_below_the_smallest_normal():
+    t = torch.tensor([SUBNORMAL, -SUBNORMAL, 1e-37, -2.0, 0.0])
+    zero_subnormals_([t])
+    assert t.tolist() == [0.0, 0.0, float(np.float32(1e-37)), -2.0, 0.0]
 
 
-@pytest.mark.skipif(not SUPPORTED, reason="no flush-to-zero mode on this CPU")
-def test_an_agent_flushes_subnormals_in_its_process_and_torch_worker_threads():
-    code = (
-        "import dataclasses, numpy as np, torch\n"
-        "from policies.agent import DQNAgent\n"
-        "from policies.presets import get_preset\n"
-        # made before the flush (which would turn 1e-39 into 0) and without starting torch's threads;
-        # large enough that torch multiplies it on its worker threads
-        "big = torch.from_numpy(np.full(1 << 20, 1e-39, dtype=np.float32))\n"
-        "DQNAgent(dataclasses.replace(get_preset('fast'), aux_weight=0.0, num_threads=2, learning_starts=32,"
-        " replay_capacity=200), 6)\n"
-        "assert torch.count_nonzero(big * 1.0).item() == 0\n"
-        "print('flushed')\n"
-    )
-    assert_prints_flushed(code)
+def _updated_agent(sweep: bool) -> DQNAgent:
+    config = dataclasses.replace(get_preset("fast"), aux_weight=0.0, num_threads=1, batch_size=4,
+                                 learning_starts=8, replay_capacity=100)
+    agent = DQNAgent(config, 6, sweep_subnormals=sweep)
+    rng = np.random.default_rng(0)
+    obs = np.repeat(rng.integers(0, 256, (1, 84, 84), dtype=np.uint8), 4, axis=0)  # an episode's first stack
+    for _ in range(12):
+        agent.replay.add(obs, int(rng.integers(6)), 0.0, obs, False, True)  # one-step episodes
+    agent.update()
+    for moment in optimizer_moments(agent.optimizer):  # plant subnormals, as long runs grow them
+        moment[..., :1] = SUBNORMAL
+    while agent.updates % SWEEP_EVERY_UPDATES:
+        agent.update()
+    return agent
 
 
-@pytest.mark.skipif(not SUPPORTED, reason="no flush-to-zero mode on this CPU")
-def test_the_command_line_flushes_before_any_command_runs():
-    code = (
-        "import numpy as np, torch\n"
-        "import reach_stack.cli as cli\n"
-        "big = torch.from_numpy(np.full(1 << 20, 1e-39, dtype=np.float32))\n"
-        "seen = []\n"
-        "def probe(args):\n"
-        "    seen.append(torch.count_nonzero(big * 1.0).item())\n"
-        "    return 0\n"
-        "parser = cli.build_parser()\n"
-        "cli.build_parser = lambda: parser\n"
-        "args = parser.parse_args(['robots'])\n"
-        "parser.parse_args = lambda argv=None: args\n"
-        "args.func = probe\n"
-        "torch.set_num_threads(2)\n"
-        "assert cli.main([]) == 0 and seen == [0], seen\n"
-        "print('flushed')\n"
-    )
-    assert_prints_flushed(code)
+def test_an_agent_sweeps_subnormal_optimizer_moments_to_zero_every_few_updates():
+    def subnormals(agent):
+        return sum(int(((m != 0) & (m.abs() < 1.2e-38)).sum()) for m in optimizer_moments(agent.optimizer))
+
+    assert subnormals(_updated_agent(sweep=True)) == 0
+    assert subnormals(_updated_agent(sweep=False)) > 0  # left alone they stay (zero grads or not)
+
+
+def test_training_leaves_the_processs_floating_point_arithmetic_as_it_was():
+    _updated_agent(sweep=True)
+    big = torch.from_numpy(np.full(1 << 20, SUBNORMAL, dtype=np.float32))
+    assert torch.count_nonzero(big * 1.0).item() == big.numel()  # no flush-to-zero mode was switched on
+    assert np.float64(1e-310) * 1.0 != 0.0

@@ -7,7 +7,7 @@ bfloat16 autocast of trunk + hidden layer) it times, as medians over `--iters` c
 forward under torch.inference_mode vs torch.no_grad (`fwd_inference_ms`, `fwd_no_grad_ms`).
 `--compile` adds torch.compile'd variants. `--run DIR` times instead the updates of a run's saved
 training state on its saved replay (a late state has subnormal Adam moments: `--keep-subnormals` shows
-what they cost without the flush of policies/numerics.py).
+what they cost when the agent does not sweep them to zero, policies/numerics.py).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ import torch
 from policies.agent import DQNAgent
 from policies.checkpoint import load_replay, load_training_state, read_training_metadata
 from policies.networks import list_networks
+from policies.numerics import zero_subnormals_
 from policies.observation import OBSERVATION_SPEC
 from policies.presets import AgentConfig, get_preset
 from reach_stack.errors import ReachError
@@ -59,7 +60,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--run", type=Path, default=None, metavar="DIR",
                         help="time the updates of this run folder's saved training state and replay instead")
     parser.add_argument("--keep-subnormals", action="store_true",
-                        help="do not flush subnormal floats to zero (the process default; see policies/numerics.py)")
+                        help="do not sweep subnormal optimizer moments to zero (policies/numerics.py)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.set_defaults(func=run)
 
@@ -76,13 +77,13 @@ def _median_ms(call: Callable[[], object], iters: int) -> float:
 
 
 def _filled_agent(arch: str, batch: int, threads: int, options: dict[str, bool], seed: int,
-                  flush_subnormals: bool = True) -> DQNAgent:
+                  sweep_subnormals: bool = True) -> DQNAgent:
     """An agent whose replay holds FILL_STEPS random transitions (75-step episodes)."""
     config = dataclasses.replace(get_preset("fast"), network=arch, batch_size=batch, num_threads=threads,
                                  replay_capacity=FILL_STEPS + 2 * EPISODE_STEPS, learning_starts=batch,
                                  **options)
     aux_dim = AUX_DIM if config.aux_weight > 0 else 0  # the preset's auxiliary head costs its share too
-    agent = DQNAgent(config, N_ACTIONS, seed=seed, aux_dim=aux_dim, flush_subnormals=flush_subnormals)
+    agent = DQNAgent(config, N_ACTIONS, seed=seed, aux_dim=aux_dim, sweep_subnormals=sweep_subnormals)
     rng = np.random.default_rng(seed)
     frames = rng.integers(0, 256, size=(FILL_STEPS + 1, *OBSERVATION_SPEC.frame_shape), dtype=np.uint8)
     obs = np.repeat(frames[:1], OBSERVATION_SPEC.frames, axis=0)
@@ -115,13 +116,13 @@ def _measure(agent: DQNAgent, iters: int) -> dict[str, float]:
 
 
 def measure_all(archs: list[str], batches: list[int], threads: int, iters: int, variants: list[str],
-                with_compile: bool = False, seed: int = 0, flush_subnormals: bool = True) -> list[dict[str, Any]]:
+                with_compile: bool = False, seed: int = 0, sweep_subnormals: bool = True) -> list[dict[str, Any]]:
     """One record per (network, batch, variant): timings in ms."""
     records = []
     for arch in archs:
         for batch in batches:
             for name in variants:
-                agent = _filled_agent(arch, batch, threads, VARIANTS[name], seed, flush_subnormals)
+                agent = _filled_agent(arch, batch, threads, VARIANTS[name], seed, sweep_subnormals)
                 records.append({"arch": arch, "batch": batch, "variant": name, "threads": threads,
                                 **_measure(agent, iters)})
                 if with_compile:
@@ -143,7 +144,7 @@ def _compiled_record(agent: DQNAgent, arch: str, batch: int, name: str, threads:
     return record
 
 
-def run_state_agent(run_dir: Path, threads: int, flush_subnormals: bool = True) -> DQNAgent:
+def run_state_agent(run_dir: Path, threads: int, sweep_subnormals: bool = True) -> DQNAgent:
     """The agent of a run folder's saved training state, with its saved replay (the folder is only read).
 
     Raises ReachError for a folder without a training state or replay, CheckpointError for a bad file.
@@ -157,33 +158,34 @@ def run_state_agent(run_dir: Path, threads: int, flush_subnormals: bool = True) 
         raise ReachError(f"{run_dir} was saved without its replay: there is nothing to sample updates from")
     config = dataclasses.replace(AgentConfig(**folder.read_config()["agent"]), num_threads=threads)
     agent = DQNAgent(config, meta.n_actions, aux_dim=AUX_DIM if config.aux_weight > 0 else 0,
-                     joint_dim=meta.joint_dim, flush_subnormals=flush_subnormals)
+                     joint_dim=meta.joint_dim, sweep_subnormals=sweep_subnormals)
     agent.replay = load_replay(folder.replay_file(replay_name))  # before the state: it restores the sampler
     load_training_state(folder.training_state, agent)
     return agent
 
 
-def measure_run_state(run_dir: Path, threads: int, iters: int, flush_subnormals: bool = True) -> dict[str, Any]:
+def measure_run_state(run_dir: Path, threads: int, iters: int, sweep_subnormals: bool = True) -> dict[str, Any]:
     """Update and Adam-step timings [ms] of a run's saved state, and the share of its Adam first moments
     that are subnormal (below float32's smallest normal, 1.2e-38)."""
-    agent = run_state_agent(run_dir, threads, flush_subnormals)
+    agent = run_state_agent(run_dir, threads, sweep_subnormals)
     moments = [s["exp_avg"] for s in agent.optimizer.state.values() if "exp_avg" in s]
     subnormal = sum(_subnormal_count(m) for m in moments)
-    # "flushed: False" is what was asked: a flush earlier in the process (a library caller) cannot be undone
     record = {"run": str(run_dir), "env_steps": agent.env_steps, "threads": threads,
-              "subnormals_flushed": flush_subnormals,
+              "subnormals_swept": sweep_subnormals,
               "subnormal_moment_share": round(subnormal / max(sum(m.numel() for m in moments), 1), 4),
               "update_ms": _median_ms(agent.update, iters)}
     # Adam steps on zero gradients: the moments keep decaying, as those of weights a ReLU keeps idle do
     for p in agent._trained_parameters():
         p.grad = torch.zeros_like(p)
+    if sweep_subnormals:  # as the agent's updates would have by now
+        zero_subnormals_(moments)
     record["adam_step_ms"] = _median_ms(agent.optimizer.step, iters)
     return record
 
 
 def _subnormal_count(values: torch.Tensor) -> int:
     """Subnormal entries of a float32 tensor, read from the bits (a float comparison would see them as zero
-    once subnormals are flushed): exponent bits all zero, mantissa not."""
+    in a process that flushes subnormals): exponent bits all zero, mantissa not."""
     bits = values.detach().contiguous().view(torch.int32)
     return int((((bits & 0x7F800000) == 0) & ((bits & 0x007FFFFF) != 0)).sum())
 
@@ -199,13 +201,13 @@ def run(args: argparse.Namespace) -> int:
             print(json.dumps(record, indent=2))
         else:
             print(f"{record['run']} at {record['env_steps']} env steps, {args.threads} threads, subnormals "
-                  f"{'flushed' if record['subnormals_flushed'] else 'kept'}: update {record['update_ms']:.2f} ms, "
+                  f"{'swept' if record['subnormals_swept'] else 'kept'}: update {record['update_ms']:.2f} ms, "
                   f"Adam step {record['adam_step_ms']:.2f} ms; subnormal Adam moments "
                   f"{100 * record['subnormal_moment_share']:.1f} %")
         return 0
     archs = list_networks() if args.arch == "all" else [args.arch]
     records = measure_all(archs, args.batch, args.threads, args.iters, args.variants, args.compile,
-                          flush_subnormals=not args.keep_subnormals)
+                          sweep_subnormals=not args.keep_subnormals)
     if args.json:
         print(json.dumps(records, indent=2))
         return 0
