@@ -90,7 +90,7 @@ class QNetwork(nn.Module):
                 joints: torch.Tensor | None = None) -> torch.Tensor:
         """Q-values `(B, n_actions)` float32 for a batch of uint8 (or float 0..255) observations
         (and their joint angles, for a network with joint input)."""
-        return self.out(self.features(obs, bf16_autocast, joints))
+        return self.q_of_pixels(scaled_pixels(obs, bf16_autocast), bf16_autocast, joints)
 
     def q_of_pixels(self, pixels: torch.Tensor, bf16_autocast: bool = False,
                     joints: torch.Tensor | None = None) -> torch.Tensor:

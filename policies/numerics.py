@@ -18,13 +18,19 @@ import torch
 SMALLEST_NORMAL = torch.finfo(torch.float32).tiny  # 1.18e-38
 SWEEP_EVERY_UPDATES = 16
 """A moment decaying by 0.9 per update spends about 150 updates among the subnormals before it underflows
-to zero: sweeping every 16 keeps at most a tenth of them there, at a cost of ~0.1 ms per update."""
+to zero: sweeping every 16 keeps at most a tenth of them there. A sweep of DRL1's moments takes ~2 ms on
+2 threads, 0.13 ms per update."""
 
 
 def zero_subnormals_(tensors: Iterable[torch.Tensor]) -> None:
     """Set the subnormal entries of float32 `tensors` to zero, in place (0 has the sign of the entry)."""
     for t in tensors:
         t.masked_fill_(t.abs() < SMALLEST_NORMAL, 0.0)
+
+
+def count_subnormals(tensors: Iterable[torch.Tensor]) -> int:
+    """How many entries of float32 `tensors` are subnormal (nonzero, below the smallest normal)."""
+    return sum(int(((t != 0) & (t.abs() < SMALLEST_NORMAL)).sum()) for t in tensors)
 
 
 def optimizer_moments(optimizer: torch.optim.Optimizer) -> list[torch.Tensor]:

@@ -311,7 +311,8 @@ def check_deploy_target(model: RobotDescription, cfg: DeployConfig, metadata: Ch
     arm = _plant_description(model, cfg.link_scale)
     config = policy_env_config(metadata, "random")
     joints = list(arm.policy_joints)
-    result = Kinematics(arm).ik(target_m, joints=joints, tol_m=config.success_threshold_m / 10)
+    kinematics = Kinematics(arm)
+    result = kinematics.ik(target_m, joints=joints, tol_m=config.success_threshold_m / 10)
     where = f"target {np.round(target_m, 3).tolist()} m"
     if result.residual_m > config.success_threshold_m:
         raise ReachError(
@@ -324,7 +325,7 @@ def check_deploy_target(model: RobotDescription, cfg: DeployConfig, metadata: Ch
             return None
         return f"{where}: the policy was trained on one fixed target ({np.round(trained, 3).tolist()} m), not this one"
     # the branch nearest home (a random restart may have found a flipped one) says where the target lies
-    near_home = Kinematics(arm).ik(target_m, joints=joints, tol_m=config.success_threshold_m / 10, restarts=0)
+    near_home = kinematics.ik(target_m, joints=joints, tol_m=config.success_threshold_m / 10, restarts=0)
     q = near_home.q if near_home.residual_m <= config.success_threshold_m else result.q
     offsets_deg = np.degrees(q[joints] - arm.home[joints])
     span_deg = np.asarray(config.target.span_deg)

@@ -42,11 +42,3 @@ def test_bench_updates_of_a_saved_run_state_leaves_the_folder_as_it_was(tiny_tra
 def test_bench_updates_of_a_folder_without_a_state_says_what_to_pass(tmp_path, capsys) -> None:
     assert main(["bench", "updates", "--run", str(tmp_path)]) == 1
     assert "holds no training state" in capsys.readouterr().err
-
-
-def test_subnormals_are_counted_from_their_bits_even_when_flushed() -> None:
-    from reach_stack.benchmarks.updates import _subnormal_count
-
-    # smallest subnormal, zero, smallest normal, a negative subnormal, one
-    bits = torch.tensor([1, 0, 0x00800000, -0x7FFFFFFF - 1 + 5, 0x3F800000], dtype=torch.int32)
-    assert _subnormal_count(bits.view(torch.float32)) == 2

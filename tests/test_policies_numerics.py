@@ -6,16 +6,20 @@ import numpy as np
 import torch
 
 from policies.agent import DQNAgent
-from policies.numerics import SWEEP_EVERY_UPDATES, optimizer_moments, zero_subnormals_
+from policies.numerics import SWEEP_EVERY_UPDATES, count_subnormals, optimizer_moments, zero_subnormals_
 from policies.presets import get_preset
 
 SUBNORMAL = float(np.float32(1e-39))
 
 
 def test_zero_subnormals_clears_only_values_below_the_smallest_normal():
-    t = torch.tensor([SUBNORMAL, -SUBNORMAL, 1e-37, -2.0, 0.0])
+    # smallest subnormal (from its bits), a subnormal of each sign, the smallest normal, ordinary values
+    t = torch.cat([torch.tensor([1], dtype=torch.int32).view(torch.float32),
+                   torch.tensor([SUBNORMAL, -SUBNORMAL, 1.1754944e-38, -2.0, 0.0])])
+    assert count_subnormals([t]) == 3
     zero_subnormals_([t])
-    assert t.tolist() == [0.0, 0.0, float(np.float32(1e-37)), -2.0, 0.0]
+    assert count_subnormals([t]) == 0
+    assert t.tolist() == [0.0, 0.0, 0.0, float(np.float32(1.1754944e-38)), -2.0, 0.0]
 
 
 def _updated_agent(sweep: bool) -> DQNAgent:
@@ -35,11 +39,9 @@ def _updated_agent(sweep: bool) -> DQNAgent:
 
 
 def test_an_agent_sweeps_subnormal_optimizer_moments_to_zero_every_few_updates():
-    def subnormals(agent):
-        return sum(int(((m != 0) & (m.abs() < 1.2e-38)).sum()) for m in optimizer_moments(agent.optimizer))
-
-    assert subnormals(_updated_agent(sweep=True)) == 0
-    assert subnormals(_updated_agent(sweep=False)) > 0  # left alone they stay (zero grads or not)
+    assert count_subnormals(optimizer_moments(_updated_agent(sweep=True).optimizer)) == 0
+    # left alone they stay
+    assert count_subnormals(optimizer_moments(_updated_agent(sweep=False).optimizer)) > 0
 
 
 def test_training_leaves_the_processs_floating_point_arithmetic_as_it_was():

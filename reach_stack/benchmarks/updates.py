@@ -27,7 +27,7 @@ import torch
 from policies.agent import DQNAgent
 from policies.checkpoint import load_replay, load_training_state, read_training_metadata
 from policies.networks import list_networks
-from policies.numerics import zero_subnormals_
+from policies.numerics import count_subnormals, optimizer_moments, zero_subnormals_
 from policies.observation import OBSERVATION_SPEC
 from policies.presets import AgentConfig, get_preset
 from reach_stack.errors import ReachError
@@ -169,7 +169,7 @@ def measure_run_state(run_dir: Path, threads: int, iters: int, sweep_subnormals:
     that are subnormal (below float32's smallest normal, 1.2e-38)."""
     agent = run_state_agent(run_dir, threads, sweep_subnormals)
     moments = [s["exp_avg"] for s in agent.optimizer.state.values() if "exp_avg" in s]
-    subnormal = sum(_subnormal_count(m) for m in moments)
+    subnormal = count_subnormals(moments)
     record = {"run": str(run_dir), "env_steps": agent.env_steps, "threads": threads,
               "subnormals_swept": sweep_subnormals,
               "subnormal_moment_share": round(subnormal / max(sum(m.numel() for m in moments), 1), 4),
@@ -178,16 +178,9 @@ def measure_run_state(run_dir: Path, threads: int, iters: int, sweep_subnormals:
     for p in agent._trained_parameters():
         p.grad = torch.zeros_like(p)
     if sweep_subnormals:  # as the agent's updates would have by now
-        zero_subnormals_(moments)
+        zero_subnormals_(optimizer_moments(agent.optimizer))
     record["adam_step_ms"] = _median_ms(agent.optimizer.step, iters)
     return record
-
-
-def _subnormal_count(values: torch.Tensor) -> int:
-    """Subnormal entries of a float32 tensor, read from the bits (a float comparison would see them as zero
-    in a process that flushes subnormals): exponent bits all zero, mantissa not."""
-    bits = values.detach().contiguous().view(torch.int32)
-    return int((((bits & 0x7F800000) == 0) & ((bits & 0x007FFFFF) != 0)).sum())
 
 
 def run(args: argparse.Namespace) -> int:

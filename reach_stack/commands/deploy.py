@@ -41,13 +41,13 @@ def run(args: argparse.Namespace) -> int:
     target = None if mode else _target(args.target)
     # a bad target mode, or a target out of reach, is refused before the backend connects: nothing moves
     policy_env_config(checkpoint.metadata, mode or "fixed").validate()
+    if args.backend == "can" and not args.mock and args.link_scale != 1.0:
+        raise ReachError("--link-scale sets the links of a simulated arm (--backend sim, or --mock); a real arm has "
+                         "its own: drop it (calibrate them with `reach-stack calibrate kinematics`)")
     notes = [check_deploy_target(model, cfg, checkpoint.metadata, target) if target is not None else None,
              link_scale_note(checkpoint.metadata, cfg.link_scale)]
     for note in filter(None, notes):
         print(f"note: {note}", file=sys.stderr)
-    if args.backend == "can" and not args.mock and args.link_scale != 1.0:
-        raise ReachError("--link-scale sets the links of a simulated arm (--backend sim, or --mock); a real arm has "
-                         "its own: drop it (calibrate them with `reach-stack calibrate kinematics`)")
     if args.revisit_guard and args.fallback == "ik":
         raise ReachError("--revisit-guard does not apply with --fallback ik (its supervisor drives greedily and "
                          "hands over when progress stops): drop one of them")
