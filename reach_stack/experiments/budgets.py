@@ -13,15 +13,15 @@ from typing import Any
 from reach_stack.train import TrainConfig
 
 FULL_AGENT: Mapping[str, Any] = {"num_threads": 1, "aux_weight": 0.0}
-"""AgentConfig overrides of the full runs. aux_weight is pinned at 0: the reported experiments were run
-before the `fast` preset turned the auxiliary loss on, and a job trained with other settings is rerun."""
+"""AgentConfig overrides of the full runs. aux_weight is pinned at 0: the reported experiments run
+without the auxiliary loss that the `fast` preset has on, and a job trained with other settings is rerun."""
 
 PINNED_AGENT: Mapping[str, Any] = {"ema_decay": 0.0}
-"""AgentConfig fields every experiment run keeps at the value it had when the reported results were made,
-whatever the `fast` preset says now. Unlike FULL_AGENT they are not in the job parameters (which would
+"""AgentConfig fields every experiment run keeps at the value the reported results were made with,
+whatever the `fast` preset says. Unlike FULL_AGENT they are not in the job parameters (which would
 change every job's parameters, and so judge every finished result stale): they are applied when a run
-is defined, so a finished run's stored settings still match. Session 9 turned the weight average on in
-`fast`; every experiment ran without it."""
+is defined, so a finished run's stored settings still match. `fast` averages its weights
+(ema_decay 0.9998); every experiment runs without the average."""
 
 QUICK_AGENT: Mapping[str, Any] = {"learning_starts": 50, "batch_size": 8, "replay_capacity": 2000,
                                   "epsilon_decay_steps": 200, "num_threads": 1, "aux_weight": 0.0}
