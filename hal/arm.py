@@ -4,6 +4,13 @@ Template method: the public methods hold every check once (lifecycle, shape and 
 per-command step cap, joint-limit clamp, command watchdog, stop latch) and the ruckig
 smoother; a backend implements only the `_driver_*` hooks and `_advance()`.
 
+Motion monitor (`hal.monitor`): every control period, before the next setpoint, the measured
+pose is checked against the joint limits (+ `MonitorConfig.limit_margin_rad`), against the
+setpoints the drive can have been following (following-error window, as CiA 402's 0x6065/0x6066)
+and for jumps the velocity limit makes impossible; a violation is a `fault()`, which stops the
+arm. Backends declare how they move (`_driver_tracking()`: feedback latency, whether setpoints are
+reached within the period) so the windows fit each of them.
+
 Threading: a threaded backend (CAN) runs `control_step()` in its own thread while the caller
 sends commands. All front state (status, goal, smoother) is guarded by one re-entrant lock.
 Driver hooks other than `_driver_connect` and `_driver_close` run with that lock held, so they
@@ -14,10 +21,11 @@ from __future__ import annotations
 
 import logging
 import math
+import numbers
 import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -31,6 +39,7 @@ from hal.errors import (
     NotConnectedError,
     SettleTimeoutError,
 )
+from hal.monitor import MonitorConfig, MotionMonitor, Tracking
 from hal.smoothing import JointSmoother
 from hal.types import ArmState, ArmStatus
 from robots.description import RobotDescription
@@ -54,6 +63,7 @@ class ArmConfig:
     motion: "smooth" (ruckig streams setpoints) or "direct" (the goal is written at once).
     settle_tolerance_rad / settle_velocity_rad_s: `settle()` is done when every joint is this
         close to the goal and this slow.
+    monitor: windows of the motion monitor (hal.monitor.MonitorConfig).
     """
 
     control_rate_hz: float = 250.0
@@ -62,6 +72,7 @@ class ArmConfig:
     motion: str = "smooth"
     settle_tolerance_rad: float = 1e-3
     settle_velocity_rad_s: float = 1e-2
+    monitor: MonitorConfig = field(default_factory=MonitorConfig)
 
     def __post_init__(self) -> None:
         positive = {
@@ -79,6 +90,8 @@ class ArmConfig:
             raise ArmConfigError(
                 f"unknown ArmConfig.motion {self.motion!r}; valid: {', '.join(MOTION_MODES)}"
             )
+        if not isinstance(self.monitor, MonitorConfig):
+            raise ArmConfigError(f"ArmConfig.monitor must be a hal.monitor.MonitorConfig, got {self.monitor!r}")
 
     @property
     def dt_s(self) -> float:
@@ -148,6 +161,8 @@ class Arm(ABC):
             self.lower_rad,
             self.upper_rad,
         )
+        self._periods = 0  # control periods run: the default monitor clock
+        self._monitor: MotionMonitor | None = None  # built at enable(), when the backend's tracking is known
 
     # ------------------------------------------------------------------ properties
     @property
@@ -216,6 +231,11 @@ class Arm(ABC):
             self._smoother.reset(start, np.asarray(state.velocities_rad_s, dtype=np.float64))
             self._periods_since_command = 0
             self.last_clamp = None
+            if self._monitor is None:
+                d = self.description
+                self._monitor = MotionMonitor(tuple(d.joint_names), self.lower_rad, self.upper_rad, d.max_velocity,
+                                              self.config.dt_s, self._driver_tracking(), self.config.monitor)
+            self._monitor.reset(self._monitor_now_s(), start, state.positions_rad, self._sample_times_s(state))
 
     def disable(self) -> None:
         """ACTIVE -> INACTIVE: disable the drives. No-op when INACTIVE; FAULT stays FAULT."""
@@ -233,16 +253,20 @@ class Arm(ABC):
             self._smoother.reset(here, np.zeros(self.n_joints))
 
     def close(self) -> None:
-        """Any state -> DISCONNECTED: close the driver and the camera. Idempotent."""
-        with self._lock:
-            if self.status is ArmStatus.DISCONNECTED:
-                return
-            self.status = ArmStatus.DISCONNECTED  # control_step() stops writing from here on
-        try:
-            self._driver_close()
-        finally:
-            if self.camera is not None:
-                self.camera.close()
+        """Any state -> DISCONNECTED: close the driver and the camera. Idempotent.
+
+        Serialised with connect(): a close() during a connect() waits for it, then closes.
+        """
+        with self._connect_lock:
+            with self._lock:
+                if self.status is ArmStatus.DISCONNECTED:
+                    return
+                self.status = ArmStatus.DISCONNECTED  # control_step() stops writing from here on
+            try:
+                self._driver_close()
+            finally:
+                if self.camera is not None:
+                    self.camera.close()
 
     def __enter__(self) -> Arm:
         self.connect()
@@ -336,7 +360,7 @@ class Arm(ABC):
                 self._smoother.brake()
             else:
                 self._hold_rad = np.asarray(self._driver_read().positions_rad, dtype=np.float64).copy()
-                self._driver_write(self._hold_rad, np.zeros(self.n_joints))
+                self._write(self._hold_rad, np.zeros(self.n_joints))
 
     def reset_fault(self) -> None:
         """FAULT -> INACTIVE (call enable() again). No-op when not in FAULT. Raises NotConnectedError."""
@@ -371,6 +395,9 @@ class Arm(ABC):
                 self._check_watchdog()
             elif not (self.status is ArmStatus.FAULT and self._stopped):
                 return
+            self._periods += 1
+            if self._check_monitor():
+                return
             if self.config.motion == "smooth":
                 sp = self._smoother.step()
                 target, velocity = sp.position, sp.velocity
@@ -378,10 +405,27 @@ class Arm(ABC):
                 target = self._goal if self._hold_rad is None else self._hold_rad
                 velocity = np.zeros(self.n_joints)
             try:
-                self._driver_write(target, velocity)
+                self._write(target, velocity)
             except Exception as exc:
                 self.fault(f"driver write failed: {exc}")
                 raise
+
+    def _check_monitor(self) -> bool:
+        """Run the motion monitor on the measured state; fault() and True on a violation."""
+        if self._monitor is None:
+            return False
+        state = self._driver_read()
+        reason = self._monitor.check(state.positions_rad, self._sample_times_s(state))
+        if reason is None:
+            return False
+        self.fault(reason)
+        return True
+
+    def _write(self, positions_rad: np.ndarray, velocities_rad_s: np.ndarray) -> None:
+        """Send one setpoint through the driver and record it for the motion monitor."""
+        if self._monitor is not None:
+            self._monitor.record(self._monitor_now_s(), np.asarray(positions_rad, dtype=np.float64))
+        self._driver_write(positions_rad, velocities_rad_s)
 
     # ------------------------------------------------------------------ driver hooks
     @abstractmethod
@@ -413,6 +457,22 @@ class Arm(ABC):
     def _advance(self) -> None:
         """Let one control period pass (synchronous: run control_step(); threaded: sleep dt)."""
 
+    def _driver_tracking(self) -> Tracking:
+        """How the measured pose follows the setpoints (default: reached within the period)."""
+        return Tracking()
+
+    def _monitor_now_s(self) -> float:
+        """The monitor's clock [s]: control periods x dt by default (synchronous backends' arm time)."""
+        return self._periods * self.config.dt_s
+
+    def _driver_sample_times_s(self, state: ArmState) -> np.ndarray | None:
+        """When each joint's measured sample was taken, on `_monitor_now_s`'s clock (None: now, all joints)."""
+        return None
+
+    def _sample_times_s(self, state: ArmState) -> np.ndarray:
+        times = self._driver_sample_times_s(state)
+        return np.full(self.n_joints, self._monitor_now_s()) if times is None else times
+
     # ------------------------------------------------------------------ internals
     def _require_connected(self, what: str) -> None:
         if self.status is ArmStatus.DISCONNECTED:
@@ -440,13 +500,25 @@ class Arm(ABC):
             raise ArmNotActiveError(f"{what} needs an enabled arm; it is {self.status.value}: call enable()")
 
     def _validated(self, values: np.ndarray, what: str) -> np.ndarray:
+        """`values` as float64 radians; raises InvalidCommandError for anything but real numbers."""
         names = list(self.description.joint_names)
+        refused = InvalidCommandError(
+            f"{what} must be {self.n_joints} real numbers (one per joint {names}), got {values!r}; "
+            "booleans, complex numbers and strings are refused; the arm holds")
         try:
-            x = np.asarray(values, dtype=np.float64)
+            raw = np.asarray(values)
         except (TypeError, ValueError) as exc:
-            raise InvalidCommandError(
-                f"{what} must be {self.n_joints} numbers (one per joint {names}), got {values!r}; the arm holds"
-            ) from exc
+            raise refused from exc
+        kind = raw.dtype.kind
+        if kind == "O":  # a mix of Python objects: each must be a real number, not a bool
+            if not all(isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_) for v in raw.flat):
+                raise refused
+        elif kind not in "fiu":
+            raise refused
+        try:
+            x = raw.astype(np.float64)
+        except (TypeError, ValueError) as exc:
+            raise refused from exc
         if x.shape != (self.n_joints,):
             raise InvalidCommandError(
                 f"{what} must have shape ({self.n_joints},) (one value per joint {names}), "
@@ -477,7 +549,7 @@ class Arm(ABC):
         if self.config.motion == "smooth":
             self._smoother.set_goal(goal)
         else:
-            self._driver_write(goal, np.zeros(self.n_joints))
+            self._write(goal, np.zeros(self.n_joints))
 
     def _start_pose(self, measured: np.ndarray) -> np.ndarray:
         """The measured pose as a start goal: clipped into the limits if at most max_step_rad outside."""

@@ -133,16 +133,36 @@ def test_a_fault_during_settle_raises_fault_error(puma560):
             arm.settle()
 
 
-def test_settle_times_out_when_the_drive_does_not_follow(puma560):
+def test_settle_times_out_when_the_drive_stops_short(puma560):
+    class Short(LoopbackArm):
+        """Follows, but stops 5 mrad short of every setpoint: outside the settle tolerance, inside the
+        motion monitor's following window."""
+
+        def _driver_read(self) -> ArmState:
+            state = super()._driver_read()
+            short = state.positions_rad - np.sign(state.positions_rad - self.description.home) * 5e-3
+            return ArmState(short, state.velocities_rad_s, state.timestamp_s)
+
+    with Short(puma560) as arm:
+        arm.send_joint_delta(np.radians([5.0, 0, 0, 0, 0, 0]))
+        with pytest.raises(SettleTimeoutError, match="did not settle within 0.5 s"):
+            arm.settle(timeout_s=0.5)
+        assert arm.writes == int(0.5 * arm.config.control_rate_hz) + 1
+        assert arm.status is ArmStatus.ACTIVE
+
+
+def test_a_drive_that_does_not_follow_faults_on_the_following_error(puma560):
     class Frozen(LoopbackArm):
         def _driver_read(self) -> ArmState:
             return ArmState(self.description.home.copy(), np.zeros(6), 0.0)
 
     with Frozen(puma560) as arm:
         arm.send_joint_delta(np.radians([5.0, 0, 0, 0, 0, 0]))
-        with pytest.raises(SettleTimeoutError, match="did not settle within 0.5 s"):
+        with pytest.raises(ArmFaultError, match="following error on joint 'joint1'"):
             arm.settle(timeout_s=0.5)
-        assert arm.writes == int(0.5 * arm.config.control_rate_hz) + 1
+        assert arm.status is ArmStatus.FAULT
+        # faulted as soon as the setpoints got one window ahead, long before the 5-degree move was done
+        assert arm.writes < 0.5 * arm.config.control_rate_hz / 2
 
 
 def test_stop_while_inactive_still_latches(puma560):

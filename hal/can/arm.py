@@ -18,13 +18,30 @@ Threads (both started by `connect()`, stopped by `close()`):
   drives or "hold" holds the measured pose; a `fault()` (lost feedback, drive error, bus
   failure) sends the stop_mode frames at once.
 
-Send failures (`can.CanError`, e.g. no buffer space) are retried with exponential back-off,
-then the arm faults. Error frames and receive errors in a row beyond a limit fault the arm.
+Sending: each period's frames (one per motor) share `send_timeout_s` of waiting for the bus, one
+try each, under the front's lock. Frames that failed are retried by the control thread after the
+period, outside that lock, with exponential back-off, all within `send_retry_budget_s`; then the
+arm faults. stop() therefore waits at most for one period's frames and then sends its own: on a
+failing bus it returns within one control period + one send timeout. Error frames and receive
+errors in a row beyond a limit fault the arm.
+
+Another master: a frame on one of our motors' command ids that this arm did not send faults the
+arm, naming the id. python-can does not deliver a bus's own frames back to it unless
+`receive_own_messages` is set; an echo that does come back has `is_rx` False (virtual, socketcan)
+and is also recognised by its payload, so it is never taken for a foreign frame.
+
+Motion monitor (hal.monitor, run by the front every period): the CAN arm reports each joint's
+sample time (the frame's bus timestamp) and declares `tracking_lag_s` as the time its drives may
+trail a setpoint; feedback stamped further in the future than `max_feedback_age_s` is dropped.
+
+Threads belong to one connection: each gets that connection's bus and stop event, and connect()
+refuses while a thread of an earlier connection is still alive (blocked in a bus call).
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import math
 import os
@@ -41,8 +58,9 @@ from hal.arm import Arm, ArmConfig
 from hal.camera import Camera
 from hal.can.bus import open_bus
 from hal.can.codec import Codec, Feedback, MotorCommand, Special, get_codec
-from hal.can.errors import CanConfigError, CanError, FrameError, MotorNotAnsweringError
+from hal.can.errors import CanBusError, CanConfigError, CanError, FrameError, MotorNotAnsweringError
 from hal.can.joint_map import JointMap
+from hal.monitor import Tracking
 from hal.types import ArmState, ArmStatus
 from robots.description import RobotDescription
 
@@ -53,6 +71,10 @@ _PLAUSIBLE_SLACK_STEPS = 4
 _POSITION_BITS = 16
 # Wake this long after the watchdog deadline so the check sees the feedback as too old [s].
 _WATCHDOG_WAKE_SLACK_S = 1e-5
+# How long close() waits for each thread before giving up on it (it then blocks reconnecting) [s].
+_JOIN_TIMEOUT_S = 2.0
+# Payloads remembered per command id to recognise our own frames echoed back by the interface.
+_ECHO_MEMORY = 8
 
 
 @dataclass(frozen=True)
@@ -67,8 +89,15 @@ class CanArmConfig:
     connect_timeout_s: every motor must answer the enable frame within this time [s].
     stop_mode: "disable" (drives go limp) or "hold" (hold the measured position with kp/kd).
     kp [N·m/rad] / kd [N·m·s/rad]: MIT gains of position commands (motor side).
-    send_retries / send_backoff_s: retries of a failed send, the first wait doubling each time [s].
-        Stop frames are not retried: they go out again every period, one try per motor.
+    send_timeout_s: how long one period's frames (one per motor) may wait for the bus in total; each
+        frame's try gets an equal share [s]. None: half a control period. At most one period.
+    send_retries / send_backoff_s: retries of a failed command frame, after the period and outside
+        the front's lock, the first wait doubling each time [s]. Stop frames are not retried: they go
+        out again every period, one try per motor. Enable/disable frames are retried at once.
+    send_retry_budget_s: cap on the time all retries of one period take, waits included [s]. None:
+        half a control period; send_timeout_s + send_retry_budget_s must fit in one period.
+    tracking_lag_s: how long the drives' measured position may trail a setpoint (bus round trip +
+        position tracking) [s]; the motion monitor's following-error check allows for it.
     max_feedback_age_s: feedback older than this when read is stale and dropped [s].
     max_bus_errors: error frames / receive errors in a row that fault the arm.
     recv_poll_s: receive timeout per loop turn (bounds how fast close() stops the thread) [s].
@@ -87,8 +116,11 @@ class CanArmConfig:
     stop_mode: str = "disable"
     kp: float = 50.0
     kd: float = 1.0
+    send_timeout_s: float | None = None
     send_retries: int = 3
     send_backoff_s: float = 0.0002
+    send_retry_budget_s: float | None = None
+    tracking_lag_s: float = 0.05
     max_feedback_age_s: float = 0.1
     max_bus_errors: int = 20
     recv_poll_s: float = 0.02
@@ -103,10 +135,12 @@ class CanArmStats:
     feedback_accepted: int = 0
     ignored_frames: int = 0  # not addressed to us (other ids, remote or extended frames)
     decode_errors: int = 0  # addressed to a feedback id but not a valid frame of one of our motors
-    stale: int = 0
+    stale: int = 0  # older than max_feedback_age_s, or stamped that far in the future
     reordered: int = 0
     implausible: int = 0
     error_frames: int = 0
+    foreign_commands: int = 0  # frames on our motors' command ids that this arm did not send
+    own_echoes: int = 0  # our own frames delivered back by the interface
     bus_errors: int = 0
     send_failures: int = 0
     commands_sent: int = 0
@@ -125,7 +159,7 @@ class CanArmStats:
     def rejected(self) -> int:
         """Received frames that did not become joint state."""
         return (self.ignored_frames + self.decode_errors + self.stale + self.reordered + self.implausible
-                + self.error_frames)
+                + self.error_frames + self.foreign_commands + self.own_echoes)
 
 
 @dataclass(frozen=True)
@@ -135,10 +169,6 @@ class CodecClamp:
     joint: str
     motor_id: int
     fields: tuple[str, ...]
-
-
-class _SendFailed(CanError):
-    pass
 
 
 @dataclass
@@ -203,13 +233,22 @@ class CanArm(Arm):
         self._pending_fault: str | None = None
         self._bus: can.BusABC | None = None
         self._threads: list[threading.Thread] = []
-        self._stopping = threading.Event()
+        self._stopping = threading.Event()  # replaced by each connection: its threads keep their own
         self._wake = threading.Event()
+        self._command_ids = frozenset(self.joint_map.motor_ids)
+        self._sent: dict[int, collections.deque[bytes]] = {
+            i: collections.deque(maxlen=_ECHO_MEMORY) for i in self._command_ids}
+        # one bus try at a time; stop() and every new round bump the epoch, which cancels pending retries
+        self._send_lock = threading.Lock()
+        self._send_epoch = 0
+        self._retry: tuple[int, list[tuple[int, bytes, str]]] | None = None
         self._enable_grace_until_s = 0.0
         self._bus_error_run = 0
         self.tick_times_s: collections.deque[float] = collections.deque(maxlen=200_000)
         super().__init__(description, config, camera)
         self._period_s = 1.0 / self.config.control_rate_hz
+        self._send_timeout_s, self._retry_budget_s = _send_budgets(self.can_config, self._period_s)
+        self._try_timeout_s = self._send_timeout_s / max(1, n)
 
     # ------------------------------------------------------------------ public extras
     @property
@@ -225,20 +264,28 @@ class CanArm(Arm):
     # ------------------------------------------------------------------ driver hooks
     def _driver_connect(self) -> None:
         cfg = self.can_config
+        alive = [t.name for t in self._threads if t.is_alive()]
+        if alive:
+            raise CanBusError(
+                f"cannot connect: thread(s) {alive} of the previous connection are still blocked in the bus "
+                "driver; a second set would share the state with them. Wait until they return (check the "
+                "interface driver), then connect again")
+        self._threads = []
         self._bus = open_bus(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate)
         self._measured = _Measured(self.joint_map.n_joints)
         self._pending_fault = None
+        self._retry = None
         self._bus_error_run = 0
-        self._stopping.clear()
+        self._stopping = stopping = threading.Event()
         self._wake.clear()
-        self._start_thread(self._receive_loop, "can-arm-rx")
+        self._start_thread(lambda: self._receive_loop(self._bus, stopping), "can-arm-rx")
         try:
             self._send_special(Special.ENABLE)
             self._wait_first_feedback(cfg.connect_timeout_s)
         except BaseException:
             self._shutdown(send_disable=True)
             raise
-        self._start_thread(self._control_loop, "can-arm-control")
+        self._start_thread(lambda: self._control_loop(stopping), "can-arm-control")
 
     def _driver_close(self) -> None:
         self._shutdown(send_disable=True)
@@ -260,17 +307,26 @@ class CanArm(Arm):
         self._send_stop_frames()
 
     def _driver_write(self, positions_rad: np.ndarray, velocities_rad_s: np.ndarray) -> None:
+        """One command frame per motor, one try each; failures wait for the control thread's retries."""
         motor_p, motor_v = self.joint_map.to_motor(positions_rad, velocities_rad_s)
         cfg = self.can_config
-        try:
-            for i, (jm, codec) in enumerate(zip(self.joint_map.joints, self._codecs, strict=True)):
-                encoded = codec.encode_command(MotorCommand(float(motor_p[i]), float(motor_v[i]), cfg.kp, cfg.kd))
-                if encoded.clamped:
-                    self._report_clamp(jm.joint, jm.motor_id, encoded.clamped)
-                self._send(jm.motor_id, encoded.data)
+        frames = []
+        for i, (jm, codec) in enumerate(zip(self.joint_map.joints, self._codecs, strict=True)):
+            encoded = codec.encode_command(MotorCommand(float(motor_p[i]), float(motor_v[i]), cfg.kp, cfg.kd))
+            if encoded.clamped:
+                self._report_clamp(jm.joint, jm.motor_id, encoded.clamped)
+            frames.append((jm.motor_id, encoded.data))
+        with self._send_lock:
+            self._send_epoch += 1  # this round supersedes the retries of the last one
+            epoch = self._send_epoch
+        failed = []
+        for motor_id, data in frames:
+            error = self._try_send(motor_id, data, self._try_timeout_s)
+            if error is None:
                 self.stats.count("commands_sent")
-        except _SendFailed as exc:
-            self._request_fault(str(exc))
+            else:
+                failed.append((motor_id, data, error))
+        self._retry = (epoch, failed) if failed else None
 
     def _driver_read(self) -> ArmState:
         with self._state_lock:
@@ -280,7 +336,19 @@ class CanArm(Arm):
         return ArmState(positions_rad=q, velocities_rad_s=qd, timestamp_s=stamp)
 
     def _driver_stop(self) -> None:
+        self._cancel_retries()
         self._send_stop_frames()
+
+    def _driver_tracking(self) -> Tracking:
+        cfg = self.can_config
+        return Tracking(lag_s=cfg.tracking_lag_s, max_sample_age_s=cfg.max_feedback_age_s + cfg.feedback_timeout_s)
+
+    def _monitor_now_s(self) -> float:
+        return time.time()  # the clock of the bus timestamps
+
+    def _driver_sample_times_s(self, state: ArmState) -> np.ndarray:
+        with self._state_lock:
+            return self._measured.bus_ts.copy()
 
     def _advance(self) -> None:
         time.sleep(self._period_s)
@@ -304,10 +372,12 @@ class CanArm(Arm):
         current = threading.current_thread()
         for thread in self._threads:
             if thread is not current:
-                thread.join(timeout=2.0)
+                thread.join(timeout=_JOIN_TIMEOUT_S)
                 if thread.is_alive():  # a bus call that does not return: say so instead of hanging
-                    log.warning("CAN thread %s did not stop within 2 s; shutting the bus under it", thread.name)
-        self._threads = []
+                    log.warning("CAN thread %s did not stop within %s s; shutting the bus under it (connect() "
+                                "refuses until it returns)", thread.name, _JOIN_TIMEOUT_S)
+        # a thread still alive stays listed: connect() refuses while it lives
+        self._threads = [t for t in self._threads if t.is_alive() and t is not current]
         if self._bus is not None:
             if send_disable:
                 self._send_special(Special.DISABLE, quiet=True)
@@ -332,13 +402,14 @@ class CanArm(Arm):
                 f"{self.can_config.interface}:{self.can_config.channel}; check power, wiring, bitrate and the ids "
                 "in the calibration file")
 
-    def _control_loop(self) -> None:
+    def _control_loop(self, stopping: threading.Event) -> None:
         period = self._period_s
         deadline = time.perf_counter()
-        while not self._stopping.is_set():
+        while not stopping.is_set():
             self.tick_times_s.append(time.perf_counter())
             try:
                 self._tick()
+                self._retry_failed(stopping)
             except Exception as exc:  # the loop must survive anything a period throws
                 log.exception("CAN control period failed")
                 self._request_fault(f"control loop error: {exc!r}")
@@ -347,15 +418,63 @@ class CanArm(Arm):
             if now > deadline:
                 self.stats.count("overruns")
                 deadline += math.ceil((now - deadline) / period) * period
-            deadline = self._wait_until(deadline)
+            deadline = self._wait_until(deadline, stopping)
 
-    def _wait_until(self, deadline: float) -> float:
+    def _retry_failed(self, stopping: threading.Event) -> None:
+        """Retry the last round's failed frames with back-off, outside the front's lock, within the budget.
+
+        Gives up quietly when a newer round or a stop supersedes them; faults the arm when a frame
+        still fails after `send_retries` retries or when the budget runs out.
+        """
+        pending, self._retry = self._retry, None
+        if pending is None:
+            return
+        epoch, frames = pending
+        cfg = self.can_config
+        deadline = time.perf_counter() + self._retry_budget_s
+        for motor_id, data, error in frames:
+            tries = 1
+            sent = False
+            for attempt in range(cfg.send_retries):
+                wait = cfg.send_backoff_s * 2**attempt
+                left = deadline - time.perf_counter() - wait
+                if left <= 0:
+                    break
+                if wait > 0 and stopping.wait(wait):  # sleeps with no lock held; close() cuts it short
+                    return
+                with self._send_lock:
+                    if self._send_epoch != epoch:
+                        return
+                    result = self._try_send(motor_id, data, min(self._try_timeout_s, max(left, 1e-6)),
+                                            locked=True)
+                tries += 1
+                if result is None:
+                    sent = True
+                    self.stats.count("commands_sent")
+                    break
+                error = result
+            if not sent:
+                with self._lock, self._send_lock:
+                    superseded = self._send_epoch != epoch
+                if not superseded:
+                    with self._lock:
+                        self._fault_if(
+                            f"sending to motor id {motor_id} failed {tries} times within "
+                            f"{self._retry_budget_s * 1e3:.2f} ms (last: {error}); the bus may be off or its "
+                            "buffer full: check the wiring and the interface, then reset_fault()")
+                return
+
+    def _cancel_retries(self) -> None:
+        with self._send_lock:
+            self._send_epoch += 1
+
+    def _wait_until(self, deadline: float, stopping: threading.Event) -> float:
         """Sleep until `deadline` (perf_counter) and return the next period's start.
 
         Re-phased by stop() (the next period starts one period after it) and woken at the instant the
         feedback watchdog expires (checked then, so stop frames do not wait for the next period).
         """
-        while not self._stopping.is_set():
+        while not stopping.is_set():
             now = time.perf_counter()
             if now >= deadline:
                 break
@@ -412,6 +531,7 @@ class CanArm(Arm):
         control thread sends the stop_mode frames."""
         with self._lock:
             was_running = self.status in (ArmStatus.ACTIVE, ArmStatus.INACTIVE)
+            self._cancel_retries()
             super().stop(reason)
             if not (was_running and self._bus is not None):
                 return
@@ -444,20 +564,19 @@ class CanArm(Arm):
         return reason
 
     # ------------------------------------------------------------------ receive path
-    def _receive_loop(self) -> None:
-        bus = self._bus
+    def _receive_loop(self, bus: can.BusABC | None, stopping: threading.Event) -> None:
         assert bus is not None
-        while not self._stopping.is_set():
+        while not stopping.is_set():
             try:
                 msg = bus.recv(timeout=self.can_config.recv_poll_s)
             except (can.CanError, OSError) as exc:
-                if self._stopping.is_set():
+                if stopping.is_set():
                     return
                 self.stats.count("bus_errors")
                 self._count_bus_error(f"receive error: {exc}")
                 time.sleep(self.can_config.recv_poll_s)
                 continue
-            if msg is not None:
+            if msg is not None and not stopping.is_set():  # a frame of a closed connection is not ours
                 try:
                     self._on_frame(msg)
                 except Exception:  # a frame must never stop the receive loop
@@ -479,6 +598,9 @@ class CanArm(Arm):
             self._count_bus_error("error frame")
             return
         self._bus_error_run = 0  # a frame arrived: the bus works
+        if msg.arbitration_id in self._command_ids and not (msg.is_extended_id or msg.is_remote_frame):
+            self._on_command_frame(msg)
+            return
         routes = self._routes.get(msg.arbitration_id)
         if msg.is_remote_frame or msg.is_extended_id or routes is None:
             self.stats.count("ignored_frames")
@@ -498,12 +620,25 @@ class CanArm(Arm):
             return
         self._accept(msg, *match)
 
+    def _on_command_frame(self, msg: can.Message) -> None:
+        """A frame on a motor's command id: our own echo, or another master's frame (fault)."""
+        data = bytes(msg.data)
+        if not msg.is_rx or data in self._sent[msg.arbitration_id]:
+            self.stats.count("own_echoes")
+            return
+        self.stats.count("foreign_commands")
+        joint = self.joint_map.joints[self.joint_map.motor_ids.index(msg.arbitration_id)].joint
+        self._request_fault(
+            f"a frame this arm did not send is on motor id {msg.arbitration_id}'s command id "
+            f"0x{msg.arbitration_id:03X} (joint '{joint}', data {data.hex()}): another master is on the bus; "
+            "disconnect it, then reset_fault()")
+
     def _accept(self, msg: can.Message, joint: int, fb: Feedback) -> None:
         bus_ts = msg.timestamp if msg.timestamp > 0 else time.time()
         jm = self.joint_map.joints[joint]
         with self._state_lock:
             m = self._measured
-            if time.time() - bus_ts > self.can_config.max_feedback_age_s:
+            if abs(time.time() - bus_ts) > self.can_config.max_feedback_age_s:
                 self.stats.count("stale")
                 return
             if bus_ts <= m.bus_ts[joint]:
@@ -527,38 +662,39 @@ class CanArm(Arm):
             self._request_fault(f"motor id {jm.motor_id} (joint '{jm.joint}') reports it is disabled")
 
     # ------------------------------------------------------------------ sending
-    def _send(self, arbitration_id: int, data: bytes, retries: int | None = None,
-              timeout_s: float | None = None) -> None:
-        """Send one frame, retrying with exponential back-off. Raises _SendFailed after the last try.
+    def _try_send(self, arbitration_id: int, data: bytes, timeout_s: float, locked: bool = False) -> str | None:
+        """One try to send a frame, waiting at most `timeout_s` for the bus; None when sent, else the error.
 
-        retries: None for `send_retries`; timeout_s: how long one try may wait for the bus [s] (None: a period).
+        locked: the caller holds `_send_lock` already.
         """
         bus = self._bus
         if bus is None:
-            raise _SendFailed("bus closed")
-        cfg = self.can_config
-        retries = cfg.send_retries if retries is None else retries
+            return "bus closed"
         msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
-        for attempt in range(retries + 1):
+        with contextlib.nullcontext() if locked else self._send_lock:
             try:
-                bus.send(msg, timeout=self._period_s if timeout_s is None else timeout_s)
-                return
+                bus.send(msg, timeout=timeout_s)
             except (can.CanError, OSError) as exc:
                 self.stats.count("send_failures")
-                last = exc
-                if attempt < retries:
-                    time.sleep(cfg.send_backoff_s * 2**attempt)
-        raise _SendFailed(f"sending to motor id {arbitration_id} failed {retries + 1} times "
-                          f"(last: {last}); the bus may be off or its buffer full")
+                return str(exc) or type(exc).__name__
+            self._sent[arbitration_id].append(data)
+        return None
 
     def _send_special(self, kind: Special, quiet: bool = False) -> None:
+        """Enable/disable every motor: up to send_retries + 1 tries each, at once (no back-off: it may run
+        under the front's lock). Raises CanError naming the motor unless quiet (then logs a WARNING)."""
+        tries = self.can_config.send_retries + 1
         for jm, codec in zip(self.joint_map.joints, self._codecs, strict=True):
-            try:
-                self._send(jm.motor_id, codec.special_frame(kind))
-            except _SendFailed as exc:
+            for _ in range(tries):
+                error = self._try_send(jm.motor_id, codec.special_frame(kind), self._try_timeout_s)
+                if error is None:
+                    break
+            else:
+                message = (f"sending {kind.name} to motor id {jm.motor_id} (joint '{jm.joint}') failed {tries} "
+                           f"times (last: {error}); the bus may be off or its buffer full")
                 if not quiet:
-                    raise CanError(str(exc)) from None
-                log.warning("%s", exc)
+                    raise CanError(message)
+                log.warning("%s", message)
 
     def _send_stop_frames(self) -> None:
         """The stop action of `stop_mode` for every motor; never raises (failures are counted)."""
@@ -582,13 +718,13 @@ class CanArm(Arm):
             self._send_stop(jm.motor_id, codec.encode_command(MotorCommand(float(p), 0.0, cfg.kp, cfg.kd)).data)
 
     def _send_stop(self, motor_id: int, data: bytes) -> None:
-        # one try, a share of the period each: stop frames go out again every period, and retrying one
+        # one try, a share of the send timeout each: stop frames go out again every period, and retrying one
         # motor on a failing bus would keep the others' stop frames (and the front's lock) waiting
-        try:
-            self._send(motor_id, data, retries=0, timeout_s=self._period_s / max(1, len(self.joint_map.joints)))
+        error = self._try_send(motor_id, data, self._try_timeout_s)
+        if error is None:
             self.stats.count("stop_frames_sent")
-        except _SendFailed as exc:
-            log.warning("stop frame not sent: %s", exc)
+        else:
+            log.warning("stop frame to motor id %d not sent: %s", motor_id, error)
 
     def _report_clamp(self, joint: str, motor_id: int, fields: tuple[str, ...]) -> None:
         # the count goes last: a thread that sees it change also sees the warning and the record
@@ -623,8 +759,18 @@ def _validate_config(cfg: CanArmConfig) -> None:
         value = getattr(cfg, name)
         if not (math.isfinite(value) and value > 0):
             raise CanConfigError(f"{name} must be a positive number of seconds, got {value!r}")
-    if cfg.send_retries < 0 or not (math.isfinite(cfg.send_backoff_s) and cfg.send_backoff_s >= 0):
-        raise CanConfigError("send_retries must be >= 0 and send_backoff_s a non-negative number of seconds")
+    if isinstance(cfg.send_retries, bool) or not isinstance(cfg.send_retries, int) or cfg.send_retries < 0:
+        raise CanConfigError(f"send_retries must be an integer >= 0, got {cfg.send_retries!r}")
+    if not (math.isfinite(cfg.send_backoff_s) and cfg.send_backoff_s >= 0):
+        raise CanConfigError(f"send_backoff_s must be a non-negative number of seconds, got {cfg.send_backoff_s!r}")
+    if cfg.send_timeout_s is not None and not (math.isfinite(cfg.send_timeout_s) and cfg.send_timeout_s > 0):
+        raise CanConfigError(f"send_timeout_s must be a positive number of seconds or None, got {cfg.send_timeout_s!r}")
+    if cfg.send_retry_budget_s is not None and not (math.isfinite(cfg.send_retry_budget_s)
+                                                    and cfg.send_retry_budget_s >= 0):
+        raise CanConfigError("send_retry_budget_s must be a non-negative number of seconds or None, got "
+                             f"{cfg.send_retry_budget_s!r}")
+    if not (math.isfinite(cfg.tracking_lag_s) and cfg.tracking_lag_s >= 0):
+        raise CanConfigError(f"tracking_lag_s must be a non-negative number of seconds, got {cfg.tracking_lag_s!r}")
     if cfg.realtime_priority is not None and not 1 <= cfg.realtime_priority <= 99:
         raise CanConfigError(f"realtime_priority must be in 1..99 (SCHED_FIFO) or None, got {cfg.realtime_priority}")
     if cfg.max_bus_errors < 1:
@@ -638,3 +784,15 @@ def _check_gains(cfg: CanArmConfig, jmap: JointMap) -> None:
             if not (math.isfinite(value) and lo <= value <= hi):
                 raise CanConfigError(f"{key}={value} is outside motor model '{jm.motor_model.name}' range "
                                      f"[{lo}, {hi}] (joint '{jm.joint}'); choose a gain inside it")
+
+
+def _send_budgets(cfg: CanArmConfig, period_s: float) -> tuple[float, float]:
+    """(send timeout, retry budget) [s], defaults resolved; raises CanConfigError unless both fit in a period."""
+    timeout = period_s / 2 if cfg.send_timeout_s is None else cfg.send_timeout_s
+    budget = period_s / 2 if cfg.send_retry_budget_s is None else cfg.send_retry_budget_s
+    if timeout + budget > period_s * (1 + 1e-9):
+        raise CanConfigError(
+            f"send_timeout_s ({timeout * 1e3:.3f} ms) + send_retry_budget_s ({budget * 1e3:.3f} ms) exceed one "
+            f"control period ({period_s * 1e3:.3f} ms): a period's frames and their retries must fit in it; "
+            "lower them or the control rate")
+    return timeout, budget

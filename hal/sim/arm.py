@@ -17,9 +17,13 @@ import numpy as np
 from hal.arm import Arm, ArmConfig
 from hal.camera import SimCamera
 from hal.errors import NotConnectedError
+from hal.monitor import Tracking
 from hal.sim.scene import SceneConfig, SimScene
 from hal.types import ArmState, ArmStatus
 from robots.description import RobotDescription
+
+# How long pybullet's position servo (gains 1.0, 500 N·m) may trail a streamed setpoint [s].
+SIM_TRACKING_LAG_S = 0.05
 
 
 class SimArm(Arm):
@@ -100,6 +104,11 @@ class SimArm(Arm):
             return
         q, _ = self._scene.joint_state()
         self._scene.set_position_targets(q, np.zeros_like(q))
+
+    def _driver_tracking(self) -> Tracking:
+        # "direct" teleports: the measured pose is the setpoint. "smooth": pybullet's position servo
+        # reaches a setpoint over a few physics steps (SIM_TRACKING_LAG_S, measured on the catalogue arms)
+        return Tracking() if self.config.motion == "direct" else Tracking(lag_s=SIM_TRACKING_LAG_S)
 
     def _advance(self) -> None:
         dt = 1.0 / self.config.control_rate_hz
