@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -119,3 +120,50 @@ def test_inline_motor_models_are_used_for_that_file_only(puma_map: JointMap) -> 
     jmap = JointMap.from_dict(data)
     jmap.check_fits(get_robot("puma560"))
     assert jmap.joints[0].motor_model.p_max_rad == 100.0
+
+
+def _swapped(jmap: JointMap, a: int, b: int) -> dict:
+    data = jmap.to_dict()
+    data["joints"][a], data["joints"][b] = data["joints"][b], data["joints"][a]
+    return data
+
+
+def test_entries_in_another_order_than_the_robot_are_refused_showing_both_orders(puma_map: JointMap,
+                                                                                 tmp_path) -> None:
+    path = tmp_path / "swapped.json"
+    path.write_text(json.dumps(_swapped(puma_map, 0, 1)))
+    before = path.read_text()
+    jmap = JointMap.load(path)  # a valid file on its own ...
+    with pytest.raises(CalibrationFileError, match="another order") as info:
+        jmap.check_fits(get_robot("puma560"))  # ... but not for this robot
+    message = str(info.value)
+    assert "['joint2', 'joint1', 'joint3'" in message and "['joint1', 'joint2', 'joint3'" in message
+    assert path.read_text() == before
+
+
+def test_unknown_missing_or_duplicated_joint_names_are_refused(puma_map: JointMap) -> None:
+    renamed = JointMap(robot="puma560", codec="mit",
+                       joints=(replace(puma_map.joints[0], joint="joint9"), *puma_map.joints[1:]))
+    with pytest.raises(CalibrationFileError, match=r"unknown joint\(s\) \['joint9'\]; missing joint\(s\) "
+                                                   r"\['joint1'\]"):
+        renamed.check_fits(get_robot("puma560"))
+    data = puma_map.to_dict()
+    data["joints"][0]["joint"] = "joint2"
+    with pytest.raises(CalibrationFileError, match=r"duplicate joint names: \['joint2'\]"):
+        JointMap.from_dict(data)
+
+
+def test_a_swapped_map_never_reaches_a_can_arm(puma_map: JointMap) -> None:
+    from hal.can.arm import CanArm, CanArmConfig
+
+    with pytest.raises(CalibrationFileError, match="another order"):
+        CanArm(get_robot("puma560"), can_config=CanArmConfig(joint_map=JointMap.from_dict(_swapped(puma_map, 0, 1))))
+
+
+def test_a_missing_feedback_id_has_its_own_message(puma_map: JointMap) -> None:
+    data = puma_map.to_dict()
+    del data["joints"][2]["feedback_id"]
+    with pytest.raises(CalibrationFileError, match=r"joints\[2\] \(joint 'joint3', motor id 3\): missing "
+                                                   r"'feedback_id'") as info:
+        JointMap.from_dict(data)
+    assert "used both" not in str(info.value)

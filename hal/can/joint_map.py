@@ -13,6 +13,11 @@ File format (JSON, `schema_version` 1)::
                  "direction": 1, "gear_ratio": 1.0, "zero_offset_rad": 0.0}, ...],
      "motor_models": [{...}]}          # optional: extra models, see hal.can.motor_models
 
+Entries are bound to the robot's joints by name: `check_fits` refuses a map whose names are
+unknown, missing, duplicated or in another order than the robot's (the message shows both
+orders), so a swapped pair of entries can never send one joint's trajectory to another's motor.
+Every entry names its `feedback_id` (no default: a guess would bind the wrong frames).
+
 Validated on load (schema version, robot name, joint count, unique ids, finite values);
 written atomically (temporary file + os.replace) so a crash never leaves half a file.
 """
@@ -101,8 +106,9 @@ class JointMap:
         return (np.asarray(positions_rad) - offset) / scale, np.asarray(velocities_rad_s) / scale
 
     def check_fits(self, description: RobotDescription) -> None:
-        """Raise CalibrationFileError unless this map belongs to `description` and its joint range
-        maps inside each motor's position range (else commands near a limit would be clamped)."""
+        """Raise CalibrationFileError unless this map belongs to `description` (robot name; one entry per
+        joint, named and ordered as its joints) and its joint range maps inside each motor's position
+        range (else commands near a limit would be clamped)."""
         if self.robot != description.name:
             raise CalibrationFileError(
                 f"calibration is for robot '{self.robot}', the arm is '{description.name}'; "
@@ -113,6 +119,7 @@ class JointMap:
                 f"calibration has {self.n_joints} joints, robot "
                 f"'{description.name}' has {description.n_joints}"
             )
+        self._check_names(description)
         lo, _ = self.to_motor(description.lower, np.zeros(self.n_joints))
         hi, _ = self.to_motor(description.upper, np.zeros(self.n_joints))
         for jm, a, b in zip(self.joints, np.minimum(lo, hi), np.maximum(lo, hi), strict=True):
@@ -123,6 +130,30 @@ class JointMap:
                     f"motor model '{m.name}' range [{m.p_min_rad}, {m.p_max_rad}] rad; lower the gear ratio, "
                     "adjust zero_offset_rad or raise the drive's PMAX (a custom motor model)"
                 )
+
+    def _check_names(self, description: RobotDescription) -> None:
+        """Raise CalibrationFileError unless the entries name the robot's joints once each, in its order."""
+        names = [j.joint for j in self.joints]
+        expected = list(description.joint_names)
+        if names == expected:
+            return
+        unknown = [n for n in names if n not in expected]
+        missing = [n for n in expected if n not in names]
+        duplicated = sorted({n for n in names if names.count(n) > 1})
+        problems = []
+        if unknown:
+            problems.append(f"unknown joint(s) {unknown}")
+        if missing:
+            problems.append(f"missing joint(s) {missing}")
+        if duplicated:
+            problems.append(f"joint(s) {duplicated} listed more than once")
+        if not problems:
+            problems.append("the entries are in another order than the robot's joints")
+        raise CalibrationFileError(
+            f"calibration for '{description.name}': {'; '.join(problems)}. The file lists {names}, the robot's "
+            f"joints are {expected}; give one entry per joint, named and ordered as the robot's (each entry's "
+            "motor ids go with its name)"
+        )
 
     # --- files --------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -232,6 +263,11 @@ def _joint_from_dict(entry: Any, index: int, extra: Mapping[str, MotorModel], wh
         raise CalibrationFileError(f"{label} must be an object with keys {list(_JOINT_KEYS)}")
     missing = [k for k in ("joint", "motor_id", "motor_model") if k not in entry]
     unknown = sorted(set(entry) - set(_JOINT_KEYS))
+    if not missing and not unknown and "feedback_id" not in entry:
+        raise CalibrationFileError(
+            f"{label} (joint '{entry['joint']}', motor id {entry['motor_id']!r}): missing 'feedback_id', the CAN "
+            "id this motor's feedback arrives on; add it (Damiao drives: their MST_ID, usually motor_id + 0x10)"
+        )
     if missing or unknown:
         raise CalibrationFileError(
             f"{label}: missing keys {missing}, unknown keys {unknown}; valid keys: {list(_JOINT_KEYS)}"
@@ -240,10 +276,7 @@ def _joint_from_dict(entry: Any, index: int, extra: Mapping[str, MotorModel], wh
         model = get_model(str(entry["motor_model"]), extra)
     except CanError as exc:
         raise CalibrationFileError(f"{label}: {exc}") from None
-    ints = {
-        k: entry.get(k, entry["motor_id"] if k == "feedback_id" else 1)
-        for k in ("motor_id", "feedback_id", "direction")
-    }
+    ints = {k: entry.get(k, 1) for k in ("motor_id", "feedback_id", "direction")}
     floats = {k: entry.get(k, 1.0 if k == "gear_ratio" else 0.0) for k in ("gear_ratio", "zero_offset_rad")}
     for key, value in ints.items():
         if isinstance(value, bool) or not isinstance(value, int):
