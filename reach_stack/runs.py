@@ -15,14 +15,19 @@ Layout of a run folder:
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
+import math
 import os
 import re
+import types
+import typing
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from policies.errors import PolicyError
 from reach_stack.errors import ReachError
 from robots.files import atomic_write_text
 
@@ -103,17 +108,121 @@ class RunFolder:
 
     # config
     def write_config(self, config: Mapping[str, Any]) -> None:
-        """Write config.json atomically."""
-        atomic_write_text(self.config_path, json.dumps(config, indent=2, sort_keys=True, default=str))
+        """Write config.json atomically. Raises ReachError, writing nothing, for a NaN/inf value (JSON has none)."""
+        where = _non_finite(config)
+        if where is not None:
+            raise ReachError(f"cannot write {self.config_path}: {where} is not a finite number, which JSON cannot "
+                             "hold; give it a finite value")
+        atomic_write_text(self.config_path,
+                          json.dumps(config, indent=2, sort_keys=True, default=str, allow_nan=False))
 
-    def read_config(self) -> dict[str, Any]:
-        """The stored config.json."""
-        return json.loads(self.config_path.read_text())
+    def read_config(self, sections: Mapping[str, type] | None = None) -> dict[str, Any]:
+        """The stored config.json, checked: strict JSON (no NaN/Infinity), an object, and each of `sections`
+        (name -> dataclass, e.g. {"train": TrainConfig}) an object that builds that dataclass with values of
+        its fields' types. Reads only.
+
+        Raises ReachError naming the file and what is wrong in it.
+        """
+        path = self.config_path
+        try:
+            config = json.loads(path.read_text(encoding="utf-8"), parse_constant=_refuse_constant)
+        except OSError as exc:
+            raise _bad_config(path, f"it cannot be read ({exc.strerror or exc})") from None
+        except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError, a NaN/Infinity token
+            raise _bad_config(path, f"it is not JSON ({exc})" if path.stat().st_size else "it is empty") from None
+        if not isinstance(config, dict):
+            raise _bad_config(path, f"it holds a JSON {type(config).__name__}, not an object")
+        for name, cls in (sections or {}).items():
+            problem = _section_problem(config.get(name), cls)
+            if problem is not None:
+                raise _bad_config(path, f"its \"{name}\" section {problem}")
+        return config
 
     def write_json(self, name: str, data: Mapping[str, Any]) -> Path:
-        """Write `name` (e.g. eval_summary.json) atomically."""
+        """Write `name` (e.g. eval_summary.json) atomically; NaN/inf values are written as null."""
         path = self.path / name
-        return atomic_write_text(path, json.dumps(data, indent=2, default=str))
+        return atomic_write_text(path, json.dumps(_finite_or_null(data), indent=2, default=str, allow_nan=False))
+
+
+def _refuse_constant(token: str) -> Any:
+    raise ValueError(f"{token} is not a JSON number")
+
+
+def _bad_config(path: Path, problem: str) -> ReachError:
+    return ReachError(f"cannot resume from {path}: {problem}. It is not a run config this reach-stack wrote; "
+                      f"nothing in {path.parent} was changed: restore its config.json, or start a new run "
+                      "with another --out")
+
+
+def _non_finite(data: Any, where: str = "") -> str | None:
+    """The dotted key of the first NaN/inf float in nested dicts and lists (None: there is none)."""
+    if isinstance(data, float) and not math.isfinite(data):
+        return f"{where or 'the value'} = {data}"
+    items = data.items() if isinstance(data, Mapping) else enumerate(data) if isinstance(data, list | tuple) else ()
+    for key, value in items:
+        found = _non_finite(value, f"{where}.{key}" if where else str(key))
+        if found is not None:
+            return found
+    return None
+
+
+def _finite_or_null(data: Any) -> Any:
+    if isinstance(data, float) and not math.isfinite(data):
+        return None
+    if isinstance(data, Mapping):
+        return {key: _finite_or_null(value) for key, value in data.items()}
+    if isinstance(data, list | tuple):
+        return [_finite_or_null(value) for value in data]
+    return data
+
+
+def _section_problem(section: Any, cls: type) -> str | None:
+    """Why `section` cannot build the dataclass `cls` (None: it can)."""
+    if not isinstance(section, dict):
+        return "is missing" if section is None else f"is a JSON {type(section).__name__}, not an object"
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(section) - set(names))
+    if unknown:
+        return f"has keys this reach-stack does not know: {', '.join(unknown)}"
+    for key, value in section.items():
+        if not _has_type(value, hints[key]):
+            return f"has {key} = {value!r}, expected {_type_name(hints[key])}"
+    try:
+        cls(**section)
+    except (TypeError, ValueError, ReachError, PolicyError) as exc:
+        return f"is not valid: {exc}"
+    return None
+
+
+def _has_type(value: Any, hint: Any) -> bool:
+    """Whether a JSON value fits a field annotation (int, float, bool, str, None, unions and Literals of
+    these; other annotations are left to the dataclass's own checks)."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_has_type(value, arg) for arg in typing.get_args(hint))
+    if origin is typing.Literal:
+        return value in typing.get_args(hint)
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    return True
+
+
+def _type_name(hint: Any) -> str:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_name(arg) for arg in typing.get_args(hint))
+    if origin is typing.Literal:
+        return "one of " + ", ".join(map(repr, typing.get_args(hint)))
+    return "null" if hint is type(None) else getattr(hint, "__name__", None) or str(hint)
 
 
 class CsvLog:

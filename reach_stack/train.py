@@ -205,7 +205,7 @@ class Trainer:
             agent_config = resolve_agent_config(config, agent_overrides)
         self.run = RunFolder.create(out, resume)
         if resume:
-            stored = self.run.read_config()
+            stored = self.run.read_config({"train": TrainConfig, "agent": AgentConfig})  # refused before any write
             _warn_ignored_on_resume(config, stored["train"])
             config = TrainConfig(**{**stored["train"], "steps": config.steps})
             agent_config = resume_agent_config(stored["agent"], agent_overrides)
