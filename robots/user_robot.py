@@ -14,7 +14,10 @@ limits and velocity otherwise come from the URDF's <limit> tags)::
     max_velocity_deg_s = 120
     home_deg = 90
 
-The robot's joints are the revolute joints on the chain from the URDF root to `ee_link`.
+The robot's joints are the revolute joints on the chain from the URDF root to `ee_link`. A joint's
+<axis xyz> may have any length: it is normalised, as the URDF spec's readers (urdfdom, Pinocchio,
+pybullet, KDL) do; a zero (or shorter than MIN_AXIS_NORM) or malformed axis is refused, since it
+defines no rotation. A joint without <axis> turns about x (the URDF default).
 Acceleration and jerk default to the catalogue's documented multiples of the velocity limit;
 home defaults to 0 (or the middle of the range when 0 lies outside it).
 """
@@ -43,6 +46,7 @@ JOINT_OVERRIDE_KEYS = {
     "home_deg": "home_rad",
 }
 CONFIG_SUFFIXES = (".toml", ".json")
+MIN_AXIS_NORM = 1e-6  # a shorter <axis xyz> is a typo for a direction, not a direction
 
 
 def _read_config(path: Path) -> dict[str, Any]:
@@ -132,6 +136,30 @@ def chain_joints(root: ET.Element, urdf: Path, ee_link: str) -> tuple[str, list[
     return roots[0], movable
 
 
+def joint_axis(joint: ET.Element, urdf: Path) -> np.ndarray:
+    """The unit rotation axis of a revolute joint (its <axis xyz>, normalised; x without one).
+
+    Raises RobotConfigError naming the file and joint for an axis that is not three finite numbers or
+    is shorter than MIN_AXIS_NORM.
+    """
+    element = joint.find("axis")
+    if element is None:
+        return np.array([1.0, 0.0, 0.0])
+    raw = element.get("xyz", "1 0 0")
+    where = f"URDF {urdf}, joint '{joint.get('name')}' <axis xyz='{raw}'>"
+    try:
+        axis = np.array([float(v) for v in raw.split()])
+    except ValueError:
+        axis = np.array([])
+    if axis.shape != (3,) or not np.isfinite(axis).all():
+        raise RobotConfigError(f"{where}: give three finite numbers, the joint's rotation axis in its frame")
+    norm = float(np.linalg.norm(axis))
+    if norm < MIN_AXIS_NORM:
+        raise RobotConfigError(f"{where}: the axis is zero, so the joint rotates about nothing; give the "
+                               "direction it turns about, e.g. xyz='0 0 1'")
+    return axis / norm
+
+
 def _urdf_limits(joint: ET.Element, urdf: Path) -> dict[str, float | None]:
     where = f"URDF {urdf}, joint '{joint.get('name')}' <limit>"
     limit = joint.find("limit")
@@ -196,12 +224,18 @@ def load_user_robot(config_path: str | os.PathLike) -> RobotDescription:
     urdf = (path.parent / str(data["urdf"])).resolve()
     ee_link = str(data["ee_link"])
     root_link, joints = chain_joints(_parse_urdf(urdf), urdf, ee_link)
+    for joint in joints:
+        joint_axis(joint, urdf)
     names = [j.get("name") for j in joints]
     policy = data["policy_joints"]
     if not isinstance(policy, list) or not policy or any(p not in names for p in policy):
         raise RobotConfigError(
             f"robot config {path}: policy_joints {policy!r} must be a list of joint names from {names}"
         )
+    twice = sorted({p for p in policy if policy.count(p) > 1})
+    if twice:
+        raise RobotConfigError(f"robot config {path}: policy_joints names {', '.join(map(repr, twice))} more than "
+                               "once; list each joint the policy moves once")
     overrides = _joint_overrides(data, names, path)
     per_joint = [_joint_values(j, urdf, overrides.get(j.get("name"), {})) for j in joints]
 

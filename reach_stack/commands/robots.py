@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -15,9 +16,10 @@ from typing import Any
 import numpy as np
 
 from reach_stack.cli_args import nonneg_int, positive_float
+from reach_stack.errors import ReachError
 from robots.catalogue import list_robots
 from robots.description import RobotDescription, scaled
-from robots.kinematics import Kinematics
+from robots.kinematics import LIMIT_TOLERANCE_RAD, Kinematics
 from robots.urdf import write_urdf
 from robots.user_robot import resolve_robot
 from robots.workspace import wrist_centre_reach_m
@@ -45,6 +47,26 @@ def _reach(desc: RobotDescription) -> float | None:
 
 def _fmt(values: list[float], width: int = 8) -> str:
     return " ".join(f"{v:{width}.3f}" for v in values)
+
+
+def _angles_rad(desc: RobotDescription, q_deg: list[float], flag: str) -> np.ndarray:
+    """Joint angles given in degrees on the command line, in radians, after checking them.
+
+    Raises ReachError naming `flag` for a wrong count, a NaN/inf or an angle outside the joint limits.
+    """
+    if len(q_deg) != desc.n_joints:
+        raise ReachError(f"{flag}: {desc.label} needs {desc.n_joints} joint values [deg] "
+                         f"({', '.join(desc.joint_names)}), got {len(q_deg)}")
+    lower, upper = np.rad2deg(desc.lower), np.rad2deg(desc.upper)
+    tolerance = np.rad2deg(LIMIT_TOLERANCE_RAD)
+    for name, value, lo, hi in zip(desc.joint_names, q_deg, lower, upper, strict=True):
+        if not np.isfinite(value):
+            raise ReachError(f"{flag}: joint '{name}' = {value} is not an angle; give a finite number of degrees")
+        if not lo - tolerance <= value <= hi + tolerance:
+            raise ReachError(f"{flag}: joint '{name}' = {value:.6g} deg is outside its limits "
+                             f"[{lo:.3f}, {hi:.3f}] deg; give angles within the limits "
+                             f"(`reach-stack robots show {desc.name}` lists them)")
+    return np.deg2rad(np.asarray(q_deg, dtype=float))
 
 
 def cmd_list(args: argparse.Namespace) -> int:
@@ -113,7 +135,7 @@ def cmd_urdf(args: argparse.Namespace) -> int:
 def cmd_fk(args: argparse.Namespace) -> int:
     """Print the end-effector position [m] (and pose) for joint angles in degrees."""
     desc = _robot(args)
-    pose = Kinematics(desc).fk_pose(np.deg2rad(np.asarray(args.q, dtype=float)))
+    pose = Kinematics(desc).fk_pose(_angles_rad(desc, args.q, "--q"))
     payload = {"robot": desc.label, "q_deg": list(args.q), "position_m": pose[:3, 3].tolist(),
                "pose": pose.tolist()}
     rows = "\n".join(_fmt(r, 9) for r in pose.tolist())
@@ -126,7 +148,7 @@ def cmd_ik(args: argparse.Namespace) -> int:
     """Solve IK for a position target [m]; exit 1 (closest distance reported) when unreachable."""
     desc = _robot(args)
     joints = desc.policy_joints if args.joints == "policy" else None
-    q0 = None if args.q0 is None else np.deg2rad(np.asarray(args.q0, dtype=float))
+    q0 = None if args.q0 is None else _angles_rad(desc, args.q0, "--q0")
     res = Kinematics(desc).ik(args.target, q0=q0, joints=joints, tol_m=args.tol_m, seed=args.seed)
     payload = {"robot": desc.label, "target_m": list(args.target), "q_deg": _deg(res.q),
                "success": res.success, "residual_m": res.residual_m, "iterations": res.iterations}
@@ -145,7 +167,14 @@ def _json_flag(parser: argparse.ArgumentParser) -> None:
                         help="print machine-readable JSON")
 
 
+NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-inf(inity)?$", re.IGNORECASE)
+"""What argparse must read as a value, not an option: '-1', '-.5', '-1e308', '-inf'."""
+
+
 def _robot_args(parser: argparse.ArgumentParser) -> None:
+    # argparse's own pattern takes '-1e308' for an option name; these parsers have no option that looks like
+    # a number, so every negative number is a value (--q -1e308 ..., --target -0.3 ...)
+    parser._negative_number_matcher = NEGATIVE_NUMBER
     parser.add_argument("robot", metavar="ROBOT", help=ROBOT_HELP)
     parser.add_argument("--scale", type=float, nargs="+", metavar="S",
                         help="link-length factor: one for all links or one per joint (DH robots)")
