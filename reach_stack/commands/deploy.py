@@ -31,6 +31,9 @@ def run(args: argparse.Namespace) -> int:
     from reach_stack.policy_files import greedy_policy, load_policy, policy_env_config, revisit_guarded
     from robots.catalogue import get_robot
 
+    if args.mock and args.backend != "can":
+        raise ReachError(f"--mock simulates the motors of a CAN arm (--backend can --mock); --backend {args.backend} "
+                         "does not use it: drop --mock, or pass --backend can")
     checkpoint = load_policy(args.policy, args.robot)  # refused here if it is for another robot
     model = get_robot(args.robot)
     cfg = DeployConfig(backend=args.backend, mock=args.mock, interface=args.interface, channel=args.channel,
