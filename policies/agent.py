@@ -21,9 +21,10 @@ conv features, for acting and for both sides of the TD target.
 A NaN/inf loss, Q-value or gradient norm raises NonFiniteError *before* the optimizer step, so
 the weights stay those of the last good update.
 
-Speed (2 CPU cores, `reach-stack bench updates`): channels_last and (on CPUs with AMX/AVX512-BF16)
-bfloat16 autocast each cut the update time; fused Adam saves a few ms per update on DRL1's 1.3M
-fc weights; acting runs in float32 under torch.inference_mode.
+Speed: the update's precision, memory format and torch threads are chosen for the CPU the agent runs
+on where the config leaves them None (`self.tuning`, policies.update_variant: bfloat16 only where it is
+native, the rest by a timed trial); fused Adam saves a few ms per update on DRL1's 1.3M fc weights;
+acting runs in float32 under torch.inference_mode whatever the update's precision.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ from policies.numerics import SWEEP_EVERY_UPDATES, optimizer_moments, zero_subno
 from policies.observation import split_observation
 from policies.presets import AgentConfig
 from policies.replay import Batch, ReplayBuffer
+from policies.update_variant import UpdateTuning, VariantRequest, choose_update_tuning
 
 
 def linear_epsilon(step: int, start: float, end: float, decay_steps: int) -> float:
@@ -73,14 +75,17 @@ class DQNAgent:
     seed: the one seed of the agent's randomness (network init, exploration, replay sampling).
     num_envs: replay streams, one per vectorised env (`observe_batch`).
     aux_dim: length of the auxiliary vector passed to `observe` (used when config.aux_weight > 0).
-    Calls torch.set_num_threads(config.num_threads) unless that is None (a process-wide setting).
-    sweep_subnormals: zero the subnormal entries of the optimizer state every few updates (slow arithmetic
-    otherwise; policies.numerics).
+    tuning: how updates run (precision, memory format, threads, the subnormal sweep); default: chosen for
+    this CPU from the config's fields (None fields chosen, others kept). Calls torch.set_num_threads with
+    the chosen thread count (a process-wide setting).
+    sweep_subnormals: zero the subnormal entries of the optimizer state every few updates (None: where the
+    CPU's subnormal arithmetic is measured slow; policies.numerics, policies.cpu).
     Raises ConfigError when aux_weight > 0 but aux_dim is 0.
     """
 
     def __init__(self, config: AgentConfig, n_actions: int, *, seed: int = 0, num_envs: int = 1,
-                 aux_dim: int = 0, joint_dim: int = 0, sweep_subnormals: bool = True) -> None:
+                 aux_dim: int = 0, joint_dim: int = 0, sweep_subnormals: bool | None = None,
+                 tuning: UpdateTuning | None = None) -> None:
         if config.aux_weight > 0 and aux_dim < 1:
             raise ConfigError("aux_weight > 0 (the fast preset's auxiliary loss) needs aux_dim >= 1, the length of "
                               "the per-frame auxiliary vector you will pass to observe(); without one, set "
@@ -89,15 +94,19 @@ class DQNAgent:
         self.n_actions = n_actions
         self.aux_dim = aux_dim if config.aux_weight > 0 else 0
         self.joint_dim = joint_dim
-        self.sweep_subnormals = sweep_subnormals
-        if config.num_threads is not None:
-            torch.set_num_threads(config.num_threads)
+        self.tuning = tuning or choose_update_tuning(VariantRequest(
+            network=config.network, n_actions=n_actions, joint_dim=joint_dim, batch_size=config.batch_size,
+            bf16=config.bf16_autocast, channels_last=config.channels_last, threads=config.num_threads,
+            sweep_subnormals=sweep_subnormals))
+        self.sweep_subnormals = self.tuning.sweep_subnormals
+        self._bf16 = self.tuning.variant.bf16
+        torch.set_num_threads(self.tuning.variant.threads)
         init_seq, explore_seq, replay_seq = np.random.SeedSequence(seed).spawn(3)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(init_seq.generate_state(1)[0]))
             self.online: QNetwork = get_network(config.network, n_actions, joint_dim)
             self.aux_head = nn.Linear(self.online.feature_size, self.aux_dim) if self.aux_dim else None
-        self._memory_format = torch.channels_last if config.channels_last else torch.contiguous_format
+        self._memory_format = torch.channels_last if self.tuning.variant.channels_last else torch.contiguous_format
         self.online.to(memory_format=self._memory_format)
         self.target: QNetwork = copy.deepcopy(self.online).requires_grad_(False)
         # the policy that is evaluated and saved: an average of the online weights (acting explores with online)
@@ -266,7 +275,7 @@ class DQNAgent:
         Total = Huber loss of Q_online(s, a) against the (Double) DQN n-step target
         + aux_weight * MSE of the aux head's prediction of `batch.aux`.
         """
-        fmt, bf16 = self._memory_format, self.config.bf16_autocast
+        fmt, bf16 = self._memory_format, self._bf16
         obs_u8, next_u8 = batch.obs, batch.next_obs
         if self.config.augment_shift_px:
             shift = self.config.augment_shift_px
@@ -415,8 +424,8 @@ def _row(obs: Any, i: int) -> Any:
     return {key: value[i] for key, value in obs.items()} if isinstance(obs, dict) else obs[i]
 
 
-# AgentConfig fields that do not change what is learned: a resumed run may set them anew
-RUNTIME_FIELDS = frozenset({"num_threads"})
+# AgentConfig fields that change what is learned only by float rounding: a resumed run may set them anew
+RUNTIME_FIELDS = frozenset({"num_threads", "channels_last", "bf16_autocast"})
 
 
 def _with_defaults(config: dict[str, Any]) -> dict[str, Any]:

@@ -10,14 +10,18 @@ Presets:
   learning starts after 1000 env steps.
 - `fast` (the default): a starting point for wall-clock learning speed on 2 CPU cores: Double
   DQN, 3-step returns, epsilon 1.0 -> 0.05 over 10k env steps, updates every 4 env steps,
-  target sync every 250 updates (= 1000 env steps), bfloat16 autocast in updates (~30 % faster
-  on this machine's AMX-capable CPU; `reach-stack bench updates`), DrQ shifts of +-4 px, and the
+  target sync every 250 updates (= 1000 env steps), DrQ shifts of +-4 px, and the
   auxiliary offset loss (aux_weight 1.0); the policy evaluated and saved is a running average of the
   online weights (ema_decay 0.9998; exploration uses the online net). Tuned on the real env (docs/tuning.md).
   The auxiliary loss needs a per-frame target vector: a DQNAgent built from `fast` needs `aux_dim`
   (the trainer gives the target's offset from the tool, `reach_stack.train.AUX_DIM` = 3 values), or
   `aux_weight=0` when there is none.
 Override single fields with `dataclasses.replace(get_preset("fast"), lr=1e-4)`.
+
+How updates run (`num_threads`, `channels_last`, `bf16_autocast`) is not part of a preset: None, the
+default, lets the agent choose for the CPU it runs on (policies.update_variant: bfloat16 only where it is
+native, the rest by a timed trial, cached per machine). They change results only by float rounding, so
+they are runtime fields (`policies.agent.RUNTIME_FIELDS`): a resumed run may set them anew.
 """
 
 from __future__ import annotations
@@ -58,9 +62,10 @@ class AgentConfig:
     epsilon_start: float = 1.0  # exploration probability at env step 0
     epsilon_end: float = 0.05  # exploration probability after the decay
     epsilon_decay_steps: int = 10_000  # env steps of the linear decay (0: always epsilon_end)
-    num_threads: int | None = 2  # torch.set_num_threads at agent creation (None: leave as is)
-    channels_last: bool = True  # NHWC memory format for convolutions (faster on CPU, see bench)
-    bf16_autocast: bool = False  # updates: bfloat16 autocast of conv trunk + hidden fc (head stays fp32)
+    num_threads: int | None = None  # torch.set_num_threads at agent creation (None: chosen for this CPU)
+    channels_last: bool | None = None  # NHWC memory format for convolutions (None: chosen for this CPU)
+    bf16_autocast: bool | None = None  # updates: bfloat16 autocast of conv trunk + hidden fc, head fp32
+    # (None: where the CPU has native bfloat16 and a trial finds it faster; policies.update_variant)
     augment_shift_px: int = 0  # DrQ-style random shift of sampled observations by up to this many pixels
     aux_weight: float = 0.0  # weight of the auxiliary MSE on the features (0: off); target: tool-to-target offset
     ema_decay: float = 0.0  # the policy is a Polyak average of the online weights: decay per update after a
@@ -86,8 +91,11 @@ class AgentConfig:
         _check(self.aux_weight >= 0.0, "aux_weight", self.aux_weight, ">= 0")
         _check(0.0 <= self.ema_decay < 1.0, "ema_decay", self.ema_decay, "in [0, 1)")
         _check(self.epsilon_decay_steps >= 0, "epsilon_decay_steps", self.epsilon_decay_steps, ">= 0")
-        _check(self.num_threads is None or self.num_threads >= 1, "num_threads", self.num_threads,
-               ">= 1 or None")
+        _check(self.num_threads is None or (type(self.num_threads) is int and self.num_threads >= 1),
+               "num_threads", self.num_threads, "an integer >= 1, or None (chosen for this CPU)")
+        for name in ("channels_last", "bf16_autocast"):
+            _check(getattr(self, name) is None or isinstance(getattr(self, name), bool), name, getattr(self, name),
+                   "true, false or None (chosen for this CPU)")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-python form (for run folders and checkpoint metadata)."""
@@ -106,14 +114,14 @@ _PRESETS: dict[str, AgentConfig] = {
         target_update_interval=1000, epsilon_start=0.1, epsilon_end=0.1, epsilon_decay_steps=0,
     ),
     # tuned on random targets (docs/tuning.md): gamma 0.9, DrQ shifts and the auxiliary offset loss
-    # (aux_weight 1.0: +11 points on puma560 over 140k-230k steps, +22 on rv6sl over 100k-300k) learn fastest so far;
-    # the weight-averaged policy (ema_decay, on since session 9): ahead of its online net at 15 of 20 evaluations
+    # (aux_weight 1.0: +11 points on puma560 over 140k-230k steps, +22 on rv6sl over 100k-300k) learn fastest;
+    # the weight-averaged policy (ema_decay): ahead of its online net at 15 of 20 evaluations
     # over 40k-135k (seed 0), ahead of a run without it at 20k-80k (seed 1), 95 % guarded at 115k steps (benchmark)
     "fast": AgentConfig(
         gamma=0.9, n_step=3, double_dqn=True, lr=2.5e-4, batch_size=32, replay_capacity=100_000,
         learning_starts=1000, train_freq=4, gradient_steps=1, update_mode="steps",
         target_update_interval=250, epsilon_start=1.0, epsilon_end=0.05, epsilon_decay_steps=10_000,
-        bf16_autocast=True, augment_shift_px=4, aux_weight=1.0, ema_decay=0.9998,
+        augment_shift_px=4, aux_weight=1.0, ema_decay=0.9998,
     ),
 }
 DEFAULT_PRESET = "fast"

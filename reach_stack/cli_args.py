@@ -67,3 +67,27 @@ def unit_float(text: str) -> float:
     if not 0 <= value <= 1:
         raise argparse.ArgumentTypeError(f"must be in [0, 1], e.g. 0.05, got {text}")
     return value
+
+
+PRECISIONS = {"auto": None, "fp32": False, "bf16": True}
+MEMORY_FORMATS = {"auto": None, "nchw": False, "channels_last": True}
+
+
+def add_update_variant_options(parser: argparse.ArgumentParser) -> None:
+    """--precision and --memory-format: how the agent's updates run (default: chosen for this CPU)."""
+    parser.add_argument("--precision", choices=list(PRECISIONS), default=None,
+                        help="update precision: auto (default: bfloat16 only where the CPU has it natively and a "
+                             "timed trial finds it faster), fp32, or bf16 (autocast; slow where emulated)")
+    parser.add_argument("--memory-format", choices=list(MEMORY_FORMATS), default=None,
+                        help="convolution memory format of the updates: auto (default: a timed trial on this CPU, "
+                             "cached), nchw or channels_last")
+
+
+def update_variant_overrides(args: argparse.Namespace) -> dict[str, bool | None]:
+    """The AgentConfig overrides that --precision and --memory-format ask for ({} when neither is given)."""
+    out: dict[str, bool | None] = {}
+    if args.precision is not None:
+        out["bf16_autocast"] = PRECISIONS[args.precision]
+    if args.memory_format is not None:
+        out["channels_last"] = MEMORY_FORMATS[args.memory_format]
+    return out

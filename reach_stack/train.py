@@ -68,6 +68,9 @@ REPLAY_KEY = "replay_file"  # training-state metadata: the replay file saved wit
 AUX_SCALE_M = 0.1  # auxiliary targets in decimetres: offsets of up to ~1 m stay O(1) for the MSE
 
 
+RUNTIME_KEY = "runtime"
+
+
 def aux_target(info: dict[str, Any]) -> np.ndarray:
     """The auxiliary regression target of a frame: the target's offset from the tool [dm], (3,)."""
     return (np.asarray(info["target_m"]) - np.asarray(info["ee_position_m"])) / AUX_SCALE_M
@@ -227,13 +230,19 @@ class Trainer:
         if resume:
             self._restore()
             self._store_new_total(stored)
+            self.run.write_config({**self.run.read_config(), RUNTIME_KEY: self.runtime_record()})
         else:
             self.run.write_config({"train": asdict(config), "agent": agent_config.to_dict(),
                                    "env": asdict(self.env.config),
-                                   "metadata": self._metadata().to_dict()})
+                                   "metadata": self._metadata().to_dict(), RUNTIME_KEY: self.runtime_record()})
         self._tb = _tensorboard_writer(self.run.path)
 
     # ------------------------------------------------------------------ state
+    def runtime_record(self) -> dict[str, Any]:
+        """How this start of the run computes (config.json's "runtime"): the update variant chosen for
+        this CPU and why. It changes results only by float rounding; a resume on another CPU chooses anew."""
+        return {"updates": self.agent.tuning.to_dict()}
+
     @property
     def joint_dim(self) -> int:
         """Joint angles the policy reads beside the pixels (0 without joint input)."""

@@ -8,6 +8,14 @@ from robots.catalogue import get_robot
 from robots.description import RobotDescription
 
 
+@pytest.fixture(scope="session", autouse=True)
+def update_variant_cache(tmp_path_factory) -> None:
+    """The agents' timed-trial cache (policies.update_variant) in this test run's folder, not the user's."""
+    import os
+
+    os.environ["REACH_STACK_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
+
+
 @pytest.fixture
 def puma560() -> RobotDescription:
     """The Puma 560 description from the catalogue."""

@@ -294,6 +294,19 @@ def test_sigkill_after_the_first_checkpoint_then_resume_via_cli(tmp_path, capsys
     assert load_checkpoint(latest).metadata.env_steps == 400
 
 
+def test_a_resume_may_choose_another_update_variant_and_train_says_which_once(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(_train_argv(out, 100)) == 0
+    first = capsys.readouterr()
+    assert first.err.count("updates: ") == 1 and "updates: " not in first.out  # --json keeps stdout JSON
+    assert main(["train", "--out", str(out), "--resume", "--steps", "200", "--precision", "fp32",
+                 "--memory-format", "nchw", "--no-progress", "--json"]) == 0
+    assert capsys.readouterr().err.count("updates: NCHW float32") == 1
+    config = json.loads((out / "config.json").read_text())
+    assert config["agent"]["bf16_autocast"] is None  # the run's own setting; this start's choice is "runtime"
+    assert config["runtime"]["updates"]["variant"] == "nchw-fp32" and config["runtime"]["updates"]["source"] == "given"
+
+
 def test_a_cli_resume_with_steps_extends_the_run_and_without_keeps_its_total(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(_train_argv(out, 200)) == 0

@@ -32,6 +32,20 @@ def test_config_json_holds_resolved_train_agent_and_env_sections(tiny_run, tiny_
     assert config["env"]["targets"] == "fixed"
 
 
+def test_config_json_records_the_update_variant_chosen_for_this_cpu_and_why(tiny_run):
+    from policies.cpu import probe_cpu
+
+    run_dir, _, _ = tiny_run
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["agent"]["bf16_autocast"] is None and config["agent"]["channels_last"] is None  # left to the CPU
+    chosen = config["runtime"]["updates"]
+    assert chosen["threads"] == 1  # the tiny runs' num_threads
+    assert chosen["variant"] in ("cl-fp32", "nchw-fp32", "cl-bf16", "nchw-bf16") and chosen["reasons"]
+    assert chosen["cpu"]["model"] == probe_cpu().model and chosen["cpu"]["capability"] == probe_cpu().capability
+    if probe_cpu().native_bf16 is False:
+        assert not chosen["bf16"] and any("emulated" in r for r in chosen["reasons"])
+
+
 def test_metrics_csv_has_one_row_per_epoch_and_eval_csv_one_per_evaluation(tiny_run):
     run_dir, _, _ = tiny_run
     metrics = _rows(run_dir / "metrics.csv")

@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     from reach_stack.evaluate import evaluate
     from reach_stack.train import EVAL_SEED_OFFSET, TrainConfig, make_env
 
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads or _our_threads())
     # exploration presses against the joint limits all the time; the trainer silences these clamps too
     logging.getLogger("hal.arm").setLevel(logging.ERROR)
     task = TASKS[args.task]
@@ -92,6 +92,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--robot", default="puma560")
     parser.add_argument("--seed", type=nonneg_int, default=0)
     parser.add_argument("--steps", type=positive_int, default=None, help="step budget (default: the task's)")
-    parser.add_argument("--threads", type=positive_int, default=2, help="torch threads (default 2, like ours)")
+    parser.add_argument("--threads", type=positive_int, default=None,
+                        help="torch threads (default: the count our agent chooses for this CPU)")
     parser.add_argument("--json", action="store_true")
     parser.set_defaults(func=run)
+
+
+def _our_threads() -> int:
+    """The torch threads our agent chooses on this CPU for the fast preset's DRL1 updates (so both use the same)."""
+    from policies.presets import get_preset
+    from policies.update_variant import VariantRequest, choose_update_tuning
+
+    preset = get_preset("fast")
+    request = VariantRequest(network=preset.network, n_actions=6, joint_dim=0, batch_size=preset.batch_size)
+    return choose_update_tuning(request).variant.threads

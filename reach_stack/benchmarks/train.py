@@ -3,7 +3,9 @@
 Tasks: `fixed` (the paper's fixed target, goal 100 % success) and `random` (continuous random
 targets with the fine action set, goal 95 %). Each run trains in a temporary (or given) run
 folder with `stop_at_success`, so the figure is the training wall-clock until the greedy
-evaluation first met the goal; evaluation time is reported separately and excluded.
+evaluation first met the goal; evaluation time is reported separately and excluded. Every run names the
+CPU it ran on and the update variant the agent chose there (policies.update_variant); `--precision`,
+`--memory-format` and `--threads` force one, to compare.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from reach_stack.cli_args import nonneg_int, positive_int
+from reach_stack.cli_args import add_update_variant_options, nonneg_int, positive_int, update_variant_overrides
 
 TASKS = {
     "fixed": {"targets": "fixed", "goal": 1.0, "steps": 30_000, "eval_every": 1000, "eval_episodes": 1},
@@ -25,11 +27,12 @@ TASKS = {
 
 def run(args: argparse.Namespace) -> int:
     """Train to the goal and print time-to-goal and steps/s."""
+    from policies.cpu import probe_cpu
     from reach_stack.commands.train import parse_agent_overrides
     from reach_stack.train import TrainConfig, Trainer
 
     task = TASKS[args.task]
-    overrides = parse_agent_overrides(args.set, args.threads)
+    overrides = {**parse_agent_overrides(args.set, args.threads), **update_variant_overrides(args)}
     results = []
     for seed in args.seeds:
         with _run_folder(args.out, f"{args.task}-{args.robot}-s{seed}") as out:
@@ -39,6 +42,9 @@ def run(args: argparse.Namespace) -> int:
                                  stop_at_success=task["goal"], goal_policy=args.goal_policy,
                                  success_bonus=args.success_bonus, joint_input=args.joint_input)
             trainer = Trainer(config, out, agent_overrides=overrides, progress=not args.json)
+            tuning = trainer.agent.tuning
+            if not args.json:
+                print(tuning.describe(), flush=True)
             try:
                 result = trainer.run_training()
             finally:
@@ -51,16 +57,19 @@ def run(args: argparse.Namespace) -> int:
             "last_eval_success": result.last_eval.get("success_rate"),
             "last_eval_guarded_success": result.last_eval.get("guarded_success_rate"),
             "run_dir": str(result.run_dir) if args.out else None,
+            "updates": {k: v for k, v in tuning.to_dict().items() if k != "cpu"},
         })
     summary = {"task": args.task, "robot": args.robot, "preset": args.preset, "goal": task["goal"],
-               "goal_policy": args.goal_policy, "runs": results}
+               "goal_policy": args.goal_policy, "cpu": probe_cpu().to_dict(), "runs": results}
     if args.json:
         print(json.dumps(summary))
     else:
         for r in results:
             status = f"goal at {r['steps_to_goal']} steps" if r["reached_goal"] else "goal NOT reached"
             print(f"seed {r['seed']}: {status}, training wall-clock {r['train_wall_s_to_goal']} s "
-                  f"({r['wall_s_incl_eval']} s with evaluation), {r['steps_per_s']} env steps/s")
+                  f"({r['wall_s_incl_eval']} s with evaluation), {r['steps_per_s']} env steps/s "
+                  f"[{r['updates']['variant']}, {r['updates']['threads']} threads]")
+        print(f"CPU: {probe_cpu().describe()}")
     return 0
 
 
@@ -90,7 +99,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="the evaluation the goal is judged on: the plain greedy policy (default) or the same "
                              "behind the revisit guard, as `reach-stack eval` runs it (both are in eval.csv)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="agent overrides")
-    parser.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: the preset's)")
+    parser.add_argument("--threads", type=positive_int, default=None,
+                        help="torch threads (default: chosen for this CPU)")
+    add_update_variant_options(parser)
     parser.add_argument("--out", default=None, help="keep the run folders here (default: temporary, removed)")
     parser.add_argument("--json", action="store_true")
     parser.set_defaults(func=run)

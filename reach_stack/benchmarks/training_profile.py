@@ -17,7 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from reach_stack.cli_args import positive_int
+from reach_stack.cli_args import add_update_variant_options, positive_int, update_variant_overrides
 
 # stage -> (end of the defining file's path, function name); cumulative time of that function
 STAGES: dict[str, tuple[str, str]] = {
@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     from reach_stack.commands.train import parse_agent_overrides
     from reach_stack.train import TrainConfig, Trainer
 
-    overrides = {"num_threads": args.threads, **parse_agent_overrides(args.set)}
+    overrides = {**parse_agent_overrides(args.set, args.threads), **update_variant_overrides(args)}
     config = TrainConfig(robot=args.robot, targets=args.targets, steps=args.steps, seed=args.seed,
                          eval_every_steps=args.steps, eval_episodes=1, checkpoint_every_steps=args.steps,
                          save_replay=False)
@@ -62,10 +62,12 @@ def run(args: argparse.Namespace) -> int:
             wall = time.perf_counter() - t0
             trainer.close()
         learning_starts = trainer.agent_config.learning_starts
+        tuning = trainer.agent.tuning
     times = stage_times(pstats.Stats(profiler))
     rows = [{"stage": stage.strip(), "seconds": round(s, 2), "ms_per_step": round(1000 * s / args.steps, 3),
              "share": round(s / wall, 3)} for stage, s in times.items()]
-    summary = {"robot": args.robot, "targets": args.targets, "steps": args.steps, "threads": args.threads,
+    summary = {"robot": args.robot, "targets": args.targets, "steps": args.steps, "threads": tuning.variant.threads,
+               "updates": tuning.to_dict(),
                "learning_starts": learning_starts, "wall_s": round(wall, 2),
                "steps_per_s": round(args.steps / wall, 1), "stages": rows,
                "note": "cProfile adds overhead to every Python call; compare shares, not absolute speed"}
@@ -73,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
         return 0
     print(f"{args.steps} env steps of {args.robot}/{args.targets} in {wall:.1f} s under cProfile "
-          f"({summary['steps_per_s']} steps/s; updates from step {learning_starts}, {args.threads} torch threads)")
+          f"({summary['steps_per_s']} steps/s; updates from step {learning_starts})")
+    print(f"  {tuning.describe()}")
     for stage, row in zip(STAGES, rows, strict=True):
         print(f"  {stage:<42} {row['seconds']:8.2f} s  {row['ms_per_step']:7.2f} ms/step  {100 * row['share']:5.1f} %")
     return 0
@@ -87,7 +90,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--targets", default="random", help="fixed, random or lattice (default random)")
     parser.add_argument("--steps", type=positive_int, default=4000, help="env steps to profile (default 4000)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=positive_int, default=2, help="torch threads (default 2)")
+    parser.add_argument("--threads", type=positive_int, default=None,
+                        help="torch threads (default: chosen for this CPU)")
+    add_update_variant_options(parser)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="agent overrides")
     parser.add_argument("--json", action="store_true")
     parser.set_defaults(func=run)

@@ -4,9 +4,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import sys
 from pathlib import Path
 
-from reach_stack.cli_args import fraction, nonneg_int, positive_float, positive_int
+from reach_stack.cli_args import (
+    add_update_variant_options,
+    fraction,
+    nonneg_int,
+    positive_float,
+    positive_int,
+    update_variant_overrides,
+)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -27,8 +36,9 @@ def run(args: argparse.Namespace) -> int:
                          success_threshold_final_m=None if args.threshold_curriculum_cm is None
                          else args.threshold_curriculum_cm / 100)
     _validate_names(config)
-    overrides = parse_agent_overrides(args.set, args.threads)
+    overrides = {**parse_agent_overrides(args.set, args.threads), **update_variant_overrides(args)}
     trainer = Trainer(config, out, resume=args.resume, progress=not args.no_progress, agent_overrides=overrides)
+    print(trainer.agent.tuning.describe(), file=sys.stderr if args.json else sys.stdout, flush=True)
     try:
         result = trainer.run_training()
     finally:
@@ -64,28 +74,40 @@ def parse_agent_overrides(items: list[str], threads: int | None = None) -> dict[
     from reach_stack.errors import ReachError
 
     fields = {f.name: f for f in dataclasses.fields(AgentConfig)}
-    defaults = AgentConfig()
     out: dict[str, object] = {}
     for item in items:
         key, sep, text = item.partition("=")
         if not sep or key not in fields:
             raise ReachError(f"--set takes KEY=VALUE with KEY one of: {', '.join(sorted(fields))}; got {item!r}")
-        current = getattr(defaults, key)
-        try:
-            if isinstance(current, bool):
-                if text.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError(text)
-                value: object = text.lower() in ("true", "1")
-            elif current is None:
-                value = None if text.lower() == "none" else int(text)
-            else:
-                value = type(current)(text)
-        except ValueError:
-            raise ReachError(f"--set {key}: cannot read {text!r} as {type(current).__name__}") from None
-        out[key] = value
+        out[key] = _field_value(key, str(fields[key].type), text)
     if threads is not None:
         out["num_threads"] = threads
     return out
+
+
+def _field_value(key: str, kind: str, text: str) -> object:
+    """`text` as a value of the AgentConfig field `key` of annotated type `kind` ("bool | None", "float", ...):
+    none/auto for an optional field, true/false/1/0 for a flag, finite numbers only. Raises ReachError."""
+    from reach_stack.errors import ReachError
+
+    if "None" in kind and text.lower() in ("none", "auto"):
+        return None
+    try:
+        if "bool" in kind:
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(text)
+            return text.lower() in ("true", "1")
+        if "int" in kind:
+            return int(text)
+        if "float" in kind:
+            value = float(text)
+            if not math.isfinite(value):
+                raise ReachError(f"--set {key}: {text!r} is not a finite number")
+            return value
+        return text
+    except ValueError:
+        expected = kind.replace(" | None", " (or none/auto: chosen for this CPU)")
+        raise ReachError(f"--set {key}: cannot read {text!r} as {expected}") from None
 
 
 def _validate_names(config) -> None:
@@ -142,7 +164,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "hidden fc layer; not in the paper). eval and deploy read it from the policy file")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override an agent hyper-parameter of the preset, e.g. --set train_freq=8 (repeatable)")
-    parser.add_argument("--threads", type=positive_int, default=None, help="torch threads (default: the preset's)")
+    parser.add_argument("--threads", type=positive_int, default=None,
+                        help="torch threads (default: chosen for this CPU by a timed trial, cached)")
+    add_update_variant_options(parser)
     parser.add_argument("--out", default=None, help="run folder (default runs/ROBOT-TARGETS-ARCH-PRESET-sSEED)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

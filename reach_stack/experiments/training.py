@@ -4,7 +4,9 @@ measure the greedy policy's final error and keep the reward curve.
 A run's *definition* is its resolved settings (train, agent and env config, defaults and preset
 filled in). A job's parameters name only a budget's overrides, so a changed preset or default would
 otherwise resume or skip runs of the old settings: `is_current` compares the run folder's stored
-definition with the one the job would train now.
+definition with the one the job would train now. The agent's runtime fields (threads, precision, memory
+format: `policies.agent.RUNTIME_FIELDS`) are not part of it: they change results only by float rounding
+and are chosen per CPU.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from policies.agent import RUNTIME_FIELDS
 from policies.presets import AgentConfig
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.experiments.errors import JobInterruptedError
@@ -36,8 +39,13 @@ ROLLOUT_SEED = 7_000_001  # the greedy rollout's episode seed (fixed targets do 
 
 def run_definition(config: TrainConfig, agent_overrides: Mapping[str, Any]) -> dict[str, Any]:
     """The resolved settings a run of `config` with `agent_overrides` trains with (plain JSON types)."""
-    return as_json({"train": asdict(config), "agent": resolve_agent_config(config, agent_overrides).to_dict(),
+    return as_json({"train": asdict(config), "agent": _learning_fields(resolve_agent_config(config, agent_overrides)),
                     "env": asdict(reach_config(config))})
+
+
+def _learning_fields(agent: AgentConfig) -> dict[str, Any]:
+    """The agent settings that decide what is learned (all but the runtime fields)."""
+    return {k: v for k, v in agent.to_dict().items() if k not in RUNTIME_FIELDS}
 
 
 def stored_definition(train_dir: Path) -> dict[str, Any] | None:
@@ -48,7 +56,7 @@ def stored_definition(train_dir: Path) -> dict[str, Any] | None:
         env = dict(stored["env"])
         env["target"] = TargetConfig(**env["target"])
         return as_json({"train": asdict(TrainConfig(**stored["train"])),
-                        "agent": AgentConfig(**stored["agent"]).to_dict(), "env": asdict(ReachConfig(**env))})
+                        "agent": _learning_fields(AgentConfig(**stored["agent"])), "env": asdict(ReachConfig(**env))})
     except (OSError, ValueError, KeyError, TypeError):
         return None
 
