@@ -389,6 +389,10 @@ class Arm(ABC):
         Writes while ACTIVE, and while braking after stop(); nothing otherwise. A driver write
         that raises puts the arm in FAULT and re-raises.
         """
+        self._control_step(monitor=True)
+
+    def _control_step(self, monitor: bool) -> None:
+        """control_step(); monitor=False skips the motion monitor (a stop response that must not wait for it)."""
         with self._lock:
             if self.status is ArmStatus.ACTIVE:
                 self._periods_since_command += 1
@@ -396,7 +400,7 @@ class Arm(ABC):
             elif not (self.status is ArmStatus.FAULT and self._stopped):
                 return
             self._periods += 1
-            if self._check_monitor():
+            if monitor and self._check_monitor():
                 return
             if self.config.motion == "smooth":
                 sp = self._smoother.step()

@@ -27,8 +27,9 @@ errors in a row beyond a limit fault the arm.
 
 Another master: a frame on one of our motors' command ids that this arm did not send faults the
 arm, naming the id. python-can does not deliver a bus's own frames back to it unless
-`receive_own_messages` is set; an echo that does come back has `is_rx` False (virtual, socketcan)
-and is also recognised by its payload, so it is never taken for a foreign frame.
+`receive_own_messages` is set; an echo that does come back has `is_rx` False (virtual, socketcan),
+so it is never taken for a foreign frame. Feedback that jumps further than the drive can move,
+`_IMPLAUSIBLE_IN_A_ROW` frames in a row from one motor (a re-zeroed encoder, a forger), faults too.
 
 Motion monitor (hal.monitor, run by the front every period): the CAN arm reports each joint's
 sample time (the frame's bus timestamp) and declares `tracking_lag_s` as the time its drives may
@@ -73,8 +74,8 @@ _POSITION_BITS = 16
 _WATCHDOG_WAKE_SLACK_S = 1e-5
 # How long close() waits for each thread before giving up on it (it then blocks reconnecting) [s].
 _JOIN_TIMEOUT_S = 2.0
-# Payloads remembered per command id to recognise our own frames echoed back by the interface.
-_ECHO_MEMORY = 8
+# Implausible feedback frames in a row from one motor that fault the arm (a re-zeroed or forged reading).
+_IMPLAUSIBLE_IN_A_ROW = 3
 
 
 @dataclass(frozen=True)
@@ -182,6 +183,7 @@ class _Measured:
     temperature: np.ndarray = field(init=False)
     fresh_s: np.ndarray = field(init=False)  # monotonic time of the last accepted feedback
     bus_ts: np.ndarray = field(init=False)  # bus timestamp of the last accepted feedback
+    implausible_run: np.ndarray = field(init=False)  # implausible frames in a row
 
     def __post_init__(self) -> None:
         self.position = np.zeros(self.n)
@@ -190,6 +192,7 @@ class _Measured:
         self.temperature = np.full(self.n, np.nan)
         self.fresh_s = np.full(self.n, -np.inf)
         self.bus_ts = np.full(self.n, -np.inf)
+        self.implausible_run = np.zeros(self.n, dtype=np.int64)
 
 
 def _resolve_joint_map(source: JointMap | str | Path | None, description: RobotDescription) -> JointMap:
@@ -236,11 +239,10 @@ class CanArm(Arm):
         self._stopping = threading.Event()  # replaced by each connection: its threads keep their own
         self._wake = threading.Event()
         self._command_ids = frozenset(self.joint_map.motor_ids)
-        self._sent: dict[int, collections.deque[bytes]] = {
-            i: collections.deque(maxlen=_ECHO_MEMORY) for i in self._command_ids}
         # one bus try at a time; stop() and every new round bump the epoch, which cancels pending retries
         self._send_lock = threading.Lock()
         self._send_epoch = 0
+        self._stop_waiting = threading.Event()
         self._retry: tuple[int, list[tuple[int, bytes, str]]] | None = None
         self._enable_grace_until_s = 0.0
         self._bus_error_run = 0
@@ -319,14 +321,29 @@ class CanArm(Arm):
         with self._send_lock:
             self._send_epoch += 1  # this round supersedes the retries of the last one
             epoch = self._send_epoch
+        failed = self._send_round(frames, "commands_sent", yield_to_stop=True)
+        self._retry = (epoch, failed) if failed else None
+
+    def _send_round(self, frames: list[tuple[int, bytes]], counter: str,
+                    yield_to_stop: bool = False) -> list[tuple[int, bytes, str]]:
+        """One try per frame within one send timeout: each waits at most an equal share, and once the
+        round's time is spent the rest are tried without waiting. Returns the failed frames and errors.
+
+        yield_to_stop: give up the rest of the round when stop() is waiting for the front's lock (its
+        own frames supersede these).
+        """
+        deadline = time.perf_counter() + self._send_timeout_s
         failed = []
         for motor_id, data in frames:
-            error = self._try_send(motor_id, data, self._try_timeout_s)
+            if yield_to_stop and self._stop_waiting.is_set():
+                break
+            left = deadline - time.perf_counter()
+            error = self._try_send(motor_id, data, min(self._try_timeout_s, max(left, 0.0)))
             if error is None:
-                self.stats.count("commands_sent")
+                self.stats.count(counter)
             else:
                 failed.append((motor_id, data, error))
-        self._retry = (epoch, failed) if failed else None
+        return failed
 
     def _driver_read(self) -> ArmState:
         with self._state_lock:
@@ -438,21 +455,22 @@ class CanArm(Arm):
             for attempt in range(cfg.send_retries):
                 wait = cfg.send_backoff_s * 2**attempt
                 left = deadline - time.perf_counter() - wait
-                if left <= 0:
-                    break
+                if left <= 0:  # the budget is spent: one last try without waiting, then give up
+                    wait, left = 0.0, 0.0
                 if wait > 0 and stopping.wait(wait):  # sleeps with no lock held; close() cuts it short
                     return
                 with self._send_lock:
                     if self._send_epoch != epoch:
                         return
-                    result = self._try_send(motor_id, data, min(self._try_timeout_s, max(left, 1e-6)),
-                                            locked=True)
+                    result = self._try_send(motor_id, data, min(self._try_timeout_s, left), locked=True)
                 tries += 1
                 if result is None:
                     sent = True
                     self.stats.count("commands_sent")
                     break
                 error = result
+                if left == 0.0:
+                    break
             if not sent:
                 with self._lock, self._send_lock:
                     superseded = self._send_epoch != epoch
@@ -529,14 +547,16 @@ class CanArm(Arm):
         from the caller's thread: the first braking setpoint (or the stop_mode frames when already at
         rest) leaves before stop() returns instead of up to one period later. Once at rest, the
         control thread sends the stop_mode frames."""
+        self._stop_waiting.set()  # the control thread's round gives way: stop() waits one try, not a round
         with self._lock:
+            self._stop_waiting.clear()
             was_running = self.status in (ArmStatus.ACTIVE, ArmStatus.INACTIVE)
             self._cancel_retries()
             super().stop(reason)
             if not (was_running and self._bus is not None):
                 return
             if self.is_moving:
-                self.control_step()
+                self._control_step(monitor=False)  # the braking setpoint first; the next period checks
             else:
                 self._send_stop_frames()
             self._wake.set()  # the control thread's next period starts one period from now
@@ -623,7 +643,7 @@ class CanArm(Arm):
     def _on_command_frame(self, msg: can.Message) -> None:
         """A frame on a motor's command id: our own echo, or another master's frame (fault)."""
         data = bytes(msg.data)
-        if not msg.is_rx or data in self._sent[msg.arbitration_id]:
+        if not msg.is_rx:
             self.stats.count("own_echoes")
             return
         self.stats.count("foreign_commands")
@@ -631,7 +651,8 @@ class CanArm(Arm):
         self._request_fault(
             f"a frame this arm did not send is on motor id {msg.arbitration_id}'s command id "
             f"0x{msg.arbitration_id:03X} (joint '{joint}', data {data.hex()}): another master is on the bus; "
-            "disconnect it, then reset_fault()")
+            "disconnect it, then reset_fault() (an interface that echoes this arm's own frames must mark them "
+            "is_rx=False, as python-can's virtual and socketcan buses do)")
 
     def _accept(self, msg: can.Message, joint: int, fb: Feedback) -> None:
         bus_ts = msg.timestamp if msg.timestamp > 0 else time.time()
@@ -648,7 +669,15 @@ class CanArm(Arm):
                 reach = self._speed_limit[joint] * (bus_ts - m.bus_ts[joint]) + self._position_slack[joint]
                 if abs(fb.position_rad - m.position[joint]) > reach:
                     self.stats.count("implausible")
+                    m.implausible_run[joint] += 1
+                    if m.implausible_run[joint] >= _IMPLAUSIBLE_IN_A_ROW:
+                        self._request_fault(
+                            f"motor id {jm.motor_id} (joint '{jm.joint}') reported {fb.position_rad:.4f} rad "
+                            f"{m.implausible_run[joint]} times in a row, {abs(fb.position_rad - m.position[joint]):.4f}"
+                            f" rad from its last plausible reading {m.position[joint]:.4f} rad: its zero was reset or "
+                            "its feedback is forged; check the drive, then reset_fault()")
                     return
+            m.implausible_run[joint] = 0
             m.position[joint], m.velocity[joint], m.torque[joint] = fb.position_rad, fb.velocity_rad_s, fb.torque_nm
             if fb.temperature_c is not None:
                 m.temperature[joint] = fb.temperature_c
@@ -677,7 +706,6 @@ class CanArm(Arm):
             except (can.CanError, OSError) as exc:
                 self.stats.count("send_failures")
                 return str(exc) or type(exc).__name__
-            self._sent[arbitration_id].append(data)
         return None
 
     def _send_special(self, kind: Special, quiet: bool = False) -> None:
@@ -703,8 +731,8 @@ class CanArm(Arm):
         _STOP_ACTIONS[self.can_config.stop_mode](self)
 
     def _stop_disable(self) -> None:
-        for jm, codec in zip(self.joint_map.joints, self._codecs, strict=True):
-            self._send_stop(jm.motor_id, codec.special_frame(Special.DISABLE))
+        self._send_stops([(jm.motor_id, codec.special_frame(Special.DISABLE))
+                          for jm, codec in zip(self.joint_map.joints, self._codecs, strict=True)])
 
     def _stop_hold(self) -> None:
         # hold where the stop found the arm: re-reading the pose every period would let the drives'
@@ -714,16 +742,13 @@ class CanArm(Arm):
                 self._hold_motor = self._measured.position.copy()
         held = self._hold_motor
         cfg = self.can_config
-        for jm, codec, p in zip(self.joint_map.joints, self._codecs, held, strict=True):
-            self._send_stop(jm.motor_id, codec.encode_command(MotorCommand(float(p), 0.0, cfg.kp, cfg.kd)).data)
+        self._send_stops([(jm.motor_id, codec.encode_command(MotorCommand(float(p), 0.0, cfg.kp, cfg.kd)).data)
+                          for jm, codec, p in zip(self.joint_map.joints, self._codecs, held, strict=True)])
 
-    def _send_stop(self, motor_id: int, data: bytes) -> None:
-        # one try, a share of the send timeout each: stop frames go out again every period, and retrying one
-        # motor on a failing bus would keep the others' stop frames (and the front's lock) waiting
-        error = self._try_send(motor_id, data, self._try_timeout_s)
-        if error is None:
-            self.stats.count("stop_frames_sent")
-        else:
+    def _send_stops(self, frames: list[tuple[int, bytes]]) -> None:
+        # one round, no retries: stop frames go out again every period, and retrying one motor on a
+        # failing bus would keep the others' stop frames (and the front's lock) waiting
+        for motor_id, _, error in self._send_round(frames, "stop_frames_sent"):
             log.warning("stop frame to motor id %d not sent: %s", motor_id, error)
 
     def _report_clamp(self, joint: str, motor_id: int, fields: tuple[str, ...]) -> None:
