@@ -514,10 +514,11 @@ class Arm(ABC):
         except (TypeError, ValueError) as exc:
             raise refused from exc
         kind = raw.dtype.kind
-        if kind == "O":  # a mix of Python objects: each must be a real number, not a bool
-            if not all(isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_) for v in raw.flat):
+        if kind == "O" or not isinstance(values, np.ndarray):  # Python objects: numpy would cast True to 1.0
+            items = np.asarray(values, dtype=object).flat if kind != "O" else raw.flat
+            if not all(isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_) for v in items):
                 raise refused
-        elif kind not in "fiu":
+        if kind not in "fiuO":
             raise refused
         try:
             x = raw.astype(np.float64)
