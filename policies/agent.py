@@ -43,6 +43,7 @@ from policies.errors import ConfigError, NonFiniteError, PolicyError
 from policies.networks import QNetwork, get_network, scaled_pixels
 from policies.numerics import SWEEP_EVERY_UPDATES, optimizer_moments, zero_subnormals_
 from policies.observation import split_observation
+from policies.policy import QNetworkPolicy, network_q_values
 from policies.presets import AgentConfig
 from policies.replay import Batch, ReplayBuffer
 from policies.update_variant import UpdateTuning, VariantRequest, choose_update_tuning
@@ -147,20 +148,12 @@ class DQNAgent:
 
         Raises ObservationError for bad input, NonFiniteError for NaN/inf outputs.
         """
-        pixels, joints = split_observation(obs, self.joint_dim)
-        batch = torch.from_numpy(pixels).contiguous(memory_format=self._memory_format)
-        net = self.online if network is None else network
-        with torch.inference_mode():
-            q = net(batch, joints=None if joints is None else torch.from_numpy(joints))
-        if not torch.isfinite(q).all():
-            raise NonFiniteError(
-                "the policy network produced NaN/inf Q-values; reload the last good checkpoint")
-        return q.numpy()
+        return network_q_values(self.online if network is None else network, obs, self.joint_dim, self._memory_format)
 
-    def policy_action(self, obs: np.ndarray | dict[str, np.ndarray]) -> int:
-        """The greedy action of the policy network (`policy_net`) for one observation.
-        Raises ObservationError for bad input, NonFiniteError for NaN/inf Q-values."""
-        return int(self.q_values(obs, self.policy_net).argmax(axis=1)[0])
+    def policy(self, network: QNetwork | None = None) -> QNetworkPolicy:
+        """The greedy policy of `network` (default: `policy_net`, the one evaluated and saved), acting as
+        the agent does (its memory format, float32, inference mode)."""
+        return QNetworkPolicy(network or self.policy_net, self.joint_dim, self._memory_format)
 
     def act(self, obs: np.ndarray | dict[str, np.ndarray], step: int, greedy: bool = False) -> int:
         """An epsilon-greedy action of the online network for one observation (greedy=True: no exploration)."""

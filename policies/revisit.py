@@ -1,8 +1,8 @@
 """A greedy policy that does not go round in circles: the revisit guard.
 
 A greedy pixel policy that misses the target usually ends in a loop: 2-3 cm from the target it
-alternates between two actions that undo each other until the step limit (docs/tuning.md, session
-2), because the state it returns to gives the same Q-values, hence the same choice. The guard
+alternates between two actions that undo each other until the step limit (docs/tuning.md,
+"Failure analysis"), because the state it returns to gives the same Q-values, hence the same choice. The guard
 remembers, per state of the current episode, which actions it has taken from there; back in a state
 it has left before, it takes the best-valued action not yet tried from it (the greedy one when all
 were tried). A state it sees for the first time gets the greedy action, so a policy that never
@@ -17,28 +17,43 @@ from __future__ import annotations
 import hashlib
 from collections import OrderedDict
 from collections.abc import Callable, Hashable
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from policies.errors import ConfigError, NonFiniteError
+from policies.policy import QFunctionPolicy, QPolicy
 
 QValuesFn = Callable[[Any], np.ndarray]
-KeyFn = Callable[[Any], Hashable]
+
+
+class StateKey(Protocol):
+    """What counts as "the same state" within an episode: obs -> a hashable key; `reset()` per episode."""
+
+    def __call__(self, obs: Any) -> Hashable:
+        """The state key of `obs`."""
+        ...
+
+    def reset(self) -> None:
+        """A new episode starts."""
+        ...
 
 
 class RevisitGuard:
-    """obs -> action: greedy on `q_values(obs)`, except in a state (by `key`) it has already left.
+    """A `policies.policy.QPolicy`: greedy on `inner`'s Q-values, except in a state (by `key`) it has
+    already left.
 
-    `memory`: states remembered per episode (oldest forgotten first). `revised` counts the actions
-    it changed since the last `reset()`, `revised_total` since it was made. Raises NonFiniteError
-    for NaN/inf Q-values (as the plain greedy policy does) and ConfigError for memory < 1.
+    `inner`: a QPolicy, or a plain `obs -> Q-values` function. `memory`: states remembered per episode
+    (oldest forgotten first). `revised` counts the actions it changed since the last `reset()`,
+    `revised_total` since it was made. Raises NonFiniteError for NaN/inf Q-values (as the plain greedy
+    policy does) and ConfigError for memory < 1.
     """
 
-    def __init__(self, q_values: QValuesFn, key: KeyFn, memory: int = 4096) -> None:
+    def __init__(self, inner: QPolicy | QValuesFn, key: StateKey, memory: int = 4096) -> None:
         if memory < 1:
             raise ConfigError(f"RevisitGuard memory must be >= 1 state, got {memory}")
-        self.q_values, self.key, self.memory = q_values, key, memory
+        self.inner: QPolicy = inner if isinstance(inner, QPolicy) else QFunctionPolicy(inner)
+        self.key, self.memory = key, memory
         self._tried: OrderedDict[Hashable, set[int]] = OrderedDict()
         self.revised = self.revised_total = 0
         # the last choice: (its state's tried set, the action, whether it was new there, whether revised)
@@ -49,9 +64,12 @@ class RevisitGuard:
         self._tried.clear()
         self.revised = 0
         self._last = None
-        key_reset = getattr(self.key, "reset", None)
-        if key_reset is not None:
-            key_reset()
+        self.key.reset()
+        self.inner.reset()
+
+    def q_values(self, obs: Any) -> np.ndarray:
+        """The inner policy's Q-values (what the guard ranks)."""
+        return self.inner.q_values(obs)
 
     def taken_instead(self, action: int) -> None:
         """The action last chosen was replaced (e.g. by epsilon exploration): record `action` as the one
@@ -67,8 +85,9 @@ class RevisitGuard:
             self.revised_total -= 1
         self._last = None
 
-    def __call__(self, obs: Any) -> int:
-        q = np.asarray(self.q_values(obs), dtype=np.float64)
+    def act(self, obs: Any) -> int:
+        """The greedy action, or in a state left before the best one not yet taken from there."""
+        q = np.asarray(self.inner.q_values(obs), dtype=np.float64)
         if q.size == 0 or not np.all(np.isfinite(q)):
             raise NonFiniteError("the policy produced NaN/inf Q-values")
         tried = self._remember(self.key(obs))
@@ -122,11 +141,19 @@ class JointKey:
         return tuple(np.round((joints - self._origin) / self.step).astype(np.int64).tolist())
 
 
-def frame_key(obs: Any) -> Hashable:
+class FrameKey:
     """A state key from the newest camera frame, exact (a digest of its bytes).
 
     For pixel-only policies in simulation, where a pose and target always render the same frame.
     A noisy real camera never repeats a frame exactly, so there the guard never acts.
     """
-    pixels = obs["pixels"] if isinstance(obs, dict) else obs
-    return hashlib.blake2b(np.ascontiguousarray(np.asarray(pixels)[-1]).tobytes(), digest_size=16).digest()
+
+    def reset(self) -> None:
+        """Nothing to forget: a frame's key does not depend on the episode."""
+
+    def __call__(self, obs: Any) -> Hashable:
+        pixels = obs["pixels"] if isinstance(obs, dict) else obs
+        return hashlib.blake2b(np.ascontiguousarray(np.asarray(pixels)[-1]).tobytes(), digest_size=16).digest()
+
+
+frame_key = FrameKey()

@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,9 +23,11 @@ from hal.errors import ArmFaultError, CameraError, HalError
 from hal.sim.scene import SimScene
 from hal.types import ArmStatus
 from policies.checkpoint import CheckpointMetadata
+from policies.policy import Policy
 from reach_stack.env import ReachEnv
 from reach_stack.errors import ReachError, unknown
-from reach_stack.policy_files import policy_env_config, reset_policy
+from reach_stack.policy_files import policy_env_config
+from reach_stack.rollout import Episode, rollout
 from reach_stack.targets import fixed_target
 from robots.description import RobotDescription
 from robots.kinematics import Kinematics
@@ -181,46 +183,23 @@ def can_logger(arm: Arm, path: Path | None) -> Iterator[Path | None]:
         listener_bus.shutdown()
 
 
-@dataclass
-class EpisodeReport:
-    """One deployed episode: final distance [m], success, steps, and why it ended."""
-
-    final_distance_m: float
-    success: bool
-    steps: int
-    ended_by: str
-    frames: list[np.ndarray] = field(default_factory=list)
+RECORD_SIZE_PX = 240
 
 
-def run_episode(env: ReachEnv, policy: Callable[[np.ndarray], int], seed: int,
-                target_m: np.ndarray | None = None, record: bool = False,
-                status: Callable[[str], None] | None = None) -> EpisodeReport:
-    """One episode of `policy` on `env`; a HAL fault or camera failure stops the arm and ends it."""
-    options = {"target_m": target_m} if target_m is not None else None
-    frames: list[np.ndarray] = []
-    steps, ended_by = 0, "step limit"
-    info: dict[str, Any] = {"distance_m": float("nan"), "success": False}  # if the move home faults
-    try:
-        obs, info = env.reset(seed=seed, options=options)
-        reset_policy(policy)
-        if record:
-            frames.append(env.scene.render(240, 240))
-        while True:
-            obs, _, terminated, truncated, info = env.step(policy(obs))
-            steps += 1
-            if record:
-                frames.append(env.scene.render(240, 240))
-            if status is not None:
-                status(f"step {steps:3d}  distance {info['distance_m'] * 100:6.2f} cm")
-            if terminated or truncated:
-                ended_by = "reached" if terminated else "step limit"
-                break
-    except (ArmFaultError, CameraError, HalError) as exc:
-        if env.arm.status is ArmStatus.ACTIVE:
-            env.arm.stop(f"deploy: {exc}")
-        ended_by = f"fault: {exc}"
-        log.error("episode stopped: %s", exc)
-    return EpisodeReport(info["distance_m"], bool(info["success"]), steps, ended_by, frames)
+def recording_frame(env: ReachEnv, info: dict[str, Any]) -> np.ndarray:
+    """A deployment video frame: the scene's recording view, RECORD_SIZE_PX square."""
+    return env.scene.render(RECORD_SIZE_PX, RECORD_SIZE_PX)
+
+
+def run_episode(env: ReachEnv, policy: Policy, seed: int, target_m: np.ndarray | None = None,
+                record: bool = False, status: Callable[[str], None] | None = None) -> Episode:
+    """One deployed episode of `policy` on `env` (`rollout`): a HAL fault or camera failure stops the arm
+    and ends it. `status` gets a line per step (step, distance)."""
+    def show(steps: int, info: dict[str, Any]) -> None:
+        if status is not None:
+            status(f"step {steps:3d}  distance {info['distance_m'] * 100:6.2f} cm")
+
+    return rollout(env, policy, seed, target_m=target_m, frame=recording_frame if record else None, status=show)
 
 
 class CameraCut:
@@ -245,7 +224,7 @@ class CameraCut:
 
 
 def run_supervised_episode(env: ReachEnv, supervisor: Any, seed: int, target_m: np.ndarray | None = None,
-                           record: bool = False, status: Callable[[str], None] | None = None) -> EpisodeReport:
+                           record: bool = False, status: Callable[[str], None] | None = None) -> Episode:
     """One episode where a `policies.supervisor.Supervisor` picks policy or IK fallback each tick.
 
     The camera may fail mid-episode (the supervisor then hands over within the tick); the
@@ -256,17 +235,17 @@ def run_supervised_episode(env: ReachEnv, supervisor: Any, seed: int, target_m: 
         obs, info = env.reset(seed=seed, options=options)
     except (ArmFaultError, CameraError, HalError) as exc:
         log.error("episode stopped on the way home: %s", exc)
-        return EpisodeReport(float("nan"), False, 0, f"fault: {exc}")
+        return Episode(float("nan"), False, 0, 0.0, f"fault: {exc}")
     supervisor.reset()
     target = info["target_m"]
-    frames = [env.scene.render(240, 240)] if record else []
+    frames = [recording_frame(env, info)] if record else []
     steps, ended_by, distance = 0, "step limit", info["distance_m"]
     while steps < env.config.max_steps:
         decision = supervisor.tick(obs, env.arm, target)
         steps += 1
         distance = env.distance_m()
         if record:
-            frames.append(env.scene.render(240, 240))
+            frames.append(recording_frame(env, info))
         if status is not None:
             status(f"step {steps:3d}  {decision.driver.value:8s} distance {distance * 100:6.2f} cm")
         if decision.held and env.arm.status is not ArmStatus.ACTIVE:
@@ -282,7 +261,7 @@ def run_supervised_episode(env: ReachEnv, supervisor: Any, seed: int, target_m: 
             obs = env.observe()
         except CameraError as exc:
             obs = exc
-    return EpisodeReport(distance, distance < env.config.success_threshold_m, steps, ended_by, frames)
+    return Episode(distance, distance < env.config.success_threshold_m, steps, 0.0, ended_by, frames=frames)
 
 
 def make_supervisor(env: ReachEnv, q_values: Callable[[np.ndarray], np.ndarray]) -> Any:

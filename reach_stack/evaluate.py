@@ -4,15 +4,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
+from policies.policy import Observation, Policy, as_policy
 from reach_stack.env import ReachEnv
 from reach_stack.media import annotate
-from reach_stack.policy_files import reset_policy
-
-PolicyFn = Callable[[np.ndarray], int]
-"""Maps one (4, 84, 84) uint8 observation to an action index."""
+from reach_stack.rollout import rollout
 
 
 @dataclass
@@ -45,41 +44,31 @@ class EvalResult:
 
 
 def evaluate(
-    policy: PolicyFn,
+    policy: Policy | Callable[[Observation], int],
     env: ReachEnv,
     episodes: int,
     seed: int,
     record_episodes: int = 0,
     record_size_px: int = 240,
 ) -> EvalResult:
-    """Run `episodes` episodes of `policy` (reset at each start if it has per-episode memory); record
-    RGB frames of the first `record_episodes`."""
+    """Run `episodes` episodes of `policy` (episode i from seed `seed + i`, through `rollout`); record
+    annotated RGB frames of the first `record_episodes`. A plain `obs -> action` function is a policy too."""
+    policy = as_policy(policy)
     finals, successes, lengths, returns, videos = [], [], [], [], []
     for ep in range(episodes):
-        obs, info = env.reset(seed=seed + ep)
-        reset_policy(policy)
-        frames: list[np.ndarray] = []
-        record = ep < record_episodes
-        total, done, steps = 0.0, False, 0
-        while not done:
-            if record:
-                frames.append(_frame(env, record_size_px, info, ep))
-            obs, reward, terminated, truncated, info = env.step(policy(obs))
-            total += reward
-            steps += 1
-            done = terminated or truncated
-        if record:
-            frames.append(_frame(env, record_size_px, info, ep))
-            videos.append(frames)
-        finals.append(info["distance_m"])
-        successes.append(info["success"])
-        lengths.append(steps)
-        returns.append(total)
+        frame = partial(_frame, size_px=record_size_px, episode=ep) if ep < record_episodes else None
+        episode = rollout(env, policy, seed + ep, frame=frame)
+        if frame is not None:
+            videos.append(episode.frames)
+        finals.append(episode.final_distance_m)
+        successes.append(episode.success)
+        lengths.append(episode.steps)
+        returns.append(episode.total_reward)
     return EvalResult(np.asarray(finals), np.asarray(successes, bool), np.asarray(lengths),
                       np.asarray(returns), videos)
 
 
-def _frame(env: ReachEnv, size_px: int, info: dict, episode: int) -> np.ndarray:
+def _frame(env: ReachEnv, info: dict, size_px: int, episode: int) -> np.ndarray:
     image = env.scene.render(size_px, size_px)
     text = f"ep {episode} step {info['steps']} d={info['distance_m'] * 100:.1f}cm"
     return annotate(image, text + (" REACHED" if info["success"] else ""))

@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from hal.arm import ArmConfig
 from hal.sim.arm import SimArm
+from hal.sim.scene import check_camera_sees_home
 from policies.agent import RUNTIME_FIELDS, DQNAgent
 from policies.checkpoint import (
     CheckpointMetadata,
@@ -37,6 +38,7 @@ from policies.checkpoint import (
 )
 from policies.errors import NonFiniteError, PolicyError
 from policies.observation import OBSERVATION_SPEC
+from policies.policy import Policy, QNetworkPolicy
 from policies.presets import AgentConfig, get_preset
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.errors import ReachError
@@ -44,8 +46,8 @@ from reach_stack.evaluate import EvalResult, evaluate
 from reach_stack.plots import plot_reward_curve
 from reach_stack.policy_files import revisit_guarded
 from reach_stack.runs import LEGACY_REPLAY, CsvLog, RunFolder, replay_name
-from robots.catalogue import get_robot
 from robots.description import RobotDescription, scaled
+from robots.user_robot import resolve_robot
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +82,7 @@ def aux_target(info: dict[str, Any]) -> np.ndarray:
 class TrainConfig:
     """One training run. `action_set` 'auto': 'fine' for random targets, else the paper's."""
 
-    robot: str = "puma560"
+    robot: str = "puma560"  # a catalogue name, or a user robot config's path (robots.user_robot.robot_spec)
     arch: str = "drl1"
     preset: str = "fast"
     targets: str = "random"
@@ -135,9 +137,15 @@ class TrainConfig:
 
 
 def robot_description(config: TrainConfig) -> RobotDescription:
-    """The (possibly link-scaled) robot of a run."""
-    desc = get_robot(config.robot)
-    return desc if config.link_scale == 1.0 else scaled(desc, config.link_scale)
+    """The (possibly link-scaled) robot of a run: a catalogue arm, or the user arm its config path names.
+
+    Raises UnknownRobotError / RobotConfigError (robots.user_robot.resolve_robot) and HalError when the scene
+    camera would not see the end effector at home, before anything is written.
+    """
+    desc = resolve_robot(config.robot)
+    desc = desc if config.link_scale == 1.0 else scaled(desc, config.link_scale)
+    check_camera_sees_home(desc)
+    return desc
 
 
 def reach_config(config: TrainConfig) -> ReachConfig:
@@ -206,6 +214,7 @@ class Trainer:
         self._hal_log.setLevel(logging.ERROR)
         if not resume:  # a bad setting is refused before the run folder exists
             agent_config = resolve_agent_config(config, agent_overrides)
+            robot_description(config)
         self.run = RunFolder.create(out, resume)
         if resume:
             stored = self.run.read_config({"train": TrainConfig, "agent": AgentConfig})  # refused before any write
@@ -250,7 +259,7 @@ class Trainer:
 
     def _metadata(self) -> CheckpointMetadata:
         return CheckpointMetadata(
-            robot=self.config.robot, action_set=self.env.config.action_set,
+            robot=self.description.name, action_set=self.env.config.action_set,
             n_actions=int(self.env.action_space.n), network=self.agent_config.network,
             preset=self.config.preset, link_scale=self.config.link_scale, env_steps=self.agent.env_steps,
             observation={**OBSERVATION_SPEC.to_dict(), **({"joints": self.joint_dim} if self.joint_dim else {})},
@@ -273,7 +282,7 @@ class Trainer:
         if replay is not None:
             self.agent.replay = load_replay(replay)
         meta = load_training_state(self.run.training_state, self.agent,
-                                   expect={"robot": self.config.robot, "network": self.agent_config.network})
+                                   expect={"robot": self.description.name, "network": self.agent_config.network})
         if replay is None:  # the buffer refills from empty before updates resume
             self.agent.forget_owed_updates()
         self._set_threshold(float(meta.extra.get("success_threshold_m", self.config.success_threshold_m)))
@@ -366,7 +375,7 @@ class Trainer:
         restore_sigterm = _sigterm_interrupts()
         # disable=None: tqdm shows the bar on a terminal only, so a log file keeps the evaluation lines readable
         bar = tqdm(total=cfg.steps, initial=agent.env_steps, disable=None if self.progress else True, unit="step",
-                   dynamic_ncols=True, desc=f"train {cfg.robot}/{cfg.targets}")
+                   dynamic_ncols=True, desc=f"train {self.description.name}/{cfg.targets}")
         try:
             while reached_at is None and agent.env_steps < cfg.steps:
                 action = agent.act(obs, agent.env_steps)
@@ -427,7 +436,7 @@ class Trainer:
         wall, train_wall = wall_before_s + elapsed, train_wall_before_s + elapsed - eval_time
         self.save(wall, train_wall)
         plot_reward_curve(self.metrics.rows(), self.evals.rows(), self.run.path / "reward_curve.png",
-                          title=f"{cfg.robot} / {cfg.arch} / {cfg.preset} / {cfg.targets} targets")
+                          title=f"{self.description.name} / {cfg.arch} / {cfg.preset} / {cfg.targets} targets")
         if last_eval:
             self.run.write_json("eval_summary.json", {**last_eval, "env_steps": agent.env_steps,
                                                       "wall_s": round(wall, 2),
@@ -468,7 +477,7 @@ class Trainer:
         return summary if self._meets_goal(summary) else {}
 
     def _evaluate(self, step: int, wall_s: float, train_wall_s: float) -> dict[str, Any]:
-        result = evaluate(self.greedy_policy, self.eval_env, self.config.eval_episodes,
+        result = evaluate(self.policy(), self.eval_env, self.config.eval_episodes,
                           seed=self.config.seed + EVAL_SEED_OFFSET)
         summary = {**result.summary(), "success_threshold_cm": round(100 * self.threshold_m, 3),
                    **self._guarded_eval()}
@@ -486,17 +495,16 @@ class Trainer:
 
     def _guarded_eval(self) -> dict[str, float]:
         """The policy behind the revisit guard (what `reach-stack eval` runs by default)."""
-        guard = revisit_guarded(lambda obs: self.agent.q_values(obs, self.agent.policy_net)[0], self.eval_env)
+        guard = revisit_guarded(self.policy(), self.eval_env)
         return self._on_the_eval_episodes(guard, "guarded")
 
     def _online_eval(self) -> dict[str, float]:
         """With a weight-averaged policy, the online network (how much the average buys); {} without one."""
         if self.agent.ema is None:
             return {}
-        return self._on_the_eval_episodes(lambda obs: self.agent.act(obs, self.agent.env_steps, greedy=True),
-                                          "online")
+        return self._on_the_eval_episodes(self.agent.policy(self.agent.online), "online")
 
-    def _on_the_eval_episodes(self, policy: Callable[[Any], int], prefix: str) -> dict[str, float]:
+    def _on_the_eval_episodes(self, policy: Policy, prefix: str) -> dict[str, float]:
         """`policy` on the evaluation's episodes: `{prefix}_success_rate` and `{prefix}_final_distance_cm_mean`."""
         summary = evaluate(policy, self.eval_env, self.config.eval_episodes,
                            seed=self.config.seed + EVAL_SEED_OFFSET).summary()
@@ -509,9 +517,9 @@ class Trainer:
         for env in (self.env, self.eval_env):
             env.set_success_threshold(threshold_m)
 
-    def greedy_policy(self, obs: np.ndarray) -> int:
-        """The current policy's greedy action for one observation (the weight average with ema_decay)."""
-        return self.agent.policy_action(obs)
+    def policy(self) -> QNetworkPolicy:
+        """The current policy, greedy (the weight average with ema_decay, else the online network)."""
+        return self.agent.policy()
 
     def _tb_scalars(self, row: dict[str, Any], step: int) -> None:
         if self._tb is None:

@@ -64,17 +64,17 @@ def test_eval_epsilon_is_reported_and_an_out_of_range_value_is_refused(tiny_run,
 
 
 def test_epsilon_policy_takes_random_actions_at_the_given_rate_and_none_at_zero():
-    from reach_stack.errors import ReachError
-    from reach_stack.policy_files import epsilon_policy
+    from policies.errors import ConfigError
+    from policies.policy import EpsilonPolicy, FunctionPolicy
 
-    always_zero = lambda obs: 0  # noqa: E731
-    assert epsilon_policy(always_zero, 6, 0.0) is always_zero
-    explorer = epsilon_policy(always_zero, 6, 0.3, seed=1)
-    actions = np.array([explorer(None) for _ in range(6000)])
+    always_zero = FunctionPolicy(lambda obs: 0)
+    assert {EpsilonPolicy(always_zero, 6, 0.0).act(None) for _ in range(1000)} == {0}
+    explorer = EpsilonPolicy(always_zero, 6, 0.3, seed=1)
+    actions = np.array([explorer.act(None) for _ in range(6000)])
     # a random action is 0 one time in 6: non-zero actions come at 0.3 * 5/6 = 0.25
     assert abs(np.mean(actions != 0) - 0.25) < 0.02 and set(actions) == set(range(6))
-    with pytest.raises(ReachError, match="epsilon"):
-        epsilon_policy(always_zero, 6, -0.1)
+    with pytest.raises(ConfigError, match="epsilon"):
+        EpsilonPolicy(always_zero, 6, -0.1)
 
 
 def test_a_policy_acts_in_episodes_that_end_at_the_threshold_it_was_trained_to(tiny_run):

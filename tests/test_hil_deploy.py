@@ -27,7 +27,7 @@ from hal.types import ArmStatus
 from policies.checkpoint import load_checkpoint
 from reach_stack.cli import main
 from reach_stack.deploy import DeployConfig, deploy_env, open_backend, run_episode
-from reach_stack.policy_files import greedy_policy, load_policy
+from reach_stack.policy_files import checkpoint_policy, load_policy
 from robots.catalogue import get_robot
 
 pytestmark = pytest.mark.slow
@@ -121,9 +121,12 @@ class _SilenceMotorAt:
     def __init__(self, policy, arm_of, joint: int, step: int) -> None:
         self.policy, self.arm_of, self.joint, self.step, self.calls = policy, arm_of, joint, step, 0
 
-    def __call__(self, obs):
+    def act(self, obs):
         self._tick()
-        return self.policy(obs)
+        return self.policy.act(obs)
+
+    def reset(self) -> None:
+        self.policy.reset()
 
     def q_values(self, obs):
         """Counted too: the revisit guard (deploy's default) and the supervisor pick from the Q-values."""
@@ -143,7 +146,7 @@ def test_a_silent_motor_mid_episode_stops_the_arm_and_ends_the_episode_as_a_faul
     try:
         env = deploy_env(arm, scene, checkpoint.metadata, "fixed")
         silent_id = arm.mock.joint_map.motor_ids[2]
-        policy = _SilenceMotorAt(greedy_policy(checkpoint), lambda: arm, joint=2, step=3)
+        policy = _SilenceMotorAt(checkpoint_policy(checkpoint), lambda: arm, joint=2, step=3)
         report = run_episode(env, policy, seed=0)
         assert report.ended_by.startswith("fault"), report.ended_by
         assert "watchdog" in report.ended_by and str(silent_id) in report.ended_by
@@ -162,7 +165,7 @@ def test_a_silent_motor_mid_episode_stops_the_arm_and_ends_the_episode_as_a_faul
 
 def test_deploy_cli_exits_non_zero_and_stops_after_a_fault(reaching_run, tmp_path, monkeypatch):
     opened = []
-    real_open, real_greedy = deploy_module.open_backend, policy_files.greedy_policy
+    real_open, real_greedy = deploy_module.open_backend, policy_files.checkpoint_policy
 
     def open_and_remember(model, cfg):
         opened.append(real_open(model, cfg))
@@ -172,7 +175,7 @@ def test_deploy_cli_exits_non_zero_and_stops_after_a_fault(reaching_run, tmp_pat
         return _SilenceMotorAt(real_greedy(checkpoint, threads), lambda: opened[0][0], joint=0, step=2)
 
     monkeypatch.setattr(deploy_module, "open_backend", open_and_remember)
-    monkeypatch.setattr(policy_files, "greedy_policy", faulting_policy)
+    monkeypatch.setattr(policy_files, "checkpoint_policy", faulting_policy)
     argv = _deploy_argv(reaching_run, tmp_path, "can", "--episodes", "3", "--record", "0")
     code, summary = _cli_json_in_process(argv)
     assert code == 1

@@ -17,7 +17,7 @@ from policies.presets import get_preset
 from policies.replay import ReplayBuffer
 from reach_stack.cli import main
 from reach_stack.env import ReachEnv
-from reach_stack.policy_files import greedy_policy
+from reach_stack.policy_files import checkpoint_policy
 
 JOINTS = 3
 
@@ -162,11 +162,11 @@ def test_a_joint_input_run_records_it_in_its_policy_files(joint_run):
     assert result.env_steps == 300
     checkpoint = load_checkpoint(out / "checkpoints" / "latest.pt")
     assert checkpoint.metadata.joint_dim == JOINTS
-    policy = greedy_policy(checkpoint, threads=1)
+    policy = checkpoint_policy(checkpoint, threads=1)
     obs = {"pixels": np.zeros((4, 84, 84), np.uint8), "joints": np.zeros(JOINTS, np.float32)}
-    assert 0 <= policy(obs) < checkpoint.metadata.n_actions
+    assert 0 <= policy.act(obs) < checkpoint.metadata.n_actions
     with pytest.raises(ObservationError, match="joint angles"):
-        policy(obs["pixels"])
+        policy.act(obs["pixels"])
 
 
 def test_eval_and_mock_can_deploy_feed_a_joint_input_policy_its_joints(joint_run, tmp_path, capsys):

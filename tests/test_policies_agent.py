@@ -246,7 +246,7 @@ def test_the_weight_averaged_policy_follows_the_online_weights_by_its_warmed_up_
         assert torch.allclose(v, expected[k], atol=1e-6)
     assert not torch.equal(agent.policy_net.state_dict()["trunk.0.weight"], agent.online.state_dict()["trunk.0.weight"])
     obs = random_obs(np.random.default_rng(1))
-    assert agent.policy_action(obs) == int(agent.q_values(obs, agent.ema).argmax())
+    assert agent.policy().act(obs) == int(agent.q_values(obs, agent.ema).argmax())
 
 
 def test_without_a_decay_the_policy_is_the_online_network_and_the_decay_must_be_below_one():

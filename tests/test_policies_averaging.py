@@ -80,8 +80,8 @@ def _saved(tmp_path: Path, *checkpoints: Checkpoint) -> list[str]:
     return [str(save_checkpoint(tmp_path / f"c{i}.pt", c.weights, c.metadata)) for i, c in enumerate(checkpoints)]
 
 
-def test_cli_writes_an_averaged_policy_that_the_greedy_policy_loads(tmp_path, capsys):
-    from reach_stack.policy_files import greedy_policy, load_policy
+def test_cli_writes_an_averaged_policy_that_the_checkpoint_policy_loads(tmp_path, capsys):
+    from reach_stack.policy_files import checkpoint_policy, load_policy
 
     paths = _saved(tmp_path, _checkpoint(0), _checkpoint(1), _checkpoint(2))
     out = tmp_path / "mean.pt"
@@ -89,7 +89,7 @@ def test_cli_writes_an_averaged_policy_that_the_greedy_policy_loads(tmp_path, ca
     assert "the mean of 3 checkpoints" in capsys.readouterr().out
     loaded = load_policy(str(out), "puma560")
     assert len(loaded.metadata.extra[AVERAGED_KEY]) == 3
-    action = greedy_policy(loaded)(np.zeros((4, 84, 84), np.uint8))
+    action = checkpoint_policy(loaded).act(np.zeros((4, 84, 84), np.uint8))
     assert 0 <= action < 12
 
 

@@ -6,6 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from policies.errors import ConfigError, NonFiniteError
+from policies.policy import EpsilonPolicy, QFunctionPolicy
 from policies.revisit import JointKey, RevisitGuard, frame_key
 
 # a 1-D corridor: state x in 0..10, the target at 10; action 0 = step left, 1 = step right, 2 = stay.
@@ -22,14 +23,14 @@ def corridor_q(obs: dict) -> np.ndarray:
 def walk(policy, start: int = 3, steps: int = 30) -> list[int]:
     xs = [start]
     for _ in range(steps):
-        xs.append(int(np.clip(xs[-1] + MOVES[policy({"joints": np.array([float(xs[-1])])})], 0, 10)))
+        xs.append(int(np.clip(xs[-1] + MOVES[policy.act({"joints": np.array([float(xs[-1])])})], 0, 10)))
         if xs[-1] == 10:
             break
     return xs
 
 
 def test_greedy_loops_where_the_guard_gets_through():
-    greedy = walk(lambda obs: int(corridor_q(obs).argmax()))
+    greedy = walk(QFunctionPolicy(corridor_q))
     assert greedy[-1] != 10 and greedy[-4:] == [4, 5, 4, 5]
     guard = RevisitGuard(corridor_q, JointKey(np.array([1.0])))
     path = walk(guard)
@@ -49,28 +50,28 @@ def test_reset_forgets_the_previous_episode():
     walk(guard)
     guard.reset()
     assert guard.revised == 0 and guard.revised_total == 5
-    first = guard({"joints": np.array([5.0])})
+    first = guard.act({"joints": np.array([5.0])})
     assert first == 0, "a new episode starts greedy in every state"
 
 
 def test_with_every_action_tried_it_falls_back_to_greedy():
     guard = RevisitGuard(lambda obs: np.array([0.2, 0.9, 0.1]), JointKey(np.array([1.0])))
     obs = {"joints": np.array([0.0])}
-    assert [guard(obs) for _ in range(5)] == [1, 0, 2, 1, 1]
+    assert [guard.act(obs) for _ in range(5)] == [1, 0, 2, 1, 1]
 
 
 def test_nan_q_values_raise_like_the_greedy_policy():
     guard = RevisitGuard(lambda obs: np.array([0.0, np.nan]), frame_key)
     with pytest.raises(NonFiniteError, match="NaN"):
-        guard(np.zeros((4, 84, 84), np.uint8))
+        guard.act(np.zeros((4, 84, 84), np.uint8))
 
 
 def test_memory_is_bounded_oldest_state_first():
     guard = RevisitGuard(lambda obs: np.array([1.0, 0.0]), JointKey(np.array([1.0])), memory=2)
     for x in (0.0, 1.0, 2.0):
-        assert guard({"joints": np.array([x])}) == 0
-    assert guard({"joints": np.array([0.0])}) == 0, "state 0 was forgotten: greedy again"
-    assert guard({"joints": np.array([2.0])}) == 1, "state 2 is remembered: its greedy action was tried"
+        assert guard.act({"joints": np.array([x])}) == 0
+    assert guard.act({"joints": np.array([0.0])}) == 0, "state 0 was forgotten: greedy again"
+    assert guard.act({"joints": np.array([2.0])}) == 1, "state 2 is remembered: its greedy action was tried"
 
 
 @settings(max_examples=300, deadline=None)
@@ -94,10 +95,10 @@ def test_a_new_episode_gets_a_new_origin():
 def test_an_action_replaced_by_exploration_is_recorded_as_the_one_taken():
     guard = RevisitGuard(lambda obs: np.array([0.2, 0.9, 0.1]), JointKey(np.array([1.0])))
     obs = {"joints": np.array([0.0])}
-    assert guard(obs) == 1
+    assert guard.act(obs) == 1
     guard.taken_instead(2)  # epsilon took action 2 instead of the greedy 1
-    assert guard(obs) == 1, "the greedy action was never taken from this state: it is still untried"
-    assert guard(obs) == 0 and guard.revised == 1
+    assert guard.act(obs) == 1, "the greedy action was never taken from this state: it is still untried"
+    assert guard.act(obs) == 0 and guard.revised == 1
 
 
 def test_frame_key_depends_on_the_newest_frame_only():
@@ -144,7 +145,7 @@ class _CountingPolicy:
     def __init__(self) -> None:
         self.resets = 0
 
-    def __call__(self, obs) -> int:
+    def act(self, obs) -> int:
         return 0
 
     def reset(self) -> None:
@@ -155,12 +156,10 @@ def test_every_episode_loop_resets_a_policy_with_memory_through_epsilon_too():
     from reach_stack.deploy import run_episode
     from reach_stack.env import ReachEnv
     from reach_stack.evaluate import evaluate
-    from reach_stack.policy_files import epsilon_policy
-
     env = ReachEnv(robot="puma560")
     try:
         counting = _CountingPolicy()
-        evaluate(epsilon_policy(counting, env.action_space.n, 0.5, seed=1), env, episodes=2, seed=0)
+        evaluate(EpsilonPolicy(counting, env.action_space.n, 0.5, seed=1), env, episodes=2, seed=0)
         assert counting.resets == 2
         run_episode(env, counting, seed=5)
         assert counting.resets == 3

@@ -6,7 +6,7 @@ import pytest
 from policies.checkpoint import load_checkpoint
 from reach_stack.env import ReachEnv
 from reach_stack.evaluate import evaluate
-from reach_stack.policy_files import greedy_policy, load_policy, policy_env_config, pretrained_path
+from reach_stack.policy_files import checkpoint_policy, load_policy, policy_env_config, pretrained_path
 
 ROBOTS = ["puma560", "rv6sl"]
 
@@ -26,7 +26,7 @@ def test_a_shipped_policy_ends_far_closer_to_random_targets_than_chance(robot):
     env = ReachEnv(robot=robot, config=policy_env_config(checkpoint.metadata, "random"))  # its observation kind
     rng = np.random.default_rng(0)
     try:
-        trained = evaluate(greedy_policy(checkpoint), env, episodes=10, seed=424242)
+        trained = evaluate(checkpoint_policy(checkpoint), env, episodes=10, seed=424242)
         chance = evaluate(lambda obs: int(rng.integers(env.action_space.n)), env, episodes=10, seed=424242)
     finally:
         env.close()

@@ -7,9 +7,9 @@ from types import SimpleNamespace
 import pytest
 
 from hal.errors import HalError
-from reach_stack.deploy import EpisodeReport
 from reach_stack.experiments import sim_to_real
 from reach_stack.experiments.errors import DeploymentFaultError
+from reach_stack.rollout import Episode
 
 FAULT = "fault: settle() refused: the arm is in FAULT (feedback watchdog)"
 NO_ARM = "open fails"  # in a script: opening the next arm raises (its motors do not answer in time)
@@ -42,10 +42,10 @@ def deploy(monkeypatch):
         def fake_episode(env, policy, seed, target_m):
             assert not env.closed, "an episode ran on a closed arm"
             reason = script.pop(0)
-            return EpisodeReport(0.5 if reason.startswith("fault") else 0.01, False, 3, reason)
+            return Episode(0.5 if reason.startswith("fault") else 0.01, False, 3, 0.0, reason)
 
         monkeypatch.setattr(sim_to_real, "load_checkpoint", lambda path, expect: SimpleNamespace(metadata=None))
-        monkeypatch.setattr(sim_to_real, "greedy_policy", lambda checkpoint, threads: None)
+        monkeypatch.setattr(sim_to_real, "checkpoint_policy", lambda checkpoint, threads: None)
         monkeypatch.setattr(sim_to_real, "_mock_can_env", fake_open)
         monkeypatch.setattr(sim_to_real, "run_episode", fake_episode)
         return sim_to_real.deploy_on_mock("policy.pt", "puma560", 1.1, episodes, seed=0, retries=retries)

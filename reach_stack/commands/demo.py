@@ -17,13 +17,13 @@ def run(args: argparse.Namespace) -> int:
     from reach_stack.deploy import DeployConfig, can_logger, deploy_env, open_backend, run_episode
     from reach_stack.evaluate import evaluate
     from reach_stack.media import write_filmstrip, write_mp4
-    from reach_stack.policy_files import greedy_policy
+    from reach_stack.policy_files import checkpoint_policy
     from reach_stack.train import TrainConfig, Trainer
-    from robots.catalogue import get_robot
+    from robots.user_robot import resolve_robot, robot_spec
 
     out = Path(args.out)
     run_dir = out / "run"
-    config = TrainConfig(robot=args.robot, targets="fixed", steps=args.steps, seed=args.seed,
+    config = TrainConfig(robot=robot_spec(args.robot), targets="fixed", steps=args.steps, seed=args.seed,
                          eval_every_steps=1000, eval_episodes=2, checkpoint_every_steps=2000,
                          stop_at_success=1.0)
     print(f"1/3 training a DQN from pixels: {args.robot}, fixed target, up to {args.steps} steps "
@@ -33,8 +33,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = trainer.run_training()
         print("2/3 evaluating the trained policy in simulation (video + filmstrip)")
-        checkpoint = load_checkpoint(run_dir / "checkpoints" / "best.pt", expect={"robot": args.robot})
-        policy = greedy_policy(checkpoint)
+        checkpoint = load_checkpoint(run_dir / "checkpoints" / "best.pt", expect={"robot": trainer.description.name})
+        policy = checkpoint_policy(checkpoint)
         ev = evaluate(policy, trainer.eval_env, episodes=3, seed=args.seed + 99, record_episodes=1)
     finally:
         trainer.close()
@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     strip = write_filmstrip(ev.videos[0], out / "filmstrip.png")
     print(f"    sim: success {ev.success_rate:.0%}, final distance {np.mean(ev.final_distances_m) * 100:.2f} cm")
     print("3/3 deploying through the CAN backend to the mock arm (virtual bus, MIT-protocol motors)")
-    model = get_robot(args.robot)
+    model = resolve_robot(config.robot)
     arm, scene = open_backend(model, DeployConfig(backend="can", mock=True))
     try:
         env = deploy_env(arm, scene, checkpoint.metadata, "fixed")
@@ -71,7 +71,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `demo`."""
     parser = subparsers.add_parser("demo", help="the main job: train in sim, evaluate, deploy to a mock CAN arm",
                                    description=__doc__)
-    parser.add_argument("--robot", default="puma560", help="robot name (default puma560)")
+    parser.add_argument("--robot", default="puma560",
+                        help="catalogue robot name or a user robot config .toml/.json (default puma560)")
     parser.add_argument("--steps", type=positive_int, default=15_000, help="training step budget (default 15000)")
     parser.add_argument("--seed", type=nonneg_int, default=0)
     parser.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")

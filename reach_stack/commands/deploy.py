@@ -28,14 +28,14 @@ def run(args: argparse.Namespace) -> int:
     )
     from reach_stack.errors import ReachError
     from reach_stack.media import write_mp4
-    from reach_stack.policy_files import greedy_policy, load_policy, policy_env_config, revisit_guarded
-    from robots.catalogue import get_robot
+    from reach_stack.policy_files import checkpoint_policy, load_policy, policy_env_config, revisit_guarded
+    from robots.user_robot import resolve_robot
 
     if args.mock and args.backend != "can":
         raise ReachError(f"--mock simulates the motors of a CAN arm (--backend can --mock); --backend {args.backend} "
                          "does not use it: drop --mock, or pass --backend can")
-    checkpoint = load_policy(args.policy, args.robot)  # refused here if it is for another robot
-    model = get_robot(args.robot)
+    model = resolve_robot(args.robot)  # a catalogue name or a user robot config
+    checkpoint = load_policy(args.policy, model.name)  # refused here if it is for another robot
     cfg = DeployConfig(backend=args.backend, mock=args.mock, interface=args.interface, channel=args.channel,
                        bitrate=args.bitrate, joint_map=args.joint_map, link_scale=args.link_scale,
                        camera=args.camera, feedback_timeout_s=args.feedback_timeout)
@@ -55,12 +55,12 @@ def run(args: argparse.Namespace) -> int:
         raise ReachError("--revisit-guard does not apply with --fallback ik (its supervisor drives greedily and "
                          "hands over when progress stops): drop one of them")
     use_guard = args.fallback != "ik" if args.revisit_guard is None else args.revisit_guard
-    policy = greedy_policy(checkpoint)
+    policy = checkpoint_policy(checkpoint)
     arm, scene = open_backend(model, cfg)
     reports = []
     try:
         env = deploy_env(arm, scene, checkpoint.metadata, mode or "fixed")
-        guard = revisit_guarded(policy.q_values, env) if use_guard else None
+        guard = revisit_guarded(policy, env) if use_guard else None
         supervisor = make_supervisor(env, policy.q_values) if args.fallback == "ik" else None
         if args.cut_camera_after is not None:
             arm.camera = CameraCut(arm.camera, args.cut_camera_after)
@@ -146,7 +146,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Deploy a policy: the same observations and the same hal.Arm front as in training. "
                     "With --backend can --mock, simulated motors answer on a virtual CAN bus.")
     parser.add_argument("--policy", default="pretrained", help="checkpoint file, run folder, or 'pretrained'")
-    parser.add_argument("--robot", default="puma560", help="robot name (default puma560)")
+    parser.add_argument("--robot", default="puma560",
+                        help="catalogue robot name or a user robot config .toml/.json (default puma560)")
     parser.add_argument("--backend", default="sim", help="sim or can (default sim)")
     parser.add_argument("--mock", action="store_true", help="CAN: simulated motors on a virtual bus")
     parser.add_argument("--interface", default=None, help="python-can interface (virtual, socketcan, ...)")

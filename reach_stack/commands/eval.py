@@ -13,31 +13,28 @@ def run(args: argparse.Namespace) -> int:
     """Evaluate a checkpoint (or the shipped policy) on fresh seeds and print the figures."""
     from hal.arm import ArmConfig
     from hal.sim.arm import SimArm
+    from policies.policy import EpsilonPolicy, Policy
     from reach_stack.env import ReachEnv
     from reach_stack.evaluate import evaluate
     from reach_stack.media import write_filmstrip, write_mp4
-    from reach_stack.policy_files import (
-        epsilon_policy,
-        greedy_policy,
-        load_policy,
-        policy_env_config,
-        revisit_guarded,
-    )
-    from robots.catalogue import get_robot
+    from reach_stack.policy_files import checkpoint_policy, load_policy, policy_env_config, revisit_guarded
     from robots.description import scaled
+    from robots.user_robot import resolve_robot
 
-    checkpoint = load_policy(args.policy, args.robot)
+    desc = resolve_robot(args.robot)  # a catalogue name or a user robot config
+    checkpoint = load_policy(args.policy, desc.name)
     meta = checkpoint.metadata
-    desc = get_robot(args.robot)
     scale = args.link_scale if args.link_scale is not None else meta.link_scale
     if scale != 1.0:
         desc = scaled(desc, scale)
     env = ReachEnv(arm=SimArm(desc, ArmConfig(motion="direct")),
                    config=policy_env_config(meta, args.targets))
     try:
-        greedy = greedy_policy(checkpoint)
-        guard = revisit_guarded(greedy.q_values, env) if args.revisit_guard else None
-        policy = epsilon_policy(guard or greedy, meta.n_actions, args.epsilon, seed=args.seed)
+        greedy = checkpoint_policy(checkpoint)
+        guard = revisit_guarded(greedy, env) if args.revisit_guard else None
+        policy: Policy = guard or greedy
+        if args.epsilon > 0:
+            policy = EpsilonPolicy(policy, meta.n_actions, args.epsilon, seed=args.seed)
         result = evaluate(policy, env, args.episodes, seed=args.seed,
                           record_episodes=min(args.record, args.episodes))
     finally:
@@ -70,7 +67,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `eval`."""
     parser = subparsers.add_parser("eval", help="evaluate a policy: success rate, final distance, video")
     parser.add_argument("--policy", default="pretrained", help="checkpoint file, run folder, or 'pretrained'")
-    parser.add_argument("--robot", default="puma560", help="robot name (default puma560)")
+    parser.add_argument("--robot", default="puma560",
+                        help="catalogue robot name or a user robot config .toml/.json (default puma560)")
     parser.add_argument("--targets", default="random", help="target mode: fixed, random (default), lattice")
     parser.add_argument("--episodes", type=positive_int, default=50, help="episodes (default 50)")
     parser.add_argument("--seed", type=nonneg_int, default=12345, help="seed of the first episode (default 12345)")

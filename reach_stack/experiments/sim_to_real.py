@@ -38,7 +38,7 @@ from reach_stack.experiments.sensitivity import (
     target_of,
 )
 from reach_stack.experiments.training import TRAIN_DIR, run_is_current, train_and_measure
-from reach_stack.policy_files import greedy_policy
+from reach_stack.policy_files import checkpoint_policy
 from reach_stack.train import TrainConfig
 from robots.catalogue import get_robot
 from robots.description import RobotDescription, scaled
@@ -119,7 +119,7 @@ def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: in
     episode still faults after that.
     """
     checkpoint = load_checkpoint(checkpoint_path, expect={"robot": robot})
-    policy = greedy_policy(checkpoint, threads=1)
+    policy = checkpoint_policy(checkpoint, threads=1)
     model = get_robot(robot)
     open_env = partial(_mock_can_env, model, level, checkpoint.metadata)
     env: ReachEnv | None = None

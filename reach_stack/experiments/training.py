@@ -22,11 +22,12 @@ from typing import Any
 import numpy as np
 
 from policies.agent import RUNTIME_FIELDS
+from policies.policy import Policy
 from policies.presets import AgentConfig
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.experiments.errors import JobInterruptedError
 from reach_stack.experiments.grid import as_json
-from reach_stack.policy_files import reset_policy
+from reach_stack.rollout import rollout
 from reach_stack.runs import RunFolder
 from reach_stack.targets import TargetConfig
 from reach_stack.train import TrainConfig, Trainer, reach_config, resolve_agent_config
@@ -76,18 +77,12 @@ def run_is_current(run: RunFn, params: Mapping[str, Any], run_dir: Path, jobs_ro
     return is_current(*run(params), run_dir)
 
 
-def greedy_rollout(env: ReachEnv, policy: Callable[[np.ndarray], int], seed: int = ROLLOUT_SEED) -> dict[str, Any]:
+def greedy_rollout(env: ReachEnv, policy: Policy, seed: int = ROLLOUT_SEED) -> dict[str, Any]:
     """One episode of `policy`: final and closest distance [cm], steps, success, the distance path [cm]."""
-    obs, info = env.reset(seed=seed)
-    reset_policy(policy)
-    path = [info["distance_m"]]
-    done = False
-    while not done:
-        obs, _, terminated, truncated, info = env.step(policy(obs))
-        path.append(info["distance_m"])
-        done = terminated or truncated
+    episode = rollout(env, policy, seed)
+    path = episode.distances_m
     return {"final_distance_cm": 100 * float(path[-1]), "min_distance_cm": 100 * float(min(path)),
-            "steps": len(path) - 1, "success": bool(info["success"]),
+            "steps": episode.steps, "success": episode.success,
             "path_cm": [round(100 * float(d), 3) for d in path]}
 
 
@@ -133,11 +128,11 @@ def train_and_measure(config: TrainConfig, agent_overrides: Mapping[str, Any], r
         if result.interrupted:  # a result.json now would mark a half-trained job as finished
             raise JobInterruptedError(f"training stopped at step {result.env_steps} of {config.steps}; "
                                       "its checkpoint is saved and rerunning the sweep resumes it")
-        rollout = greedy_rollout(trainer.eval_env, trainer.greedy_policy)
+        final = greedy_rollout(trainer.eval_env, trainer.policy())
         curve = reward_curve(trainer)
     finally:
         trainer.close()
     return {"env_steps": result.env_steps, "wall_s": round(result.wall_s, 2),
             "train_wall_s": round(result.train_wall_s, 2), "last_eval": result.last_eval,
-            "best_success": result.best_success, "rollout": rollout, "curve": curve,
+            "best_success": result.best_success, "rollout": final, "curve": curve,
             "checkpoint": str(trainer.run.latest_checkpoint)}
