@@ -30,8 +30,8 @@ from reach_stack.actions import make_action_set
 from reach_stack.errors import ReachError
 from reach_stack.rewards import get_reward
 from reach_stack.targets import TargetConfig, get_target_sampler
-from robots.catalogue import get_robot
 from robots.description import RobotDescription
+from robots.user_robot import resolve_robot
 
 
 class Scene(Protocol):
@@ -89,7 +89,7 @@ class ReachEnv(gym.Env):
         if arm is None:
             from hal.sim.arm import SimArm
 
-            description = get_robot(robot) if isinstance(robot, str) else robot
+            description = resolve_robot(robot) if isinstance(robot, str) else robot
             arm = SimArm(description, ArmConfig(motion="direct"))
         self.arm = arm
         if self.arm.status is ArmStatus.DISCONNECTED:

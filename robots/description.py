@@ -27,12 +27,34 @@ class DHRow:
 
 
 @dataclass(frozen=True)
+class CameraPose:
+    """Where the scene camera of an arm's setup looks from and at [m], in the base frame.
+
+    Part of the setup, not of the kinematics: a description without one is framed from its reach
+    (hal.sim.scene.default_camera_pose). Raises RobotConfigError for non-finite or equal points.
+    """
+
+    eye_m: tuple[float, float, float]
+    look_at_m: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        for key in ("eye_m", "look_at_m"):
+            value = getattr(self, key)
+            if len(value) != 3 or not np.all(np.isfinite(value)):
+                raise RobotConfigError(f"camera {key} must be three finite numbers x, y, z [m], got {value}")
+        if np.allclose(self.eye_m, self.look_at_m):
+            raise RobotConfigError(f"camera eye_m and look_at_m are the same point {self.eye_m}; the camera "
+                                   "must look from one point at another")
+
+
+@dataclass(frozen=True)
 class RobotDescription:
     """One arm: kinematics, limits and what the policy moves.
 
     `dh` is None for a user's URDF robot (then `urdf_path` names the file and the
-    kinematics come from the URDF alone). Arrays are tuples so the object stays
-    hashable and immutable; use the `*_array` helpers for numpy views.
+    kinematics come from the URDF alone). `camera` is the scene camera of the setup, if it
+    has one. Arrays are tuples so the object stays hashable and immutable; use the `*_array`
+    helpers for numpy views.
     """
 
     name: str
@@ -51,6 +73,7 @@ class RobotDescription:
     urdf_path: str | None = None
     base_link: str = "base_link"
     link_scale: tuple[float, ...] = field(default=())
+    camera: CameraPose | None = None  # None: framed from the reach (the catalogue arms' framing)
 
     def __post_init__(self) -> None:
         n = len(self.joint_names)

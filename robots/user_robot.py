@@ -14,18 +14,30 @@ limits and velocity otherwise come from the URDF's <limit> tags)::
     max_velocity_deg_s = 120
     home_deg = 90
 
+    [camera]                             # optional: the sim camera [m, base frame]
+    eye_m = [1.2, -1.0, 1.0]
+    look_at_m = [0.3, 0.0, 0.4]
+
+Without [camera] the sim camera is framed from the arm's reach, as the catalogue arms are
+(hal.sim.scene.default_camera_pose); either way it must see the end effector at home.
+The name (letters, digits, _ . + -; not a catalogue robot's) is what policy files and run folders
+record: a policy trained on this arm is refused for any other. A run's config.json keeps the config
+file's absolute path, so `reach-stack train --resume` finds the arm again from any folder.
+
 The robot's joints are the revolute joints on the chain from the URDF root to `ee_link`. A joint's
 <axis xyz> may have any length: it is normalised, as the URDF spec's readers (urdfdom, Pinocchio,
 pybullet, KDL) do; a zero (or shorter than MIN_AXIS_NORM) or malformed axis is refused, since it
 defines no rotation. A joint without <axis> turns about x (the URDF default).
 Acceleration and jerk default to the catalogue's documented multiples of the velocity limit;
-home defaults to 0 (or the middle of the range when 0 lies outside it).
+home defaults to 0 (or the middle of the range when 0 lies outside it). The policy joints must move
+the end effector at least MIN_POLICY_MOTION_M within their limits, or no target could be reached.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
@@ -33,10 +45,13 @@ from typing import Any
 import numpy as np
 
 from robots.catalogue import ACCEL_PER_VELOCITY_1_S, JERK_PER_VELOCITY_1_S2, get_robot, list_robots
-from robots.description import RobotDescription
-from robots.errors import RobotConfigError
+from robots.description import CameraPose, RobotDescription
+from robots.errors import RobotConfigError, UnknownRobotError
 
-CONFIG_KEYS = ("name", "urdf", "ee_link", "policy_joints", "joints")
+CONFIG_KEYS = ("name", "urdf", "ee_link", "policy_joints", "joints", "camera")
+CAMERA_KEYS = ("eye_m", "look_at_m")
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}")  # what policy files accept as a robot name
+MIN_POLICY_MOTION_M = 0.05  # policy joints that move the tool less leave no target to tell from home
 JOINT_OVERRIDE_KEYS = {
     "lower_deg": "lower_rad",
     "upper_deg": "upper_rad",
@@ -236,6 +251,8 @@ def load_user_robot(config_path: str | os.PathLike) -> RobotDescription:
     if twice:
         raise RobotConfigError(f"robot config {path}: policy_joints names {', '.join(map(repr, twice))} more than "
                                "once; list each joint the policy moves once")
+    name = _robot_name(data, path)
+    camera = _camera(data, path)
     overrides = _joint_overrides(data, names, path)
     per_joint = [_joint_values(j, urdf, overrides.get(j.get("name"), {})) for j in joints]
 
@@ -243,7 +260,7 @@ def load_user_robot(config_path: str | os.PathLike) -> RobotDescription:
         return tuple(float(v[key]) for v in per_joint)
 
     desc = RobotDescription(
-        name=str(data.get("name", path.stem)),
+        name=name,
         source=f"user URDF {urdf} with config {path}",
         joint_names=tuple(names),
         lower_rad=column("lower_rad"),
@@ -256,9 +273,55 @@ def load_user_robot(config_path: str | os.PathLike) -> RobotDescription:
         ee_frame=ee_link,
         urdf_path=str(urdf),
         base_link=root_link,
+        camera=camera,
     )
     _check_loads(desc)
+    _check_policy_motion(desc, policy, path)
     return desc
+
+
+def _robot_name(data: dict[str, Any], path: Path) -> str:
+    """The config's robot name (default: the file's stem); raises RobotConfigError for one that policy files
+    cannot record or that a catalogue robot has."""
+    name = str(data.get("name", path.stem))
+    where = f"robot config {path}: name '{name}'" + ("" if "name" in data else " (the file's stem)")
+    if NAME_PATTERN.fullmatch(name) is None:
+        raise RobotConfigError(f"{where} is not a robot name: use letters, digits and _ . + - (at most 64, "
+                               "starting with a letter or digit), e.g. name = \"my_arm\"")
+    if name in list_robots():
+        raise RobotConfigError(f"{where} is a catalogue robot's; give the arm its own name, e.g. name = "
+                               f"\"my_{name}\", so its policies are not mistaken for the catalogue arm's")
+    return name
+
+
+def _camera(data: dict[str, Any], path: Path) -> CameraPose | None:
+    """The config's [camera] table as a CameraPose (None without one); raises RobotConfigError."""
+    table = data.get("camera")
+    if table is None:
+        return None
+    if not isinstance(table, dict) or set(table) != set(CAMERA_KEYS):
+        raise RobotConfigError(f"robot config {path}: [camera] needs exactly the keys {list(CAMERA_KEYS)} "
+                               "(three numbers each, metres in the base frame), or leave it out to frame the arm "
+                               "from its reach")
+    try:
+        eye, look = (tuple(float(v) for v in table[k]) for k in CAMERA_KEYS)
+        return CameraPose(eye_m=eye, look_at_m=look)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise RobotConfigError(f"robot config {path}: [camera] {exc}") from None
+
+
+def _check_policy_motion(desc: RobotDescription, policy: list[str], path: Path) -> None:
+    """Raise RobotConfigError when the policy joints barely move the end effector (no target to reach)."""
+    from robots.workspace import policy_motion_m
+
+    moved = policy_motion_m(desc)
+    if moved < MIN_POLICY_MOTION_M:
+        raise RobotConfigError(
+            f"robot config {path}: the policy joints {policy} move the end effector '{desc.ee_frame}' at most "
+            f"{moved * 100:.2f} cm from home within their limits (under {MIN_POLICY_MOTION_M * 100:g} cm), so "
+            "there is no target to reach: check the URDF's link lengths (<origin xyz>) and axes, and choose "
+            "policy_joints that move the tool"
+        )
 
 
 def _check_loads(desc: RobotDescription) -> None:
@@ -268,15 +331,34 @@ def _check_loads(desc: RobotDescription) -> None:
     Kinematics(desc)
 
 
+def is_user_robot(name_or_path: str | os.PathLike) -> bool:
+    """Whether `name_or_path` names a user robot config (not a catalogue name): a .toml/.json path or a file."""
+    text = str(name_or_path)
+    if text in list_robots():
+        return False
+    path = Path(text).expanduser()
+    return path.suffix in CONFIG_SUFFIXES or path.is_file()
+
+
+def robot_spec(name_or_path: str | os.PathLike) -> str:
+    """What a run records as its robot: the catalogue name, or the user config's absolute path (so the run
+    resumes from any folder). Raises nothing; `resolve_robot` checks it."""
+    text = str(name_or_path)
+    return str(Path(text).expanduser().resolve()) if is_user_robot(text) else text
+
+
 def resolve_robot(name_or_path: str | os.PathLike) -> RobotDescription:
     """A registered robot by name, or a user robot from a .toml/.json config path.
 
-    Raises UnknownRobotError (listing the known names) or RobotConfigError.
+    Raises UnknownRobotError (listing the known names, saying a config path works too) or RobotConfigError.
     """
     text = str(name_or_path)
-    if text in list_robots():
-        return get_robot(text)
-    path = Path(text).expanduser()
-    if path.suffix in CONFIG_SUFFIXES or path.is_file():
-        return load_user_robot(path)
+    if is_user_robot(text):
+        return load_user_robot(Path(text).expanduser())
+    if text not in list_robots():
+        raise UnknownRobotError(
+            f"unknown robot '{text}': not a catalogue robot and not a file; known robots: {', '.join(list_robots())}; "
+            f"or pass the path of a user robot config ({' or '.join(CONFIG_SUFFIXES)}: a URDF plus the joints the "
+            "policy moves, documented in robots/user_robot.py)"
+        )
     return get_robot(text)

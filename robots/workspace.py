@@ -1,12 +1,14 @@
-"""Workspace figures: reach of the wrist centre, random reachable targets.
+"""Workspace figures: reach of the wrist centre (any arm: `reach_m`), random reachable targets.
 
 The reach is found numerically within the joint limits (a grid over the joints that move the
 frame, then bounded L-BFGS-B from the best grid points), not from a closed-form formula, so a
-scaled or limited arm gets its true figure.
+scaled or limited arm gets its true figure. A URDF arm has no DH frames: its reach is the tool's,
+from a fixed-seed sample of its joint space (`tool_reach_m`).
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -19,6 +21,8 @@ from robots.errors import RobotConfigError
 WRIST_CENTRE_FRAME = 4
 GRID_POINTS_PER_JOINT = 25
 REFINE_STARTS = 5
+REACH_SAMPLES = 2048  # joint configurations a URDF arm's reach and policy motion are measured over
+REACH_SEED = 0  # fixed: the same arm always gets the same figures (and so the same camera framing)
 
 
 def _frame_origins(desc: RobotDescription, q_rad: np.ndarray, frame: int) -> np.ndarray:
@@ -62,6 +66,33 @@ def max_horizontal_reach_m(desc: RobotDescription, frame: int = WRIST_CENTRE_FRA
 def wrist_centre_reach_m(desc: RobotDescription) -> float:
     """Max horizontal distance [m] of the wrist centre (origin of DH frame 4) from the J1 axis."""
     return max_horizontal_reach_m(desc, WRIST_CENTRE_FRAME)
+
+
+def reach_m(desc: RobotDescription) -> float:
+    """The arm's reach [m], the scale its camera is framed by: the wrist-centre reach of a DH arm with a
+    wrist (`wrist_centre_reach_m`, the catalogue arms), else the tool's (`tool_reach_m`)."""
+    if desc.dh is not None and desc.n_joints >= WRIST_CENTRE_FRAME:
+        return wrist_centre_reach_m(desc)
+    return tool_reach_m(desc)
+
+
+@functools.lru_cache(maxsize=32)
+def tool_reach_m(desc: RobotDescription) -> float:
+    """Largest distance [m] of the end effector from the base z axis over REACH_SAMPLES configurations of
+    all joints within their limits (fixed seed), home included."""
+    rng = np.random.default_rng(REACH_SEED)
+    q = np.vstack([desc.home, sample_joint_configurations(desc, REACH_SAMPLES, rng, range(desc.n_joints))])
+    xy = ee_positions(desc, q)[:, :2]
+    return float(np.hypot(xy[:, 0], xy[:, 1]).max())
+
+
+@functools.lru_cache(maxsize=32)
+def policy_motion_m(desc: RobotDescription) -> float:
+    """Farthest the policy joints move the end effector from its home position [m], over REACH_SAMPLES
+    configurations of them within their limits (the other joints at home; fixed seed)."""
+    rng = np.random.default_rng(REACH_SEED)
+    positions = ee_positions(desc, np.vstack([desc.home, sample_joint_configurations(desc, REACH_SAMPLES, rng)]))
+    return float(np.linalg.norm(positions[1:] - positions[0], axis=1).max())
 
 
 def sample_joint_configurations(

@@ -19,7 +19,7 @@ from hal.sim.backdrop import FloorBackdrop, camera_image
 from hal.sim.quiet import connect_direct, disconnect, p
 from robots.description import RobotDescription
 from robots.urdf import urdf_file
-from robots.workspace import ee_positions, wrist_centre_reach_m
+from robots.workspace import ee_positions, reach_m
 
 Vec3 = tuple[float, float, float]
 RGBA = tuple[float, float, float, float]
@@ -78,19 +78,80 @@ class SceneConfig:
 
 
 def default_camera_pose(desc: RobotDescription) -> tuple[Vec3, Vec3]:
-    """Eye and look-at points that frame the arm's working region, scaled by its reach.
+    """Eye and look-at points [m]: the description's own camera, else a framing scaled by its reach.
 
-    The camera looks at a point between the base axis and the home end-effector position,
-    from the front-right and above, at 1.8 reaches: the policy's target region fills most of
-    an 84x84 frame (about pixels 10..70 on both axes for the catalogue arms) and the oblique
-    view gives depth cues (height over the floor, position relative to the arm).
+    The framing looks at a point between the base axis and the home end-effector position,
+    from the front-right and above, at 1.8 reaches (`robots.workspace.reach_m`): the policy's target
+    region (joint offsets around home) fills most of an 84x84 frame (about pixels 10..70 on both axes
+    for the catalogue arms) and the oblique view gives depth cues (height over the floor, position
+    relative to the arm). Every arm without a camera of its own gets this rule, the catalogue arms
+    (and their scaled variants) included, so their frames are those their policies were trained on.
     """
-    reach = wrist_centre_reach_m(desc)
+    if desc.camera is not None:
+        return desc.camera.eye_m, desc.camera.look_at_m
+    reach = reach_m(desc)
     home_ee = ee_positions(desc, desc.home[None])[0]
     look_at = np.array([0.75 * home_ee[0], 0.6 * home_ee[1], home_ee[2]])
     direction = np.array([1.2, -1.0, 1.0]) / np.linalg.norm([1.2, -1.0, 1.0])
     eye = look_at + 1.8 * reach * direction
     return tuple(float(x) for x in eye), tuple(float(x) for x in look_at)
+
+
+def camera_matrices(camera: CameraConfig, eye_m: Vec3, look_at_m: Vec3) -> tuple[list[float], list[float]]:
+    """pybullet's view and projection matrices (column-major 4x4, OpenGL) of `camera` at `eye_m` looking at
+    `look_at_m`; pure math, no physics client needed."""
+    view = p.computeViewMatrix(list(eye_m), list(look_at_m), list(camera.up))
+    projection = p.computeProjectionMatrixFOV(camera.fov_deg, camera.width_px / camera.height_px,
+                                              camera.near_m, camera.far_m)
+    return list(view), list(projection)
+
+
+def project_point(view: list[float], projection: list[float], point_m: np.ndarray) -> np.ndarray | None:
+    """Normalised device coordinates (x, y, depth; each in [-1, 1] when in view) of a world point [m], or
+    None for a point behind the camera."""
+    clip = np.reshape(projection, (4, 4)).T @ np.reshape(view, (4, 4)).T @ np.append(point_m, 1.0)
+    if clip[3] <= 0:
+        return None
+    return clip[:3] / clip[3]
+
+
+def camera_view_problem(camera: CameraConfig, eye_m: Vec3, look_at_m: Vec3, point_m: np.ndarray) -> str | None:
+    """Why the camera does not see `point_m` [m] (behind it, outside the field of view, nearer than near_m or
+    beyond far_m), or None when the point projects into the image."""
+    ndc = project_point(*camera_matrices(camera, eye_m, look_at_m), np.asarray(point_m, dtype=float))
+    if ndc is None:
+        return "it lies behind the camera"
+    if abs(ndc[0]) > 1 or abs(ndc[1]) > 1:
+        return (f"it lies outside the {camera.fov_deg:g} deg field of view (image coordinates "
+                f"{ndc[0]:+.2f}, {ndc[1]:+.2f}; the image spans -1..1)")
+    if not -1 <= ndc[2] <= 1:
+        return f"it lies nearer than {camera.near_m:g} m or beyond {camera.far_m:g} m"
+    return None
+
+
+def check_camera_sees_home(desc: RobotDescription, camera: CameraConfig | None = None) -> None:
+    """Raise HalError, naming the camera pose and what to change, when the scene camera of `desc` (its own
+    camera, else the reach framing; `camera` sets the image and lens) does not see the end effector at home."""
+    camera = camera or CameraConfig()
+    eye, look_at = camera.eye_m, camera.look_at_m
+    if eye is None or look_at is None:
+        d_eye, d_look = default_camera_pose(desc)
+        eye, look_at = eye or d_eye, look_at or d_look
+    home_ee = ee_positions(desc, desc.home[None])[0]
+    problem = camera_view_problem(camera, eye, look_at, home_ee)
+    if problem is None:
+        return
+    fix = ("move the [camera] eye_m / look_at_m of its config so the tool is in view (or leave [camera] out to "
+           "frame the arm from its reach)" if desc.camera is not None
+           else "give the scene a camera that looks at the arm")
+    raise HalError(
+        f"robot '{desc.name}': the camera at {_fmt(eye)} looking at {_fmt(look_at)} does not see the end "
+        f"effector '{desc.ee_frame}' at home {_fmt(home_ee)}: {problem}; {fix} ({desc.source})"
+    )
+
+
+def _fmt(point: Vec3 | np.ndarray) -> str:
+    return "(" + ", ".join(f"{float(v):.3f}" for v in point) + ") m"
 
 
 class SimScene:
@@ -119,6 +180,12 @@ class SimScene:
         self._view: list[float] = []
         self._projection: list[float] = []
         self.set_camera(self.config.camera)
+        problem = camera_view_problem(self.camera, self.camera.eye_m, self.camera.look_at_m, self.ee_position())
+        if problem is not None:
+            self.close()
+            check_camera_sees_home(description, self.config.camera)  # the message, from the description
+            raise HalError(f"the scene camera does not see the end effector of '{description.name}' at home: "
+                           f"{problem}")
 
     # ------------------------------------------------------------------ building
     def _make_floor(self) -> int:

@@ -39,7 +39,7 @@ from hal.can.codec import Feedback, MotorCommand, Special, get_codec
 from hal.can.mock import MockCanArm
 from hal.types import ArmStatus
 from reach_stack.errors import ReachError
-from robots.catalogue import get_robot
+from robots.user_robot import resolve_robot
 
 SCENARIOS = ("forged", "following", "foreign", "estop", "estop-failing")
 _LIMIT_TOL_RAD = 1e-3  # the 16-bit position field's resolution, with room
@@ -66,7 +66,7 @@ def _wait(predicate, timeout_s: float) -> float | None:
 
 class _Bench:
     def __init__(self, robot: str, rate_hz: float, seed: int) -> None:
-        self.description = get_robot(robot)
+        self.description = resolve_robot(robot)
         self.rng = np.random.default_rng(seed)
         self.arm = MockCanArm(self.description, ArmConfig(control_rate_hz=rate_hz),
                               CanArmConfig(feedback_timeout_s=0.5), seed=seed)
@@ -284,7 +284,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `bench adversarial`."""
     parser = subparsers.add_parser(
         "adversarial", help="randomised attacks on the mock CAN arm (limits, faults within 2 periods, e-stop)")
-    parser.add_argument("--robot", default="puma560", help="robot name (default: puma560, six motors)")
+    parser.add_argument("--robot", default="puma560",
+                        help="catalogue robot name or a user robot config .toml/.json (default: puma560, six motors)")
     parser.add_argument("--episodes", type=int, default=1000, help="episodes (default 1000, a few minutes)")
     parser.add_argument("--rate", type=float, default=250.0, help="control rate in Hz (default 250)")
     parser.add_argument("--seed", type=int, default=0)

@@ -26,7 +26,7 @@ from hal.arm import ArmConfig
 from hal.can.arm import CanArmConfig
 from hal.can.mock import FrameFuzzer, MockCanArm
 from reach_stack.errors import ReachError
-from robots.catalogue import get_robot
+from robots.user_robot import resolve_robot
 
 # Back-and-forth motion: a step of this fraction of max_step_rad on every joint, reversed each swing.
 _SWING_FRACTION = 0.5
@@ -36,7 +36,7 @@ _SWING_PERIOD_S = 0.25
 def measure_loop(robot: str, rate_hz: float, duration_s: float, seed: int = 0,
                  realtime_priority: int | None = None) -> dict[str, Any]:
     """Control-loop figures of a CanArm on simulated motors at `rate_hz` for `duration_s` seconds."""
-    description = get_robot(robot)
+    description = resolve_robot(robot)
     can_config = CanArmConfig(feedback_timeout_s=0.5, realtime_priority=realtime_priority)
     arm = MockCanArm(description, ArmConfig(control_rate_hz=rate_hz), can_config, seed=seed)
     with arm:
@@ -74,7 +74,7 @@ def measure_loop(robot: str, rate_hz: float, duration_s: float, seed: int = 0,
 
 def measure_fuzz(robot: str, n_frames: int, seed: int = 0) -> dict[str, Any]:
     """Receive-path figures for `n_frames` random/corrupted frames (none of them genuine feedback)."""
-    description = get_robot(robot)
+    description = resolve_robot(robot)
     arm = MockCanArm(description, can_config=CanArmConfig(feedback_timeout_s=3600.0), seed=seed)
     with arm:
         for motor in arm.mock.motors:
@@ -141,7 +141,8 @@ def run(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `bench can`."""
     parser = subparsers.add_parser("can", help="CAN control loop on simulated motors (rate, jitter, frames/s, CPU)")
-    parser.add_argument("--robot", default="puma560", help="robot name (default: puma560, six motors)")
+    parser.add_argument("--robot", default="puma560", help="catalogue robot name or a user robot config .toml/.json "
+                        "(default: puma560, six motors)")
     parser.add_argument("--rate", type=float, nargs="+", default=[250.0, 500.0],
                         help="control rate(s) in Hz (default: 250 500)")
     parser.add_argument("--duration", type=float, default=5.0, help="seconds per rate (default 5)")

@@ -66,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `bench env`."""
     parser = subparsers.add_parser("env", help="environment steps per second (render + step)")
-    parser.add_argument("--robot", default="puma560", help="robot name (default: puma560)")
+    parser.add_argument("--robot", default="puma560",
+                        help="catalogue robot name or a user robot config .toml/.json (default: puma560)")
     parser.add_argument("--targets", default="random", help="target mode (default: random)")
     parser.add_argument("--envs", type=int, default=2, help="processes for the vector-env figure (default 2)")
     parser.add_argument("--steps", type=int, default=2000, help="steps to time (default 2000)")

@@ -32,12 +32,13 @@ def run(args: argparse.Namespace) -> int:
     from policies.presets import get_preset
     from reach_stack.evaluate import evaluate
     from reach_stack.train import EVAL_SEED_OFFSET, TrainConfig, make_env
+    from robots.user_robot import robot_spec
 
     torch.set_num_threads(args.threads or _our_threads())
     # exploration presses against the joint limits all the time; the trainer silences these clamps too
     logging.getLogger("hal.arm").setLevel(logging.ERROR)
     task = TASKS[args.task]
-    cfg = TrainConfig(robot=args.robot, targets=task["targets"], seed=args.seed)
+    cfg = TrainConfig(robot=robot_spec(args.robot), targets=task["targets"], seed=args.seed)
     env, eval_env = make_env(cfg), make_env(cfg)
     fast = get_preset("fast")
     budget = args.steps or task["steps"]
@@ -89,7 +90,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `bench sb3`."""
     parser = subparsers.add_parser("sb3", help="Stable-Baselines3 DQN on the same task (needs the compare extra)")
     parser.add_argument("--task", choices=sorted(TASKS), default="fixed")
-    parser.add_argument("--robot", default="puma560")
+    parser.add_argument("--robot", default="puma560",
+                        help="catalogue robot name or a user robot config .toml/.json (default: puma560)")
     parser.add_argument("--seed", type=nonneg_int, default=0)
     parser.add_argument("--steps", type=positive_int, default=None, help="step budget (default: the task's)")
     parser.add_argument("--threads", type=positive_int, default=None,

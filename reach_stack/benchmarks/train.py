@@ -30,13 +30,15 @@ def run(args: argparse.Namespace) -> int:
     from policies.cpu import probe_cpu
     from reach_stack.commands.train import parse_agent_overrides
     from reach_stack.train import TrainConfig, Trainer
+    from robots.user_robot import resolve_robot, robot_spec
 
     task = TASKS[args.task]
+    robot = robot_spec(args.robot)
     overrides = {**parse_agent_overrides(args.set, args.threads), **update_variant_overrides(args)}
     results = []
     for seed in args.seeds:
-        with _run_folder(args.out, f"{args.task}-{args.robot}-s{seed}") as out:
-            config = TrainConfig(robot=args.robot, targets=task["targets"], steps=args.steps or task["steps"],
+        with _run_folder(args.out, f"{args.task}-{resolve_robot(robot).name}-s{seed}") as out:
+            config = TrainConfig(robot=robot, targets=task["targets"], steps=args.steps or task["steps"],
                                  seed=seed, preset=args.preset, eval_every_steps=task["eval_every"],
                                  eval_episodes=task["eval_episodes"], checkpoint_every_steps=10_000,
                                  stop_at_success=task["goal"], goal_policy=args.goal_policy,
@@ -88,7 +90,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `bench train`."""
     parser = subparsers.add_parser("train", help="time to an evaluation-success goal (fixed or random targets)")
     parser.add_argument("--task", choices=sorted(TASKS), default="fixed", help="fixed (100 %%) or random (95 %%)")
-    parser.add_argument("--robot", default="puma560")
+    parser.add_argument("--robot", default="puma560",
+                        help="catalogue robot name or a user robot config .toml/.json (default: puma560)")
     parser.add_argument("--preset", default="fast")
     parser.add_argument("--seeds", type=nonneg_int, nargs="+", default=[0], help="one run per seed (default 0)")
     parser.add_argument("--steps", type=positive_int, default=None, help="step budget (default: the task's)")

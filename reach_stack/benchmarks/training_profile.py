@@ -47,9 +47,10 @@ def run(args: argparse.Namespace) -> int:
     """Profile one short training run and print the time per stage."""
     from reach_stack.commands.train import parse_agent_overrides
     from reach_stack.train import TrainConfig, Trainer
+    from robots.user_robot import robot_spec
 
     overrides = {**parse_agent_overrides(args.set, args.threads), **update_variant_overrides(args)}
-    config = TrainConfig(robot=args.robot, targets=args.targets, steps=args.steps, seed=args.seed,
+    config = TrainConfig(robot=robot_spec(args.robot), targets=args.targets, steps=args.steps, seed=args.seed,
                          eval_every_steps=args.steps, eval_episodes=1, checkpoint_every_steps=args.steps,
                          save_replay=False)
     with tempfile.TemporaryDirectory() as tmp:
@@ -86,7 +87,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `bench profile`."""
     parser = subparsers.add_parser("profile", help="where a training run's time goes (render, acting, updates)",
                                    description=__doc__.splitlines()[0])
-    parser.add_argument("--robot", default="puma560")
+    parser.add_argument("--robot", default="puma560",
+                        help="catalogue robot name or a user robot config .toml/.json (default: puma560)")
     parser.add_argument("--targets", default="random", help="fixed, random or lattice (default random)")
     parser.add_argument("--steps", type=positive_int, default=4000, help="env steps to profile (default 4000)")
     parser.add_argument("--seed", type=int, default=0)

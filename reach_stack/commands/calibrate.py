@@ -28,8 +28,8 @@ from calibration.intrinsics import (
 from calibration.kinematic import MODES, KinematicConfig, identify_link_scales
 from calibration.localisation import BlobDetectorConfig, detect_blob
 from reach_stack.cli_args import nonneg_float, nonneg_int, positive_float, positive_int
-from robots.catalogue import get_robot
 from robots.description import scaled
+from robots.user_robot import resolve_robot
 from robots.workspace import ee_positions, flange_poses, sample_joint_configurations
 
 
@@ -37,7 +37,7 @@ def _sim_scene(args: argparse.Namespace):
     from calibration.sim_capture import calibration_scene_config
     from hal.sim.scene import SimScene
 
-    return SimScene(get_robot(args.robot), calibration_scene_config(args.width, args.height))
+    return SimScene(resolve_robot(args.robot), calibration_scene_config(args.width, args.height))
 
 
 def _rejected(rejected) -> list[dict[str, str]]:
@@ -108,7 +108,7 @@ def _poses_file(folder: Path) -> tuple[list[str], np.ndarray, list[np.ndarray]]:
 
 
 def _extrinsics(args: argparse.Namespace) -> dict[str, Any]:
-    desc = get_robot(args.robot)
+    desc = resolve_robot(args.robot)
     rgb = tuple(args.marker_rgb)
     offset = np.asarray(args.marker_offset_m, dtype=float)
     truth = None
@@ -159,7 +159,7 @@ def _extrinsics(args: argparse.Namespace) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------------------- kinematics
 def _kinematics(args: argparse.Namespace) -> dict[str, Any]:
-    desc = get_robot(args.robot)
+    desc = resolve_robot(args.robot)
     truth = None
     if args.sim:
         rng = np.random.default_rng(args.seed)
@@ -227,7 +227,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("target", choices=sorted(TARGETS), help="what to calibrate")
     parser.add_argument("--images", help="folder of images (extrinsics: with poses.json)")
     parser.add_argument("--sim", action="store_true", help="make the data in the sim instead of reading files")
-    parser.add_argument("--robot", default="puma560", help="robot name (default: puma560)")
+    parser.add_argument("--robot", default="puma560",
+                        help="catalogue robot name or a user robot config .toml/.json (default: puma560)")
     parser.add_argument("--camera", help="camera identity written to the file (default: folder name / sim:ROBOT)")
     parser.add_argument("--seed", type=nonneg_int, default=0, help="seed of the sim data")
     parser.add_argument("--width", type=positive_int, default=640, help="sim image width [px]")

@@ -15,10 +15,10 @@ def run(args: argparse.Namespace) -> int:
     from hal.can.joint_map import JointMap
     from hal.can.mock import MockArm
     from hal.sim.scene import SimScene
-    from robots.catalogue import get_robot
     from robots.description import scaled
+    from robots.user_robot import resolve_robot
 
-    model = get_robot(args.robot)
+    model = resolve_robot(args.robot)
     joint_map = JointMap.load(args.joint_map) if args.joint_map else JointMap.default_for(model)
     if args.write_joint_map:
         print(f"wrote the joint map (calibration file) to {joint_map.save(args.write_joint_map)}")
@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
               "`reach-stack deploy --backend can --mock` runs motors and controller in one process; "
               "use --interface socketcan for a separate process.")
     ids = ", ".join(f"0x{m:02x}" for m in joint_map.motor_ids)
-    print(f"mock {args.robot} (links x{args.link_scale:g}) on {args.interface}:{mock.channel}, motor ids {ids}; "
+    print(f"mock {model.name} (links x{args.link_scale:g}) on {args.interface}:{mock.channel}, motor ids {ids}; "
           "Ctrl-C stops")
     end = time.monotonic() + args.duration if args.duration else None
     with mock:
@@ -47,7 +47,8 @@ def run(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `mock-arm`."""
     parser = subparsers.add_parser("mock-arm", help="simulated CAN motors (and camera plant) of a robot")
-    parser.add_argument("--robot", default="puma560", help="robot name (default puma560)")
+    parser.add_argument("--robot", default="puma560",
+                        help="catalogue robot name or a user robot config .toml/.json (default puma560)")
     parser.add_argument("--link-scale", type=positive_float, default=1.0,
                         help="the simulated arm's link-length factor (the 'real' arm that differs from the model)")
     parser.add_argument("--interface", default="virtual", help="python-can interface (virtual, socketcan)")

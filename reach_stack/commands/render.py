@@ -38,7 +38,8 @@ def run(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `render`."""
     parser = subparsers.add_parser("render", help="save a picture of the camera view of the default scene")
-    parser.add_argument("--robot", default="puma560", help="robot name (default: puma560)")
+    parser.add_argument("--robot", default="puma560",
+                        help="catalogue robot name or a user robot config .toml/.json (default: puma560)")
     parser.add_argument("--targets", default="random", help="target mode for the shown target")
     parser.add_argument("--seed", type=nonneg_int, default=0)
     parser.add_argument("-o", "--output", default="view.png", help="PNG file to write (default view.png)")

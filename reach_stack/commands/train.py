@@ -21,12 +21,14 @@ from reach_stack.cli_args import (
 def run(args: argparse.Namespace) -> int:
     """Train (or resume) one run and print where its outputs are."""
     from reach_stack.train import TrainConfig, Trainer, stored_steps
+    from robots.user_robot import resolve_robot, robot_spec
 
-    out = Path(args.out or f"runs/{args.robot}-{args.targets}-{args.arch}-{args.preset}-s{args.seed}")
+    robot = robot_spec(args.robot)  # a user arm's config is recorded by its absolute path
+    out = Path(args.out or f"runs/{resolve_robot(robot).name}-{args.targets}-{args.arch}-{args.preset}-s{args.seed}")
     steps = args.steps
     if steps is None:  # a resumed run keeps its own total; a new one gets the default
         steps = (stored_steps(out) if args.resume else None) or TrainConfig.steps
-    config = TrainConfig(robot=args.robot, arch=args.arch, preset=args.preset, targets=args.targets,
+    config = TrainConfig(robot=robot, arch=args.arch, preset=args.preset, targets=args.targets,
                          action_set=args.action_set, reward=args.reward, steps=steps, seed=args.seed,
                          link_scale=args.link_scale, eval_every_steps=args.eval_every,
                          eval_episodes=args.eval_episodes, checkpoint_every_steps=args.checkpoint_every,
@@ -116,9 +118,9 @@ def _validate_names(config) -> None:
     from policies.presets import get_preset
     from reach_stack.env import ReachConfig
     from reach_stack.errors import unknown
-    from robots.catalogue import get_robot
+    from reach_stack.train import robot_description
 
-    get_robot(config.robot)
+    robot_description(config)
     get_preset(config.preset)
     if config.arch not in list_networks():
         raise unknown("network", config.arch, list_networks())
@@ -131,7 +133,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "train", help="train a pixel DQN in simulation (run folder with checkpoints, metrics, plots)",
         description="Train a DQN to reach targets from camera pixels in pybullet. Ctrl-C saves the run; "
                     "`--resume` continues it (also after a crash: from the last checkpoint).")
-    parser.add_argument("--robot", default="puma560", help="robot name (reach-stack robots lists them)")
+    parser.add_argument("--robot", default="puma560",
+                        help="catalogue robot name (reach-stack robots list) or a user robot config .toml/.json "
+                             "(default puma560)")
     parser.add_argument("--arch", default="drl1", help="network: drl1 (smaller) or drl2 (larger), the paper's")
     parser.add_argument("--preset", default="fast", help="agent hyper-parameters: fast (default) or paper")
     parser.add_argument("--targets", default="random", help="target mode: fixed, random or lattice")
@@ -167,7 +171,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--threads", type=positive_int, default=None,
                         help="torch threads (default: chosen for this CPU by a timed trial, cached)")
     add_update_variant_options(parser)
-    parser.add_argument("--out", default=None, help="run folder (default runs/ROBOT-TARGETS-ARCH-PRESET-sSEED)")
+    parser.add_argument("--out", default=None,
+                        help="run folder (default runs/ROBOT-TARGETS-ARCH-PRESET-sSEED, ROBOT the robot's name)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
