@@ -227,3 +227,14 @@ def test_a_user_arm_is_named_for_policy_files_and_not_as_a_catalogue_arm(tmp_pat
         path = write_arm(tmp_path / name.replace(" ", "_"), CONFIG.replace('name = "desk_arm"', f'name = "{name}"'))
         with pytest.raises(RobotConfigError, match=why):
             load_user_robot(path)
+
+
+def test_an_experiment_on_a_user_arm_is_refused_saying_what_to_run_instead(arm_config, tmp_path, capsys):
+    from reach_stack.experiments.errors import ExperimentError
+    from reach_stack.experiments.sweep import resolve_robots
+
+    with pytest.raises(ExperimentError, match="user arm 'desk_arm'.*reach-stack train --robot"):
+        resolve_robots(str(arm_config), ("puma560",))
+    assert resolve_robots("rv6sl", ("puma560",)) == ("rv6sl",)
+    assert main(["experiment", "robots", "--robot", str(arm_config), "--out", str(tmp_path / "exp")]) == 1
+    assert "catalogue robots" in capsys.readouterr().err and not (tmp_path / "exp").exists()
