@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -22,11 +22,11 @@ from hal.arm import Arm, ArmConfig
 from hal.errors import ArmFaultError, CameraError, HalError
 from hal.sim.scene import SimScene
 from hal.types import ArmStatus
-from policies.checkpoint import CheckpointMetadata
+from policies.checkpoint import Checkpoint, CheckpointMetadata
 from policies.policy import Policy
 from reach_stack.env import ReachEnv
 from reach_stack.errors import ReachError, unknown
-from reach_stack.policy_files import policy_env_config
+from reach_stack.policy_files import checkpoint_policy, policy_env_config, revisit_guarded
 from reach_stack.rollout import Episode, rollout
 from reach_stack.targets import fixed_target
 from robots.description import RobotDescription
@@ -322,3 +322,111 @@ def link_scale_note(metadata: CheckpointMetadata, arm_link_scale: float) -> str 
     return (f"the policy was trained on links x{metadata.link_scale:.2f}, the arm has x{arm_link_scale:.2f}: expect "
             "centimetres of error (docs/results/report.md, sim-to-real); fine-tune it on the arm's links with "
             "`reach-stack train --link-scale`")
+
+
+@dataclass(frozen=True)
+class DeployRun:
+    """What to run once the arm is up: episodes from seed `seed` (+1 each), at `target_m` [m] or targets
+    drawn by `targets` ("random", "fixed", "lattice"); the policy behind the revisit guard (the default of
+    `eval` and `deploy`) or, with `fallback="ik"`, under the IK supervisor; the first `record` episodes
+    recorded; the CAN traffic logged to `can_log` (CAN backends only). `cut_camera_after`: fault injection."""
+
+    episodes: int = 3
+    seed: int = 777
+    target_m: np.ndarray | None = None
+    targets: str = "random"
+    revisit_guard: bool = True
+    fallback: str = "none"
+    record: int = 1
+    can_log: Path | None = None
+    cut_camera_after: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.fallback not in ("none", "ik"):
+            raise unknown("fallback", self.fallback, ["none", "ik"])
+        if self.revisit_guard and self.fallback == "ik":
+            raise ReachError("the revisit guard does not apply with the IK fallback (its supervisor drives greedily "
+                             "and hands over when progress stops): use one of them")
+
+
+@dataclass
+class DeployResult:
+    """The deployed episodes (a fault ends the run: no episode starts after one), what drove the arm,
+    the switches to the fallback, and where the CAN log went."""
+
+    episodes: list[Episode]
+    driver: str
+    revised_actions: int | None = None
+    switches: list[dict[str, Any]] = field(default_factory=list)
+    can_log: Path | None = None
+    can_frames_sent: int | None = None  # command frames the CAN backend sent (None: not a CAN arm)
+
+    @property
+    def faulted(self) -> bool:
+        """Whether a fault ended an episode (the arm was stopped)."""
+        return any(e.faulted for e in self.episodes)
+
+    @property
+    def success_rate(self) -> float:
+        """Episodes that ended within the policy's threshold, as a fraction (0 without episodes)."""
+        return float(np.mean([e.success for e in self.episodes])) if self.episodes else 0.0
+
+    @property
+    def frames(self) -> list[np.ndarray]:
+        """The recorded episodes' frames, in order."""
+        return [f for e in self.episodes for f in e.frames]
+
+
+EpisodeDone = Callable[[int, Episode], None]
+"""(episode index, the episode) -> None: called after each episode (a CLI prints it)."""
+
+
+def deploy(model: RobotDescription, checkpoint: Checkpoint, cfg: DeployConfig, run: DeployRun,
+           status: Callable[[int], Callable[[str], None] | None] | None = None,
+           episode_done: EpisodeDone | None = None) -> DeployResult:
+    """Open the backend, run `run`'s episodes of the checkpoint's policy on it, close it.
+
+    The one deployment path of `reach-stack deploy`, the demo and the sim-to-real experiment. `status(ep)`
+    gives a per-step status line callback for episode `ep` (or None). Raises HalError when the arm does
+    not come up, ReachError for a bad setup; a fault during an episode ends it and the run instead.
+    """
+    policy = checkpoint_policy(checkpoint)
+    arm, scene = open_backend(model, cfg)
+    episodes: list[Episode] = []
+    try:
+        env = deploy_env(arm, scene, checkpoint.metadata, run.targets)
+        guard = revisit_guarded(policy, env) if run.revisit_guard else None
+        supervisor = make_supervisor(env, policy.q_values) if run.fallback == "ik" else None
+        if run.cut_camera_after is not None:
+            arm.camera = CameraCut(arm.camera, run.cut_camera_after)
+        with can_logger(arm, run.can_log) as logged:
+            for ep in range(run.episodes):
+                line = status(ep) if status is not None else None
+                record = ep < run.record
+                if supervisor is not None:
+                    episode = run_supervised_episode(env, supervisor, seed=run.seed + ep, target_m=run.target_m,
+                                                     record=record, status=line)
+                else:
+                    episode = run_episode(env, guard or policy, seed=run.seed + ep, target_m=run.target_m,
+                                          record=record, status=line)
+                episodes.append(episode)
+                if episode_done is not None:
+                    episode_done(ep, episode)
+                if episode.faulted:
+                    break
+        frames_sent = _can_frames_sent(arm)
+    finally:
+        arm.close()
+    driver = (f"revisit guard on ({guard.revised_total} actions revised)" if guard is not None
+              else "IK fallback supervisor" if supervisor is not None else "plain greedy")
+    switches = ([{"tick": e.tick, "to": e.target.value, "reason": e.reason} for e in supervisor.events]
+                if supervisor is not None else [])
+    return DeployResult(episodes, driver, guard.revised_total if guard is not None else None, switches, logged,
+                        frames_sent)
+
+
+def _can_frames_sent(arm: Arm) -> int | None:
+    """The command frames a CAN arm has sent (None for another backend)."""
+    from hal.can.arm import CanArm
+
+    return arm.stats.commands_sent if isinstance(arm, CanArm) else None

@@ -20,7 +20,6 @@ import numpy as np
 import pytest
 
 import reach_stack.deploy as deploy_module
-import reach_stack.policy_files as policy_files
 from hal.can.codec import get_codec
 from hal.can.joint_map import JointMap
 from hal.types import ArmStatus
@@ -165,7 +164,7 @@ def test_a_silent_motor_mid_episode_stops_the_arm_and_ends_the_episode_as_a_faul
 
 def test_deploy_cli_exits_non_zero_and_stops_after_a_fault(reaching_run, tmp_path, monkeypatch):
     opened = []
-    real_open, real_greedy = deploy_module.open_backend, policy_files.checkpoint_policy
+    real_open, real_greedy = deploy_module.open_backend, deploy_module.checkpoint_policy
 
     def open_and_remember(model, cfg):
         opened.append(real_open(model, cfg))
@@ -175,7 +174,7 @@ def test_deploy_cli_exits_non_zero_and_stops_after_a_fault(reaching_run, tmp_pat
         return _SilenceMotorAt(real_greedy(checkpoint, threads), lambda: opened[0][0], joint=0, step=2)
 
     monkeypatch.setattr(deploy_module, "open_backend", open_and_remember)
-    monkeypatch.setattr(policy_files, "checkpoint_policy", faulting_policy)
+    monkeypatch.setattr(deploy_module, "checkpoint_policy", faulting_policy)
     argv = _deploy_argv(reaching_run, tmp_path, "can", "--episodes", "3", "--record", "0")
     code, summary = _cli_json_in_process(argv)
     assert code == 1

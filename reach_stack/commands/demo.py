@@ -14,10 +14,10 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from policies.checkpoint import load_checkpoint
-    from reach_stack.deploy import DeployConfig, can_logger, deploy_env, open_backend, run_episode
+    from reach_stack.deploy import DeployConfig, DeployRun, deploy
     from reach_stack.evaluate import evaluate
     from reach_stack.media import write_filmstrip, write_mp4
-    from reach_stack.policy_files import checkpoint_policy
+    from reach_stack.policy_files import checkpoint_policy, revisit_guarded
     from reach_stack.train import TrainConfig, Trainer
     from robots.user_robot import resolve_robot, robot_spec
 
@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
         result = trainer.run_training()
         print("2/3 evaluating the trained policy in simulation (video + filmstrip)")
         checkpoint = load_checkpoint(run_dir / "checkpoints" / "best.pt", expect={"robot": trainer.description.name})
-        policy = checkpoint_policy(checkpoint)
+        policy = revisit_guarded(checkpoint_policy(checkpoint), trainer.eval_env)  # as eval and deploy run it
         ev = evaluate(policy, trainer.eval_env, episodes=3, seed=args.seed + 99, record_episodes=1)
     finally:
         trainer.close()
@@ -43,25 +43,20 @@ def run(args: argparse.Namespace) -> int:
     print(f"    sim: success {ev.success_rate:.0%}, final distance {np.mean(ev.final_distances_m) * 100:.2f} cm")
     print("3/3 deploying through the CAN backend to the mock arm (virtual bus, MIT-protocol motors)")
     model = resolve_robot(config.robot)
-    arm, scene = open_backend(model, DeployConfig(backend="can", mock=True))
-    try:
-        env = deploy_env(arm, scene, checkpoint.metadata, "fixed")
-        with can_logger(arm, out / "can_log.asc"):
-            report = run_episode(env, policy, seed=args.seed)
-        stats = arm.stats
-    finally:
-        arm.close()
+    deployed = deploy(model, checkpoint, DeployConfig(backend="can", mock=True),
+                      DeployRun(episodes=1, seed=args.seed, targets="fixed", record=0, can_log=out / "can_log.asc"))
+    report = deployed.episodes[0]
     summary = {"run_dir": str(run_dir), "train_steps": result.env_steps, "train_wall_s": round(result.wall_s, 1),
                "sim_success_rate": ev.success_rate, "can_reached": report.success,
                "can_final_distance_cm": round(report.final_distance_m * 100, 3), "can_steps": report.steps,
-               "can_frames_sent": stats.commands_sent, "reward_curve": str(run_dir / "reward_curve.png"),
+               "can_frames_sent": deployed.can_frames_sent, "reward_curve": str(run_dir / "reward_curve.png"),
                "video": str(video), "filmstrip": str(strip), "can_log": str(out / "can_log.asc")}
     if args.json:
         print(json.dumps(summary))
     else:
         verdict = "REACHED" if report.success else "MISSED"
         print(f"    CAN mock arm: {verdict} the target, final distance {summary['can_final_distance_cm']:.2f} cm "
-              f"after {report.steps} steps ({stats.commands_sent} command frames sent)")
+              f"after {report.steps} steps ({deployed.can_frames_sent} command frames sent; {deployed.driver})")
         print(f"outputs: reward curve {summary['reward_curve']}, video {video}, filmstrip {strip}, "
               f"CAN log {summary['can_log']}")
     return 0 if report.success else 1

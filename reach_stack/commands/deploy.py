@@ -14,21 +14,10 @@ def run(args: argparse.Namespace) -> int:
     """Deploy, print the reach result per episode and overall; write an MP4 and a CAN log."""
     import numpy as np
 
-    from reach_stack.deploy import (
-        CameraCut,
-        DeployConfig,
-        can_logger,
-        check_deploy_target,
-        deploy_env,
-        link_scale_note,
-        make_supervisor,
-        open_backend,
-        run_episode,
-        run_supervised_episode,
-    )
+    from reach_stack.deploy import DeployConfig, DeployRun, check_deploy_target, deploy, link_scale_note
     from reach_stack.errors import ReachError
     from reach_stack.media import write_mp4
-    from reach_stack.policy_files import checkpoint_policy, load_policy, policy_env_config, revisit_guarded
+    from reach_stack.policy_files import load_policy, policy_env_config
     from robots.user_robot import resolve_robot
 
     if args.mock and args.backend != "can":
@@ -54,56 +43,37 @@ def run(args: argparse.Namespace) -> int:
     if args.revisit_guard and args.fallback == "ik":
         raise ReachError("--revisit-guard does not apply with --fallback ik (its supervisor drives greedily and "
                          "hands over when progress stops): drop one of them")
-    use_guard = args.fallback != "ik" if args.revisit_guard is None else args.revisit_guard
-    policy = checkpoint_policy(checkpoint)
-    arm, scene = open_backend(model, cfg)
-    reports = []
-    try:
-        env = deploy_env(arm, scene, checkpoint.metadata, mode or "fixed")
-        guard = revisit_guarded(policy, env) if use_guard else None
-        supervisor = make_supervisor(env, policy.q_values) if args.fallback == "ik" else None
-        if args.cut_camera_after is not None:
-            arm.camera = CameraCut(arm.camera, args.cut_camera_after)
-        log_path = out / "can_log.asc" if args.backend == "can" else None
-        with can_logger(arm, log_path) as logged:
-            for ep in range(args.episodes):
-                status = None if args.json else _status_line(ep)
-                if supervisor is not None:
-                    report = run_supervised_episode(env, supervisor, seed=args.seed + ep, target_m=target,
-                                                    record=ep < args.record, status=status)
-                else:
-                    report = run_episode(env, guard or policy, seed=args.seed + ep, target_m=target,
-                                         record=ep < args.record, status=status)
-                reports.append(report)
-                if not args.json:
-                    print(f"\repisode {ep}: {'REACHED' if report.success else 'missed '} final distance "
-                          f"{report.final_distance_m * 100:.2f} cm in {report.steps} steps ({report.ended_by})")
-                if report.ended_by.startswith("fault"):
-                    break
-    finally:
-        arm.close()
-    frames = [f for r in reports for f in r.frames]
-    distances = np.array([r.final_distance_m for r in reports])
+    run_plan = DeployRun(episodes=args.episodes, seed=args.seed, target_m=target, targets=mode or "fixed",
+                         revisit_guard=args.fallback != "ik" if args.revisit_guard is None else args.revisit_guard,
+                         fallback=args.fallback, record=args.record, cut_camera_after=args.cut_camera_after,
+                         can_log=out / "can_log.asc" if args.backend == "can" else None)
+
+    def print_episode(ep: int, report) -> None:
+        if not args.json:
+            print(f"\repisode {ep}: {'REACHED' if report.success else 'missed '} final distance "
+                  f"{report.final_distance_m * 100:.2f} cm in {report.steps} steps ({report.ended_by})")
+
+    result = deploy(model, checkpoint, cfg, run_plan, status=None if args.json else _status_line,
+                    episode_done=print_episode)
+    distances = np.array([r.final_distance_m for r in result.episodes])
+    frames = result.frames
     summary = {
         "backend": args.backend + ("+mock" if args.backend == "can" and args.mock else ""),
-        "robot": args.robot, "link_scale": args.link_scale, "episodes": len(reports),
-        "success_rate": float(np.mean([r.success for r in reports])) if reports else 0.0,
-        "final_distance_cm_mean": float(distances.mean() * 100) if reports else None,
-        "faulted": any(r.ended_by.startswith("fault") for r in reports),
-        "revisit_guard": guard is not None,
-        "revised_actions": guard.revised_total if guard is not None else None,
+        "robot": args.robot, "link_scale": args.link_scale, "episodes": len(result.episodes),
+        "success_rate": result.success_rate,
+        "final_distance_cm_mean": float(distances.mean() * 100) if result.episodes else None,
+        "faulted": result.faulted,
+        "revisit_guard": run_plan.revisit_guard,
+        "revised_actions": result.revised_actions,
         "video": str(write_mp4(frames, out / "deploy.mp4", fps=10)) if frames else None,
-        "can_log": str(logged) if logged else None,
-        "switches": [{"tick": e.tick, "to": e.target.value, "reason": e.reason} for e in supervisor.events]
-        if supervisor is not None else [],
+        "can_log": str(result.can_log) if result.can_log else None,
+        "switches": result.switches,
     }
     if args.json:
         print(json.dumps(summary))
     else:
-        driver = (f"revisit guard on ({guard.revised_total} actions revised)" if guard is not None
-                  else "IK fallback supervisor" if supervisor is not None else "plain greedy")
-        print(f"{summary['backend']}: success {summary['success_rate']:.0%} over {len(reports)} episodes, "
-              f"mean final distance {summary['final_distance_cm_mean']:.2f} cm; policy: {driver}")
+        print(f"{summary['backend']}: success {summary['success_rate']:.0%} over {len(result.episodes)} episodes, "
+              f"mean final distance {summary['final_distance_cm_mean']:.2f} cm; policy: {result.driver}")
         for event in summary["switches"]:
             print(f"  switch at tick {event['tick']} to {event['to']}: {event['reason']}")
         print(f"  video {summary['video']}" + (f", CAN log {summary['can_log']}" if summary["can_log"] else ""))
