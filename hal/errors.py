@@ -47,3 +47,8 @@ class ArmConfigError(HalError, ValueError):
 
 class SettleTimeoutError(HalError):
     """`settle()` ran out of time before the arm reached its goal and came to rest."""
+
+
+class ArmSpecError(HalError, ValueError):
+    """An `hal.ArmSpec` that names a backend, codec or interface that does not exist, or misses what its
+    backend needs (the message says what to pass)."""

@@ -1,9 +1,9 @@
 """Deploying a trained policy through the HAL: to the sim backend or to a CAN arm (real or mock).
 
 The policy sees the same observations as in training (the env's camera pipeline), and its
-actions go through the same `hal.Arm` front (limits, step cap, ruckig smoothing). Backends
-are a registry: `sim` (pybullet, physics path) and `can` (python-can; `mock=True` puts
-simulated motors with a pybullet plant on a private virtual bus).
+actions go through the same `hal.Arm` front (limits, step cap, ruckig smoothing). The arm comes from
+`hal.open_arm(description, ArmSpec)`: `sim` (pybullet, physics path) or `can` (python-can; `mock=True`
+puts simulated motors with a pybullet plant on a private virtual bus).
 """
 
 from __future__ import annotations
@@ -18,8 +18,9 @@ from typing import Any
 import can
 import numpy as np
 
-from hal.arm import Arm, ArmConfig
+from hal.arm import Arm
 from hal.errors import ArmFaultError, CameraError, HalError
+from hal.open_arm import ArmSpec, OpenedArm, open_arm
 from hal.sim.scene import SimScene
 from hal.types import ArmStatus
 from policies.checkpoint import Checkpoint, CheckpointMetadata
@@ -29,29 +30,10 @@ from reach_stack.errors import ReachError, unknown
 from reach_stack.policy_files import checkpoint_policy, policy_env_config, revisit_guarded
 from reach_stack.rollout import Episode, rollout
 from reach_stack.targets import fixed_target
-from robots.description import RobotDescription
+from robots.description import RobotDescription, scaled
 from robots.kinematics import Kinematics
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class DeployConfig:
-    """Where and how to deploy. `link_scale` makes the (mock or sim) arm differ from the model."""
-
-    backend: str = "sim"
-    mock: bool = True
-    interface: str | None = None
-    channel: str | None = None
-    bitrate: int | None = None
-    joint_map: str | None = None
-    link_scale: float = 1.0
-    control_rate_hz: float = 250.0
-    camera: str | None = None
-    # the mock shares the CPU with the renderer and the policy: a loaded machine can stall its threads
-    # for a tenth of a second, so the simulated setup watches feedback with a looser timeout [s]
-    feedback_timeout_s: float | None = None
-    mock_feedback_timeout_s: float = 0.5
 
 
 class PlantScene:
@@ -102,70 +84,23 @@ class HardwareScene:
         return image
 
 
-def _plant_description(model: RobotDescription, link_scale: float) -> RobotDescription:
-    from robots.description import scaled
-
-    return model if link_scale == 1.0 else scaled(model, link_scale)
-
-
-def _sim_backend(model: RobotDescription, cfg: DeployConfig) -> tuple[Arm, Any]:
-    from hal.sim.arm import SimArm
-
-    arm = SimArm(_plant_description(model, cfg.link_scale), ArmConfig(control_rate_hz=cfg.control_rate_hz))
-    arm.connect()
-    return arm, arm.scene
-
-
-def _can_backend(model: RobotDescription, cfg: DeployConfig) -> tuple[Arm, Any]:
-    from hal.can.arm import CanArm, CanArmConfig
-
-    arm_config = ArmConfig(control_rate_hz=cfg.control_rate_hz)
-    if cfg.mock:
-        from hal.can.mock import MockCanArm
-
-        plant = SimScene(_plant_description(model, cfg.link_scale))
-        can_cfg = CanArmConfig(interface=cfg.interface or "virtual", channel=cfg.channel, bitrate=cfg.bitrate,
-                               joint_map=cfg.joint_map,
-                               feedback_timeout_s=cfg.feedback_timeout_s or cfg.mock_feedback_timeout_s)
-        arm = MockCanArm(model, arm_config, can_cfg, plant=plant, owns_plant=True)
-        try:
-            arm.connect()
-        except BaseException:
-            plant.close()
-            raise
-        return arm, PlantScene(plant, arm.mock.joint_positions)
-    if cfg.joint_map is None:
-        raise ReachError("a real CAN arm needs its calibration file: pass --joint-map FILE "
-                         "(motor ids, directions, gear ratios, zero offsets); see `reach-stack mock-arm --help`")
-    if cfg.camera is None:
-        raise ReachError("a real CAN arm needs a camera: pass --camera INDEX|FILE|URL (OpenCV)")
-    from hal.camera import OpenCVCamera
-
-    can_cfg = CanArmConfig(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate, joint_map=cfg.joint_map,
-                           **({"feedback_timeout_s": cfg.feedback_timeout_s} if cfg.feedback_timeout_s else {}))
-    source: int | str = int(cfg.camera) if cfg.camera.isdigit() else cfg.camera
-    arm = CanArm(model, arm_config, can_cfg, camera=OpenCVCamera(source, timeout_s=1.0, max_age_s=0.5))
-    arm.connect()
-    return arm, HardwareScene(arm)
-
-
-BACKENDS: dict[str, Callable[[RobotDescription, DeployConfig], tuple[Arm, Any]]] = {
-    "sim": _sim_backend,
-    "can": _can_backend,
-}
-
-
-def open_backend(model: RobotDescription, cfg: DeployConfig) -> tuple[Arm, Any]:
-    """A connected arm and its scene for `cfg.backend`. Raises UnknownNameError listing backends."""
-    if cfg.backend not in BACKENDS:
-        raise unknown("backend", cfg.backend, list(BACKENDS))
-    return BACKENDS[cfg.backend](model, cfg)
+def open_backend(model: RobotDescription, spec: ArmSpec) -> tuple[OpenedArm, Any]:
+    """A connected arm (`hal.open_arm`) and the scene the reaching env reads: the simulated world where there
+    is one (synced to the mock motors before each read), else the real arm's (HardwareScene).
+    Raises ArmSpecError for a spec that misses what its backend needs, HalError when the arm does not come up."""
+    opened = open_arm(model, spec)
+    if opened.plant is None:
+        return opened, HardwareScene(opened.arm)
+    if opened.plant_pose is None:
+        return opened, opened.plant
+    return opened, PlantScene(opened.plant, opened.plant_pose)
 
 
 @contextlib.contextmanager
-def can_logger(arm: Arm, path: Path | None) -> Iterator[Path | None]:
-    """Record every frame on the arm's bus to `path` (.asc/.blf/.log, python-can's Logger)."""
-    bus_args = getattr(arm, "can_config", None)
+def can_logger(opened: OpenedArm, path: Path | None) -> Iterator[Path | None]:
+    """Record every frame on a CAN arm's bus to `path` (.asc/.blf/.log, python-can's Logger); nothing for
+    another backend or without a path."""
+    bus_args = opened.can_config
     if path is None or bus_args is None:
         yield None
         return
@@ -272,22 +207,22 @@ def make_supervisor(env: ReachEnv, q_values: Callable[[np.ndarray], np.ndarray])
     return Supervisor(q_values, IKFallback(env.arm.description), action_delta=env.action_delta)
 
 
-def deploy_env(arm: Arm, scene: Any, metadata: CheckpointMetadata, targets: str) -> ReachEnv:
+def deploy_env(arm: OpenedArm, scene: Any, metadata: CheckpointMetadata, targets: str) -> ReachEnv:
     """The reaching env a policy needs (its action set and observation) over an already connected arm
     (smooth motion: real-time on CAN)."""
     return ReachEnv(arm=arm, scene=scene, config=policy_env_config(metadata, targets))
 
 
-def check_deploy_target(model: RobotDescription, cfg: DeployConfig, metadata: CheckpointMetadata,
+def check_deploy_target(model: RobotDescription, spec: ArmSpec, metadata: CheckpointMetadata,
                         target_m: np.ndarray) -> str | None:
     """Refuse a given target the policy cannot reach, before anything moves; a note when it lies outside
     what the policy was trained on (None when inside).
 
     The policy moves its policy joints only, the others stay at home, so its reach is what IK over those
-    joints, within their limits, gets for the arm's links (the model scaled by `cfg.link_scale`). Raises
+    joints, within their limits, gets for the arm's links (the model scaled by `spec.link_scale`). Raises
     ReachError when the closest tool position is farther from `target_m` [m] than the success threshold.
     """
-    arm = _plant_description(model, cfg.link_scale)
+    arm = model if spec.link_scale == 1.0 else scaled(model, spec.link_scale)
     config = policy_env_config(metadata, "random")
     joints = list(arm.policy_joints)
     kinematics = Kinematics(arm)
@@ -381,7 +316,7 @@ EpisodeDone = Callable[[int, Episode], None]
 """(episode index, the episode) -> None: called after each episode (a CLI prints it)."""
 
 
-def deploy(model: RobotDescription, checkpoint: Checkpoint, cfg: DeployConfig, run: DeployRun,
+def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: DeployRun,
            status: Callable[[int], Callable[[str], None] | None] | None = None,
            episode_done: EpisodeDone | None = None) -> DeployResult:
     """Open the backend, run `run`'s episodes of the checkpoint's policy on it, close it.
@@ -391,15 +326,16 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, cfg: DeployConfig, r
     not come up, ReachError for a bad setup; a fault during an episode ends it and the run instead.
     """
     policy = checkpoint_policy(checkpoint)
-    arm, scene = open_backend(model, cfg)
+    opened, scene = open_backend(model, spec)
+    arm = opened.arm
     episodes: list[Episode] = []
     try:
-        env = deploy_env(arm, scene, checkpoint.metadata, run.targets)
+        env = deploy_env(opened, scene, checkpoint.metadata, run.targets)
         guard = revisit_guarded(policy, env) if run.revisit_guard else None
         supervisor = make_supervisor(env, policy.q_values) if run.fallback == "ik" else None
         if run.cut_camera_after is not None:
             arm.camera = CameraCut(arm.camera, run.cut_camera_after)
-        with can_logger(arm, run.can_log) as logged:
+        with can_logger(opened, run.can_log) as logged:
             for ep in range(run.episodes):
                 line = status(ep) if status is not None else None
                 record = ep < run.record
@@ -414,7 +350,7 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, cfg: DeployConfig, r
                     episode_done(ep, episode)
                 if episode.faulted:
                     break
-        frames_sent = _can_frames_sent(arm)
+        frames_sent = opened.can_stats.commands_sent if opened.can_stats is not None else None
     finally:
         arm.close()
     driver = (f"revisit guard on ({guard.revised_total} actions revised)" if guard is not None
@@ -424,9 +360,3 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, cfg: DeployConfig, r
     return DeployResult(episodes, driver, guard.revised_total if guard is not None else None, switches, logged,
                         frames_sent)
 
-
-def _can_frames_sent(arm: Arm) -> int | None:
-    """The command frames a CAN arm has sent (None for another backend)."""
-    from hal.can.arm import CanArm
-
-    return arm.stats.commands_sent if isinstance(arm, CanArm) else None

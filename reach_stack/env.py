@@ -23,7 +23,8 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
-from hal.arm import Arm, ArmConfig
+from hal.arm import Arm
+from hal.open_arm import ArmSpec, OpenedArm, open_arm
 from hal.types import ArmStatus
 from policies.observation import FrameStack, ObservationSpec
 from reach_stack.actions import make_action_set
@@ -76,7 +77,7 @@ class ReachEnv(gym.Env):
 
     def __init__(
         self,
-        arm: Arm | None = None,
+        arm: OpenedArm | Arm | None = None,
         robot: str | RobotDescription = "puma560",
         config: ReachConfig | None = None,
         scene: Scene | None = None,
@@ -87,17 +88,20 @@ class ReachEnv(gym.Env):
         self.config = ReachConfig(**{**asdict(base), "target": base.target, **overrides})
         self.config.validate()
         if arm is None:
-            from hal.sim.arm import SimArm
-
             description = resolve_robot(robot) if isinstance(robot, str) else robot
-            arm = SimArm(description, ArmConfig(motion="direct"))
-        self.arm = arm
+            arm = open_arm(description, ArmSpec(backend="sim", motion="direct"))
+        opened = arm if isinstance(arm, OpenedArm) else OpenedArm(arm)
+        self.arm = opened.arm
+        self._teleport = opened.teleport
         if self.arm.status is ArmStatus.DISCONNECTED:
             self.arm.connect()
         if self.arm.status is not ArmStatus.ACTIVE:
             self.arm.enable()
-        self.scene: Scene = scene if scene is not None else arm.scene  # type: ignore[attr-defined]
-        self.description = arm.description
+        chosen_scene = scene if scene is not None else opened.plant
+        if chosen_scene is None:
+            raise ReachError("a ReachEnv over a real arm needs the scene that knows its target: pass scene=")
+        self.scene: Scene = chosen_scene
+        self.description = self.arm.description
         self.action_set = make_action_set(self.config.action_set, len(self.description.policy_joints))
         self._reward_fn = get_reward(self.config.reward)
         self._sample_target = get_target_sampler(self.config.targets)
@@ -190,9 +194,8 @@ class ReachEnv(gym.Env):
 
     # ------------------------------------------------------------------ helpers
     def _go_home(self) -> None:
-        teleport = getattr(self.arm, "teleport", None)
-        if teleport is not None:
-            teleport(self.description.home)
+        if self._teleport is not None:
+            self._teleport(self.description.home)
         else:
             self.arm.send_joint_positions(self.description.home)
             self.arm.settle(timeout_s=30.0)

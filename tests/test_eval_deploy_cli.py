@@ -220,7 +220,8 @@ def _policy_metadata(run_dir, **extra):
 def test_a_target_outside_the_trained_region_gets_a_note_and_one_inside_none(tiny_run):
     import numpy as np
 
-    from reach_stack.deploy import DeployConfig, check_deploy_target
+    from hal.open_arm import ArmSpec
+    from reach_stack.deploy import check_deploy_target
     from robots.catalogue import get_robot
     from robots.workspace import ee_positions
 
@@ -229,16 +230,17 @@ def test_a_target_outside_the_trained_region_gets_a_note_and_one_inside_none(tin
     pose = model.home.copy()
     pose[:3] += np.radians([10.0, -10.0, 10.0])
     inside = ee_positions(model, pose[None])[0]
-    assert check_deploy_target(model, DeployConfig(), metadata, inside) is None
+    assert check_deploy_target(model, ArmSpec(), metadata, inside) is None
     pose[0] = model.home[0] + np.radians(90.0)  # J1 far beyond the +-40 deg trained span
-    note = check_deploy_target(model, DeployConfig(), metadata, ee_positions(model, pose[None])[0])
+    note = check_deploy_target(model, ArmSpec(), metadata, ee_positions(model, pose[None])[0])
     assert note is not None and "outside the region the policy was trained on" in note
 
 
 def test_a_fixed_target_policy_gets_a_note_for_any_other_target(tiny_run):
     import numpy as np
 
-    from reach_stack.deploy import DeployConfig, check_deploy_target
+    from hal.open_arm import ArmSpec
+    from reach_stack.deploy import check_deploy_target
     from reach_stack.targets import TargetConfig, fixed_target
     from robots.catalogue import get_robot
 
@@ -246,8 +248,8 @@ def test_a_fixed_target_policy_gets_a_note_for_any_other_target(tiny_run):
     metadata = _policy_metadata(tiny_run[0])
     assert metadata.extra["targets"] == "fixed"
     trained = fixed_target(model, TargetConfig(), np.random.default_rng(0))
-    assert check_deploy_target(model, DeployConfig(), metadata, trained) is None
-    note = check_deploy_target(model, DeployConfig(), metadata, trained + np.array([0.0, 0.1, 0.0]))
+    assert check_deploy_target(model, ArmSpec(), metadata, trained) is None
+    note = check_deploy_target(model, ArmSpec(), metadata, trained + np.array([0.0, 0.1, 0.0]))
     assert note is not None and "one fixed target" in note
 
 

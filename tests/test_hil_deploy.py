@@ -22,10 +22,11 @@ import pytest
 import reach_stack.deploy as deploy_module
 from hal.can.codec import get_codec
 from hal.can.joint_map import JointMap
+from hal.open_arm import ArmSpec
 from hal.types import ArmStatus
 from policies.checkpoint import load_checkpoint
 from reach_stack.cli import main
-from reach_stack.deploy import DeployConfig, deploy_env, open_backend, run_episode
+from reach_stack.deploy import deploy_env, open_backend, run_episode
 from reach_stack.policy_files import checkpoint_policy, load_policy
 from robots.catalogue import get_robot
 
@@ -141,9 +142,10 @@ class _SilenceMotorAt:
 
 def test_a_silent_motor_mid_episode_stops_the_arm_and_ends_the_episode_as_a_fault(reaching_run):
     checkpoint = load_checkpoint(reaching_run / "checkpoints" / "best.pt", expect={"robot": "puma560"})
-    arm, scene = open_backend(PUMA, DeployConfig(backend="can", mock=True))
+    opened, scene = open_backend(PUMA, ArmSpec(backend="can", mock=True))
+    arm = opened.arm
     try:
-        env = deploy_env(arm, scene, checkpoint.metadata, "fixed")
+        env = deploy_env(opened, scene, checkpoint.metadata, "fixed")
         silent_id = arm.mock.joint_map.motor_ids[2]
         policy = _SilenceMotorAt(checkpoint_policy(checkpoint), lambda: arm, joint=2, step=3)
         report = run_episode(env, policy, seed=0)
@@ -171,7 +173,7 @@ def test_deploy_cli_exits_non_zero_and_stops_after_a_fault(reaching_run, tmp_pat
         return opened[-1]
 
     def faulting_policy(checkpoint, threads=None):
-        return _SilenceMotorAt(real_greedy(checkpoint, threads), lambda: opened[0][0], joint=0, step=2)
+        return _SilenceMotorAt(real_greedy(checkpoint, threads), lambda: opened[0][0].arm, joint=0, step=2)
 
     monkeypatch.setattr(deploy_module, "open_backend", open_and_remember)
     monkeypatch.setattr(deploy_module, "checkpoint_policy", faulting_policy)
@@ -179,7 +181,7 @@ def test_deploy_cli_exits_non_zero_and_stops_after_a_fault(reaching_run, tmp_pat
     code, summary = _cli_json_in_process(argv)
     assert code == 1
     assert summary["faulted"] and summary["episodes"] == 1  # no episode started after the fault
-    assert opened[0][0].status is ArmStatus.DISCONNECTED  # closed on the way out
+    assert opened[0][0].arm.status is ArmStatus.DISCONNECTED  # closed on the way out
 
 
 def test_deploy_refuses_the_policy_on_another_robot_before_connecting(reaching_run, tmp_path, capsys,

@@ -13,8 +13,9 @@ def run(args: argparse.Namespace) -> int:
     """Train a small policy (fixed target), evaluate it with a video, deploy it over CAN to the mock arm."""
     import numpy as np
 
+    from hal.open_arm import ArmSpec
     from policies.checkpoint import load_checkpoint
-    from reach_stack.deploy import DeployConfig, DeployRun, deploy
+    from reach_stack.deploy import DeployRun, deploy
     from reach_stack.evaluate import evaluate
     from reach_stack.media import write_filmstrip, write_mp4
     from reach_stack.policy_files import checkpoint_policy, revisit_guarded
@@ -43,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"    sim: success {ev.success_rate:.0%}, final distance {np.mean(ev.final_distances_m) * 100:.2f} cm")
     print("3/3 deploying through the CAN backend to the mock arm (virtual bus, MIT-protocol motors)")
     model = resolve_robot(config.robot)
-    deployed = deploy(model, checkpoint, DeployConfig(backend="can", mock=True),
+    deployed = deploy(model, checkpoint, ArmSpec(backend="can", mock=True),
                       DeployRun(episodes=1, seed=args.seed, targets="fixed", record=0, can_log=out / "can_log.asc"))
     report = deployed.episodes[0]
     summary = {"run_dir": str(run_dir), "train_steps": result.env_steps, "train_wall_s": round(result.wall_s, 1),

@@ -14,7 +14,8 @@ def run(args: argparse.Namespace) -> int:
     """Deploy, print the reach result per episode and overall; write an MP4 and a CAN log."""
     import numpy as np
 
-    from reach_stack.deploy import DeployConfig, DeployRun, check_deploy_target, deploy, link_scale_note
+    from hal.open_arm import ArmSpec
+    from reach_stack.deploy import DeployRun, check_deploy_target, deploy, link_scale_note
     from reach_stack.errors import ReachError
     from reach_stack.media import write_mp4
     from reach_stack.policy_files import load_policy, policy_env_config
@@ -25,9 +26,6 @@ def run(args: argparse.Namespace) -> int:
                          "does not use it: drop --mock, or pass --backend can")
     model = resolve_robot(args.robot)  # a catalogue name or a user robot config
     checkpoint = load_policy(args.policy, model.name)  # refused here if it is for another robot
-    cfg = DeployConfig(backend=args.backend, mock=args.mock, interface=args.interface, channel=args.channel,
-                       bitrate=args.bitrate, joint_map=args.joint_map, link_scale=args.link_scale,
-                       camera=args.camera, feedback_timeout_s=args.feedback_timeout)
     out = Path(args.out)
     mode = args.target[0] if len(args.target) == 1 and not _is_number(args.target[0]) else None
     target = None if mode else _target(args.target)
@@ -36,8 +34,11 @@ def run(args: argparse.Namespace) -> int:
     if args.backend == "can" and not args.mock and args.link_scale != 1.0:
         raise ReachError("--link-scale sets the links of a simulated arm (--backend sim, or --mock); a real arm has "
                          "its own: drop it (calibrate them with `reach-stack calibrate kinematics`)")
-    notes = [check_deploy_target(model, cfg, checkpoint.metadata, target) if target is not None else None,
-             link_scale_note(checkpoint.metadata, cfg.link_scale)]
+    spec = ArmSpec(backend=args.backend, mock=args.mock, interface=args.interface, channel=args.channel,
+                   bitrate=args.bitrate, joint_map=args.joint_map, link_scale=args.link_scale, camera=args.camera,
+                   feedback_timeout_s=args.feedback_timeout)
+    notes = [check_deploy_target(model, spec, checkpoint.metadata, target) if target is not None else None,
+             link_scale_note(checkpoint.metadata, spec.link_scale)]
     for note in filter(None, notes):
         print(f"note: {note}", file=sys.stderr)
     if args.revisit_guard and args.fallback == "ik":
@@ -53,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"\repisode {ep}: {'REACHED' if report.success else 'missed '} final distance "
                   f"{report.final_distance_m * 100:.2f} cm in {report.steps} steps ({report.ended_by})")
 
-    result = deploy(model, checkpoint, cfg, run_plan, status=None if args.json else _status_line,
+    result = deploy(model, checkpoint, spec, run_plan, status=None if args.json else _status_line,
                     episode_done=print_episode)
     distances = np.array([r.final_distance_m for r in result.episodes])
     frames = result.frames

@@ -11,8 +11,7 @@ from reach_stack.cli_args import nonneg_int, positive_float, positive_int, unit_
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate a checkpoint (or the shipped policy) on fresh seeds and print the figures."""
-    from hal.arm import ArmConfig
-    from hal.sim.arm import SimArm
+    from hal.open_arm import ArmSpec, open_arm
     from policies.policy import EpsilonPolicy, Policy
     from reach_stack.env import ReachEnv
     from reach_stack.evaluate import evaluate
@@ -27,7 +26,7 @@ def run(args: argparse.Namespace) -> int:
     scale = args.link_scale if args.link_scale is not None else meta.link_scale
     if scale != 1.0:
         desc = scaled(desc, scale)
-    env = ReachEnv(arm=SimArm(desc, ArmConfig(motion="direct")),
+    env = ReachEnv(arm=open_arm(desc, ArmSpec(backend="sim", motion="direct")),
                    config=policy_env_config(meta, args.targets))
     try:
         greedy = checkpoint_policy(checkpoint)

@@ -1,0 +1,200 @@
+"""`open_arm(description, spec)`: one factory for every backend, as `can.Bus(interface=...)` is for buses.
+
+An `ArmSpec` says which arm to open: the pybullet simulation (`sim`), or a CAN arm (`can`), real or with
+simulated motors on a virtual bus (`mock`). The application never names a backend class; what it needs
+beyond the `hal.Arm` front comes back typed in `OpenedArm`: the simulated world the arm moves in where
+there is one (sim and mock), so the task layer can place and score its targets there.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hal.arm import MOTION_MODES, Arm, ArmConfig
+from hal.can.arm import CanArmConfig, CanArmStats
+from hal.errors import ArmSpecError
+from hal.sim.scene import SimScene
+from robots.description import RobotDescription, scaled
+
+BACKENDS = ("can", "sim")
+MOCK_FEEDBACK_TIMEOUT_S = 0.5
+"""The mock motors share the CPU with the renderer and the policy: a loaded machine can stall their threads
+for a tenth of a second, so a simulated CAN arm watches its feedback with this looser timeout [s]."""
+
+
+@dataclass(frozen=True)
+class ArmSpec:
+    """Which arm to open and how.
+
+    backend: "sim" (pybullet, physics path) or "can" (python-can). mock: a CAN arm of simulated motors
+    on a private virtual bus behind a pybullet plant. interface / channel / bitrate: the python-can bus
+    (None: python-can's own configuration, e.g. ~/.canrc; "virtual" with mock). codec: the motors' MIT
+    frame layout (None: the joint map's). joint_map: the calibration file (motor ids, directions, gear
+    ratios, zero offsets); needed on a real arm. link_scale: the simulated arm's links x this (sim and
+    mock; the model stays nominal). camera: a real arm's OpenCV source (index, file or URL).
+    control_rate_hz [Hz], feedback_timeout_s [s] (None: the backend's default). motion: "smooth" (ruckig,
+    real time) or "direct" (the simulation's kinematic fast path for training). Raises ArmSpecError.
+    """
+
+    backend: str = "sim"
+    mock: bool = False
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = None
+    codec: str | None = None
+    joint_map: str | Path | None = None
+    link_scale: float = 1.0
+    camera: str | None = None
+    control_rate_hz: float = 250.0
+    feedback_timeout_s: float | None = None
+    motion: str = "smooth"
+
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ArmSpecError(f"unknown backend {self.backend!r}; choose one of: {', '.join(BACKENDS)}")
+        if self.mock and self.backend != "can":
+            raise ArmSpecError(f"mock simulates the motors of a CAN arm (backend 'can'); backend {self.backend!r} "
+                               "does not use it: drop mock, or use backend 'can'")
+        if self.interface is not None:
+            _check_interface(self.interface)
+        if self.codec is not None:
+            _check_codec(self.codec)
+        if not (np.isfinite(self.link_scale) and self.link_scale > 0):
+            raise ArmSpecError(f"link_scale must be a positive number, got {self.link_scale}")
+        if self.is_real and self.link_scale != 1.0:
+            raise ArmSpecError("link_scale sets the links of a simulated arm (backend 'sim', or a mock CAN arm); a "
+                               "real arm has its own: drop it (calibrate them with `reach-stack calibrate kinematics`)")
+        if not (np.isfinite(self.control_rate_hz) and self.control_rate_hz > 0):
+            raise ArmSpecError(f"control_rate_hz must be positive, got {self.control_rate_hz}")
+        if self.motion not in MOTION_MODES:
+            raise ArmSpecError(f"unknown motion {self.motion!r}; choose one of: {', '.join(MOTION_MODES)}")
+        if self.motion == "direct" and self.backend != "sim":
+            raise ArmSpecError("motion 'direct' (teleported poses) exists in simulation only; a CAN arm moves 'smooth'")
+        if self.feedback_timeout_s is not None and not self.feedback_timeout_s > 0:
+            raise ArmSpecError(f"feedback_timeout_s must be positive, got {self.feedback_timeout_s}")
+
+    @property
+    def is_real(self) -> bool:
+        """A real arm: CAN without mock (no simulator behind it)."""
+        return self.backend == "can" and not self.mock
+
+
+@dataclass
+class OpenedArm:
+    """A connected arm and the simulated world it moves in (None on a real arm).
+
+    plant_pose: for a plant that the arm does not move itself (the mock CAN motors run their own
+    loop), the motors' joint positions [rad] to pose it with before it is read; None when the plant
+    is the arm's own scene. teleport: put the joints at a pose [rad] at once (episode resets), where the
+    backend can (the pybullet simulation); None where the arm must move there. can_config / can_stats:
+    a CAN arm's resolved bus settings and its live counters (None for the simulation).
+    """
+
+    arm: Arm
+    plant: SimScene | None = None
+    plant_pose: Callable[[], np.ndarray] | None = None
+    teleport: Callable[[np.ndarray], None] | None = None
+    can_config: CanArmConfig | None = None
+    can_stats: CanArmStats | None = None
+
+    def synced_plant(self) -> SimScene | None:
+        """The plant, posed as the arm is now (None on a real arm)."""
+        if self.plant is not None and self.plant_pose is not None:
+            self.plant.set_joint_positions(self.plant_pose())
+        return self.plant
+
+    def close(self) -> None:
+        """Close the arm (and a plant made for it)."""
+        self.arm.close()
+
+
+def open_arm(description: RobotDescription, spec: ArmSpec) -> OpenedArm:
+    """Open and connect the arm `spec` names for the robot `description` (the nominal model); it is
+    INACTIVE until `enable()`.
+
+    Raises ArmSpecError for what the spec misses, HalError when the arm does not come up (closed again).
+    """
+    if spec.backend == "sim":
+        return _open_sim(description, spec)
+    if spec.mock:
+        return _open_mock_can(description, spec)
+    return _open_real_can(description, spec)
+
+
+def _arm_config(spec: ArmSpec) -> ArmConfig:
+    return ArmConfig(control_rate_hz=spec.control_rate_hz, motion=spec.motion)
+
+
+def _plant_description(model: RobotDescription, link_scale: float) -> RobotDescription:
+    return model if link_scale == 1.0 else scaled(model, link_scale)
+
+
+def _open_sim(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
+    from hal.sim.arm import SimArm
+
+    arm = SimArm(_plant_description(model, spec.link_scale), _arm_config(spec))
+    _connect(arm)
+    return OpenedArm(arm, plant=arm.scene, teleport=arm.teleport)
+
+
+def _open_mock_can(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
+    from hal.can.mock import MockCanArm
+
+    plant = SimScene(_plant_description(model, spec.link_scale))
+    can_config = CanArmConfig(interface=spec.interface or "virtual", channel=spec.channel, bitrate=spec.bitrate,
+                              codec=spec.codec, joint_map=spec.joint_map,
+                              feedback_timeout_s=spec.feedback_timeout_s or MOCK_FEEDBACK_TIMEOUT_S)
+    try:
+        arm = MockCanArm(model, _arm_config(spec), can_config, plant=plant, owns_plant=True)
+        _connect(arm)
+    except BaseException:
+        plant.close()
+        raise
+    return OpenedArm(arm, plant=plant, plant_pose=arm.mock.joint_positions, can_config=arm.can_config,
+                     can_stats=arm.stats)
+
+
+def _open_real_can(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
+    from hal.camera import OpenCVCamera
+    from hal.can.arm import CanArm
+
+    if spec.joint_map is None:
+        raise ArmSpecError("a real CAN arm needs its calibration file: pass --joint-map FILE (motor ids, directions, "
+                           "gear ratios, zero offsets); see `reach-stack mock-arm --help`")
+    if spec.camera is None:
+        raise ArmSpecError("a real CAN arm needs a camera: pass --camera INDEX|FILE|URL (OpenCV)")
+    timeout = {"feedback_timeout_s": spec.feedback_timeout_s} if spec.feedback_timeout_s else {}
+    can_config = CanArmConfig(interface=spec.interface, channel=spec.channel, bitrate=spec.bitrate, codec=spec.codec,
+                              joint_map=spec.joint_map, **timeout)
+    source: int | str = int(spec.camera) if spec.camera.isdigit() else spec.camera
+    arm = CanArm(model, _arm_config(spec), can_config, camera=OpenCVCamera(source, timeout_s=1.0, max_age_s=0.5))
+    _connect(arm)
+    return OpenedArm(arm, can_config=arm.can_config, can_stats=arm.stats)
+
+
+def _connect(arm: Arm) -> None:
+    """Connect `arm`; closed again when that fails (nothing left running)."""
+    try:
+        arm.connect()
+    except BaseException:
+        arm.close()
+        raise
+
+
+def _check_interface(interface: str) -> None:
+    import can
+
+    if interface not in can.interfaces.VALID_INTERFACES:
+        raise ArmSpecError(f"unknown python-can interface {interface!r}; choose one of: "
+                           f"{', '.join(sorted(can.interfaces.VALID_INTERFACES))}")
+
+
+def _check_codec(codec: str) -> None:
+    from hal.can.codec import list_codecs
+
+    if codec not in list_codecs():
+        raise ArmSpecError(f"unknown CAN codec {codec!r}; choose one of: {', '.join(list_codecs())}")
