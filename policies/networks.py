@@ -32,8 +32,8 @@ def scaled_pixels(obs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
     autocast, cast once per batch instead of by autocast in every network it feeds. Keeps the memory format.
 
     The bfloat16 values are those of scaling in float32 and casting (0..255 are exact in bfloat16, and
-    torch multiplies by the scalar in float32), so training is bit for bit what it was before this cast
-    moved here (tests/test_policies_networks.py checks all 256 values).
+    torch multiplies by the scalar in float32), so the trunk sees the same numbers as with autocast's own
+    cast (tests/test_policies_networks.py checks all 256 values).
     """
     if bf16:
         return obs.to(torch.bfloat16) * PIXEL_SCALE

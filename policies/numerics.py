@@ -3,8 +3,10 @@
 Adam's first moment of a weight whose gradient is zero (the fc weights of features that a ReLU keeps
 at zero) decays by beta1 = 0.9 per update, down through the subnormal range below 1.2e-38, where x86
 takes a slow path: late in a random-target run 55 % of the first moments were subnormal and one fused
-Adam step took 5.5 ms instead of 0.6 (docs/tuning.md, "Session 9"). The agent therefore sets the
-subnormal entries of its optimizer state to zero every few updates. A process-wide flush-to-zero mode
+Adam step took 5.5 ms instead of 0.6 on an AMX-capable x86 (docs/tuning.md, "Subnormal Adam moments swept
+to zero every 16 updates"). Where that is so (policies.cpu measures it), the agent sets the subnormal
+entries of its optimizer state to zero every few updates; on an AMD EPYC (AVX2) a fused Adam step on
+subnormal moments took as long as on normal ones, and the agent does not sweep. A process-wide flush-to-zero mode
 would do it for free, but it changes the arithmetic of everything else in the process (numpy, the
 kinematics, the CAN codec; hypothesis refuses to run under it), so it is not used.
 """

@@ -41,7 +41,8 @@ def test_a_shipped_policy_is_refused_for_the_other_robot():
 
 
 # Random-target episode 600641: the shipped puma560 policy, greedy, ends 4.1 cm away in a loop; with
-# the revisit guard it reaches the target (found by scanning 600613..600652; docs/tuning.md, session 8)
+# the revisit guard it reaches the target (found by scanning 600613..600652; docs/tuning.md, "The revisit
+# guard on by default")
 LOOPING_EPISODE = 600641
 
 

@@ -67,7 +67,7 @@ def test_latest_and_best_checkpoints_load_with_the_run_metadata(tiny_run):
     latest = load_checkpoint(run_dir / "checkpoints" / "latest.pt",
                              expect={"robot": "puma560", "action_set": "paper", "network": "drl1"})
     meta = latest.metadata
-    assert (meta.preset, meta.n_actions, meta.env_steps) == ("fast", 6, 300)
+    assert (meta.preset, meta.n_actions, meta.env_steps) == ("fast-v2", 6, 300)  # the version `fast` named
     assert meta.env_steps == result.env_steps
     best = load_checkpoint(run_dir / "checkpoints" / "best.pt", expect={"robot": "puma560"})
     assert best.metadata.env_steps in (150, 300)  # saved at the evaluation that set the best success
@@ -89,7 +89,7 @@ def test_reward_curve_png_and_eval_summary_are_written(tiny_run):
 
 
 def test_reported_wall_times_do_not_exceed_the_measured_time(tiny_run):
-    """Regression: save() used to bump the wall offset mid-run, so each checkpoint re-added the elapsed time."""
+    """save() keeps the wall offset as it is mid-run: each checkpoint must not add the elapsed time again."""
     run_dir, result, measured_s = tiny_run
     assert result.wall_s <= measured_s
     assert json.loads((run_dir / "eval_summary.json").read_text())["wall_s"] <= measured_s

@@ -63,8 +63,8 @@ def current_results(folder: Path, experiment: Experiment, manifest: dict[str, An
 
 def compute_note(payloads: list[dict[str, Any]]) -> str:
     """The compute the jobs took: CPU-minutes where result.json has the job's CPU time, else wall-clock
-    minutes (results from before CPU time was kept; inflated when other work shared the cores). Both
-    count the session that finished a job: the part of an interrupted job before its resume is not in."""
+    minutes (for results without a recorded CPU time; inflated when other work shared the cores). Both
+    count the process that finished a job: the part of an interrupted job before its resume is not in."""
     cpu = [p["cpu_s"] for p in payloads if "cpu_s" in p]
     wall_only = [p["wall_s"] for p in payloads if "cpu_s" not in p]
     parts = []
