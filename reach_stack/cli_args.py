@@ -91,3 +91,51 @@ def update_variant_overrides(args: argparse.Namespace) -> dict[str, bool | None]
     if args.memory_format is not None:
         out["channels_last"] = MEMORY_FORMATS[args.memory_format]
     return out
+
+
+def parse_agent_overrides(items: list[str], threads: int | None = None) -> dict[str, object]:
+    """`KEY=VALUE` pairs for AgentConfig fields, converted to each field's type, with `threads` (a
+    --threads flag) as num_threads when given.
+
+    Raises ReachError naming the valid fields for an unknown key or a malformed value.
+    """
+    import dataclasses
+
+    from policies.presets import AgentConfig
+    from reach_stack.errors import ReachError
+
+    fields = {f.name: f for f in dataclasses.fields(AgentConfig)}
+    out: dict[str, object] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or key not in fields:
+            raise ReachError(f"--set takes KEY=VALUE with KEY one of: {', '.join(sorted(fields))}; got {item!r}")
+        out[key] = _field_value(key, str(fields[key].type), text)
+    if threads is not None:
+        out["num_threads"] = threads
+    return out
+
+
+def _field_value(key: str, kind: str, text: str) -> object:
+    """`text` as a value of the AgentConfig field `key` of annotated type `kind` ("bool | None", "float", ...):
+    none/auto for an optional field, true/false/1/0 for a flag, finite numbers only. Raises ReachError."""
+    from reach_stack.errors import ReachError
+
+    if "None" in kind and text.lower() in ("none", "auto"):
+        return None
+    try:
+        if "bool" in kind:
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(text)
+            return text.lower() in ("true", "1")
+        if "int" in kind:
+            return int(text)
+        if "float" in kind:
+            value = float(text)
+            if not math.isfinite(value):
+                raise ReachError(f"--set {key}: {text!r} is not a finite number")
+            return value
+        return text
+    except ValueError:
+        expected = kind.replace(" | None", " (or none/auto: chosen for this CPU)")
+        raise ReachError(f"--set {key}: cannot read {text!r} as {expected}") from None

@@ -12,15 +12,12 @@ to the last bit (tests/test_hal_backdrop.py compares them with frames that draw 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hal.errors import HalError
+from hal.sim.lighting import LightConfig
 from hal.sim.quiet import connect_direct, disconnect, p
-
-if TYPE_CHECKING:  # the scene module imports this one
-    from hal.sim.scene import LightConfig
 
 RGBA = tuple[float, float, float, float]
 

@@ -16,12 +16,12 @@ import numpy as np
 
 from hal.errors import HalError
 from hal.sim.backdrop import FloorBackdrop, camera_image
+from hal.sim.lighting import LightConfig, Vec3
 from hal.sim.quiet import connect_direct, disconnect, p
 from robots.description import RobotDescription
 from robots.urdf import urdf_file
 from robots.workspace import ee_positions, reach_m
 
-Vec3 = tuple[float, float, float]
 RGBA = tuple[float, float, float, float]
 
 
@@ -37,17 +37,6 @@ class CameraConfig:
     fov_deg: float = 45.0
     near_m: float = 0.05
     far_m: float = 8.0
-
-
-@dataclass(frozen=True)
-class LightConfig:
-    """TinyRenderer light: direction (towards the light), colour and Phong coefficients."""
-
-    direction: Vec3 = (0.6, -0.8, 1.5)
-    color: Vec3 = (1.0, 1.0, 1.0)
-    ambient: float = 0.55
-    diffuse: float = 0.55
-    specular: float = 0.05
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,13 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from reach_stack.cli_args import add_update_variant_options, nonneg_int, positive_int, update_variant_overrides
+from reach_stack.cli_args import (
+    add_update_variant_options,
+    nonneg_int,
+    parse_agent_overrides,
+    positive_int,
+    update_variant_overrides,
+)
 
 TASKS = {
     "fixed": {"targets": "fixed", "goal": 1.0, "steps": 30_000, "eval_every": 1000, "eval_episodes": 1},
@@ -28,7 +34,6 @@ TASKS = {
 def run(args: argparse.Namespace) -> int:
     """Train to the goal and print time-to-goal and steps/s."""
     from policies.cpu import probe_cpu
-    from reach_stack.commands.train import parse_agent_overrides
     from reach_stack.train import TrainConfig, Trainer
     from robots.user_robot import resolve_robot, robot_spec
 

@@ -17,7 +17,12 @@ import tempfile
 import time
 from pathlib import Path
 
-from reach_stack.cli_args import add_update_variant_options, positive_int, update_variant_overrides
+from reach_stack.cli_args import (
+    add_update_variant_options,
+    parse_agent_overrides,
+    positive_int,
+    update_variant_overrides,
+)
 
 # stage -> (end of the defining file's path, function name); cumulative time of that function
 STAGES: dict[str, tuple[str, str]] = {
@@ -45,7 +50,6 @@ def stage_times(stats: pstats.Stats) -> dict[str, float]:
 
 def run(args: argparse.Namespace) -> int:
     """Profile one short training run and print the time per stage."""
-    from reach_stack.commands.train import parse_agent_overrides
     from reach_stack.train import TrainConfig, Trainer
     from robots.user_robot import robot_spec
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -12,6 +11,7 @@ from reach_stack.cli_args import (
     add_update_variant_options,
     fraction,
     nonneg_int,
+    parse_agent_overrides,
     positive_float,
     positive_int,
     update_variant_overrides,
@@ -64,54 +64,6 @@ def run(args: argparse.Namespace) -> int:
     return 130 if result.interrupted else 0
 
 
-def parse_agent_overrides(items: list[str], threads: int | None = None) -> dict[str, object]:
-    """`KEY=VALUE` pairs for AgentConfig fields, converted to each field's type, with `threads` (a
-    --threads flag) as num_threads when given.
-
-    Raises ReachError naming the valid fields for an unknown key or a malformed value.
-    """
-    import dataclasses
-
-    from policies.presets import AgentConfig
-    from reach_stack.errors import ReachError
-
-    fields = {f.name: f for f in dataclasses.fields(AgentConfig)}
-    out: dict[str, object] = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep or key not in fields:
-            raise ReachError(f"--set takes KEY=VALUE with KEY one of: {', '.join(sorted(fields))}; got {item!r}")
-        out[key] = _field_value(key, str(fields[key].type), text)
-    if threads is not None:
-        out["num_threads"] = threads
-    return out
-
-
-def _field_value(key: str, kind: str, text: str) -> object:
-    """`text` as a value of the AgentConfig field `key` of annotated type `kind` ("bool | None", "float", ...):
-    none/auto for an optional field, true/false/1/0 for a flag, finite numbers only. Raises ReachError."""
-    from reach_stack.errors import ReachError
-
-    if "None" in kind and text.lower() in ("none", "auto"):
-        return None
-    try:
-        if "bool" in kind:
-            if text.lower() not in ("true", "false", "1", "0"):
-                raise ValueError(text)
-            return text.lower() in ("true", "1")
-        if "int" in kind:
-            return int(text)
-        if "float" in kind:
-            value = float(text)
-            if not math.isfinite(value):
-                raise ReachError(f"--set {key}: {text!r} is not a finite number")
-            return value
-        return text
-    except ValueError:
-        expected = kind.replace(" | None", " (or none/auto: chosen for this CPU)")
-        raise ReachError(f"--set {key}: cannot read {text!r} as {expected}") from None
-
-
 def _validate_names(config) -> None:
     """Fail before any work when a name is unknown (each error lists the valid names)."""
     from policies.networks import list_networks
@@ -137,7 +89,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="catalogue robot name (reach-stack robots list) or a user robot config .toml/.json "
                              "(default puma560)")
     parser.add_argument("--arch", default="drl1", help="network: drl1 (smaller) or drl2 (larger), the paper's")
-    parser.add_argument("--preset", default="fast", help="agent hyper-parameters: fast (default) or paper")
+    parser.add_argument("--preset", default="fast",
+                        help="agent hyper-parameters: a preset version (fast-v1, fast-v2, paper-v1) or an alias of "
+                             "the newest: fast (default) or paper; the run records the version")
     parser.add_argument("--targets", default="random", help="target mode: fixed, random or lattice")
     parser.add_argument("--action-set", default="auto",
                         help="paper, fine, paper+noop, fine+noop; auto = fine for random targets, else paper")
