@@ -26,11 +26,9 @@ from robots.workspace import flange_poses, sample_joint_configurations
 
 
 def calibration_scene_config(width_px: int, height_px: int) -> SceneConfig:
-    """The sim scene for calibration captures: the camera at `width_px` x `height_px`, no tool marker
-    (calibration attaches its own marker at the end effector) and no target shadow; the 5 cm target
-    ball the localisation tolerances were measured with."""
-    return SceneConfig(camera=CameraConfig(width_px=width_px, height_px=height_px), ee_marker_rgba=None,
-                       target_shadow_rgba=None, target_radius_m=0.05)
+    """The sim scene for calibration captures: the camera at `width_px` x `height_px`, no props (calibration
+    attaches its own marker at the end effector)."""
+    return SceneConfig(camera=CameraConfig(width_px=width_px, height_px=height_px))
 
 
 @dataclass(frozen=True)

@@ -18,10 +18,8 @@ from typing import Any
 import can
 import numpy as np
 
-from hal.arm import Arm
 from hal.errors import ArmFaultError, CameraError, HalError
 from hal.open_arm import ArmSpec, OpenedArm, open_arm
-from hal.sim.scene import SimScene
 from hal.types import ArmStatus
 from policies.checkpoint import Checkpoint, CheckpointMetadata
 from policies.policy import Policy
@@ -30,70 +28,20 @@ from reach_stack.errors import ReachError, unknown
 from reach_stack.policy_files import checkpoint_policy, policy_env_config, revisit_guarded
 from reach_stack.rollout import Episode, rollout
 from reach_stack.targets import fixed_target
+from reach_stack.world import World, world_for
 from robots.description import RobotDescription, scaled
 from robots.kinematics import Kinematics
 
 log = logging.getLogger(__name__)
 
 
-class PlantScene:
-    """The mock arm's pybullet plant seen as the env's scene: synced to the motors before reading."""
-
-    def __init__(self, plant: SimScene, joint_positions: Callable[[], np.ndarray]) -> None:
-        self._plant = plant
-        self._joint_positions = joint_positions
-
-    def set_targets(self, positions_m: np.ndarray) -> None:
-        self._plant.set_targets(positions_m)
-
-    def ee_position(self) -> np.ndarray:
-        self._plant.set_joint_positions(self._joint_positions())
-        return self._plant.ee_position()
-
-    def render(self, width_px: int | None = None, height_px: int | None = None) -> np.ndarray:
-        self._plant.set_joint_positions(self._joint_positions())
-        return self._plant.render(width_px, height_px)
-
-
-class HardwareScene:
-    """A real arm's scene: the target is given, the end effector comes from the model's FK.
-
-    With a real arm the nominal model may be wrong (that is what kinematic calibration and the
-    learned policy are for), so distances here are model estimates, not ground truth.
-    """
-
-    def __init__(self, arm: Arm) -> None:
-        from robots.kinematics import Kinematics
-
-        self._arm = arm
-        self._kinematics = Kinematics(arm.description)
-        self._target = np.zeros(3)
-
-    def set_targets(self, positions_m: np.ndarray) -> None:
-        self._target = np.asarray(positions_m, dtype=float).reshape(-1, 3)[0]
-
-    def ee_position(self) -> np.ndarray:
-        return self._kinematics.fk_position(self._arm.read_state().positions_rad)
-
-    def render(self, width_px: int | None = None, height_px: int | None = None) -> np.ndarray:
-        import cv2
-
-        image = self._arm.camera.read().image
-        if width_px and height_px:
-            image = cv2.resize(image, (width_px, height_px), interpolation=cv2.INTER_AREA)
-        return image
-
-
-def open_backend(model: RobotDescription, spec: ArmSpec) -> tuple[OpenedArm, Any]:
-    """A connected arm (`hal.open_arm`) and the scene the reaching env reads: the simulated world where there
-    is one (synced to the mock motors before each read), else the real arm's (HardwareScene).
-    Raises ArmSpecError for a spec that misses what its backend needs, HalError when the arm does not come up."""
+def open_backend(model: RobotDescription, spec: ArmSpec) -> tuple[OpenedArm, World]:
+    """A connected arm (`hal.open_arm`) and the world the reaching env reads (`world_for`: the simulated one
+    where there is one, posed from the mock motors before each read, else the real arm's, without ground
+    truth). Raises ArmSpecError for a spec that misses what its backend needs, HalError when the arm does not
+    come up."""
     opened = open_arm(model, spec)
-    if opened.plant is None:
-        return opened, HardwareScene(opened.arm)
-    if opened.plant_pose is None:
-        return opened, opened.plant
-    return opened, PlantScene(opened.plant, opened.plant_pose)
+    return opened, world_for(opened)
 
 
 @contextlib.contextmanager
@@ -121,9 +69,10 @@ def can_logger(opened: OpenedArm, path: Path | None) -> Iterator[Path | None]:
 RECORD_SIZE_PX = 240
 
 
-def recording_frame(env: ReachEnv, info: dict[str, Any]) -> np.ndarray:
-    """A deployment video frame: the scene's recording view, RECORD_SIZE_PX square."""
-    return env.scene.render(RECORD_SIZE_PX, RECORD_SIZE_PX)
+def recording_frame(env: ReachEnv, info: dict[str, Any]) -> np.ndarray | None:
+    """A deployment video frame: the world's recording view, RECORD_SIZE_PX square (None without one; the
+    policy's camera is never read for it)."""
+    return env.world.record(RECORD_SIZE_PX, RECORD_SIZE_PX)
 
 
 def run_episode(env: ReachEnv, policy: Policy, seed: int, target_m: np.ndarray | None = None,
@@ -163,7 +112,7 @@ def run_supervised_episode(env: ReachEnv, supervisor: Any, seed: int, target_m: 
     """One episode where a `policies.supervisor.Supervisor` picks policy or IK fallback each tick.
 
     The camera may fail mid-episode (the supervisor then hands over within the tick); the
-    fallback uses the target position the scene knows (sim / mock plant) or was given.
+    fallback uses the world's target estimate (the placed or given target).
     """
     options = {"target_m": target_m} if target_m is not None else None
     try:
@@ -173,14 +122,16 @@ def run_supervised_episode(env: ReachEnv, supervisor: Any, seed: int, target_m: 
         return Episode(float("nan"), False, 0, 0.0, f"fault: {exc}")
     supervisor.reset()
     target = info["target_m"]
-    frames = [recording_frame(env, info)] if record else []
+    frames: list[np.ndarray] = []
+    if record:
+        _keep(frames, recording_frame(env, info))
     steps, ended_by, distance = 0, "step limit", info["distance_m"]
     while steps < env.config.max_steps:
         decision = supervisor.tick(obs, env.arm, target)
         steps += 1
         distance = env.distance_m()
         if record:
-            frames.append(recording_frame(env, info))
+            _keep(frames, recording_frame(env, info))
         if status is not None:
             status(f"step {steps:3d}  {decision.driver.value:8s} distance {distance * 100:6.2f} cm")
         if decision.held and env.arm.status is not ArmStatus.ACTIVE:
@@ -199,6 +150,11 @@ def run_supervised_episode(env: ReachEnv, supervisor: Any, seed: int, target_m: 
     return Episode(distance, distance < env.config.success_threshold_m, steps, 0.0, ended_by, frames=frames)
 
 
+def _keep(frames: list[np.ndarray], frame: np.ndarray | None) -> None:
+    if frame is not None:
+        frames.append(frame)
+
+
 def make_supervisor(env: ReachEnv, q_values: Callable[[np.ndarray], np.ndarray]) -> Any:
     """A Supervisor over the policy's Q-values and an IK fallback on the arm's model."""
     from policies.fallback import IKFallback
@@ -207,10 +163,10 @@ def make_supervisor(env: ReachEnv, q_values: Callable[[np.ndarray], np.ndarray])
     return Supervisor(q_values, IKFallback(env.arm.description), action_delta=env.action_delta)
 
 
-def deploy_env(arm: OpenedArm, scene: Any, metadata: CheckpointMetadata, targets: str) -> ReachEnv:
+def deploy_env(arm: OpenedArm, world: World, metadata: CheckpointMetadata, targets: str) -> ReachEnv:
     """The reaching env a policy needs (its action set and observation) over an already connected arm
     (smooth motion: real-time on CAN)."""
-    return ReachEnv(arm=arm, scene=scene, config=policy_env_config(metadata, targets))
+    return ReachEnv(arm=arm, world=world, config=policy_env_config(metadata, targets))
 
 
 def check_deploy_target(model: RobotDescription, spec: ArmSpec, metadata: CheckpointMetadata,
@@ -326,11 +282,11 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: 
     not come up, ReachError for a bad setup; a fault during an episode ends it and the run instead.
     """
     policy = checkpoint_policy(checkpoint)
-    opened, scene = open_backend(model, spec)
+    opened, world = open_backend(model, spec)
     arm = opened.arm
     episodes: list[Episode] = []
     try:
-        env = deploy_env(opened, scene, checkpoint.metadata, run.targets)
+        env = deploy_env(opened, world, checkpoint.metadata, run.targets)
         guard = revisit_guarded(policy, env) if run.revisit_guard else None
         supervisor = make_supervisor(env, policy.q_values) if run.fallback == "ik" else None
         if run.cut_camera_after is not None:

@@ -10,15 +10,17 @@ With `joint_input` the observation is a dict: "pixels" (the frame stack above) a
 measured angles of the policy joints normalised to [-1, 1] over their limits (float32), which the
 networks' optional joint input reads. The encoders give them on a real arm as in simulation.
 
-The distance to the target comes from the scene: the sim backend (and the mock CAN arm's
-plant) know the end effector exactly. `info` carries distance_m, ee_position_m,
-target_m, success and the applied (clamped) joint delta.
+Where the target is, the end effector and the distance between them, resets and recordings come from the
+`reach_stack.world.World`: the sim backend (and the mock CAN arm's plant) know the end effector exactly; on a
+real arm the distance is the nominal model's estimate. `info` carries distance_m, ground_truth (whether
+distance_m is ground truth or a model estimate), ee_position_m, target_m, success and the applied (clamped)
+joint delta.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any, Protocol
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -31,18 +33,9 @@ from reach_stack.actions import make_action_set
 from reach_stack.errors import ReachError
 from reach_stack.rewards import get_reward
 from reach_stack.targets import TargetConfig, get_target_sampler
+from reach_stack.world import World, world_for
 from robots.description import RobotDescription
 from robots.user_robot import resolve_robot
-
-
-class Scene(Protocol):
-    """What the env needs from the world: place targets, know where the end effector is."""
-
-    def set_targets(self, positions_m: np.ndarray) -> None: ...
-
-    def ee_position(self) -> np.ndarray: ...
-
-    def render(self, width_px: int | None = None, height_px: int | None = None) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -80,7 +73,7 @@ class ReachEnv(gym.Env):
         arm: OpenedArm | Arm | None = None,
         robot: str | RobotDescription = "puma560",
         config: ReachConfig | None = None,
-        scene: Scene | None = None,
+        world: World | None = None,
         render_mode: str | None = None,
         **overrides: Any,
     ) -> None:
@@ -92,15 +85,11 @@ class ReachEnv(gym.Env):
             arm = open_arm(description, ArmSpec(backend="sim", motion="direct"))
         opened = arm if isinstance(arm, OpenedArm) else OpenedArm(arm)
         self.arm = opened.arm
-        self._teleport = opened.teleport
         if self.arm.status is ArmStatus.DISCONNECTED:
             self.arm.connect()
         if self.arm.status is not ArmStatus.ACTIVE:
             self.arm.enable()
-        chosen_scene = scene if scene is not None else opened.plant
-        if chosen_scene is None:
-            raise ReachError("a ReachEnv over a real arm needs the scene that knows its target: pass scene=")
-        self.scene: Scene = chosen_scene
+        self.world: World = world if world is not None else world_for(opened)
         self.description = self.arm.description
         self.action_set = make_action_set(self.config.action_set, len(self.description.policy_joints))
         self._reward_fn = get_reward(self.config.reward)
@@ -126,8 +115,8 @@ class ReachEnv(gym.Env):
             self._target = self._checked_target(given)
         else:
             self._target = self._sample_target(self.description, self.config.target, self.np_random)
-        self.scene.set_targets(self._target[None])
-        self._go_home()
+        self.world.place_target(self._target)
+        self.world.reset_pose(self.description.home)
         self._steps = 0
         self._distance = self._measure_distance()
         obs = self._with_joints(self._stack.reset(self._frame()))
@@ -180,26 +169,19 @@ class ReachEnv(gym.Env):
         self.config = replace(self.config, success_threshold_m=float(threshold_m))
 
     def distance_m(self) -> float:
-        """Current end-effector-to-target distance [m] (from the scene)."""
+        """Current end-effector-to-target distance [m] (the world's: ground truth where it has one)."""
         return self._measure_distance()
 
     def render(self) -> np.ndarray | None:
-        """A larger RGB view of the scene (render_mode 'rgb_array')."""
+        """A larger RGB view of the world's recording view (render_mode 'rgb_array'; None without one)."""
         if self.render_mode != "rgb_array":
             return None
-        return self.scene.render(320, 320)
+        return self.world.record(320, 320)
 
     def close(self) -> None:
         self.arm.close()
 
     # ------------------------------------------------------------------ helpers
-    def _go_home(self) -> None:
-        if self._teleport is not None:
-            self._teleport(self.description.home)
-        else:
-            self.arm.send_joint_positions(self.description.home)
-            self.arm.settle(timeout_s=30.0)
-
     def _checked_target(self, target_m: object) -> np.ndarray:
         try:
             target = np.asarray(target_m, dtype=float)
@@ -218,13 +200,14 @@ class ReachEnv(gym.Env):
         return self.arm.camera.read().image
 
     def _measure_distance(self) -> float:
-        return float(np.linalg.norm(self.scene.ee_position() - self._target))
+        return self.world.distance().metres
 
     def _info(self, applied: np.ndarray) -> dict[str, Any]:
         return {
             "distance_m": self._distance,
-            "ee_position_m": self.scene.ee_position(),
-            "target_m": self._target.copy(),
+            "ground_truth": self.world.distance().truth,
+            "ee_position_m": self.world.ee_position().position_m,
+            "target_m": self.world.target_estimate(),
             "success": self._distance < self.config.success_threshold_m,
             "applied_delta_rad": applied,
             "steps": self._steps,

@@ -52,7 +52,8 @@ def evaluate(
     record_size_px: int = 240,
 ) -> EvalResult:
     """Run `episodes` episodes of `policy` (episode i from seed `seed + i`, through `rollout`); record
-    annotated RGB frames of the first `record_episodes`. A plain `obs -> action` function is a policy too."""
+    annotated RGB frames of the first `record_episodes` (the world's recording view, never the policy's
+    camera; none where the world has no recording view). A plain `obs -> action` function is a policy too."""
     policy = as_policy(policy)
     finals, successes, lengths, returns, videos = [], [], [], [], []
     for ep in range(episodes):
@@ -68,7 +69,9 @@ def evaluate(
                       np.asarray(returns), videos)
 
 
-def _frame(env: ReachEnv, info: dict, size_px: int, episode: int) -> np.ndarray:
-    image = env.scene.render(size_px, size_px)
+def _frame(env: ReachEnv, info: dict, size_px: int, episode: int) -> np.ndarray | None:
+    image = env.world.record(size_px, size_px)
+    if image is None:
+        return None
     text = f"ep {episode} step {info['steps']} d={info['distance_m'] * 100:.1f}cm"
     return annotate(image, text + (" REACHED" if info["success"] else ""))

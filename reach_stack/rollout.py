@@ -22,8 +22,8 @@ from reach_stack.env import ReachEnv
 
 log = logging.getLogger(__name__)
 
-FrameFn = Callable[[ReachEnv, dict[str, Any]], np.ndarray]
-"""(env, the step's info) -> an RGB frame of the recording view."""
+FrameFn = Callable[[ReachEnv, dict[str, Any]], np.ndarray | None]
+"""(env, the step's info) -> an RGB frame of the recording view (None: the world has none; nothing kept)."""
 StatusFn = Callable[[int, dict[str, Any]], None]
 """(steps so far, the step's info) -> None: live progress (a status line)."""
 
@@ -53,7 +53,8 @@ def rollout(env: ReachEnv, policy: Policy, seed: int, *, target_m: np.ndarray | 
             frame: FrameFn | None = None, status: StatusFn | None = None) -> Episode:
     """Run one episode of `policy` on `env` from `env.reset(seed=seed)` (at `target_m` [m] when given).
 
-    `frame`: record a frame after the reset and after every step. `status`: called after every step.
+    `frame`: record a frame after the reset and after every step (a None frame is not kept). `status`: called
+    after every step.
     Raises what the policy raises (PolicyError); HAL and camera errors end the episode instead.
     """
     info: dict[str, Any] = {"distance_m": float("nan"), "success": False}  # if the move home faults
@@ -64,15 +65,13 @@ def rollout(env: ReachEnv, policy: Policy, seed: int, *, target_m: np.ndarray | 
         obs, info = env.reset(seed=seed, options=None if target_m is None else {"target_m": target_m})
         policy.reset()
         distances.append(float(info["distance_m"]))
-        if frame is not None:
-            frames.append(frame(env, info))
+        _record(frames, frame, env, info)
         while True:
             obs, reward, terminated, truncated, info = env.step(policy.act(obs))
             steps += 1
             total += float(reward)
             distances.append(float(info["distance_m"]))
-            if frame is not None:
-                frames.append(frame(env, info))
+            _record(frames, frame, env, info)
             if status is not None:
                 status(steps, info)
             if terminated or truncated:
@@ -84,3 +83,9 @@ def rollout(env: ReachEnv, policy: Policy, seed: int, *, target_m: np.ndarray | 
         ended_by = f"{FAULT}: {exc}"
         log.error("episode stopped: %s", exc)
     return Episode(float(info["distance_m"]), bool(info["success"]), steps, total, ended_by, distances, frames)
+
+
+def _record(frames: list[np.ndarray], frame: FrameFn | None, env: ReachEnv, info: dict[str, Any]) -> None:
+    image = frame(env, info) if frame is not None else None
+    if image is not None:
+        frames.append(image)

@@ -21,12 +21,15 @@ from calibration.localisation import (
 )
 from calibration.sim_capture import calibration_scene_config, sim_camera_truth
 from hal.sim.scene import SimScene
+from reach_stack.scene_objects import TargetBodies, TargetLooks
 from reach_stack.targets import TargetConfig, random_target
 from robots.catalogue import get_robot
 
 # Stated accuracies at 640x480, camera ~2.2 m away: ray-plane within 1 cm, two-view triangulation
 # within 1 cm. Depth from the ball's apparent size (radius ~20 px) is coarse: median error within 5 cm
 # (a ball partly hidden by the arm looks smaller and is placed too far: up to ~15 cm measured).
+# The 5 cm ball these tolerances were measured with, without shadow or tool marker.
+BALL = TargetLooks(radius_m=0.05, shadow_rgba=None, marker_rgba=None)
 PLANE_TOL_M = 0.01
 TWO_VIEW_TOL_M = 0.01
 SPHERE_MEDIAN_TOL_M = 0.05
@@ -39,6 +42,11 @@ def scene():
     sc.close()
 
 
+@pytest.fixture(scope="module")
+def ball(scene):
+    return TargetBodies(scene, BALL)
+
+
 def _targets(n: int, seed: int) -> np.ndarray:
     desc = get_robot("puma560")
     rng = np.random.default_rng(seed)
@@ -46,19 +54,19 @@ def _targets(n: int, seed: int) -> np.ndarray:
 
 
 def _detector(scene: SimScene) -> BlobDetectorConfig:
-    return BlobDetectorConfig(rgb=scene.config.target_rgba[:3])
+    return BlobDetectorConfig(rgb=BALL.rgba[:3])
 
 
-def test_plane_and_sphere_backprojection_accuracy(scene):
+def test_plane_and_sphere_backprojection_accuracy(scene, ball):
     intr, extr = sim_camera_truth(scene)
     errors = {"plane": [], "sphere": []}
     missed = 0
     for target in _targets(8, 11):
-        scene.set_targets(target[None])
+        ball.place(target[None])
         image = scene.render()
         for method in errors:
             known = BackProjectionConfig(plane_point_m=(0.0, 0.0, float(target[2])),
-                                         sphere_radius_m=scene.config.target_radius_m)
+                                         sphere_radius_m=BALL.radius_m)
             found = TargetLocaliser(intr, extr, method, _detector(scene), known).locate(image)
             if found is None:  # the arm hides part of the ball: refused rather than mislocated
                 missed += 1
@@ -69,13 +77,13 @@ def test_plane_and_sphere_backprojection_accuracy(scene):
     assert np.median(errors["sphere"]) < SPHERE_MEDIAN_TOL_M
 
 
-def test_two_view_triangulation_accuracy(scene):
+def test_two_view_triangulation_accuracy(scene, ball):
     intr, extr_a = sim_camera_truth(scene)
     cam_a = scene.camera
     cam_b = replace(cam_a, eye_m=(cam_a.eye_m[0], -cam_a.eye_m[1], cam_a.eye_m[2]))
     located = 0
     for target in _targets(6, 12):
-        scene.set_targets(target[None])
+        ball.place(target[None])
         scene.set_camera(cam_a)
         blob_a = detect_blob(scene.render(), _detector(scene))
         scene.set_camera(cam_b)
@@ -91,16 +99,16 @@ def test_two_view_triangulation_accuracy(scene):
     assert located >= 4
 
 
-def test_hidden_target_is_not_detected_and_wrong_size_image_refused(scene):
+def test_hidden_target_is_not_detected_and_wrong_size_image_refused(scene, ball):
     intr, extr = sim_camera_truth(scene)
-    scene.set_targets(np.array([[0.0, 0.0, -2.0]]))  # under the floor
+    ball.place(np.array([[0.0, 0.0, -2.0]]))  # under the floor
     localiser = TargetLocaliser(intr, extr, "plane", _detector(scene))
     assert localiser.locate(scene.render()) is None
     with pytest.raises(CalibrationError, match="calibrated at 640x480"):
         localiser.locate(scene.render(320, 240))
 
 
-def test_tracker_on_sim_detections_with_misses_and_an_outlier(scene):
+def test_tracker_on_sim_detections_with_misses_and_an_outlier(scene, ball):
     intr, extr = sim_camera_truth(scene)
     target = _targets(1, 13)[0]
     known = BackProjectionConfig(plane_point_m=(0.0, 0.0, float(target[2])))
@@ -108,7 +116,7 @@ def test_tracker_on_sim_detections_with_misses_and_an_outlier(scene):
     # measurement noise from the measured detection error over a few placements
     est, truths = [], []
     for t in _targets(8, 14):
-        scene.set_targets(t[None])
+        ball.place(t[None])
         cfg = replace(known, plane_point_m=(0.0, 0.0, float(t[2])))
         found = TargetLocaliser(intr, extr, "plane", _detector(scene), cfg).locate(scene.render())
         if found is not None:
@@ -117,7 +125,7 @@ def test_tracker_on_sim_detections_with_misses_and_an_outlier(scene):
     assert len(est) >= 4
     std = max(detection_error_std_m(np.array(est), np.array(truths)), 1e-3)
     tracker = TargetTracker(TrackerConfig(measurement_std_m=std, lost_after_misses=4))
-    scene.set_targets(target[None])
+    ball.place(target[None])
     frame = scene.render()
     measurement = localiser.locate(frame).position_m
     states = [tracker.update(measurement) for _ in range(5)]

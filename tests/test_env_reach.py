@@ -74,7 +74,7 @@ def test_info_carries_distance_ee_target_and_success(env):
     _, info = env.reset(seed=3)
     for key in ("distance_m", "ee_position_m", "target_m", "success"):
         assert key in info
-    np.testing.assert_allclose(info["ee_position_m"], env.scene.ee_position(), atol=1e-12)
+    np.testing.assert_allclose(info["ee_position_m"], env.world.true_ee_position(), atol=1e-12)
     assert info["distance_m"] == pytest.approx(np.linalg.norm(info["ee_position_m"] - info["target_m"]))
     _, _, _, _, info = env.step(0)
     q = env.arm.read_state().positions_rad
@@ -248,7 +248,7 @@ def test_noop_action_leaves_the_pose_unchanged():
         assert env.action_space.n == 7
         env.reset(seed=2)
         env.step(0)
-        q, ee = policy_q(env), env.scene.ee_position()
+        q, ee = policy_q(env), env.world.true_ee_position()
         noop = action_for(env, 0, 0.0)
         _, reward, _, _, info = env.step(noop)
         np.testing.assert_array_equal(policy_q(env), q)
@@ -328,8 +328,8 @@ def test_reset_option_places_the_target(env):
     target = np.array([0.3, -0.2, 0.5])
     _, info = env.reset(seed=0, options={"target_m": target.tolist()})
     np.testing.assert_array_equal(info["target_m"], target)
-    np.testing.assert_array_equal(env.scene.target_positions[0], target)
-    assert info["distance_m"] == pytest.approx(np.linalg.norm(env.scene.ee_position() - target))
+    np.testing.assert_array_equal(env.world.target_estimate(), target)
+    assert info["distance_m"] == pytest.approx(np.linalg.norm(env.world.true_ee_position() - target))
 
 
 @pytest.mark.parametrize("bad", [(0.1, 0.2), (0.1, np.nan, 0.3), (np.inf, 0, 0), "here"])

@@ -10,6 +10,7 @@ from hal.arm import ArmConfig
 from hal.sim.arm import SimArm
 from policies.fallback import FallbackConfig, IKFallback
 from reach_stack.targets import TargetConfig, random_target
+from reach_stack.world import SimWorld
 from robots.catalogue import get_robot
 from robots.description import scaled
 from robots.workspace import sample_joint_configurations
@@ -28,7 +29,8 @@ def puma_arm():
 def test_fallback_reaches_random_targets_in_capped_steps(puma_arm, seed):
     desc = puma_arm.description
     target = random_target(desc, TargetConfig(), np.random.default_rng(seed))
-    puma_arm.scene.set_targets(target[None])
+    world = SimWorld(puma_arm.scene, puma_arm, puma_arm.teleport)
+    world.place_target(target)
     fallback = IKFallback(desc)
     steps = []
     for _ in range(100):
@@ -37,7 +39,7 @@ def test_fallback_reaches_random_targets_in_capped_steps(puma_arm, seed):
         if step.done:
             break
     assert steps[-1].done and steps[-1].success
-    assert puma_arm.distance_to_closest_target() < TOL_M  # the sim's own measure, not the model's
+    assert world.true_distance_m() < TOL_M  # the sim's own measure, not the model's
     assert len(steps) > 1  # a real move: more than one capped step
     assert max(np.max(np.abs(s.applied_rad)) for s in steps) <= puma_arm.config.max_step_rad + 1e-12
     assert steps[-1].residual_m < FallbackConfig().ik_tolerance_m * 1.01
@@ -58,10 +60,11 @@ def test_calibrated_model_reaches_where_the_nominal_one_misses():
         calib = identify_link_scales(nominal, q, np.array(observed), KinematicConfig(mode="global"))
         model = calibrated_description(nominal, calib)
         target = random_target(real, TargetConfig(), rng)
-        arm.scene.set_targets(target[None])
+        world = SimWorld(arm.scene, arm, arm.teleport)
+        world.place_target(target)
         distances = {}
         for name, desc in (("nominal", nominal), ("calibrated", model)):
             arm.teleport(real.home)
             IKFallback(desc).reach(arm, target)
-            distances[name] = arm.distance_to_closest_target()
+            distances[name] = world.true_distance_m()
     assert distances["calibrated"] < TOL_M < distances["nominal"]

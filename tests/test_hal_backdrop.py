@@ -9,24 +9,26 @@ import numpy as np
 import pytest
 
 from hal.sim.scene import LightConfig, SceneConfig, SimScene
+from reach_stack.scene_objects import TargetBodies
 from robots.catalogue import get_robot
 from robots.workspace import ee_positions, sample_joint_configurations
 
 
 @contextlib.contextmanager
-def scene_pair(robot: str) -> Iterator[tuple[SimScene, SimScene]]:
-    """The same scene twice, the arm at home: floor as a backdrop, floor drawn in every frame."""
+def scene_pair(robot: str) -> Iterator[tuple[tuple[SimScene, SimScene], tuple[TargetBodies, TargetBodies]]]:
+    """The same scene twice, the arm at home, with the reaching task's bodies (target, shadow, tool marker):
+    floor as a backdrop, floor drawn in every frame."""
     description = get_robot(robot)
     scenes = (SimScene(description, SceneConfig(floor_backdrop=True)),
               SimScene(description, SceneConfig(floor_backdrop=False)))
     try:
         both(scenes, "set_joint_positions", description.home)
-        yield scenes
+        yield scenes, tuple(TargetBodies(s) for s in scenes)
     finally:
         both(scenes, "close")
 
 
-def both(scenes: tuple[SimScene, SimScene], method: str, *args) -> None:
+def both(scenes: tuple[SimScene, SimScene] | tuple[TargetBodies, TargetBodies], method: str, *args) -> None:
     for s in scenes:
         getattr(s, method)(*args)
 
@@ -40,19 +42,19 @@ def assert_same_frames(scenes: tuple[SimScene, SimScene], **size) -> None:
 
 @pytest.mark.parametrize("robot", ["puma560", "rv6sl"])
 def test_frames_match_the_drawn_floor_at_random_poses_and_targets(robot):
-    with scene_pair(robot) as scenes:
+    with scene_pair(robot) as (scenes, bodies):
         rng = np.random.default_rng(3)
         poses = sample_joint_configurations(scenes[0].description, 25, rng)
         targets = ee_positions(scenes[0].description, sample_joint_configurations(scenes[0].description, 25, rng))
         for q, target in zip(poses, targets, strict=True):
             both(scenes, "set_joint_positions", q)
-            both(scenes, "set_targets", target[None])
+            both(bodies, "place", target[None])
             assert_same_frames(scenes)
 
 
 def test_frames_match_after_camera_light_and_floor_colour_changes():
-    with scene_pair("puma560") as scenes:
-        both(scenes, "set_targets", np.array([[0.4, -0.2, 0.3]]))
+    with scene_pair("puma560") as (scenes, bodies):
+        both(bodies, "place", np.array([[0.4, -0.2, 0.3]]))
         base = scenes[0].render()
         for seed in range(3):  # domain randomisation: a new camera pose per episode
             for s in scenes:
@@ -67,7 +69,7 @@ def test_frames_match_after_camera_light_and_floor_colour_changes():
 
 
 def test_bodies_below_the_floor_stay_hidden_behind_it():
-    with scene_pair("puma560") as scenes:
+    with scene_pair("puma560") as (scenes, _):
         ball = [s.add_visual_sphere(0.15, (1.0, 0.0, 0.0, 1.0)) for s in scenes]
         for s, body in zip(scenes, ball, strict=True):
             s.set_body_pose(body, np.array([0.5, 0.0, -0.3]))

@@ -8,7 +8,7 @@ import pytest
 import hal.sim.scene as scene_module
 from hal.arm import ArmConfig
 from hal.sim.arm import SimArm
-from hal.sim.scene import LightConfig, SceneConfig, SimScene
+from hal.sim.scene import LightConfig, SimScene
 from robots.catalogue import get_robot
 from robots.description import scaled
 from robots.dh import dh_ee_position
@@ -103,21 +103,6 @@ def test_ee_position_is_the_dh_forward_kinematics_of_the_joint_state(robot):
             np.testing.assert_allclose(arm.ee_position(), dh_ee_position(desc, measured), atol=1e-6)
 
 
-def test_distance_to_closest_target_picks_the_nearest_of_several():
-    desc = get_robot("puma560")
-    scene = SimScene(desc, SceneConfig(n_targets=3))
-    try:
-        ee = home_ee(scene)
-        targets = ee + np.array([[0.3, 0.0, 0.0], [0.0, -0.07, 0.0], [0.0, 0.0, 0.2]])
-        scene.set_targets(targets)
-        np.testing.assert_array_equal(scene.target_positions, targets)
-        assert scene.distance_to_closest_target() == pytest.approx(0.07, abs=1e-6)
-        with pytest.raises(Exception, match="3 targets"):
-            scene.set_targets(targets[:2])
-    finally:
-        scene.close()
-
-
 def test_scene_methods_before_connect_raise_a_not_connected_error():
     from hal.errors import NotConnectedError
 
@@ -163,14 +148,32 @@ def test_the_arm_is_in_view_and_moving_it_changes_the_picture():
 
 
 # ---------------------------------------------------------------------- randomisation hooks
-def test_moving_the_target_changes_the_picture(scene):
+def test_moving_a_prop_changes_the_picture(scene):
     ee = home_ee(scene)
-    scene.set_targets((ee + [0.0, -0.25, 0.0])[None])
+    ball = scene.add_visual_sphere(0.08, (1.0, 0.95, 0.2, 1.0))
+    scene.set_body_pose(ball, ee + [0.0, -0.25, 0.0])
     left = scene.render()
-    scene.set_targets((ee + [0.0, -0.25, 0.0])[None])
+    scene.set_body_pose(ball, ee + [0.0, -0.25, 0.0])
     assert changed_pixels(left, scene.render()) == 0  # deterministic renders
-    scene.set_targets((ee + [-0.2, 0.2, 0.0])[None])
+    scene.set_body_pose(ball, ee + [-0.2, 0.2, 0.0])
     assert changed_pixels(left, scene.render()) > 20
+
+
+def test_a_following_prop_sits_at_the_tool_point_in_every_frame(scene):
+    ball = scene.add_visual_sphere(0.05, (0.1, 0.9, 0.3, 1.0))
+    scene.follow_ee(ball)
+    q = scene.description.home + np.radians([15.0, -10.0, 10.0, 0.0, 0.0, 0.0])
+    scene.set_joint_positions(q)
+    scene.render()
+    position, _ = scene_module.p.getBasePositionAndOrientation(ball, physicsClientId=scene._client)
+    np.testing.assert_array_equal(position, scene.ee_position())
+
+
+def test_a_disc_prop_is_a_flat_cylinder_of_the_given_size(scene):
+    disc = scene.add_visual_disc(0.08, 0.002, (0.12, 0.12, 0.12, 1.0))
+    (shape,) = scene_module.p.getVisualShapeData(disc, physicsClientId=scene._client)
+    assert shape[2] == scene_module.p.GEOM_CYLINDER
+    np.testing.assert_allclose(shape[3][:2], [0.002, 0.08])  # pybullet's cylinder dimensions: length, radius
 
 
 @pytest.mark.parametrize("factor", [0.8, 1.25])
@@ -206,8 +209,9 @@ def test_camera_jitter_is_seeded_and_changes_the_view():
             s.close()
 
 
-def test_colour_hooks_recolour_robot_target_and_floor(scene):
-    scene.set_targets((home_ee(scene) + [0.0, -0.2, 0.0])[None])
+def test_colour_hooks_recolour_robot_prop_and_floor(scene):
+    ball = scene.add_visual_sphere(0.08, (1.0, 0.95, 0.2, 1.0))
+    scene.set_body_pose(ball, home_ee(scene) + [0.0, -0.2, 0.0])
     base = scene.render().astype(int)
     scene.set_floor_color((0.9, 0.1, 0.1, 1.0))
     red_floor = scene.render().astype(int)
@@ -217,7 +221,7 @@ def test_colour_hooks_recolour_robot_target_and_floor(scene):
     green_arm = scene.render().astype(int)
     assert changed_pixels(red_floor, green_arm) > 20
     assert green_arm[..., 1].mean() > red_floor[..., 1].mean()
-    scene.set_target_color((0.1, 0.1, 0.9, 1.0))
+    scene.set_body_color(ball, (0.1, 0.1, 0.9, 1.0))
     blue_target = scene.render().astype(int)
     recoloured = np.any(blue_target != green_arm, axis=2)
     assert np.count_nonzero(recoloured) > 5
@@ -232,31 +236,3 @@ def test_light_hook_darkens_the_picture(scene):
     assert dark.mean() < bright.mean() - 20
 
 
-# ---------------------------------------------------------------------- target "shadow" disc
-def test_target_shadow_disc_lies_on_the_floor_below_the_target(scene):
-    target = home_ee(scene) + [0.05, -0.1, 0.1]
-    scene.set_targets(target[None])
-    (shadow,) = scene._shadows
-    position, _ = scene_module.p.getBasePositionAndOrientation(shadow, physicsClientId=scene._client)
-    np.testing.assert_allclose(position[:2], target[:2], atol=1e-9)
-    assert 0.0 <= position[2] < 0.01  # just above the floor top (z = 0), far below the target
-    assert target[2] > 0.1
-
-
-def test_the_shadow_disc_is_visible_and_can_be_switched_off():
-    desc = get_robot("puma560")
-    with_shadow, without = SimScene(desc), SimScene(desc, SceneConfig(target_shadow_rgba=None))
-    try:
-        q = desc.home.copy()
-        q[list(desc.policy_joints)] += np.radians([20.0, -15.0, 15.0])
-        target = ee_positions(desc, q[None])[0]  # in the policy's target region
-        for s in (with_shadow, without):
-            s.set_targets(target[None])
-        assert without._shadows == []
-        a, b = with_shadow.render().astype(int), without.render().astype(int)
-        darker = a.sum(axis=2) < b.sum(axis=2) - 60
-        assert np.count_nonzero(darker) >= 10  # the dark disc shows on the floor of the 84x84 view
-        assert np.count_nonzero(np.any(a != b, axis=2)) == np.count_nonzero(darker)  # and nothing else
-    finally:
-        with_shadow.close()
-        without.close()

@@ -13,6 +13,7 @@ from hal.sim.arm import SimArm
 from policies.fallback import IKFallback
 from policies.supervisor import Driver, Supervisor, SupervisorConfig
 from reach_stack.targets import TargetConfig, random_target
+from reach_stack.world import SimWorld
 from robots.catalogue import get_robot
 
 STEP_RAD = np.radians(5.0)
@@ -43,9 +44,14 @@ def setup():
     arm.connect()
     arm.enable()
     target = random_target(desc, TargetConfig(), np.random.default_rng(51))
-    arm.scene.set_targets(target[None])
+    SimWorld(arm.scene, arm, arm.teleport).place_target(target)
     yield arm, target
     arm.close()
+
+
+def _distance(arm, target):
+    """The simulator's end-effector-to-target distance [m]."""
+    return float(np.linalg.norm(arm.ee_position() - target))
 
 
 def _obs(arm):
@@ -59,11 +65,11 @@ def _supervisor(policy, arm, **cfg):
 def test_policy_drives_while_healthy(setup):
     arm, target = setup
     sup = _supervisor(_oracle(arm, target), arm)
-    d0 = arm.distance_to_closest_target()
+    d0 = _distance(arm, target)
     for _ in range(3):
         decision = sup.tick(_obs(arm), arm, target)
         assert decision.driver is Driver.POLICY and decision.action is not None and not decision.switched
-    assert arm.distance_to_closest_target() < d0
+    assert _distance(arm, target) < d0
     assert sup.events == []
 
 
@@ -167,4 +173,4 @@ def test_camera_cut_mid_episode_fallback_finishes_the_reach(setup):
     assert [d.driver for d in decisions[:3]] == [Driver.POLICY] * 3
     assert decisions[3].switched and len(sup.events) == 1 and sup.events[0].tick == 4
     assert decisions[-1].fallback.success
-    assert arm.distance_to_closest_target() < 0.01
+    assert _distance(arm, target) < 0.01

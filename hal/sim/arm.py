@@ -52,10 +52,6 @@ class SimArm(Arm):
         """End-effector position [m] (privileged)."""
         return self.scene.ee_position()
 
-    def distance_to_closest_target(self) -> float:
-        """Distance from the end effector to the closest target [m] (privileged)."""
-        return self.scene.distance_to_closest_target()
-
     def teleport(self, q_rad: np.ndarray) -> None:
         """Put the joints at `q_rad` at rest and make it the goal (episode resets, sim only).
 

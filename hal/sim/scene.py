@@ -1,9 +1,11 @@
-"""The pybullet world of the sim backend: one arm, a floor, target spheres and a fixed camera.
+"""The pybullet world of the sim backend: one arm, a floor, a fixed camera, and visual-only props.
 
 DIRECT mode (no GUI), TinyRenderer, no shadows and no segmentation mask, and the floor drawn once
 per camera as a backdrop (hal.sim.backdrop), so an 84x84 frame of primitive shapes costs under a
 millisecond. The scene is also the "plant"
-of the mock CAN arm: `set_joint_positions()` + `render()` is all the mock needs.
+of the mock CAN arm: `set_joint_positions()` + `render()` is all the mock needs. Props are generic shapes
+(spheres, discs, textured quads) that the layers above place and give a meaning; one may follow the tool
+point (`follow_ee`).
 Lengths in metres, angles in radians.
 """
 
@@ -45,17 +47,7 @@ class SceneConfig:
 
     camera: CameraConfig = field(default_factory=CameraConfig)
     light: LightConfig = field(default_factory=LightConfig)
-    n_targets: int = 1
-    target_radius_m: float = 0.08
-    target_rgba: RGBA = (1.0, 0.95, 0.2, 1.0)
-    # a dark disc on the floor under each target: one view of a floating ball is ambiguous
-    # along the camera ray; its "shadow" fixes the ground position, the gap the height
-    target_shadow_rgba: RGBA | None = (0.12, 0.12, 0.12, 1.0)
     robot_rgba: RGBA | None = (0.25, 0.3, 0.45, 1.0)
-    # a visual-only ball at the tool point, so the camera shows where the end effector is; smaller than
-    # the target, it disappears inside the target ball when the tool is within 3 cm of its centre
-    ee_marker_radius_m: float = 0.05
-    ee_marker_rgba: RGBA | None = (0.1, 0.9, 0.3, 1.0)
     floor_rgba: RGBA = (0.42, 0.42, 0.42, 1.0)
     floor_half_extent_m: float = 2.5
     # draw the floor once per camera, light and colour (hal.sim.backdrop: the same frames, each in half
@@ -144,7 +136,7 @@ def _fmt(point: Vec3 | np.ndarray) -> str:
 
 
 class SimScene:
-    """A pybullet client holding one arm, a floor, targets and a camera."""
+    """A pybullet client holding one arm, a floor, a camera and visual-only props."""
 
     def __init__(self, description: RobotDescription, config: SceneConfig | None = None) -> None:
         self.config = config or SceneConfig()
@@ -161,11 +153,7 @@ class SimScene:
         self._floor = self._make_floor()
         self._robot = -1
         self._load_robot(description)
-        self._targets = [self._make_target() for _ in range(self.config.n_targets)]
-        self._ee_marker = self._make_ee_marker() if self.config.ee_marker_rgba is not None else -1
-        self._shadows = [self._make_shadow() for _ in range(self.config.n_targets)] \
-            if self.config.target_shadow_rgba is not None else []
-        self._target_positions = np.zeros((self.config.n_targets, 3))
+        self._ee_followers: list[int] = []
         self._view: list[float] = []
         self._projection: list[float] = []
         self.set_camera(self.config.camera)
@@ -191,28 +179,6 @@ class SimScene:
         """The colour the scene's own floor is drawn in: invisible (alpha 0, which TinyRenderer skips) when
         the backdrop draws it. A body without a visual shape would be drawn from its collision shape."""
         return [*rgba[:3], 0.0] if self._backdrop is not None else list(rgba)
-
-    def _make_ee_marker(self) -> int:
-        vis = p.createVisualShape(
-            p.GEOM_SPHERE, radius=self.config.ee_marker_radius_m, rgbaColor=self.config.ee_marker_rgba,
-            physicsClientId=self._client,
-        )
-        return p.createMultiBody(0, -1, vis, basePosition=[0, 0, -1], physicsClientId=self._client)
-
-    def _make_shadow(self) -> int:
-        vis = p.createVisualShape(
-            p.GEOM_CYLINDER, radius=self.config.target_radius_m, length=0.002,
-            rgbaColor=self.config.target_shadow_rgba, physicsClientId=self._client,
-        )
-        return p.createMultiBody(0, -1, vis, basePosition=[0, 0, -1], physicsClientId=self._client)
-
-    def _make_target(self) -> int:
-        vis = p.createVisualShape(
-            p.GEOM_SPHERE, radius=self.config.target_radius_m, rgbaColor=self.config.target_rgba,
-            physicsClientId=self._client,
-        )
-        # visual only: targets never collide with the arm (the paper's "no collisions")
-        return p.createMultiBody(0, -1, vis, basePosition=[0, 0, -1], physicsClientId=self._client)
 
     def _load_robot(self, description: RobotDescription) -> None:
         if self._robot >= 0:
@@ -243,7 +209,7 @@ class SimScene:
         self.set_joint_positions(description.home)
 
     def rebuild(self, description: RobotDescription) -> None:
-        """Swap in another arm (e.g. a scaled one), keeping floor, targets and camera."""
+        """Swap in another arm (e.g. a scaled one), keeping floor, props and camera."""
         self._load_robot(description)
         if self.config.camera.eye_m is None:
             self.set_camera(self.config.camera)
@@ -283,27 +249,6 @@ class SimScene:
         )
         return np.array(state[4])
 
-    def set_targets(self, positions_m: np.ndarray) -> None:
-        """Place the target spheres; `positions_m` has shape (n_targets, 3)."""
-        positions = np.asarray(positions_m, dtype=float).reshape(-1, 3)
-        if positions.shape[0] != len(self._targets):
-            raise HalError(f"scene has {len(self._targets)} targets, got {positions.shape[0]} positions")
-        for body, pos in zip(self._targets, positions, strict=True):
-            p.resetBasePositionAndOrientation(body, pos.tolist(), [0, 0, 0, 1], physicsClientId=self._client)
-        for body, pos in zip(self._shadows, positions, strict=False):
-            p.resetBasePositionAndOrientation(body, [pos[0], pos[1], 0.001], [0, 0, 0, 1],
-                                              physicsClientId=self._client)
-        self._target_positions = positions.copy()
-
-    @property
-    def target_positions(self) -> np.ndarray:
-        """Target centres [m], shape (n_targets, 3)."""
-        return self._target_positions.copy()
-
-    def distance_to_closest_target(self) -> float:
-        """Euclidean distance from the end effector to the closest target centre [m]."""
-        return float(np.min(np.linalg.norm(self._target_positions - self.ee_position(), axis=1)))
-
     def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """End-effector position [m] and orientation quaternion (x, y, z, w) in the world (privileged)."""
         state = p.getLinkState(
@@ -333,6 +278,21 @@ class SimScene:
         vis = p.createVisualShape(p.GEOM_SPHERE, radius=float(radius_m), rgbaColor=list(rgba),
                                   physicsClientId=self._client)
         return p.createMultiBody(0, -1, vis, basePosition=[0, 0, -1], physicsClientId=self._client)
+
+    def add_visual_disc(self, radius_m: float, thickness_m: float, rgba: RGBA) -> int:
+        """A visual-only flat cylinder (axis +z, `thickness_m` tall, centred on its body's origin); returns the
+        body id."""
+        vis = p.createVisualShape(p.GEOM_CYLINDER, radius=float(radius_m), length=float(thickness_m),
+                                  rgbaColor=list(rgba), physicsClientId=self._client)
+        return p.createMultiBody(0, -1, vis, basePosition=[0, 0, -1], physicsClientId=self._client)
+
+    def follow_ee(self, body: int) -> None:
+        """Keep a body made by `add_*` at the tool point: it is moved there before every render."""
+        self._ee_followers.append(body)
+
+    def set_body_color(self, body: int, rgba: RGBA) -> None:
+        """Colour a body made by `add_*`."""
+        p.changeVisualShape(body, -1, rgbaColor=list(rgba), physicsClientId=self._client)
 
     def set_body_pose(self, body: int, position_m: np.ndarray,
                       orientation_xyzw: np.ndarray | tuple[float, ...] = (0.0, 0.0, 0.0, 1.0)) -> None:
@@ -368,11 +328,6 @@ class SimScene:
         for link in range(-1, p.getNumJoints(self._robot, physicsClientId=self._client)):
             p.changeVisualShape(self._robot, link, rgbaColor=list(rgba), physicsClientId=self._client)
 
-    def set_target_color(self, rgba: RGBA) -> None:
-        """Colour every target sphere."""
-        for body in self._targets:
-            p.changeVisualShape(body, -1, rgbaColor=list(rgba), physicsClientId=self._client)
-
     def set_floor_color(self, rgba: RGBA) -> None:
         """Colour the floor."""
         if self._backdrop is not None:
@@ -392,9 +347,10 @@ class SimScene:
             projection = p.computeProjectionMatrixFOV(
                 cam.fov_deg, w / h, cam.near_m, cam.far_m, physicsClientId=self._client
             )
-        if self._ee_marker >= 0:
-            p.resetBasePositionAndOrientation(self._ee_marker, self.ee_position().tolist(), [0, 0, 0, 1],
-                                              physicsClientId=self._client)
+        if self._ee_followers:
+            ee = self.ee_position()
+            for body in self._ee_followers:
+                self.set_body_pose(body, ee)
         light = self.config.light
         rgb, depth = camera_image(self._client, w, h, self._view, projection, light)
         if self._backdrop is None:

@@ -1,0 +1,82 @@
+"""The reaching task's bodies in a simulated scene: target balls, their floor "shadows" and the tool marker.
+
+hal.sim draws generic visual-only shapes; this module gives them their meaning in the task. The bodies are
+added in the order the catalogue policies were trained with (targets, marker, shadows), so the frames stay
+those of training. Lengths in metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hal.sim.scene import RGBA, SimScene
+from reach_stack.errors import ReachError
+
+SHADOW_THICKNESS_M = 0.002
+SHADOW_HEIGHT_M = 0.001  # the disc's centre: just above the floor's top face (z = 0)
+
+
+@dataclass(frozen=True)
+class TargetLooks:
+    """How the task's bodies look. `shadow_rgba` None: no shadow; `marker_rgba` None: no tool marker.
+
+    The shadow is a dark disc on the floor under each target: one view of a floating ball is ambiguous
+    along the camera ray; its shadow fixes the ground position, the gap the height. The marker is a ball
+    at the tool point, so the camera shows where the end effector is; smaller than the target, it
+    disappears inside the target ball when the tool is within 3 cm of its centre.
+    """
+
+    n_targets: int = 1
+    radius_m: float = 0.08
+    rgba: RGBA = (1.0, 0.95, 0.2, 1.0)
+    shadow_rgba: RGBA | None = (0.12, 0.12, 0.12, 1.0)
+    marker_radius_m: float = 0.05
+    marker_rgba: RGBA | None = (0.1, 0.9, 0.3, 1.0)
+
+
+class TargetBodies:
+    """The target balls, their shadows and the tool marker, added to `scene` (one set per scene)."""
+
+    def __init__(self, scene: SimScene, looks: TargetLooks | None = None) -> None:
+        self.looks = looks or TargetLooks()
+        if self.looks.n_targets < 1:
+            raise ReachError(f"a reaching scene needs at least one target, got n_targets={self.looks.n_targets}")
+        self._scene = scene
+        self._targets = [scene.add_visual_sphere(self.looks.radius_m, self.looks.rgba)
+                         for _ in range(self.looks.n_targets)]
+        if self.looks.marker_rgba is not None:
+            scene.follow_ee(scene.add_visual_sphere(self.looks.marker_radius_m, self.looks.marker_rgba))
+        shadow = self.looks.shadow_rgba
+        self.shadows = ([scene.add_visual_disc(self.looks.radius_m, SHADOW_THICKNESS_M, shadow)
+                         for _ in range(self.looks.n_targets)] if shadow is not None else [])
+        self._positions = np.zeros((self.looks.n_targets, 3))
+
+    def place(self, positions_m: np.ndarray) -> None:
+        """Put the target centres at `positions_m` [m], shape (n_targets, 3), their shadows on the floor below.
+
+        Raises ReachError for another number of positions.
+        """
+        positions = np.asarray(positions_m, dtype=float).reshape(-1, 3)
+        if positions.shape[0] != len(self._targets):
+            raise ReachError(f"the scene has {len(self._targets)} targets, got {positions.shape[0]} positions")
+        for body, pos in zip(self._targets, positions, strict=True):
+            self._scene.set_body_pose(body, pos)
+        for body, pos in zip(self.shadows, positions, strict=True):
+            self._scene.set_body_pose(body, np.array([pos[0], pos[1], SHADOW_HEIGHT_M]))
+        self._positions = positions.copy()
+
+    @property
+    def positions_m(self) -> np.ndarray:
+        """Target centres [m], shape (n_targets, 3)."""
+        return self._positions.copy()
+
+    def distance_to_closest_m(self, point_m: np.ndarray) -> float:
+        """Euclidean distance from `point_m` [m] to the closest target centre [m]."""
+        return float(np.min(np.linalg.norm(self._positions - np.asarray(point_m, dtype=float), axis=1)))
+
+    def set_color(self, rgba: RGBA) -> None:
+        """Colour every target ball."""
+        for body in self._targets:
+            self._scene.set_body_color(body, rgba)
