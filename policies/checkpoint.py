@@ -139,9 +139,9 @@ NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}")
 """Robot (outside the catalogue), action set, preset, target mode and reward names: 'fine+noop'."""
 LINK_SCALE_RANGE = (0.25, 4.0)  # link-length factors; the sensitivity study spans a few percent
 MAX_SUCCESS_THRESHOLD_M = 5.0
-"""Past the catalogue arms' ~1 m reach every pose counts as reached: a threshold of metres is no distance on
-an arm (tests train at 2 m to make every episode succeed). Within this range a changed threshold is caught by
-the checksum, not by the range."""
+"""[m] Past the catalogue arms' ~1 m reach every pose counts as reached, so larger is no distance on an arm
+(a threshold of metres makes every episode a success, which tests use). Within the range, a changed threshold
+is caught by the checksum, not by the range."""
 MAX_ACTIONS = 1024
 MAX_JOINT_INPUTS = 64
 MAX_ENV_STEPS = 10**12
