@@ -97,8 +97,8 @@ class DQNAgent:
         self.joint_dim = joint_dim
         self.tuning = tuning or choose_update_tuning(VariantRequest(
             network=config.network, n_actions=n_actions, joint_dim=joint_dim, batch_size=config.batch_size,
-            bf16=config.bf16_autocast, channels_last=config.channels_last, threads=config.num_threads,
-            sweep_subnormals=sweep_subnormals))
+            aux_dim=self.aux_dim, bf16=config.bf16_autocast, channels_last=config.channels_last,
+            threads=config.num_threads, sweep_subnormals=sweep_subnormals))
         self.sweep_subnormals = self.tuning.sweep_subnormals
         self._bf16 = self.tuning.variant.bf16
         torch.set_num_threads(self.tuning.variant.threads)

@@ -83,6 +83,7 @@ class VariantRequest:
     n_actions: int
     joint_dim: int
     batch_size: int
+    aux_dim: int = 0
     bf16: bool | None = None
     channels_last: bool | None = None
     threads: int | None = None
@@ -91,8 +92,8 @@ class VariantRequest:
     @property
     def cache_key(self) -> str:
         """The request's part of a cache key (explicit fields narrow the candidates, so they count)."""
-        return (f"{self.network}|{self.n_actions} actions|{self.joint_dim} joints|batch {self.batch_size}|"
-                f"bf16={self.bf16}|channels_last={self.channels_last}|threads={self.threads}")
+        return (f"{self.network}|{self.n_actions} actions|{self.joint_dim} joints|{self.aux_dim} aux|"
+                f"batch {self.batch_size}|bf16={self.bf16}|channels_last={self.channels_last}|threads={self.threads}")
 
 
 @dataclass(frozen=True)
@@ -239,10 +240,13 @@ def _fastest(request: VariantRequest, candidates: list[UpdateVariant], measure: 
 # -- the trial update ------------------------------------------------------------------------------
 
 def time_trial_updates(request: VariantRequest, variants: list[UpdateVariant]) -> dict[UpdateVariant, float]:
-    """Median seconds of a DQN-shaped update of each variant: online and target forward passes on a batch
-    of random frames, the TD loss's backward and a fused Adam step (replay sampling, the same for every
-    variant, is left out). The variants take turns, so a passing load slows them all alike; one whose
-    warm-up is TRIAL_ABANDON_RATIO times slower than the fastest warm-up is not timed further."""
+    """Median seconds of a DQN-shaped update of each variant, as DQNAgent.update runs it: two batches of
+    random uint8 frames (observations, next observations) put in the variant's memory format and scaled,
+    the target and online passes on the next ones, the online pass on the first, the auxiliary head, the
+    loss's backward, gradient-norm clipping and a fused Adam step (replay sampling and the DrQ shift, on
+    uint8 before the format and the same for every variant, are left out). The variants take turns, so a
+    passing load slows them all alike; one whose warm-up is TRIAL_ABANDON_RATIO times slower than the
+    fastest warm-up is not timed further."""
     updates = {v: _trial_update(request, v) for v in variants}
     warm: dict[UpdateVariant, float] = {}
     for _ in range(TRIAL_WARMUP):
@@ -271,21 +275,29 @@ def _trial_update(request: VariantRequest, variant: UpdateVariant) -> Callable[[
         torch.manual_seed(0)
         online = get_network(request.network, request.n_actions, request.joint_dim).to(memory_format=fmt)
         target = copy.deepcopy(online).requires_grad_(False)
-        optimizer = torch.optim.Adam(online.parameters(), lr=1e-4, fused=True)
+        aux_head = torch.nn.Linear(online.feature_size, request.aux_dim) if request.aux_dim else None
+        trained = [*online.parameters(), *(aux_head.parameters() if aux_head is not None else [])]
+        optimizer = torch.optim.Adam(trained, lr=1e-4, fused=True)
         b = request.batch_size
-        obs = torch.randint(0, 256, (b, FRAMES, SIDE, SIDE), dtype=torch.uint8).contiguous(memory_format=fmt)
+        obs_u8, next_u8 = (torch.randint(0, 256, (b, FRAMES, SIDE, SIDE), dtype=torch.uint8) for _ in range(2))
         joints = torch.rand(b, request.joint_dim) if request.joint_dim else None
         actions = torch.randint(0, request.n_actions, (b, 1))
+        aux = torch.randn(b, request.aux_dim) if request.aux_dim else None
 
     def update() -> None:
-        pixels = scaled_pixels(obs, variant.bf16)
+        obs = scaled_pixels(obs_u8.contiguous(memory_format=fmt), variant.bf16)
+        next_obs = scaled_pixels(next_u8.contiguous(memory_format=fmt), variant.bf16)
         with torch.no_grad():
-            best = online.q_of_pixels(pixels, variant.bf16, joints).argmax(dim=1, keepdim=True)
-            y = target.q_of_pixels(pixels, variant.bf16, joints).gather(1, best)
-        q = online.q_of_pixels(pixels, variant.bf16, joints).gather(1, actions)
-        loss = F.smooth_l1_loss(q, y)
+            y = target.q_of_pixels(next_obs, variant.bf16, joints)
+            best = online.q_of_pixels(next_obs, variant.bf16, joints).argmax(dim=1, keepdim=True)
+            y = y.gather(1, best)
+        features = online.features_of_pixels(obs, variant.bf16, joints)
+        loss = F.smooth_l1_loss(online.out(features).gather(1, actions), y)
+        if aux_head is not None:
+            loss = loss + F.mse_loss(aux_head(features), aux)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        torch.nn.utils.clip_grad_norm_(trained, 10.0)
         optimizer.step()
 
     return update
