@@ -63,7 +63,7 @@ class TargetBodies:
             raise ReachError(f"the scene has {len(self._targets)} targets, got {positions.shape[0]} positions")
         for body, pos in zip(self._targets, positions, strict=True):
             self._scene.set_body_pose(body, pos)
-        for body, pos in zip(self.shadows, positions, strict=True):
+        for body, pos in zip(self.shadows, positions if self.shadows else [], strict=True):
             self._scene.set_body_pose(body, np.array([pos[0], pos[1], SHADOW_HEIGHT_M]))
         self._positions = positions.copy()
 
