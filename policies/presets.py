@@ -1,21 +1,30 @@
 """`AgentConfig` (every DQN hyper-parameter, with units) and the preset registry.
 
-Presets:
-- `paper`: as the paper describes it: epsilon fixed at 0.1, gamma 0.95, the network updated after
-  each (75-step) episode, plain DQN targets. What the paper does not say is taken from the DQN it
-  builds on (Mnih et al. 2015, its ref. [4]) where that fits a short run, and documented on the
+Presets are immutable and versioned: `FAMILY-vN` names one set of values for good (a registered
+version is never replaced), and the bare family name (`fast`, `paper`) is an alias of its newest
+version. A run records the versioned name (`reach_stack.train.TrainConfig` resolves an alias), so a
+later version never changes what an earlier run means.
+
+- `paper-v1` (alias `paper`): as the paper describes it: epsilon fixed at 0.1, gamma 0.95, the network
+  updated after each (75-step) episode, plain DQN targets. What the paper does not say is taken from the
+  DQN it builds on (Mnih et al. 2015, its ref. [4]) where that fits a short run, and documented on the
   field: batch 32, replay 100k frames, one gradient step per 4 env steps (deferred to the episode's
   end here: ~19 per 75-step episode), Huber loss; Adam at lr 2.5e-4 (Mnih's RMSProp rate; Caffe's
   solver is not stated); target sync every 1000 updates (Mnih: 10k, too slow for short runs);
   learning starts after 1000 env steps.
-- `fast` (the default): a starting point for wall-clock learning speed on 2 CPU cores: Double
-  DQN, 3-step returns, epsilon 1.0 -> 0.05 over 10k env steps, updates every 4 env steps,
-  target sync every 250 updates (= 1000 env steps), DrQ shifts of +-4 px, and the
-  auxiliary offset loss (aux_weight 1.0); the policy evaluated and saved is a running average of the
-  online weights (ema_decay 0.9998; exploration uses the online net). Tuned on the real env (docs/tuning.md).
-  The auxiliary loss needs a per-frame target vector: a DQNAgent built from `fast` needs `aux_dim`
-  (the trainer gives the target's offset from the tool, `reach_stack.train.AUX_DIM` = 3 values), or
-  `aux_weight=0` when there is none.
+- `fast-v1`: a starting point for wall-clock learning speed on 2 CPU cores: Double DQN, 3-step
+  returns, gamma 0.9, epsilon 1.0 -> 0.05 over 10k env steps, updates every 4 env steps, target sync
+  every 250 updates (= 1000 env steps), DrQ shifts of +-4 px; no auxiliary loss, no weight average.
+  The paper's experiments (`reach_stack.experiments`) ran with it.
+- `fast-v2` (alias `fast`, the default): `fast-v1` plus the auxiliary offset loss (aux_weight 1.0) and a
+  policy that is a running average of the online weights (ema_decay 0.9998; exploration uses the online
+  net). Tuned on the real env (docs/tuning.md). The auxiliary loss needs a per-frame target vector: a
+  DQNAgent built from it needs `aux_dim` (the trainer gives the target's offset from the tool,
+  `reach_stack.train.AUX_DIM` = 3 values), or `aux_weight=0` when there is none.
+
+A run folder written before names were versioned stores a bare `fast` or `paper`:
+`stored_preset_name` reads it as the version of that time whose values its stored agent settings match.
+
 Override single fields with `dataclasses.replace(get_preset("fast"), lr=1e-4)`.
 
 How updates run (`num_threads`, `channels_last`, `bf16_autocast`) is not part of a preset: None, the
@@ -26,7 +35,9 @@ they are runtime fields (`policies.agent.RUNTIME_FIELDS`): a resumed run may set
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import re
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, replace
 from typing import Any, Literal
 
 from policies.errors import ConfigError, UnknownPresetError
@@ -107,43 +118,104 @@ def _check(ok: bool, name: str, value: object, valid: str) -> None:
         raise ConfigError(f"AgentConfig.{name} = {value!r} is invalid; it must be {valid}")
 
 
-_PRESETS: dict[str, AgentConfig] = {
-    "paper": AgentConfig(
-        gamma=0.95, n_step=1, double_dqn=False, lr=2.5e-4, batch_size=32, replay_capacity=100_000,
-        learning_starts=1000, train_freq=4, gradient_steps=1, update_mode="episode",
-        target_update_interval=1000, epsilon_start=0.1, epsilon_end=0.1, epsilon_decay_steps=0,
-    ),
-    # tuned on random targets (docs/tuning.md): gamma 0.9, DrQ shifts and the auxiliary offset loss
-    # (aux_weight 1.0: +11 points on puma560 over 140k-230k steps, +22 on rv6sl over 100k-300k) learn fastest;
-    # the weight-averaged policy (ema_decay): ahead of its online net at 15 of 20 evaluations
-    # over 40k-135k (seed 0), ahead of a run without it at 20k-80k (seed 1), 95 % guarded at 115k steps (benchmark)
-    "fast": AgentConfig(
-        gamma=0.9, n_step=3, double_dqn=True, lr=2.5e-4, batch_size=32, replay_capacity=100_000,
-        learning_starts=1000, train_freq=4, gradient_steps=1, update_mode="steps",
-        target_update_interval=250, epsilon_start=1.0, epsilon_end=0.05, epsilon_decay_steps=10_000,
-        augment_shift_px=4, aux_weight=1.0, ema_decay=0.9998,
-    ),
-}
-DEFAULT_PRESET = "fast"
+_VERSIONED = re.compile(r"^(?P<family>[a-z][a-z0-9]*(?:-[a-z0-9]+)*?)-v(?P<version>[1-9][0-9]*)$")
+_PRESETS: dict[str, AgentConfig] = {}  # versioned name -> its values, never replaced
+_NEWEST: dict[str, str] = {}  # family (the alias) -> its newest versioned name
+DEFAULT_PRESET = "fast"  # an alias: new runs get the newest fast version
 
 
 def register_preset(name: str, config: AgentConfig) -> None:
-    """Add (or replace) the preset `name`."""
+    """Add the preset version `name` (`FAMILY-vN`); the alias FAMILY then names its newest version.
+
+    Raises ConfigError for a name already registered (a version is immutable: register FAMILY-v(N+1))
+    or a name that is not `FAMILY-vN`.
+    """
+    match = _VERSIONED.match(name)
+    if match is None:
+        raise ConfigError(f"preset name {name!r} is not versioned: name it FAMILY-vN (e.g. {name}-v1); "
+                          f"the bare FAMILY is the alias of its newest version")
+    if name in _PRESETS:
+        raise ConfigError(f"preset {name!r} is already registered and a version never changes: register "
+                          f"the new values as the next version of {match['family']!r}")
+    if match["family"] in _PRESETS:
+        raise ConfigError(f"preset family {match['family']!r} would alias a registered version's name")
     _PRESETS[name] = config
+    newest = _NEWEST.get(match["family"])
+    if newest is None or _version(newest) < int(match["version"]):
+        _NEWEST[match["family"]] = name
+
+
+def _version(name: str) -> int:
+    match = _VERSIONED.match(name)
+    return int(match["version"]) if match else 0
 
 
 def list_presets() -> list[str]:
-    """The registered preset names, sorted."""
-    return sorted(_PRESETS)
+    """Every name a preset is found by, sorted: the versions and the aliases."""
+    return sorted([*_PRESETS, *_NEWEST])
 
 
-def get_preset(name: str = DEFAULT_PRESET) -> AgentConfig:
-    """The preset `name` (frozen; derive variants with dataclasses.replace).
+def preset_aliases() -> dict[str, str]:
+    """Each alias (a preset family) and the newest version it names."""
+    return dict(sorted(_NEWEST.items()))
+
+
+def resolve_preset_name(name: str) -> str:
+    """The versioned name `name` stands for: an alias's newest version, a version itself.
 
     Raises UnknownPresetError listing the valid names.
     """
-    try:
-        return _PRESETS[name]
-    except KeyError:
-        raise UnknownPresetError(
-            f"unknown preset {name!r}; choose one of: {', '.join(list_presets())}") from None
+    if name in _PRESETS:
+        return name
+    if name in _NEWEST:
+        return _NEWEST[name]
+    raise UnknownPresetError(f"unknown preset {name!r}; choose one of: {', '.join(list_presets())}")
+
+
+def get_preset(name: str = DEFAULT_PRESET) -> AgentConfig:
+    """The preset `name`, a version or an alias (frozen; derive variants with dataclasses.replace).
+
+    Raises UnknownPresetError listing the valid names.
+    """
+    return _PRESETS[resolve_preset_name(name)]
+
+
+def stored_preset_name(name: str, agent: Mapping[str, Any]) -> str:
+    """The versioned preset a stored run's `name` means, given its stored agent settings (`agent`,
+    AgentConfig fields; missing ones at their defaults).
+
+    A versioned name, or any name not in STORED_BARE_NAMES, is returned as it is. A bare name stored
+    before names were versioned means one of the versions it could stand for then: the one whose values
+    the stored settings match in the fields where those versions differ (a run with overrides: the one
+    with the fewest of them different; a tie: the oldest).
+    """
+    candidates = STORED_BARE_NAMES.get(name)
+    if not candidates:
+        return name
+    settings = {**asdict(AgentConfig()), **agent}
+    presets = [(candidate, asdict(_PRESETS[candidate])) for candidate in candidates]
+    differing = [key for key in presets[0][1] if len({repr(p[key]) for _, p in presets}) > 1]
+    return min(presets, key=lambda item: sum(settings.get(k) != item[1][k] for k in differing))[0]
+
+
+_FAST_V1 = AgentConfig(
+    gamma=0.9, n_step=3, double_dqn=True, lr=2.5e-4, batch_size=32, replay_capacity=100_000,
+    learning_starts=1000, train_freq=4, gradient_steps=1, update_mode="steps",
+    target_update_interval=250, epsilon_start=1.0, epsilon_end=0.05, epsilon_decay_steps=10_000,
+    augment_shift_px=4, aux_weight=0.0, ema_decay=0.0,
+)
+register_preset("paper-v1", AgentConfig(
+    gamma=0.95, n_step=1, double_dqn=False, lr=2.5e-4, batch_size=32, replay_capacity=100_000,
+    learning_starts=1000, train_freq=4, gradient_steps=1, update_mode="episode",
+    target_update_interval=1000, epsilon_start=0.1, epsilon_end=0.1, epsilon_decay_steps=0,
+))
+# tuned on random targets (docs/tuning.md): gamma 0.9 and DrQ shifts learn fastest
+register_preset("fast-v1", _FAST_V1)
+# the auxiliary offset loss (aux_weight 1.0: +11 points on puma560 over 140k-230k steps, +22 on rv6sl over
+# 100k-300k); the weight-averaged policy (ema_decay): ahead of its online net at 15 of 20 evaluations over
+# 40k-135k (seed 0), ahead of a run without it at 20k-80k (seed 1), 95 % guarded at 115k steps (benchmark)
+register_preset("fast-v2", replace(_FAST_V1, aux_weight=1.0, ema_decay=0.9998))
+
+STORED_BARE_NAMES: Mapping[str, tuple[str, ...]] = {"fast": ("fast-v1", "fast-v2"), "paper": ("paper-v1",)}
+"""The versions a bare preset name in a stored run can mean, oldest first: those it named before runs
+recorded versioned names. It stays as it is: later versions are recorded by their own names."""

@@ -22,8 +22,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from hal.arm import ArmConfig
-from hal.sim.arm import SimArm
+from hal.open_arm import ArmSpec, open_arm
 from hal.sim.scene import check_camera_sees_home
 from policies.agent import RUNTIME_FIELDS, DQNAgent
 from policies.checkpoint import (
@@ -39,7 +38,7 @@ from policies.checkpoint import (
 from policies.errors import NonFiniteError, PolicyError
 from policies.observation import OBSERVATION_SPEC
 from policies.policy import Policy, QNetworkPolicy
-from policies.presets import AgentConfig, get_preset
+from policies.presets import AgentConfig, get_preset, resolve_preset_name, stored_preset_name
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.errors import ReachError
 from reach_stack.evaluate import EvalResult, evaluate
@@ -80,7 +79,13 @@ def aux_target(info: dict[str, Any]) -> np.ndarray:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """One training run. `action_set` 'auto': 'fine' for random targets, else the paper's."""
+    """One training run. `action_set` 'auto': 'fine' for random targets, else the paper's.
+
+    `preset` holds a versioned preset name once constructed: an alias (`fast`) becomes its newest
+    version (`fast-v2`), so the run folder and checkpoints record what the run trained with. Raises
+    UnknownPresetError (a PolicyError) for an unknown name. A stored run config is read back with
+    `stored_train_config`, which reads a bare name stored before names were versioned by its agent settings.
+    """
 
     robot: str = "puma560"  # a catalogue name, or a user robot config's path (robots.user_robot.robot_spec)
     arch: str = "drl1"
@@ -105,6 +110,7 @@ class TrainConfig:
     save_replay: bool = True
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "preset", resolve_preset_name(self.preset))
         for name in ("steps", "epoch_steps", "eval_every_steps", "eval_episodes", "checkpoint_every_steps"):
             if getattr(self, name) <= 0:
                 raise ReachError(f"--{name.replace('_', '-')} must be a positive integer, "
@@ -167,6 +173,16 @@ def resolve_agent_config(config: TrainConfig, overrides: Mapping[str, Any] | Non
     return dataclasses.replace(get_preset(config.preset), network=config.arch, **overrides)
 
 
+def stored_train_config(train: Mapping[str, Any], agent: Mapping[str, Any], **changes: Any) -> TrainConfig:
+    """The TrainConfig of a stored run config (its "train" and "agent" sections) with `changes` applied: a
+    bare preset name stored before names were versioned is read as the version of that time that the
+    stored agent settings match (`policies.presets.stored_preset_name`), never as today's newest."""
+    fields = {**train, **changes}
+    if "preset" in fields:
+        fields["preset"] = stored_preset_name(fields["preset"], agent)
+    return TrainConfig(**fields)
+
+
 def resume_agent_config(stored: Mapping[str, Any], overrides: Mapping[str, Any] | None = None) -> AgentConfig:
     """A resumed run's agent settings: the stored ones, with `overrides` of runtime fields (torch threads)
     applied and the others ignored with a logging WARNING naming them (they would change what is learned)."""
@@ -182,8 +198,7 @@ def resume_agent_config(stored: Mapping[str, Any], overrides: Mapping[str, Any] 
 def make_env(config: TrainConfig, description: RobotDescription | None = None) -> ReachEnv:
     """A sim env (kinematic fast path) configured for the run."""
     desc = description or robot_description(config)
-    arm = SimArm(desc, ArmConfig(motion="direct"))
-    return ReachEnv(arm=arm, config=reach_config(config))
+    return ReachEnv(arm=open_arm(desc, ArmSpec(backend="sim", motion="direct")), config=reach_config(config))
 
 
 @dataclass
@@ -218,8 +233,9 @@ class Trainer:
         self.run = RunFolder.create(out, resume)
         if resume:
             stored = self.run.read_config({"train": TrainConfig, "agent": AgentConfig})  # refused before any write
-            _warn_ignored_on_resume(config, stored["train"])
-            config = TrainConfig(**{**stored["train"], "steps": config.steps})
+            stored_config = stored_train_config(stored["train"], stored["agent"])
+            _warn_ignored_on_resume(config, asdict(stored_config))
+            config = dataclasses.replace(stored_config, steps=config.steps)
             agent_config = resume_agent_config(stored["agent"], agent_overrides)
         self.config, self.agent_config, self.progress = config, agent_config, progress
         self.description = robot_description(config)

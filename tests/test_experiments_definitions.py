@@ -9,10 +9,17 @@ import pytest
 
 from policies import presets
 from reach_stack.experiments import get_experiment, list_experiments
-from reach_stack.experiments.budgets import PINNED_AGENT, quick_budget
-from reach_stack.experiments.grid import SweepOptions
+from reach_stack.experiments.budgets import EXPERIMENT_PRESET, quick_budget, stored_params
+from reach_stack.experiments.curves import CURVE_CHECK, curve_job
+from reach_stack.experiments.grid import Job, SweepOptions, as_json, is_finished, job_dir, write_result
 from reach_stack.experiments.sensitivity import kinematics_job
-from reach_stack.experiments.training import TRAIN_DIR, is_current, stored_definition, train_and_measure
+from reach_stack.experiments.training import (
+    TRAIN_DIR,
+    is_current,
+    run_definition,
+    stored_definition,
+    train_and_measure,
+)
 from reach_stack.runs import RunFolder
 
 BUDGET = quick_budget(150)
@@ -31,10 +38,10 @@ def test_a_run_is_current_for_the_settings_it_was_trained_with(trained):
     assert is_current(config, BUDGET.agent, run_dir)
 
 
-def test_a_changed_preset_makes_a_run_with_the_same_parameters_stale(trained, monkeypatch):
+def test_a_run_is_checked_against_its_preset_values_not_only_its_name(trained, monkeypatch):
     config, run_dir = trained
-    fast = presets.get_preset("fast")
-    monkeypatch.setitem(presets._PRESETS, "fast", dataclasses.replace(fast, gamma=fast.gamma / 2))
+    v1 = presets.get_preset(EXPERIMENT_PRESET)
+    monkeypatch.setitem(presets._PRESETS, EXPERIMENT_PRESET, dataclasses.replace(v1, gamma=v1.gamma / 2))
     assert not is_current(config, BUDGET.agent, run_dir)
 
 
@@ -63,23 +70,108 @@ def test_a_missing_or_unreadable_run_folder_is_not_current(trained):
 
 def test_a_run_made_with_other_settings_is_trained_again_not_resumed(trained, monkeypatch):
     config, run_dir = trained
-    fast = presets.get_preset("fast")
-    monkeypatch.setitem(presets._PRESETS, "fast", dataclasses.replace(fast, gamma=0.5))
+    v1 = presets.get_preset(EXPERIMENT_PRESET)
+    monkeypatch.setitem(presets._PRESETS, EXPERIMENT_PRESET, dataclasses.replace(v1, gamma=0.5))
     train_and_measure(config, BUDGET.agent, run_dir)
     assert RunFolder(run_dir / TRAIN_DIR).read_config()["agent"]["gamma"] == 0.5
     assert is_current(config, BUDGET.agent, run_dir)
 
 
-def test_a_run_made_before_fast_averaged_its_weights_stays_current_through_the_pin(tmp_path, monkeypatch):
-    assert presets.get_preset("fast").ema_decay > 0 and PINNED_AGENT["ema_decay"] == 0.0
+def test_an_experiment_run_is_defined_by_fast_v1_whatever_fast_is_now():
+    assert EXPERIMENT_PRESET == "fast-v1" and presets.resolve_preset_name("fast") != "fast-v1"
     config = BUDGET.train_config(robot="puma560", targets="fixed", seed=0)
-    fast = presets.get_preset("fast")
-    with monkeypatch.context() as before:  # the preset as it was when the experiments ran
-        before.setitem(presets._PRESETS, "fast", dataclasses.replace(fast, ema_decay=0.0))
-        train_and_measure(config, BUDGET.agent, tmp_path)
-    assert "ema_decay" not in BUDGET.to_dict()["agent"]  # job parameters unchanged: results stay finished
-    assert is_current(config, BUDGET.agent_overrides, tmp_path)
-    assert not is_current(config, BUDGET.agent, tmp_path)  # without the pin the preset's average would apply
+    definition = run_definition(config, BUDGET.agent_overrides)
+    assert definition["train"]["preset"] == "fast-v1"
+    assert (definition["agent"]["aux_weight"], definition["agent"]["ema_decay"]) == (0.0, 0.0)
+    assert set(BUDGET.agent_overrides) & {"aux_weight", "ema_decay"} == set()  # the version carries them
+
+
+@pytest.mark.parametrize("name", list_experiments())
+def test_every_training_job_of_every_experiment_names_fast_v1(name):
+    experiment = get_experiment(name)
+    for quick in (True, False):
+        jobs = [job for stage in experiment.stages(SweepOptions(experiment.default_robots, seeds=1, quick=quick))
+                for job in stage if job.task is not kinematics_job]
+        assert jobs and all(job.params["budget"]["preset"] == "fast-v1" for job in jobs)
+        assert all(job.stored_params is stored_params for job in jobs)
+
+
+def _store_as_before_versioning(train_dir: Path, **agent) -> None:
+    """Rewrite a run's config.json as runs were stored before preset names were versioned: a bare
+    "fast", no ema_decay field (it was not there), `agent` changes applied."""
+    path = train_dir / "config.json"
+    stored = json.loads(path.read_text())
+    stored["train"]["preset"] = "fast"
+    del stored["agent"]["ema_decay"]
+    stored["agent"].update(agent)
+    path.write_text(json.dumps(stored))
+
+
+def test_a_run_stored_with_a_bare_fast_of_fast_v1_values_stays_current(trained):
+    config, run_dir = trained
+    _store_as_before_versioning(run_dir / TRAIN_DIR)
+    assert stored_definition(run_dir / TRAIN_DIR)["train"]["preset"] == "fast-v1"
+    assert is_current(config, BUDGET.agent, run_dir)
+
+
+def test_a_run_stored_with_a_bare_fast_of_other_values_is_stale(trained):
+    config, run_dir = trained
+    _store_as_before_versioning(run_dir / TRAIN_DIR, aux_weight=1.0, ema_decay=0.9998)
+    assert stored_definition(run_dir / TRAIN_DIR)["train"]["preset"] == "fast-v2"
+    assert not is_current(config, BUDGET.agent, run_dir)
+
+
+def _old_budget(budget: dict) -> dict:
+    """A budget's job parameters as results stored them before budgets named their preset."""
+    old = {k: v for k, v in budget.items() if k != "preset"}
+    return {**old, "agent": {**budget["agent"], "aux_weight": 0.0}}
+
+
+@pytest.fixture()
+def finished_curve_job(tmp_path):
+    """(results folder, a finished quick curve job) whose result and run folder are stored as before versioning."""
+    params = {"robot": "puma560", "arch": "drl1", "seed": 0, "targets": "fixed", "budget": BUDGET.to_dict()}
+    job = Job("puma560/fixed-target/drl1/s0", curve_job, params, check=CURVE_CHECK, stored_params=stored_params)
+    run_dir = job_dir(tmp_path, job)
+    write_result(run_dir, job, curve_job(params, run_dir, tmp_path / "jobs"), wall_s=1.0)
+    assert is_finished(tmp_path, job)
+    result = json.loads((run_dir / "result.json").read_text())
+    result["params"]["budget"] = _old_budget(result["params"]["budget"])
+    (run_dir / "result.json").write_text(json.dumps(result))
+    _store_as_before_versioning(run_dir / TRAIN_DIR)
+    return tmp_path, job
+
+
+def test_a_result_stored_before_budgets_named_their_preset_stays_finished(finished_curve_job):
+    root, job = finished_curve_job
+    assert is_finished(root, job)
+    assert not is_finished(root, dataclasses.replace(job, stored_params=None))  # the stored shape differs
+
+
+def test_an_old_shape_result_with_other_settings_is_not_finished(finished_curve_job):
+    root, job = finished_curve_job
+    path = job_dir(root, job) / "result.json"
+    result = json.loads(path.read_text())
+    result["params"]["budget"]["agent"]["aux_weight"] = 1.0  # not fast-v1's value: an override that stays
+    path.write_text(json.dumps(result))
+    assert not is_finished(root, job)
+
+
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "results"
+
+
+@pytest.mark.parametrize("raw", ["networks", "robots", "sensitivity-puma560-s1", "sensitivity-rv6sl-s1",
+                                 "sim-to-real-puma560-s1", "sim-to-real-rv6sl-s1"])
+def test_every_committed_result_reads_as_its_job_now(raw):
+    stored = json.loads((RESULTS / f"{raw}.json").read_text())
+    experiment = get_experiment(stored["manifest"]["experiment"])
+    jobs = {job.name: job for stage in experiment.stages(SweepOptions.from_dict(stored["manifest"]["options"]))
+            for job in stage}
+    assert stored["jobs"] and all(payload["job"] in jobs for payload in stored["jobs"])
+    for payload in stored["jobs"]:
+        job = jobs[payload["job"]]
+        read = payload["params"] if job.stored_params is None else as_json(job.stored_params(payload["params"]))
+        assert read == as_json(job.params), payload["job"]
 
 
 @pytest.mark.parametrize("name", list_experiments())

@@ -411,6 +411,41 @@ def test_a_resume_applies_new_torch_threads_and_names_the_agent_settings_it_igno
         trainer.close()
 
 
+def test_a_run_records_the_version_its_preset_alias_named(tiny_training, tmp_path):
+    from policies.presets import resolve_preset_name
+
+    out = tmp_path / "run"
+    tiny_training.train(out, steps=100, preset="fast")
+    stored = json.loads((out / "config.json").read_text())
+    assert stored["train"]["preset"] == resolve_preset_name("fast") == "fast-v2"
+    assert load_checkpoint(out / "checkpoints" / "latest.pt").metadata.preset == "fast-v2"
+
+
+@pytest.mark.parametrize(("agent", "version"), [({"aux_weight": 0.0}, "fast-v1"),
+                                                ({"aux_weight": 1.0, "ema_decay": 0.9998}, "fast-v2")])
+def test_a_resumed_run_stored_with_a_bare_fast_keeps_the_version_its_settings_match(tiny_training, tmp_path,
+                                                                                    agent, version):
+    out = tmp_path / "run"
+    tiny_training.train(out, steps=100, preset=version)
+    path = out / "config.json"
+    stored = json.loads(path.read_text())
+    stored["train"]["preset"] = "fast"  # as runs were stored before preset names were versioned
+    if version == "fast-v1":
+        del stored["agent"]["ema_decay"]  # not a field then: the run had none
+    stored["agent"].update(agent)
+    path.write_text(json.dumps(stored))
+    trainer = Trainer(tiny_training.config(steps=200, preset="fast"), out, resume=True, progress=False)
+    try:
+        assert trainer.config.preset == version
+        assert (trainer.agent_config.aux_weight, trainer.agent_config.ema_decay) == (
+            agent["aux_weight"], agent.get("ema_decay", 0.0))
+        assert trainer.run_training().env_steps == 200
+    finally:
+        trainer.close()
+    assert load_checkpoint(out / "checkpoints" / "latest.pt").metadata.preset == version
+    assert json.loads(path.read_text())["train"]["preset"] == "fast"  # the stored record is not rewritten
+
+
 def test_a_training_state_of_another_setup_names_the_fields_that_differ(tiny_training, tmp_path):
     import dataclasses
 

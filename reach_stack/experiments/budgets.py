@@ -1,7 +1,8 @@
 """Training budgets of the experiments: the full runs and the `--quick` smoke runs.
 
-Quick budgets only prove the pipeline end to end (a few hundred env steps, a tiny replay): their
-DRL numbers are not results and the report labels them so.
+A budget names the preset version its runs train with (`fast-v1`: no auxiliary loss, no weight average),
+so a newer `fast` never changes what an experiment runs. Quick budgets only prove the pipeline end to end
+(a few hundred env steps, a tiny replay): their DRL numbers are not results and the report labels them so.
 """
 
 from __future__ import annotations
@@ -10,27 +11,29 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+from policies.presets import get_preset
 from reach_stack.train import TrainConfig
 
-FULL_AGENT: Mapping[str, Any] = {"num_threads": 1, "aux_weight": 0.0}
-"""AgentConfig overrides of the full runs. aux_weight is pinned at 0: the reported experiments run
-without the auxiliary loss that the `fast` preset has on, and a job trained with other settings is rerun."""
+EXPERIMENT_PRESET = "fast-v1"
+"""The preset version every experiment run trains with (the reported results were made with it)."""
 
-PINNED_AGENT: Mapping[str, Any] = {"ema_decay": 0.0}
-"""AgentConfig fields every experiment run keeps at the value the reported results were made with,
-whatever the `fast` preset says. Unlike FULL_AGENT they are not in the job parameters (which would
-change every job's parameters, and so judge every finished result stale): they are applied when a run
-is defined, so a finished run's stored settings still match. `fast` averages its weights
-(ema_decay 0.9998); every experiment runs without the average."""
+FULL_AGENT: Mapping[str, Any] = {"num_threads": 1}
+"""AgentConfig overrides of the full runs: one torch thread (a runtime field, not part of a run's definition)."""
 
 QUICK_AGENT: Mapping[str, Any] = {"learning_starts": 50, "batch_size": 8, "replay_capacity": 2000,
-                                  "epsilon_decay_steps": 200, "num_threads": 1, "aux_weight": 0.0}
-"""AgentConfig overrides that let a run of a few hundred steps update at all (aux pinned as in the full runs)."""
+                                  "epsilon_decay_steps": 200, "num_threads": 1}
+"""AgentConfig overrides that let a run of a few hundred steps update at all."""
+
+UNVERSIONED_PRESET = "fast-v1"
+"""What a budget stored without a preset ran: `fast` with overrides of `aux_weight` 0 and (outside the
+job parameters) `ema_decay` 0, which are fast-v1's own values (`stored_budget`)."""
+_UNVERSIONED_PINS = ("aux_weight", "ema_decay")
 
 
 @dataclass(frozen=True)
 class TrainBudget:
-    """Env steps of one training run and how often it logs, evaluates and saves (all in env steps)."""
+    """Env steps of one training run and how often it logs, evaluates and saves (all in env steps), the
+    preset version it trains with and its AgentConfig overrides."""
 
     steps: int
     epoch_steps: int = 500
@@ -38,11 +41,12 @@ class TrainBudget:
     eval_episodes: int = 1
     checkpoint_every_steps: int = 2_500
     agent: Mapping[str, Any] = field(default_factory=lambda: dict(FULL_AGENT))
+    preset: str = EXPERIMENT_PRESET
 
     @property
     def agent_overrides(self) -> dict[str, Any]:
-        """The AgentConfig overrides a run of this budget trains with: the pinned fields, then `agent`."""
-        return {**PINNED_AGENT, **self.agent}
+        """The AgentConfig overrides a run of this budget trains with."""
+        return dict(self.agent)
 
     def train_config(self, **fields: Any) -> TrainConfig:
         """A TrainConfig with this budget and the given run fields (robot, seed, link_scale, ...)."""
@@ -55,8 +59,33 @@ class TrainBudget:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> TrainBudget:
-        """Inverse of `to_dict`."""
-        return cls(**{**data, "agent": dict(data.get("agent", {}))})
+        """Inverse of `to_dict` (a stored budget without a preset is read by `stored_budget`)."""
+        data = stored_budget(data)
+        return cls(**{**data, "agent": dict(data["agent"])})
+
+
+def stored_budget(data: Mapping[str, Any]) -> dict[str, Any]:
+    """A budget's plain form as `to_dict` writes it, from a result.json's job parameters.
+
+    Results stored before budgets named their preset hold no `preset` and pin `aux_weight` 0 in `agent`:
+    they ran UNVERSIONED_PRESET, so they read as that preset without the overrides that equal its own
+    values. Their run folders' stored settings are still checked against it (`training.is_current`):
+    this maps the parameters' shape, it never lets other settings pass.
+    """
+    if "preset" in data:
+        return {**data, "agent": dict(data.get("agent", {}))}
+    base = get_preset(UNVERSIONED_PRESET)
+    agent = {k: v for k, v in dict(data.get("agent", {})).items()
+             if not (k in _UNVERSIONED_PINS and v == getattr(base, k))}
+    return {**data, "agent": agent, "preset": UNVERSIONED_PRESET}
+
+
+def stored_params(params: Mapping[str, Any]) -> dict[str, Any]:
+    """A job's stored parameters with their budget (`budget`, when it has one) read by `stored_budget`:
+    the `grid.Job.stored_params` of every experiment job."""
+    if not isinstance(params.get("budget"), Mapping):
+        return dict(params)
+    return {**params, "budget": stored_budget(params["budget"])}
 
 
 def quick_budget(steps: int = 300) -> TrainBudget:

@@ -6,7 +6,8 @@ Layout of a results folder (one per experiment):
     jobs/<job name>/result.json   one finished job: its parameters, numbers, code version, wall time
     jobs/<job name>/...           whatever the job keeps (a training run folder, plots)
 
-A job whose folder has a result.json of this code version and parameters, and passes the job's own
+A job whose folder has a result.json of this code version and parameters (read through the job's
+`stored_params`, which maps the parameter shape of older results to this code's), and passes the job's own
 check (its training runs were made with the settings it would use now), is finished and skipped on a
 restart; one that fails either was defined otherwise and is run again from scratch. A folder without
 a result.json was interrupted and is handed to the job again (trainings resume from it).
@@ -36,22 +37,27 @@ types). The jobs folder lets a later stage find an earlier stage's runs by job n
 
 CheckFn = Callable[[Mapping[str, Any], Path, Path], bool]
 """(job parameters, the job's run folder, the sweep's jobs folder) -> whether what the folder holds was
-made with the settings the job would use now (parameters name only overrides: a changed preset or
+made with the settings the job would use now (parameters name a preset version and overrides: a changed
 default escapes them) and from the earlier-stage runs there are now."""
+
+ParamsFn = Callable[[Mapping[str, Any]], Mapping[str, Any]]
+"""A result.json's stored job parameters -> the same parameters as this code writes them."""
 
 
 @dataclass(frozen=True)
 class Job:
     """One cell of a sweep: `task(params, run_dir, jobs_root)` run in its own folder `jobs/<name>`.
 
-    `task` and `check` (when given) are module-level functions or `functools.partial`s of them, so a
-    job pickles by reference into worker processes.
+    `task`, `check` and `stored_params` (when given) are module-level functions or `functools.partial`s
+    of them, so a job pickles by reference into worker processes. `stored_params` reads the parameters a
+    result.json stores in this code's shape before they are compared with `params` (None: as stored).
     """
 
     name: str
     task: TaskFn
     params: Mapping[str, Any] = field(default_factory=dict)
     check: CheckFn | None = None
+    stored_params: ParamsFn | None = None
 
 
 def job_dir(root: Path, job: Job) -> Path:
@@ -71,13 +77,21 @@ def is_finished(root: Path, job: Job) -> bool:
     """Whether `job` has a result of this code version, these parameters and current settings."""
     result = read_result(job_dir(root, job))
     return (result is not None and result.get("code_version") == code_version()
-            and result.get("params") == as_json(job.params) and _is_current(root, job))
+            and _same_params(result, job) and _is_current(root, job))
 
 
 def is_stale(root: Path, job: Job) -> bool:
     """Whether `job`'s folder holds a result of other parameters or settings (the job's definition changed)."""
     result = read_result(job_dir(root, job))
-    return result is not None and (result.get("params") != as_json(job.params) or not _is_current(root, job))
+    return result is not None and (not _same_params(result, job) or not _is_current(root, job))
+
+
+def _same_params(result: Mapping[str, Any], job: Job) -> bool:
+    """Whether a result.json holds `job`'s parameters (read through the job's `stored_params`)."""
+    stored = result.get("params")
+    if job.stored_params is not None and isinstance(stored, Mapping):
+        stored = as_json(job.stored_params(stored))
+    return stored == as_json(job.params)
 
 
 def _is_current(root: Path, job: Job) -> bool:

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from reach_stack.experiments import tables
-from reach_stack.experiments.budgets import TrainBudget, quick_budget
+from reach_stack.experiments.budgets import TrainBudget, quick_budget, stored_params
 from reach_stack.experiments.curves import CURVE_CHECK, budget_for, curve_job, group_curves
 from reach_stack.experiments.errors import ExperimentError
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
@@ -59,7 +59,8 @@ def stages(options: SweepOptions) -> list[list[Job]]:
             budget = (task.quick if options.quick else task.full).to_dict()
             targets = {} if task.targets is None else {"targets": task.targets}
             jobs += [Job(f"{robot}/{task.job_part}{arch}/s{seed}", curve_job,
-                         {"robot": robot, "arch": arch, "seed": seed, "budget": budget, **targets}, check=CURVE_CHECK)
+                         {"robot": robot, "arch": arch, "seed": seed, "budget": budget, **targets},
+                         check=CURVE_CHECK, stored_params=stored_params)
                      for arch in NETWORKS for seed in range(options.seeds)]
     return [jobs]
 

@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from reach_stack.experiments import tables
+from reach_stack.experiments.budgets import stored_params
 from reach_stack.experiments.curves import CURVE_CHECK, budget_for, curve_job, group_curves
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
 
@@ -16,7 +17,7 @@ def stages(options: SweepOptions) -> list[list[Job]]:
     """One run per robot x seed: the same network, preset and budget for every robot."""
     budget = budget_for(options.quick).to_dict()
     return [[Job(f"{robot}/s{seed}", curve_job, {"robot": robot, "arch": ARCH, "seed": seed, "budget": budget},
-                 check=CURVE_CHECK)
+                 check=CURVE_CHECK, stored_params=stored_params)
              for robot in options.robots for seed in range(options.seeds)]]
 
 

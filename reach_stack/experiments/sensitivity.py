@@ -29,7 +29,7 @@ import numpy as np
 from calibration.kinematic import KinematicConfig, calibrated_description, identify_link_scales
 from reach_stack.actions import ActionSet, make_action_set
 from reach_stack.experiments import tables
-from reach_stack.experiments.budgets import TrainBudget, quick_budget
+from reach_stack.experiments.budgets import TrainBudget, quick_budget, stored_params
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
 from reach_stack.experiments.training import run_is_current, train_and_measure
 from reach_stack.lattice import ActionLattice, floor_distance_m, solve
@@ -223,13 +223,13 @@ def drl_jobs(robot: str, level: float, seed: int, quick: bool) -> list[Job]:
     cell = {"robot": robot, "level": level, "seed": seed}
     jobs = [Job(f"{robot}/x{level:.2f}/drl-{reward}-{action_set}/s{seed}", drl_job,
                 {**cell, "reward": reward, "action_set": action_set, "budget": budget.to_dict()},
-                check=partial(run_is_current, drl_run))
+                check=partial(run_is_current, drl_run), stored_params=stored_params)
             for reward in REWARDS for action_set in ACTION_SETS]
     for action_set in PRECISE_ACTION_SETS:
         precise = {**cell, "action_set": action_set, **precise_recipe(robot, level, action_set),
                    "budget": (QUICK_BUDGET if quick else PRECISE_BUDGET).to_dict()}
         jobs.append(Job(f"{robot}/x{level:.2f}/drl-{PRECISE_REWARD}-{action_set}/s{seed}", drl_job, precise,
-                        check=partial(run_is_current, drl_run)))
+                        check=partial(run_is_current, drl_run), stored_params=stored_params))
     return jobs
 
 

@@ -21,11 +21,12 @@ from typing import Any
 import numpy as np
 
 from hal.errors import HalError
+from hal.open_arm import ArmSpec
 from policies.checkpoint import CheckpointMetadata, checksum, load_checkpoint
-from reach_stack.deploy import DeployConfig, deploy_env, open_backend, run_episode
+from reach_stack.deploy import deploy_env, open_backend, run_episode
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.experiments import tables
-from reach_stack.experiments.budgets import TrainBudget, quick_budget
+from reach_stack.experiments.budgets import TrainBudget, quick_budget, stored_params
 from reach_stack.experiments.errors import DeploymentFaultError
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
 from reach_stack.experiments.sensitivity import (
@@ -162,11 +163,11 @@ def _try_open(open_env: Callable[[], ReachEnv]) -> tuple[ReachEnv | None, str]:
 def _mock_can_env(model: RobotDescription, level: float, metadata: CheckpointMetadata) -> ReachEnv:
     """A freshly opened mock CAN arm with links `level` x nominal, in the env the policy file asks for.
     Raises HalError when the arm does not come up (the arm is closed again if the env cannot be built)."""
-    arm, scene = open_backend(model, DeployConfig(backend="can", mock=True, link_scale=level))
+    opened, scene = open_backend(model, ArmSpec(backend="can", mock=True, link_scale=level))
     try:
-        return deploy_env(arm, scene, metadata, "fixed")
+        return deploy_env(opened, scene, metadata, "fixed")
     except BaseException:
-        arm.close()
+        opened.close()
         raise
 
 
@@ -195,12 +196,12 @@ def stages(options: SweepOptions) -> list[list[Job]]:
             name = f"{robot}/nominal/s{seed}"
             first.append(Job(name, nominal_job, {"robot": robot, "seed": seed, "budget": plan["nominal"].to_dict(),
                                                  **precise_recipe(robot, 1.0, ACTION_SET)},
-                             check=partial(run_is_current, nominal_run)))
+                             check=partial(run_is_current, nominal_run), stored_params=stored_params))
             second += [Job(f"{robot}/x{level:.2f}/s{seed}", transfer_job,
                            {"robot": robot, "level": level, "seed": seed, "nominal_job": name,
                             "episodes": plan["episodes"], "budget": plan["finetune"].to_dict(),
                             **precise_recipe(robot, level, ACTION_SET)},
-                           check=transfer_current)
+                           check=transfer_current, stored_params=stored_params)
                        for level in levels]
     return [first, second]
 

@@ -2,9 +2,10 @@
 measure the greedy policy's final error and keep the reward curve.
 
 A run's *definition* is its resolved settings (train, agent and env config, defaults and preset
-filled in). A job's parameters name only a budget's overrides, so a changed preset or default would
-otherwise resume or skip runs of the old settings: `is_current` compares the run folder's stored
-definition with the one the job would train now. The agent's runtime fields (threads, precision, memory
+filled in). A job's parameters name a budget's preset version and overrides, not the defaults, so a
+changed default (or a preset's values differing from what the run stored) would otherwise resume or skip
+runs of other settings: `is_current` compares the run folder's stored definition with the one the job
+would train now. The agent's runtime fields (threads, precision, memory
 format: `policies.agent.RUNTIME_FIELDS`) are not part of it: they change results only by float rounding
 and are chosen per CPU.
 """
@@ -30,7 +31,7 @@ from reach_stack.experiments.grid import as_json
 from reach_stack.rollout import rollout
 from reach_stack.runs import RunFolder
 from reach_stack.targets import TargetConfig
-from reach_stack.train import TrainConfig, Trainer, reach_config, resolve_agent_config
+from reach_stack.train import TrainConfig, Trainer, reach_config, resolve_agent_config, stored_train_config
 
 log = logging.getLogger(__name__)
 
@@ -50,13 +51,15 @@ def _learning_fields(agent: AgentConfig) -> dict[str, Any]:
 
 
 def stored_definition(train_dir: Path) -> dict[str, Any] | None:
-    """The definition a run folder was created with, fields added since then filled with their defaults;
-    None when the folder has no readable config.json (or one this version cannot read)."""
+    """The definition a run folder was created with, fields added since then filled with their defaults
+    and a bare preset name stored before names were versioned read as the version its stored agent
+    settings match (`train.stored_train_config`); None when the folder has no readable config.json (or
+    one this version cannot read)."""
     try:
         stored = json.loads((Path(train_dir) / "config.json").read_text())
         env = dict(stored["env"])
         env["target"] = TargetConfig(**env["target"])
-        return as_json({"train": asdict(TrainConfig(**stored["train"])),
+        return as_json({"train": asdict(stored_train_config(stored["train"], stored["agent"])),
                         "agent": _learning_fields(AgentConfig(**stored["agent"])), "env": asdict(ReachConfig(**env))})
     except (OSError, ValueError, KeyError, TypeError):
         return None
@@ -113,7 +116,7 @@ def train_and_measure(config: TrainConfig, agent_overrides: Mapping[str, Any], r
     train_dir = Path(run_dir) / TRAIN_DIR
     resume = (train_dir / "config.json").is_file()
     if resume and not is_current(config, agent_overrides, run_dir):  # never resume into other settings
-        log.warning("%s was trained with other settings (a changed preset or default): starting it again",
+        log.warning("%s was trained with other settings (a changed default or preset): starting it again",
                     train_dir)
         resume = False
     elif resume and not RunFolder(train_dir).training_state.is_file():
