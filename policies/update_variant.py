@@ -13,10 +13,12 @@ chosen for the CPU the agent runs on:
    them badly, and replaced, with the fallback named, where this torch cannot run them at all.
 
 A trial's result is cached per CPU, torch version and request (`UpdateVariantCache`, a JSON file in the
-user's cache folder), so it runs once per machine; one timed while other work loaded the machine is used
-but not cached (other work favours fewer threads than an idle machine does). A corrupt cache file is
-ignored with a warning and rebuilt. The subnormal sweep is on where subnormal arithmetic is measured
-slow (policies.cpu).
+user's cache folder), so it runs once per machine, and remembered per process, so runs started in one
+process compute alike; one timed while other work loaded the machine is timed again by the first start
+that finds the machine idle (other work favours fewer threads than an idle machine does). Delete the
+cache file to time anew; pass the fields explicitly for runs that must compute bit for bit alike anywhere.
+A corrupt cache file is ignored with a warning and rebuilt. The subnormal sweep is on where subnormal
+arithmetic is measured slow (policies.cpu).
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ CACHE_VERSION = 1
 MAX_TRIAL_THREADS = 16
 TRIAL_WARMUP = 2
 TRIAL_ITERS = 5
-BUSY_LOAD_PER_CORE = 0.5  # a trial taken above this load average per core is used but not cached
+BUSY_LOAD_PER_CORE = 0.5  # a trial taken above this load average per core is timed again on an idle start
 TRIAL_ABANDON_RATIO = 3.0  # a candidate whose warm-up is this much slower than the best so far is not timed further
 FRAMES, SIDE = 4, 84
 
@@ -124,6 +126,19 @@ class UpdateTuning:
                 "trial_ms": {k: round(v, 3) for k, v in self.trial_ms.items()}, "cpu": self.cpu.to_dict()}
 
 
+_CHOSEN: dict[str, tuple[UpdateVariant, dict[str, float]]] = {}
+"""This process's choices by cache file and key."""
+
+
+@dataclass(frozen=True)
+class CachedTrial:
+    """A cached trial: the chosen variant, its timings [ms], and the load average per core it ran under."""
+
+    variant: UpdateVariant
+    trial_ms: dict[str, float]
+    load_per_core: float
+
+
 Measure = Callable[[VariantRequest, list[UpdateVariant]], dict[UpdateVariant, float]]
 """(request, candidates) -> seconds of one trial update of each candidate timed (one abandoned as far
 slower than the others may be missing)."""
@@ -150,18 +165,22 @@ def choose_update_tuning(request: VariantRequest, *, cpu: CpuInfo | None = None,
         return UpdateTuning(variant, sweep, ("as configured", *reasons), "given", cpu)
     cache = cache if cache is not None else UpdateVariantCache.default()
     key = f"{cpu.cache_key}|{request.cache_key}|bf16 candidates {precisions}"
+    memo_key = f"{cache.path}|{key}"
+    if memo_key in _CHOSEN:  # one choice per process: runs started in it compute alike
+        variant, trial_ms = _CHOSEN[memo_key]
+        return UpdateTuning(variant, sweep, ("chosen earlier in this process", *reasons), "cache", cpu, trial_ms)
+    load = machine_load(cpu.cores)
     hit = cache.get(key)
-    if hit is not None:
-        variant, trial_ms = hit
-        return UpdateTuning(variant, sweep, (f"timed trial cached in {cache.path}", *reasons), "cache", cpu,
-                            trial_ms)
-    busy = machine_load(cpu.cores)
+    if hit is not None and (hit.load_per_core <= BUSY_LOAD_PER_CORE or load > BUSY_LOAD_PER_CORE):
+        _CHOSEN[memo_key] = hit.variant, hit.trial_ms
+        return UpdateTuning(hit.variant, sweep, (f"timed trial cached in {cache.path}", *reasons), "cache", cpu,
+                            hit.trial_ms)
     variant, trial_ms = _timed_trial(request, precisions, formats, threads, measure or time_trial_updates)
     reason = _trial_reason(variant, trial_ms)
-    if busy > BUSY_LOAD_PER_CORE:  # other work skews the thread count most: time it again next start
-        reason += f"; not cached: the machine was busy (load {busy:.2f} per core)"
-    else:
-        cache.put(key, variant, trial_ms)
+    if load > BUSY_LOAD_PER_CORE:  # other work skews the thread count most: an idle start times it again
+        reason += f"; timed while the machine was busy (load {load:.2f} per core)"
+    cache.put(key, variant, trial_ms, load)
+    _CHOSEN[memo_key] = variant, trial_ms
     return UpdateTuning(variant, sweep, (reason, *reasons), "trial", cpu, trial_ms)
 
 
@@ -335,26 +354,28 @@ class UpdateVariantCache:
         """The user's cache file (default_cache_dir())."""
         return cls(default_cache_dir() / CACHE_FILE)
 
-    def get(self, key: str) -> tuple[UpdateVariant, dict[str, float]] | None:
-        """The cached (variant, trial ms) for `key`, or None (not cached, or an unreadable entry)."""
+    def get(self, key: str) -> CachedTrial | None:
+        """The cached trial for `key`, or None (not cached, or an unreadable entry)."""
         entry = self._entries().get(key)
         if entry is None:
             return None
         try:
             variant = UpdateVariant(bool(entry["bf16"]), bool(entry["channels_last"]), int(entry["threads"]))
             trial_ms = {str(k): float(v) for k, v in dict(entry.get("trial_ms", {})).items()}
+            load = float(entry.get("load_per_core", 0.0))
         except (KeyError, TypeError, ValueError):
             log.warning("ignoring a malformed entry in the update-variant cache %s: it is timed again", self.path)
             return None
         if variant.threads < 1:
             return None
-        return variant, trial_ms
+        return CachedTrial(variant, trial_ms, load)
 
-    def put(self, key: str, variant: UpdateVariant, trial_ms: Mapping[str, float]) -> None:
+    def put(self, key: str, variant: UpdateVariant, trial_ms: Mapping[str, float], load_per_core: float = 0.0) -> None:
         """Store `key`'s result (the whole file rewritten atomically; a corrupt one is replaced)."""
         entries = self._entries()
         entries[key] = {"bf16": variant.bf16, "channels_last": variant.channels_last, "threads": variant.threads,
-                        "trial_ms": {k: round(v, 3) for k, v in trial_ms.items()}}
+                        "trial_ms": {k: round(v, 3) for k, v in trial_ms.items()},
+                        "load_per_core": round(load_per_core, 3)}
         payload = {"format": CACHE_FORMAT, "version": CACHE_VERSION, "entries": entries}
         try:
             atomic_write_text(self.path, json.dumps(payload, indent=1, sort_keys=True))

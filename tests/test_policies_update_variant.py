@@ -51,6 +51,7 @@ def cache(tmp_path) -> UpdateVariantCache:
 @pytest.fixture(autouse=True)
 def idle_machine(monkeypatch) -> None:
     monkeypatch.setattr(uv, "machine_load", lambda cores: 0.0)
+    monkeypatch.setattr(uv, "_CHOSEN", {})  # each test starts as a new process would
 
 
 def test_emulated_bf16_is_never_timed_and_float32_is_chosen(cache) -> None:
@@ -122,6 +123,7 @@ def test_a_trial_is_cached_per_cpu_and_request(cache) -> None:
     timer = FakeTimer({"cl-fp32": 0.020, "nchw-fp32": 0.030, "cl-bf16": 0.3, "nchw-bf16": 0.3})
     first = choose_update_tuning(REQUEST, cpu=EMULATED, measure=timer, cache=cache)
     timed = len(timer.timed)
+    uv._CHOSEN.clear()  # a later process reads the file
     again = choose_update_tuning(REQUEST, cpu=EMULATED, measure=timer, cache=cache)
     assert again.variant == first.variant and again.source == "cache" and len(timer.timed) == timed
     choose_update_tuning(dataclasses.replace(REQUEST, batch_size=64), cpu=EMULATED, measure=timer, cache=cache)
@@ -130,11 +132,28 @@ def test_a_trial_is_cached_per_cpu_and_request(cache) -> None:
     assert len(json.loads(cache.path.read_text())["entries"]) == 3
 
 
-def test_a_trial_on_a_busy_machine_is_used_but_not_cached(cache, monkeypatch) -> None:
-    monkeypatch.setattr(uv, "machine_load", lambda cores: 1.2)
+def test_one_process_keeps_its_choice_whatever_the_cache_file_says_later(cache) -> None:
     timer = FakeTimer({"cl-fp32": 0.020, "nchw-fp32": 0.030, "cl-bf16": 0.3, "nchw-bf16": 0.3})
-    tuning = choose_update_tuning(REQUEST, cpu=EMULATED, measure=timer, cache=cache)
-    assert tuning.variant.name == "cl-fp32" and "not cached" in tuning.reasons[0] and not cache.path.exists()
+    first = choose_update_tuning(REQUEST, cpu=EMULATED, measure=timer, cache=cache)
+    cache.path.unlink()
+    again = choose_update_tuning(REQUEST, cpu=EMULATED, measure=timer, cache=cache)
+    assert again.variant == first.variant and again.source == "cache" and not cache.path.exists()
+
+
+def test_a_trial_on_a_busy_machine_is_timed_again_by_an_idle_start(cache, monkeypatch) -> None:
+    monkeypatch.setattr(uv, "machine_load", lambda cores: 1.2)
+    busy_timer = FakeTimer({"cl-fp32": 0.020, "nchw-fp32": 0.030, "cl-bf16": 0.3, "nchw-bf16": 0.3})
+    tuning = choose_update_tuning(REQUEST, cpu=EMULATED, measure=busy_timer, cache=cache)
+    assert tuning.variant.name == "cl-fp32" and "busy" in tuning.reasons[0]
+    assert json.loads(cache.path.read_text())["entries"].popitem()[1]["load_per_core"] == 1.2
+    monkeypatch.setattr(uv, "_CHOSEN", {})  # a later process, still busy: the cached trial is used
+    assert choose_update_tuning(REQUEST, cpu=EMULATED, measure=busy_timer, cache=cache).source == "cache"
+    monkeypatch.setattr(uv, "_CHOSEN", {})  # a later process on an idle machine: timed again, and replaced
+    monkeypatch.setattr(uv, "machine_load", lambda cores: 0.1)
+    idle_timer = FakeTimer({"cl-fp32": 0.030, "nchw-fp32": 0.020, "cl-bf16": 0.3, "nchw-bf16": 0.3})
+    retimed = choose_update_tuning(REQUEST, cpu=EMULATED, measure=idle_timer, cache=cache)
+    assert retimed.source == "trial" and retimed.variant.name == "nchw-fp32"
+    assert json.loads(cache.path.read_text())["entries"].popitem()[1]["load_per_core"] == 0.1
 
 
 @pytest.mark.parametrize("content", ["{not json", "[]", '{"format": "other", "version": 1, "entries": {}}',
@@ -146,6 +165,7 @@ def test_a_corrupt_cache_file_is_ignored_with_a_warning_and_rebuilt(cache, caplo
         tuning = choose_update_tuning(REQUEST, cpu=EMULATED, measure=timer, cache=cache)
     assert tuning.source == "trial" and "corrupt" in caplog.text and "rebuilt" in caplog.text
     assert json.loads(cache.path.read_text())["format"] == "reach-stack-update-variants"
+    uv._CHOSEN.clear()  # a later process reads the rebuilt file
     assert choose_update_tuning(REQUEST, cpu=EMULATED, measure=timer, cache=cache).source == "cache"
 
 
@@ -156,6 +176,7 @@ def test_a_malformed_cache_entry_is_timed_again(cache, caplog) -> None:
     for entry in data["entries"].values():
         entry["threads"] = "many"
     cache.path.write_text(json.dumps(data))
+    uv._CHOSEN.clear()  # a later process
     with caplog.at_level(logging.WARNING, logger="policies.update_variant"):
         assert choose_update_tuning(REQUEST, cpu=EMULATED, measure=timer, cache=cache).source == "trial"
     assert "malformed" in caplog.text
