@@ -41,6 +41,7 @@ from policies.observation import OBSERVATION_SPEC
 from policies.replay import ReplayBuffer
 from robots.catalogue import list_robots
 from robots.files import atomic_write as _atomic_write
+from robots.user_robot import NAME_PATTERN  # user robots' names; action sets, presets, rewards alike ('fine+noop')
 
 log = logging.getLogger(__name__)
 
@@ -135,8 +136,6 @@ class Checkpoint:
 
 # -- metadata ranges -----------------------------------------------------------------------------
 
-NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}")
-"""Robot (outside the catalogue), action set, preset, target mode and reward names: 'fine+noop'."""
 LINK_SCALE_RANGE = (0.25, 4.0)  # link-length factors; the sensitivity study spans a few percent
 MAX_SUCCESS_THRESHOLD_M = 5.0
 """[m] Past the catalogue arms' ~1 m reach every pose counts as reached, so larger is no distance on an arm
