@@ -26,7 +26,7 @@ file's absolute path, so `reach-stack train --resume` finds the arm again from a
 
 The robot's joints are the revolute joints on the chain from the URDF root to `ee_link`. A joint's
 <axis xyz> may have any length: it is normalised, as the URDF spec's readers (urdfdom, Pinocchio,
-pybullet, KDL) do; a zero (or shorter than MIN_AXIS_NORM) or malformed axis is refused, since it
+pybullet, KDL) do; a zero (or shorter than MIN_AXIS_NORM) or malformed axis is refused: it
 defines no rotation. A joint without <axis> turns about x (the URDF default).
 Acceleration and jerk default to the catalogue's documented multiples of the velocity limit;
 home defaults to 0 (or the middle of the range when 0 lies outside it). The policy joints must move
