@@ -16,6 +16,7 @@ from hal.errors import HalError
 from hal.sim.scene import SimScene, camera_matrices, check_camera_sees_home, default_camera_pose, project_point
 from policies.checkpoint import load_checkpoint
 from reach_stack.cli import main
+from reach_stack.scene_objects import TargetBodies
 from robots.catalogue import get_robot, list_robots
 from robots.errors import RobotConfigError, UnknownRobotError
 from robots.user_robot import load_user_robot, resolve_robot, robot_spec
@@ -141,6 +142,7 @@ def test_the_derived_camera_sees_the_user_arm_where_the_projection_says(arm_conf
     home_ee = ee_positions(desc, desc.home[None])[0]
     assert np.linalg.norm(np.subtract(eye, look_at)) > 0.5  # framed from the reach, well away from the tool
     scene = SimScene(desc)
+    TargetBodies(scene)  # the task's bodies: the target ball and the green tool marker
     try:
         ndc = project_point(*camera_matrices(scene.camera, scene.camera.eye_m, scene.camera.look_at_m), home_ee)
         image = scene.render().astype(int)
