@@ -27,13 +27,14 @@ import torch
 from policies.numerics import SMALLEST_NORMAL
 
 CPUINFO = Path("/proc/cpuinfo")
-SUBNORMAL_SLOW_RATIO = 1.5
-"""An Adam step on subnormal moments this many times slower than on normal ones makes the sweep pay:
-a sweep costs ~0.13 ms per update, a late run's Adam step loses 0.4 ms (AMD EPYC, 2.0x) to 5 ms
-(an AMX-capable x86, ~9x) to subnormals."""
+SUBNORMAL_SLOW_RATIO = 2.0
+"""An Adam step on subnormal moments this many times slower than on normal ones turns the sweep on. A sweep
+costs ~0.13 ms per update; subnormals cost a late run's Adam step ~5 ms on an AMX-capable x86 (~9x), and
+a few tenths of a ms on an AMD EPYC, where the probe measures 1.2-1.6x from one process to the next: the
+threshold sits well clear of both, so the decision does not flip between runs on one machine."""
 _PROBE_ELEMENTS = 1 << 18
 _PROBE_WARMUP = 2
-_PROBE_STEPS = 9
+_PROBE_STEPS = 15
 
 
 @dataclass(frozen=True)

@@ -50,7 +50,9 @@ CACHE_VERSION = 1
 MAX_TRIAL_THREADS = 16
 TRIAL_WARMUP = 2
 TRIAL_ITERS = 5
-BUSY_LOAD_PER_CORE = 0.5  # a trial taken above this load average per core is timed again on an idle start
+BUSY_LOAD_PER_CORE = 0.25  # a trial taken while other work keeps this share of the CPUs busy is timed again
+LOAD_WINDOW_S = 0.2  # how long machine_load watches the other work [s]
+PROC_STAT = Path("/proc/stat")
 TRIAL_ABANDON_RATIO = 3.0  # a candidate whose warm-up is this much slower than the best so far is not timed further
 FRAMES, SIDE = 4, 84
 
@@ -132,7 +134,7 @@ _CHOSEN: dict[str, tuple[UpdateVariant, dict[str, float]]] = {}
 
 @dataclass(frozen=True)
 class CachedTrial:
-    """A cached trial: the chosen variant, its timings [ms], and the load average per core it ran under."""
+    """A cached trial: the chosen variant, its timings [ms], and how busy other work kept the CPUs (0..1)."""
 
     variant: UpdateVariant
     trial_ms: dict[str, float]
@@ -178,18 +180,40 @@ def choose_update_tuning(request: VariantRequest, *, cpu: CpuInfo | None = None,
     variant, trial_ms = _timed_trial(request, precisions, formats, threads, measure or time_trial_updates)
     reason = _trial_reason(variant, trial_ms)
     if load > BUSY_LOAD_PER_CORE:  # other work skews the thread count most: an idle start times it again
-        reason += f"; timed while the machine was busy (load {load:.2f} per core)"
+        reason += f"; timed while other work kept {100 * load:.0f} % of the CPUs busy"
     cache.put(key, variant, trial_ms, load)
     _CHOSEN[memo_key] = variant, trial_ms
     return UpdateTuning(variant, sweep, (reason, *reasons), "trial", cpu, trial_ms)
 
 
 def machine_load(cores: int) -> float:
-    """The 1-minute load average per usable core (0 where the OS does not tell)."""
-    try:
-        return os.getloadavg()[0] / max(cores, 1)
-    except (AttributeError, OSError):
+    """How busy the other work keeps this machine now: the busy share of all CPUs over a short window
+    while this process sleeps, in cores (0 .. cores) per core, i.e. 0..1. From /proc/stat (Linux); else the
+    1-minute load average per core, which counts this process's own recent work too."""
+    first = _cpu_jiffies()
+    if first is None:
+        try:
+            return os.getloadavg()[0] / max(cores, 1)
+        except (AttributeError, OSError):
+            return 0.0
+    time.sleep(LOAD_WINDOW_S)
+    second = _cpu_jiffies()
+    if second is None or second[0] <= first[0]:
         return 0.0
+    return (second[1] - first[1]) / (second[0] - first[0])
+
+
+def _cpu_jiffies() -> tuple[int, int] | None:
+    """(all, busy) CPU time of the whole machine in clock ticks since boot, from /proc/stat's "cpu" line."""
+    try:
+        fields = PROC_STAT.read_text().splitlines()[0].split()
+    except (OSError, IndexError):
+        return None
+    if not fields or fields[0] != "cpu":
+        return None
+    ticks = [int(v) for v in fields[1:]]
+    idle = ticks[3] + (ticks[4] if len(ticks) > 4 else 0)  # idle + iowait
+    return sum(ticks[:8]), sum(ticks[:8]) - idle
 
 
 def _precisions(requested: bool | None, cpu: CpuInfo, reasons: list[str]) -> list[bool]:
@@ -205,9 +229,9 @@ def _precisions(requested: bool | None, cpu: CpuInfo, reasons: list[str]) -> lis
         reasons.append("float32: bfloat16 autocast asked for, but this torch cannot run it on the CPU")
         return [False]
     if requested and cpu.native_bf16 is False:
-        log.warning("bfloat16 autocast as configured, on a CPU where %s: updates run several times slower than "
-                    "in float32 (leave bf16_autocast unset, or pass --precision auto, to let the CPU choose)",
-                    cpu.bf16_detail)
+        log.warning("bfloat16 autocast as configured, on a CPU without native bfloat16 (%s): updates run several "
+                    "times slower than in float32 (leave bf16_autocast unset, or pass --precision auto, to let the "
+                    "CPU choose)", cpu.bf16_detail)
         reasons.append(f"bfloat16 as configured ({cpu.bf16_detail})")
     return [requested]
 

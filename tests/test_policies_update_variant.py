@@ -29,6 +29,7 @@ NATIVE = dataclasses.replace(EMULATED, model="Xeon with AMX", capability="AVX512
 UNKNOWN = dataclasses.replace(EMULATED, model="Some ARM", machine="riscv64", capability="DEFAULT", native_bf16=None,
                               bf16_detail="no bfloat16 probe for riscv64")
 REQUEST = VariantRequest(network="drl1", n_actions=6, joint_dim=0, batch_size=32)
+REAL_MACHINE_LOAD = uv.machine_load  # the autouse fixture below stubs it
 
 
 class FakeTimer:
@@ -244,3 +245,19 @@ def test_every_variant_takes_the_same_greedy_actions_within_the_stated_tolerance
     assert clear.float().mean() > 0.75  # most frames have a clear best action (84 % at bfloat16's tolerance)
     assert torch.equal(q.argmax(dim=1)[clear], reference.argmax(dim=1)[clear])
     assert (q.argmax(dim=1) == reference.argmax(dim=1)).float().mean() >= 0.95  # ties included (measured: all)
+
+
+def test_machine_load_is_the_busy_share_of_the_cpus_while_this_process_waits(monkeypatch) -> None:
+    ticks = iter([(1000, 150), (1150, 250)])  # 100 busy ticks of 150 in the window
+    monkeypatch.setattr(uv, "_cpu_jiffies", lambda: next(ticks))
+    monkeypatch.setattr(uv.time, "sleep", lambda seconds: None)
+    assert REAL_MACHINE_LOAD(2) == pytest.approx(100 / 150)
+
+
+def test_the_cpu_ticks_are_read_from_proc_stat_as_all_and_busy(monkeypatch, tmp_path) -> None:
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  100 0 50 800 50 0 0 0 0 0\ncpu0 1 2 3 4\n")  # user nice system idle iowait ...
+    monkeypatch.setattr(uv, "PROC_STAT", stat)
+    assert uv._cpu_jiffies() == (1000, 150)
+    monkeypatch.setattr(uv, "PROC_STAT", tmp_path / "absent")
+    assert uv._cpu_jiffies() is None
