@@ -24,8 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import platform
 import time
 from typing import Any
 
@@ -38,6 +36,7 @@ from hal.can.arm import CanArmConfig
 from hal.can.codec import Feedback, MotorCommand, Special, get_codec
 from hal.can.mock import MockCanArm
 from hal.types import ArmStatus
+from policies.cpu import probe_cpu
 from reach_stack.errors import ReachError
 from robots.user_robot import resolve_robot
 
@@ -87,10 +86,16 @@ class _Bench:
         self.arm.close()
 
     def _fresh(self) -> None:
-        arm, mock = self.arm, self.arm.mock
-        for motor in mock.motors:
+        """Each episode starts as an operator would restart after an attack: the drives re-homed (a foreign
+        SET_ZERO re-zeroes a mock drive's position) and the arm on a new connection."""
+        arm, mock, d = self.arm, self.arm.mock, self.description
+        arm.close()
+        home_motor, _ = arm.joint_map.to_motor(d.home, np.zeros(d.n_joints))
+        for motor, position in zip(mock.motors, home_motor, strict=True):
             motor.velocity_limit_rad_s = motor.model.speed_limit_rad_s
+            motor.position_rad = float(position)
         mock.bus.clear_faults()
+        arm.connect()
         _wait(lambda: float(np.min(arm._measured.fresh_s)) > time.monotonic() - 0.02, 1.0)
         arm.reset_fault()
         arm.enable()
@@ -111,10 +116,6 @@ class _Bench:
         self._fresh()
         getattr(self, "_" + scenario.replace("-", "_"))()
         self._check_limits()
-        if scenario == "forged":  # the arm holds the forged reading: start the next episode on a new connection
-            self.arm.close()
-            self.arm.mock.bus.clear_faults()
-            self.arm.connect()
 
     def _feedback(self, joint: int, motor_rad: float) -> can.Message:
         jm = self.arm.joint_map.joints[joint]
@@ -253,8 +254,8 @@ def measure(robot: str, episodes: int, rate_hz: float, seed: int, progress: bool
 
     return {
         "robot": robot, "episodes": episodes, "rate_hz": rate_hz, "seed": seed,
-        "wall_s": round(time.perf_counter() - start, 1), "cpu": platform.processor() or platform.machine(),
-        "cores": os.cpu_count(), "cases": {k: len(v) for k, v in r.items()},
+        "wall_s": round(time.perf_counter() - start, 1), "cpu": probe_cpu().model, "cores": probe_cpu().cores,
+        "cases": {k: len(v) for k, v in r.items()},
         "beyond_limits": bench.outside,
         "forged_faulted_within_2_periods_pct": share(r["forged"]),
         "following_faulted_within_2_periods_pct": share(r["following"]),
