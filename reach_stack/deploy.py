@@ -258,6 +258,11 @@ class DeployResult:
         return any(e.faulted for e in self.episodes)
 
     @property
+    def ground_truth(self) -> bool:
+        """Whether the distances are the simulator's truth (sim, mock plant), not a model's estimate."""
+        return all(e.ground_truth for e in self.episodes)
+
+    @property
     def success_rate(self) -> float:
         """Episodes that ended within the policy's threshold, as a fraction (0 without episodes)."""
         return float(np.mean([e.success for e in self.episodes])) if self.episodes else 0.0

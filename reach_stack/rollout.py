@@ -32,8 +32,9 @@ REACHED, STEP_LIMIT, FAULT = "reached", "step limit", "fault"
 
 @dataclass
 class Episode:
-    """One episode. Distances [m] are the env's (the simulator's truth in simulation); `distances_m` has
-    one entry after the reset and one per step. `ended_by`: "reached", "step limit" or "fault: why"."""
+    """One episode. Distances [m] are the env's world's: the simulator's truth in simulation and on the mock
+    plant, the nominal model's estimate on a real arm (`ground_truth` says which); `distances_m` has one
+    entry after the reset and one per step. `ended_by`: "reached", "step limit" or "fault: why"."""
 
     final_distance_m: float
     success: bool
@@ -42,6 +43,7 @@ class Episode:
     ended_by: str
     distances_m: list[float] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)
+    ground_truth: bool = True
 
     @property
     def faulted(self) -> bool:
@@ -82,7 +84,8 @@ def rollout(env: ReachEnv, policy: Policy, seed: int, *, target_m: np.ndarray | 
             env.arm.stop(f"episode: {exc}")
         ended_by = f"{FAULT}: {exc}"
         log.error("episode stopped: %s", exc)
-    return Episode(float(info["distance_m"]), bool(info["success"]), steps, total, ended_by, distances, frames)
+    return Episode(float(info["distance_m"]), bool(info["success"]), steps, total, ended_by, distances, frames,
+                   bool(info["ground_truth"]) if "ground_truth" in info else env.world.true_distance_m() is not None)
 
 
 def _record(frames: list[np.ndarray], frame: FrameFn | None, env: ReachEnv, info: dict[str, Any]) -> None:

@@ -85,6 +85,8 @@ def test_can_mock_deploy_succeeds_within_five_points_of_sim(sim_and_can):
     assert can_mock["backend"] == "can+mock" and not can_mock["faulted"]
     assert sim["revisit_guard"] and can_mock["revisit_guard"]  # deploy's default
     assert isinstance(can_mock["revised_actions"], int) and can_mock["revised_actions"] >= 0
+    # both distances are the simulator's truth (the pybullet arm, the mock's plant), and the report says so
+    assert sim["distance_source"] == can_mock["distance_source"] == "simulator ground truth"
 
 
 def test_can_log_replays_with_python_can_and_holds_command_frames(sim_and_can):

@@ -321,3 +321,19 @@ def test_mock_plant_recording_is_the_trained_frame():
         assert frame is not None and _sha(frame) == MOCK_PLANT_320
     finally:
         opened.close()
+
+
+def test_an_episode_on_a_real_arm_says_its_distances_are_model_estimates() -> None:
+    """The episode loop carries the world's truth flag: a real arm's distances are never reported as truth."""
+    from policies.policy import FunctionPolicy
+    from reach_stack.env import ReachEnv
+    from reach_stack.rollout import rollout
+    from reach_stack.world import HardwareWorld
+
+    arm, _ = _real_arm()
+    env = ReachEnv(arm=arm, world=HardwareWorld(arm), max_steps=3)
+    try:
+        episode = rollout(env, FunctionPolicy(lambda obs: 0), seed=1, target_m=np.array([0.5, 0.1, 0.4]))
+    finally:
+        env.close()
+    assert episode.steps == 3 and not episode.ground_truth and np.isfinite(episode.final_distance_m)

@@ -63,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         "robot": args.robot, "link_scale": args.link_scale, "episodes": len(result.episodes),
         "success_rate": result.success_rate,
         "final_distance_cm_mean": float(distances.mean() * 100) if result.episodes else None,
+        "distance_source": "simulator ground truth" if result.ground_truth else "nominal-model FK estimate",
         "faulted": result.faulted,
         "revisit_guard": run_plan.revisit_guard,
         "revised_actions": result.revised_actions,
@@ -74,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
     else:
         print(f"{summary['backend']}: success {summary['success_rate']:.0%} over {len(result.episodes)} episodes, "
-              f"mean final distance {summary['final_distance_cm_mean']:.2f} cm; policy: {result.driver}")
+              f"mean final distance {summary['final_distance_cm_mean']:.2f} cm ({summary['distance_source']}); "
+              f"policy: {result.driver}")
         for event in summary["switches"]:
             print(f"  switch at tick {event['tick']} to {event['to']}: {event['reason']}")
         print(f"  video {summary['video']}" + (f", CAN log {summary['can_log']}" if summary["can_log"] else ""))
