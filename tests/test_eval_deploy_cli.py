@@ -187,10 +187,12 @@ def test_eval_reports_the_success_threshold_the_policy_was_trained_to(tiny_run, 
     precise = save_checkpoint(tmp_path / "precise.pt", ckpt.weights, dataclasses.replace(
         ckpt.metadata, extra={**ckpt.metadata.extra, "success_threshold_m": 0.0055}))
     assert _eval(precise, tmp_path, "--record", "0") == 0
-    assert json.loads(capsys.readouterr().out)["success_threshold_cm"] == 0.55
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["success_threshold_cm"] == 0.55 and summary["distance_source"].startswith("simulator ground truth")
     assert main(["eval", "--policy", str(precise), "--targets", "fixed", "--episodes", "1", "--record", "0",
                  "--out", str(tmp_path)]) == 0
-    assert "(final distance < 0.55 cm, the policy's own threshold)" in capsys.readouterr().out
+    assert ("(final distance < 0.55 cm, the policy's own threshold; the simulator's true distance, on which episodes "
+            "end)") in capsys.readouterr().out
 
 
 def test_deploy_refuses_the_revisit_guard_with_the_ik_fallback_before_connecting(tiny_run, tmp_path, capsys,

@@ -41,6 +41,9 @@ def run(args: argparse.Namespace) -> int:
     summary = {"policy": args.policy, "robot": args.robot, "targets": args.targets, "seed": args.seed,
                "link_scale": scale, "success_threshold_cm": round(env.config.success_threshold_m * 100, 4),
                "epsilon": args.epsilon, "revisit_guard": args.revisit_guard,
+               # eval runs in simulation: its distances are the simulator's, and an episode ends (succeeds) the
+               # moment the true distance falls below the threshold (an oracle stop no real arm has)
+               "distance_source": "simulator ground truth (episodes end on it)",
                **({"revised_actions": guard.revised_total} if guard else {}), **result.summary()}
     out = Path(args.out)
     if result.videos:
@@ -54,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
             f", revisit guard ({guard.revised_total} actions revised)" if guard else "")
         print(f"{args.episodes} episodes, {args.robot}, {args.targets} targets, seed {args.seed}, {policy_kind}:")
         print(f"  success rate {summary['success_rate']:.1%} (final distance < {summary['success_threshold_cm']:g} cm, "
-              "the policy's own threshold)")
+              "the policy's own threshold; the simulator's true distance, on which episodes end)")
         print(f"  final distance: mean {summary['final_distance_cm_mean']:.2f} cm, median "
               f"{summary['final_distance_cm_median']:.2f} cm, p90 {summary['final_distance_cm_p90']:.2f} cm")
         if "video" in summary:
