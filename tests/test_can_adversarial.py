@@ -195,7 +195,10 @@ def test_a_flood_of_frames_for_others_and_garbage_leaves_a_moving_arm_active_and
         state = arm.settle(timeout_s=5.0)
         assert arm.status is ArmStatus.ACTIVE
         np.testing.assert_allclose(state.positions_rad, PUMA.home + 0.1, atol=arm.config.settle_tolerance_rad)
-        assert arm.stats.ignored_frames + arm.stats.decode_errors >= 3000
+        # the receive thread may still be working through the flood's tail when the arm has settled
+        assert wait_for(lambda: arm.stats.ignored_frames + arm.stats.decode_errors >= 3000, 2.0) is not None, (
+            arm.stats.ignored_frames, arm.stats.decode_errors)
+        assert arm.status is ArmStatus.ACTIVE
         assert_inside_limits(arm, mock)
 
 
