@@ -101,12 +101,6 @@ class OpenedArm:
     can_config: CanArmConfig | None = None
     can_stats: CanArmStats | None = None
 
-    def synced_plant(self) -> SimScene | None:
-        """The plant, posed as the arm is now (None on a real arm)."""
-        if self.plant is not None and self.plant_pose is not None:
-            self.plant.set_joint_positions(self.plant_pose())
-        return self.plant
-
     def close(self) -> None:
         """Close the arm (and a plant made for it)."""
         self.arm.close()

@@ -377,7 +377,7 @@ class Trainer:
     def run_training(self) -> TrainResult:
         """Train until `steps` env steps (or the success goal); returns what was achieved."""
         cfg, agent = self.config, self.agent
-        # times of the earlier sessions of a resumed run (save() updates the attributes as it goes)
+        # wall times of the run before this resume (save() updates the attributes as it goes)
         wall_before_s, train_wall_before_s = self.wall_offset_s, self.train_wall_offset_s
         start = time.perf_counter()
         eval_time = 0.0

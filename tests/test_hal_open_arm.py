@@ -49,22 +49,19 @@ def test_the_sim_backend_comes_with_its_plant_and_teleports(puma560) -> None:
         pose = puma560.home + 0.2
         opened.teleport(pose)
         assert np.allclose(opened.arm.read_state().positions_rad, pose, atol=1e-6)
-        assert opened.synced_plant() is opened.plant
     finally:
         opened.close()
     assert opened.arm.status is ArmStatus.DISCONNECTED
 
 
-def test_a_mock_can_arm_poses_its_plant_from_the_motors_before_it_is_read(puma560) -> None:
+def test_a_mock_can_arm_gives_its_plant_and_the_motors_pose_to_pose_it_with(puma560) -> None:
     opened = open_arm(puma560, ArmSpec(backend="can", mock=True, link_scale=1.1))
     try:
         assert opened.teleport is None and opened.plant_pose is not None  # a CAN arm moves, it does not teleport
         opened.arm.enable()
         opened.arm.send_joint_delta(np.r_[0.05, np.zeros(puma560.n_joints - 1)])
         opened.arm.settle(timeout_s=10.0)
-        plant = opened.synced_plant()
-        assert plant is not None
-        assert np.allclose(plant.joint_state()[0], opened.plant_pose(), atol=1e-4)  # the motors still settle
+        assert opened.plant is not None  # posed from plant_pose by the task layer's PlantWorld
         assert abs(opened.plant_pose()[0] - (puma560.home[0] + 0.05)) < 0.01
     finally:
         opened.close()
