@@ -37,6 +37,14 @@ trail a setpoint; feedback stamped further in the future than `max_feedback_age_
 
 Threads belong to one connection: each gets that connection's bus and stop event, and connect()
 refuses while a thread of an earlier connection is still alive (blocked in a bus call).
+
+Control mode: before enabling, connect() reads each motor's control mode where its family tells
+it (hal.can.scan.check_modes: Damiao register reads, read-only) and refuses with MotorModeError
+when a motor is in another mode than MIT: such a drive answers MIT frames but misreads them.
+
+CAN FD (`fd=True`): the bus is opened as an FD bus and every frame goes out as an FD frame
+(`bitrate_switch` for the data phase); feedback may come back classic or FD. On a classic bus an
+FD frame is not taken as feedback (counted as ignored, one WARNING names the id).
 """
 
 from __future__ import annotations
@@ -61,6 +69,7 @@ from hal.can.bus import open_bus
 from hal.can.codec import Codec, Feedback, MotorCommand, Special, get_codec
 from hal.can.errors import CanBusError, CanConfigError, CanError, FrameError, MotorNotAnsweringError
 from hal.can.joint_map import JointMap
+from hal.can.scan import check_modes
 from hal.monitor import Tracking
 from hal.types import ArmState, ArmStatus
 from robots.description import RobotDescription
@@ -104,7 +113,14 @@ class CanArmConfig:
     recv_poll_s: receive timeout per loop turn (bounds how fast close() stops the thread) [s].
     realtime_priority: SCHED_FIFO priority (1..99) for the control and receive threads, as robot
         control stacks use (Linux; needs CAP_SYS_NICE or an rtprio limit). None: normal scheduling.
-        If the OS refuses, a WARNING is logged and the threads run normally.
+        If the OS refuses, a WARNING is logged and the threads run normally; `CanArm.realtime_status`
+        says what each thread got.
+    fd: open the bus as CAN FD and send FD frames. data_bitrate: the data phase's rate [bit/s] (FD
+        only; at least `bitrate`). bitrate_switch: FD frames switch to the data bitrate (FD only;
+        None: True with fd).
+    mode_check: "lenient" refuses a motor that reports another control mode and connects with a
+        WARNING when a motor that should tell its mode does not; "strict" refuses that too; "off"
+        skips the check. mode_probe_timeout_s: how long the mode read waits for the answers [s].
     """
 
     interface: str | None = None
@@ -126,6 +142,14 @@ class CanArmConfig:
     max_bus_errors: int = 20
     recv_poll_s: float = 0.02
     realtime_priority: int | None = None
+    fd: bool = False
+    data_bitrate: int | None = None
+    bitrate_switch: bool | None = None
+    mode_check: str = "lenient"
+    mode_probe_timeout_s: float = 0.1
+
+
+_MODE_CHECKS = ("lenient", "strict", "off")
 
 
 @dataclass
@@ -247,6 +271,10 @@ class CanArm(Arm):
         self._enable_grace_until_s = 0.0
         self._bus_error_run = 0
         self.tick_times_s: collections.deque[float] = collections.deque(maxlen=200_000)
+        self.realtime_status: dict[str, str] = {}  # thread name -> "SCHED_FIFO <p>" or why it was refused
+        self._fd = self.can_config.fd
+        self._bitrate_switch = self._fd and self.can_config.bitrate_switch is not False
+        self._warned_fd = False
         super().__init__(description, config, camera)
         self._period_s = 1.0 / self.config.control_rate_hz
         self._send_timeout_s, self._retry_budget_s = _send_budgets(self.can_config, self._period_s)
@@ -273,7 +301,16 @@ class CanArm(Arm):
                 "driver; a second set would share the state with them. Wait until they return (check the "
                 "interface driver), then connect again")
         self._threads = []
-        self._bus = open_bus(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate)
+        self._bus = open_bus(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate, fd=cfg.fd,
+                             data_bitrate=cfg.data_bitrate)
+        if cfg.mode_check != "off":
+            try:
+                check_modes(self._bus, self.joint_map, cfg.mode_probe_timeout_s, strict=cfg.mode_check == "strict",
+                            where=f"{cfg.interface}:{cfg.channel}")
+            except BaseException:
+                self._bus.shutdown()
+                self._bus = None
+                raise
         self._measured = _Measured(self.joint_map.n_joints)
         self._pending_fault = None
         self._retry = None
@@ -376,7 +413,7 @@ class CanArm(Arm):
 
         def run() -> None:
             if priority is not None:
-                _set_realtime(priority, name)
+                self.realtime_status[name] = _set_realtime(priority, name)
             target()
 
         thread = threading.Thread(target=run, name=name, daemon=True)
@@ -618,6 +655,9 @@ class CanArm(Arm):
             self._count_bus_error("error frame")
             return
         self._bus_error_run = 0  # a frame arrived: the bus works
+        if msg.is_fd and not self._fd:
+            self._on_unexpected_fd(msg)
+            return
         if msg.arbitration_id in self._command_ids and not (msg.is_extended_id or msg.is_remote_frame):
             self._on_command_frame(msg)
             return
@@ -639,6 +679,14 @@ class CanArm(Arm):
             self.stats.count("decode_errors")
             return
         self._accept(msg, *match)
+
+    def _on_unexpected_fd(self, msg: can.Message) -> None:
+        self.stats.count("ignored_frames")
+        if not self._warned_fd:
+            self._warned_fd = True
+            log.warning("a CAN FD frame arrived on id 0x%03X but this arm is configured for classic CAN: FD frames "
+                        "are not taken as feedback. If the drives send FD, set fd=True (deploy: the bus settings)",
+                        msg.arbitration_id)
 
     def _on_command_frame(self, msg: can.Message) -> None:
         """A frame on a motor's command id: our own echo, or another master's frame (fault)."""
@@ -699,7 +747,8 @@ class CanArm(Arm):
         bus = self._bus
         if bus is None:
             return "bus closed"
-        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, is_fd=self._fd,
+                          bitrate_switch=self._bitrate_switch)
         with contextlib.nullcontext() if locked else self._send_lock:
             try:
                 bus.send(msg, timeout=timeout_s)
@@ -767,13 +816,16 @@ _STOP_ACTIONS: dict[str, Callable[[CanArm], None]] = {
 }
 
 
-def _set_realtime(priority: int, name: str) -> None:
-    """SCHED_FIFO for the calling thread; logs a WARNING where the OS refuses."""
+def _set_realtime(priority: int, name: str) -> str:
+    """SCHED_FIFO for the calling thread (Linux: pid 0 is the calling thread); logs a WARNING where the OS
+    refuses. Returns "SCHED_FIFO <priority>" or "refused: <reason>"."""
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (AttributeError, OSError) as exc:
         log.warning("thread %s: real-time priority %d refused (%s); running with normal scheduling "
                     "(grant CAP_SYS_NICE or an rtprio limit to use it)", name, priority, exc)
+        return f"refused: {exc}"
+    return f"SCHED_FIFO {priority}"
 
 
 def _validate_config(cfg: CanArmConfig) -> None:
@@ -798,8 +850,33 @@ def _validate_config(cfg: CanArmConfig) -> None:
         raise CanConfigError(f"tracking_lag_s must be a non-negative number of seconds, got {cfg.tracking_lag_s!r}")
     if cfg.realtime_priority is not None and not 1 <= cfg.realtime_priority <= 99:
         raise CanConfigError(f"realtime_priority must be in 1..99 (SCHED_FIFO) or None, got {cfg.realtime_priority}")
+    if cfg.mode_check not in _MODE_CHECKS:
+        raise CanConfigError(f"mode_check {cfg.mode_check!r} is not valid; choose one of {list(_MODE_CHECKS)}")
+    if not (math.isfinite(cfg.mode_probe_timeout_s) and cfg.mode_probe_timeout_s > 0):
+        raise CanConfigError("mode_probe_timeout_s must be a positive number of seconds, got "
+                             f"{cfg.mode_probe_timeout_s!r}")
+    _validate_fd(cfg)
     if cfg.max_bus_errors < 1:
         raise CanConfigError(f"max_bus_errors must be >= 1, got {cfg.max_bus_errors}")
+
+
+def _validate_fd(cfg: CanArmConfig) -> None:
+    """Raise CanConfigError for FD settings without fd=True or a data bitrate below the nominal one."""
+    if not isinstance(cfg.fd, bool):
+        raise CanConfigError(f"fd must be True or False, got {cfg.fd!r}")
+    if not cfg.fd and (cfg.data_bitrate is not None or cfg.bitrate_switch is not None):
+        raise CanConfigError("data_bitrate and bitrate_switch are CAN FD settings: set fd=True too, or drop them "
+                             f"(got data_bitrate={cfg.data_bitrate!r}, bitrate_switch={cfg.bitrate_switch!r})")
+    if cfg.bitrate_switch is not None and not isinstance(cfg.bitrate_switch, bool):
+        raise CanConfigError(f"bitrate_switch must be True, False or None, got {cfg.bitrate_switch!r}")
+    for name in ("bitrate", "data_bitrate"):
+        value = getattr(cfg, name)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value <= 0):
+            raise CanConfigError(f"{name} must be a positive integer in bit/s or None, got {value!r}")
+    if cfg.data_bitrate is not None and cfg.bitrate is not None and cfg.data_bitrate < cfg.bitrate:
+        raise CanConfigError(f"data_bitrate ({cfg.data_bitrate} bit/s) is below bitrate ({cfg.bitrate} bit/s): the "
+                             "FD data phase runs at the nominal rate or faster (e.g. bitrate=1000000, "
+                             "data_bitrate=5000000)")
 
 
 def _check_gains(cfg: CanArmConfig, jmap: JointMap) -> None:

@@ -5,6 +5,11 @@
 environment (CAN_INTERFACE, CAN_CHANNEL, CAN_BITRATE, CAN_CONFIG) and the config files
 (~/.canrc, ~/.can, /etc/can.conf; section `context`). Failures become CanBusError with
 what to do.
+
+CAN FD: `fd=True` (and `data_bitrate`, the data-phase rate in bit/s) go to python-can as `fd` /
+`data_bitrate`, the names of its FD-capable interfaces (socketcan takes its rates from
+`ip link`); the virtual bus is opened with protocol CAN_FD. A bus that opens as classic CAN when
+FD was asked is refused: FD frames on it would fail or be lost.
 """
 
 from __future__ import annotations
@@ -21,11 +26,15 @@ def open_bus(
     channel: str | int | None = None,
     bitrate: int | None = None,
     context: str | None = None,
+    fd: bool = False,
+    data_bitrate: int | None = None,
     **kwargs: Any,
 ) -> can.BusABC:
     """A python-can bus; None arguments fall back to python-can's config (env vars, config file).
 
-    Raises CanBusError naming the interface/channel and, for an unknown interface, the valid ones.
+    fd: open it as a CAN FD bus (data_bitrate [bit/s]: the data phase's rate, where the interface takes it).
+    Raises CanBusError naming the interface/channel and, for an unknown interface, the valid ones, and when
+    an FD bus was asked but the interface opened a classic one.
     """
     given: dict[str, Any] = {
         "interface": interface,
@@ -33,10 +42,14 @@ def open_bus(
         "bitrate": bitrate,
         "context": context,
     }
+    if fd:
+        given.update(fd=True, data_bitrate=data_bitrate)
+        if interface == "virtual":
+            given["protocol"] = can.CanProtocol.CAN_FD
     given.update(kwargs)
     args = {k: v for k, v in given.items() if v is not None}
     try:
-        return can.Bus(**args)
+        bus = can.Bus(**args)
     except (NotImplementedError, can.CanInterfaceNotImplementedError) as exc:
         if interface is None:
             raise CanBusError(
@@ -54,3 +67,11 @@ def open_bus(
             "name (e.g. can0 for socketcan; `ip link` lists them) and that the interface is up, or set "
             "CAN_INTERFACE/CAN_CHANNEL or a python-can config file"
         ) from None
+    if fd and bus.protocol is can.CanProtocol.CAN_20:
+        bus.shutdown()
+        raise CanBusError(
+            f"CAN FD was asked (fd=True) but interface {interface!r} channel {channel!r} opened a classic CAN bus: "
+            "the adapter or its python-can driver has no CAN FD, or the channel is configured classic (socketcan: "
+            "`ip link set can0 type can bitrate 1000000 dbitrate 5000000 fd on`). Use an FD adapter, or drop fd"
+        )
+    return bus

@@ -41,3 +41,17 @@ class MotorNotAnsweringError(CanError):
 
 class CanConfigError(CanError, ValueError):
     """An invalid CanArmConfig value; the message names the field and its valid values."""
+
+
+class MotorModeError(CanError):
+    """A motor is in another control mode than the one the arm drives it in (or cannot say, when required).
+
+    The message names the motor id, the joint, the mode read and how to switch it.
+    """
+
+
+class UnknownProberError(CanError, KeyError):
+    """A prober name not in the registry (hal.can.scan); the message lists the known probers."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""

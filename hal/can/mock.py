@@ -2,10 +2,14 @@
 
 - `MockMotor`: one drive's state (enabled, position, velocity, torque, temperature, error) and
   first-order tracking of the commanded position under the velocity limit, stepped by `step(dt_s)`
-  so it is deterministic.
+  so it is deterministic. A drive has a control mode (`control_mode`, default "mit"): in another
+  mode it still answers every frame with feedback but misreads MIT commands as its own mode's
+  (position modes read bytes 0..3 as a float32 position; velocity mode ignores them). Damiao-layout
+  drives answer register reads on 0x7FF (hal.can.damiao: mode, versions, PMAX/VMAX/TMAX, ids).
 - `MockMotorBus`: a thread on a python-can bus that decodes frames addressed to its motors,
   advances them on a clock, answers with feedback frames, and injects faults on demand
-  (silence, delay, corrupt frames, over-temperature, bus-off).
+  (silence, delay, corrupt frames, over-temperature, bus-off). Answers go out as CAN FD frames
+  when the request was one.
 - `MockArm`: one motor per joint of a RobotDescription behind an optional plant
   (`set_joint_positions(q_rad)`, `render() -> HxWx3 uint8`) that renders a camera from the
   motors' actual positions.
@@ -18,10 +22,11 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
+import struct
 import threading
 import time
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Protocol
 
@@ -33,6 +38,7 @@ from hal.camera import SimCamera
 from hal.can.arm import CanArm, CanArmConfig
 from hal.can.bus import open_bus
 from hal.can.codec import Codec, Feedback, MotorCommand, Special, get_codec
+from hal.can.damiao import MODE_CODES, REGISTER_ID, Register, encode_reply, parse_request
 from hal.can.errors import CanError, FrameError
 from hal.can.joint_map import JointMap
 from hal.can.mit import OVER_TEMPERATURE_CODE
@@ -57,12 +63,15 @@ class MockMotorConfig:
     tracking_time_constant_s: first-order time constant of position tracking [s];
     velocity_limit_rad_s: cap on |velocity| (None: the model's frame range);
     ambient_temperature_c / over_temperature_c: reported temperatures, healthy and after injection [°C].
+    firmware_version / hardware_version: what a Damiao-layout drive reports in SW_VER / HW_VER.
     """
 
     tracking_time_constant_s: float = 0.02
     velocity_limit_rad_s: float | None = None
     ambient_temperature_c: float = 30.0
     over_temperature_c: float = 110.0
+    firmware_version: int = 5013
+    hardware_version: int = 3
 
 
 class MockMotor:
@@ -76,7 +85,10 @@ class MockMotor:
         codec: str = "mit",
         position_rad: float = 0.0,
         config: MockMotorConfig | None = None,
+        control_mode: str = "mit",
     ) -> None:
+        _check_mode(control_mode)
+        self.control_mode = control_mode
         self.motor_id = motor_id
         self.feedback_id = feedback_id
         self.model = model
@@ -126,9 +138,30 @@ class MockMotor:
             command = self.codec.decode_command(data)
             self.commands_received += 1
             if self.enabled:
-                self.command = command
+                self.command = command if self.control_mode == "mit" else self._misread(data)
         else:
             _SPECIAL_ACTIONS[kind](self)
+
+    def _misread(self, data: bytes) -> MotorCommand | None:
+        """An MIT payload as a drive in another mode reads it: position modes take bytes 0..3 as float32."""
+        if self.control_mode not in ("pos_vel", "pos_force"):
+            return None
+        (position,) = struct.unpack("<f", bytes(data[:4]))
+        if not math.isfinite(position):
+            return None
+        position = min(max(position, self.model.p_min_rad), self.model.p_max_rad)
+        return MotorCommand(position, 0.0, kp=1.0)
+
+    def register_value(self, register: int) -> int | float | None:
+        """What a Damiao drive answers to a read of `register` (RID); None for registers it does not serve."""
+        m, cfg = self.model, self.config
+        values = {
+            Register.MST_ID: self.feedback_id, Register.ESC_ID: self.motor_id,
+            Register.CTRL_MODE: MODE_CODES[self.control_mode],
+            Register.HW_VER: cfg.hardware_version, Register.SW_VER: cfg.firmware_version,
+            Register.PMAX: m.p_max_rad, Register.VMAX: m.v_max_rad_s, Register.TMAX: m.t_max_nm,
+        }
+        return values.get(register)
 
     def _enable(self) -> None:
         if self.error_code is None:
@@ -170,6 +203,11 @@ class MockMotor:
     def feedback_payload(self) -> bytes:
         """Encoded feedback frame payload."""
         return self.codec.encode_feedback(self.feedback())
+
+
+def _check_mode(mode: str) -> None:
+    if mode not in MODE_CODES:
+        raise CanError(f"unknown control mode {mode!r}; a mock drive runs in one of {sorted(MODE_CODES)}")
 
 
 _SPECIAL_ACTIONS: dict[Special, Callable[[MockMotor], None]] = {
@@ -289,6 +327,15 @@ class MockMotorBus:
             self._fault(motor_id)
             self.motors[motor_id].inject_over_temperature()
 
+    def set_control_mode(self, motor_id: int, mode: str) -> None:
+        """The drive is (re)configured to `mode` ("mit", "pos_vel", "vel", "pos_force"); it drops its command."""
+        _check_mode(mode)
+        with self._lock:
+            self._fault(motor_id)
+            motor = self.motors[motor_id]
+            motor.control_mode = mode
+            motor.command = None
+
     def set_bus_off(self, off: bool = True) -> None:
         """Bus-off: no motor receives or answers anything until cleared."""
         with self._lock:
@@ -342,6 +389,8 @@ class MockMotorBus:
                 return
             motor = self.motors.get(msg.arbitration_id)
             if motor is None:
+                if msg.arbitration_id == REGISTER_ID:
+                    self._on_register_request(msg)
                 return
             self.stats.frames_received += 1
             self.advance()
@@ -354,9 +403,26 @@ class MockMotorBus:
             if faults.silent:
                 return
             payload = self._corrupted(motor) if faults.corrupt else motor.feedback_payload()
-            reply = can.Message(arbitration_id=motor.feedback_id, data=payload, is_extended_id=False)
-            heapq.heappush(self._pending, _Scheduled(self.clock() + faults.delay_s, next(self._seq), reply))
+            self._answer(motor, payload, msg)
         self._flush_due()
+
+    def _on_register_request(self, msg: can.Message) -> None:
+        """A Damiao register read: the addressed Damiao-layout drive answers on its feedback id (lock held)."""
+        request = parse_request(bytes(msg.data))
+        motor = self.motors.get(request[0]) if request is not None else None
+        if motor is None or motor.model.feedback_layout != "damiao" or self.faults[motor.motor_id].silent:
+            return
+        self.stats.frames_received += 1
+        value = motor.register_value(request[1])
+        if value is not None:
+            self._answer(motor, encode_reply(motor.motor_id, request[1], value), msg)
+
+    def _answer(self, motor: MockMotor, payload: bytes, request: can.Message) -> None:
+        """Queue `payload` on the motor's feedback id after its delay, FD when the request was (lock held)."""
+        reply = can.Message(arbitration_id=motor.feedback_id, data=payload, is_extended_id=False,
+                            is_fd=request.is_fd, bitrate_switch=request.is_fd and request.bitrate_switch)
+        delay = self.faults[motor.motor_id].delay_s
+        heapq.heappush(self._pending, _Scheduled(self.clock() + delay, next(self._seq), reply))
 
     def _corrupted(self, motor: MockMotor) -> bytes:
         good = motor.feedback_payload()
@@ -389,7 +455,8 @@ class MockArm:
 
     Motors start at the home pose. `channel` is where a CanArm connects (same `interface`).
     With a `plant`, `camera` renders the motors' actual joint positions (hal.camera.SimCamera).
-    `bus` gives direct access to fault injection (MockMotorBus).
+    `bus` gives direct access to fault injection (MockMotorBus). `control_modes`: {motor id: mode}
+    of drives configured in another mode than "mit". `fd`: open the bus as a CAN FD bus.
     """
 
     def __init__(
@@ -402,8 +469,11 @@ class MockArm:
         clock: Clock = time.monotonic,
         motor_config: MockMotorConfig | None = None,
         seed: int = 0,
+        control_modes: Mapping[int, str] | None = None,
+        fd: bool = False,
     ) -> None:
         self.description = description
+        self.fd = fd
         self.joint_map = joint_map or JointMap.default_for(description)
         self.joint_map.check_fits(description)
         self.interface = interface
@@ -411,8 +481,14 @@ class MockArm:
         self.plant = plant
         self._plant_lock = threading.Lock()
         home_motor, _ = self.joint_map.to_motor(description.home, np.zeros(description.n_joints))
+        modes = dict(control_modes or {})
+        unknown = sorted(set(modes) - set(self.joint_map.motor_ids))
+        if unknown:
+            raise CanError(f"control_modes names motor id(s) {unknown} that are not in the joint map "
+                           f"(ids {list(self.joint_map.motor_ids)})")
         self.motors = [
-            MockMotor(j.motor_id, j.motor_model, j.feedback_id, self.joint_map.codec, float(p), motor_config)
+            MockMotor(j.motor_id, j.motor_model, j.feedback_id, self.joint_map.codec, float(p), motor_config,
+                      control_mode=modes.get(j.motor_id, "mit"))
             for j, p in zip(self.joint_map.joints, home_motor, strict=True)
         ]
         self._can_bus: can.BusABC | None = None  # opened by start(): an unstarted mock holds no bus
@@ -429,7 +505,7 @@ class MockArm:
     def start(self) -> MockArm:
         """Start answering on the bus (reopens it after close(); the motors keep their state)."""
         if self._can_bus is None:
-            self._can_bus = open_bus(interface=self.interface, channel=self.channel)
+            self._can_bus = open_bus(interface=self.interface, channel=self.channel, fd=self.fd)
             self.bus.bus = self._can_bus
         self.bus.start()
         return self
@@ -479,7 +555,7 @@ class MockCanArm(CanArm):
             JointMap.load(cfg.joint_map) if cfg.joint_map is not None else JointMap.default_for(description))
         interface = cfg.interface or "virtual"
         self.mock = MockArm(description, jmap, plant, interface=interface, channel=cfg.channel,
-                            motor_config=motor_config, seed=seed)
+                            motor_config=motor_config, seed=seed, fd=cfg.fd)
         cfg = replace(cfg, interface=interface, channel=self.mock.channel, joint_map=jmap)
         self._owns_plant = owns_plant  # True: close() closes the plant too (it was made for this arm)
         super().__init__(description, config, cfg, camera=self.mock.camera)
