@@ -6,6 +6,13 @@ period jitter |period - 1/rate| (p50/p99, ms and % of the period), frames per se
 (commands sent + feedback received), and the process CPU use (`time.process_time`, which includes
 the simulated motors' thread: on hardware the drives do that part).
 
+Load (`--load N`): each rate is measured idle and then beside N busy loops this benchmark starts
+and stops itself: processes (`--load-kind process`, the default: other programs, e.g. inference
+in another process) or Python threads in this process (`--load-kind thread`: inference or
+rendering in the control loop's own process, which also compete for the GIL). Missed periods are
+the loop's overruns. The CPU model, CPU count, load average before the run, the system's CPU use
+during it and what each thread got of `--rt-priority` are reported with the figures.
+
 Fuzz figures (`--fuzz N`): N random/corrupted frames (hal.can.mock.FrameFuzzer) injected while
 the arm is connected with its motors silent: frames handled per second, how many were rejected,
 whether the joint state changed and whether the receive loop survived.
@@ -14,9 +21,13 @@ whether the joint state changed and whether the receive loop survived.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import multiprocessing
 import os
+import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import can
@@ -25,26 +36,96 @@ import numpy as np
 from hal.arm import ArmConfig
 from hal.can.arm import CanArmConfig
 from hal.can.mock import FrameFuzzer, MockCanArm
+from policies.cpu import cpu_model
+from reach_stack.cli_args import nonneg_int
 from reach_stack.errors import ReachError
 from robots.user_robot import resolve_robot
 
 # Back-and-forth motion: a step of this fraction of max_step_rad on every joint, reversed each swing.
 _SWING_FRACTION = 0.5
 _SWING_PERIOD_S = 0.25
+LOAD_KINDS = ("process", "thread")
+# A busy loop checks whether to stop every this many iterations (~0.1-1 ms of Python).
+_SPIN_CHUNK = 20_000
+# Busy loops stop by themselves this long after the measurement should have ended [s].
+_SPIN_MARGIN_S = 30.0
+
+
+def _spin(stop: Any, deadline_s: float) -> None:
+    """Keep one CPU busy with Python until `stop` is set or `deadline_s` (time.time()) passes."""
+    while not stop.is_set() and time.time() < deadline_s:
+        for _ in range(_SPIN_CHUNK):
+            pass
+
+
+@contextlib.contextmanager
+def busy_load(n: int, kind: str, max_s: float) -> Iterator[None]:
+    """N busy loops (processes or threads of this process) for the body; all stopped and joined on exit.
+
+    max_s: the loops stop by themselves after this long plus a margin, should this process die [s].
+    Raises ReachError for an unknown kind.
+    """
+    if kind not in LOAD_KINDS:
+        raise ReachError(f"--load-kind must be one of {', '.join(LOAD_KINDS)}, got {kind!r}")
+    if n <= 0:
+        yield
+        return
+    deadline = time.time() + max_s + _SPIN_MARGIN_S
+    if kind == "thread":
+        stop: Any = threading.Event()
+        workers: list[Any] = [threading.Thread(target=_spin, args=(stop, deadline), daemon=True) for _ in range(n)]
+    else:
+        methods = multiprocessing.get_all_start_methods()
+        ctx = multiprocessing.get_context("fork" if "fork" in methods else "spawn")  # forked before the arm's threads
+        stop = ctx.Event()
+        workers = [ctx.Process(target=_spin, args=(stop, deadline), daemon=True) for _ in range(n)]
+    for worker in workers:
+        worker.start()
+    try:
+        time.sleep(0.2)  # the loops are running before the measurement starts
+        yield
+    finally:
+        stop.set()
+        for worker in workers:
+            worker.join(timeout=5.0)
+            if kind == "process" and worker.is_alive():
+                worker.terminate()
+                worker.join(timeout=5.0)
+
+
+def _cpu_times() -> tuple[float, float] | None:
+    """(busy, total) jiffies of all CPUs from /proc/stat, or None where there is none."""
+    try:
+        with open("/proc/stat") as f:
+            values = [float(v) for v in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    idle = values[3] + (values[4] if len(values) > 4 else 0.0)
+    return sum(values) - idle, sum(values)
 
 
 def measure_loop(robot: str, rate_hz: float, duration_s: float, seed: int = 0,
-                 realtime_priority: int | None = None) -> dict[str, Any]:
-    """Control-loop figures of a CanArm on simulated motors at `rate_hz` for `duration_s` seconds."""
+                 realtime_priority: int | None = None, load: int = 0, load_kind: str = "process") -> dict[str, Any]:
+    """Control-loop figures of a CanArm on simulated motors at `rate_hz` for `duration_s` seconds,
+    beside `load` busy loops of `load_kind` ("process" or "thread"). Raises ReachError for a bad kind."""
     description = resolve_robot(robot)
     can_config = CanArmConfig(feedback_timeout_s=0.5, realtime_priority=realtime_priority)
-    arm = MockCanArm(description, ArmConfig(control_rate_hz=rate_hz), can_config, seed=seed)
+    load_average = os.getloadavg()[0]
+    with busy_load(load, load_kind, duration_s + 5.0):
+        arm = MockCanArm(description, ArmConfig(control_rate_hz=rate_hz), can_config, seed=seed)
+        result = _run_loop(arm, rate_hz, duration_s)
+    return {"robot": robot, "motors": description.n_joints, "rate_hz": rate_hz, "load": load,
+            "load_kind": load_kind if load else None, "realtime_priority": realtime_priority,
+            "load_average_1min_before": round(load_average, 2), **result}
+
+
+def _run_loop(arm: MockCanArm, rate_hz: float, duration_s: float) -> dict[str, Any]:
     with arm:
         swing = _SWING_FRACTION * arm.config.max_step_rad * np.ones(arm.n_joints)
         time.sleep(0.2)  # warm-up: threads started, first periods done
         n0 = len(arm.tick_times_s)
         tx0, rx0 = arm.stats.commands_sent + arm.stats.stop_frames_sent, arm.stats.frames_received
-        cpu0, wall0 = time.process_time(), time.perf_counter()
+        cpu0, wall0, stat0 = time.process_time(), time.perf_counter(), _cpu_times()
         sign, next_swing = 1.0, wall0
         while (now := time.perf_counter()) - wall0 < duration_s:
             if now >= next_swing:
@@ -53,22 +134,26 @@ def measure_loop(robot: str, rate_hz: float, duration_s: float, seed: int = 0,
             time.sleep(0.01)
         wall = time.perf_counter() - wall0
         cpu = time.process_time() - cpu0
+        stat1 = _cpu_times()
         ticks = np.array(list(arm.tick_times_s)[n0:])
         tx = arm.stats.commands_sent + arm.stats.stop_frames_sent - tx0
         rx = arm.stats.frames_received - rx0
-        status, overruns = arm.status.value, arm.stats.overruns
+        status, overruns, realtime = arm.status.value, arm.stats.overruns, dict(arm.realtime_status)
     period = 1.0 / rate_hz
     jitter = np.abs(np.diff(ticks) - period)
     p50, p99 = np.percentile(jitter, [50, 99])
+    busy = None
+    if stat0 is not None and stat1 is not None and stat1[1] > stat0[1]:
+        busy = round(100 * (stat1[0] - stat0[0]) / (stat1[1] - stat0[1]), 1)
     return {
-        "robot": robot, "motors": description.n_joints, "rate_hz": rate_hz, "duration_s": round(wall, 2),
-        "realtime_priority": realtime_priority, "load_average_1min": round(os.getloadavg()[0], 2),
-        "achieved_rate_hz": round((len(ticks) - 1) / (ticks[-1] - ticks[0]), 1),
+        "duration_s": round(wall, 2), "achieved_rate_hz": round((len(ticks) - 1) / (ticks[-1] - ticks[0]), 1),
         "jitter_p50_ms": round(p50 * 1e3, 3), "jitter_p99_ms": round(p99 * 1e3, 3),
+        "jitter_max_ms": round(float(jitter.max()) * 1e3, 3),
         "jitter_p99_pct_of_period": round(100 * p99 / period, 1),
         "frames_per_s": round((tx + rx) / wall, 0), "tx_frames_per_s": round(tx / wall, 0),
         "rx_frames_per_s": round(rx / wall, 0),
-        "cpu_pct_of_one_core": round(100 * cpu / wall, 1), "overruns": overruns, "status_after": status,
+        "cpu_pct_of_one_core": round(100 * cpu / wall, 1), "system_cpu_busy_pct": busy,
+        "missed_periods": overruns, "realtime_threads": realtime, "status_after": status,
     }
 
 
@@ -116,8 +201,13 @@ def run(args: argparse.Namespace) -> int:
     """Print (or emit as JSON) the CAN loop and fuzz figures."""
     if min(args.rate) <= 0 or args.duration <= 0:
         raise ReachError(f"--rate and --duration must be positive, got {args.rate} Hz and {args.duration} s")
-    results: dict[str, Any] = {"loop": [measure_loop(args.robot, r, args.duration, args.seed, args.rt_priority)
-                                        for r in args.rate]}
+    if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
+        raise ReachError(f"--rt-priority must be a SCHED_FIFO priority in 1..99, got {args.rt_priority}")
+    loads = [0, args.load] if args.load else [0]
+    results: dict[str, Any] = {
+        "machine": {"cpu_model": cpu_model(), "cpus": os.cpu_count()},
+        "loop": [measure_loop(args.robot, r, args.duration, args.seed, args.rt_priority, n, args.load_kind)
+                 for r in args.rate for n in loads]}
     if args.fuzz:
         if args.fuzz < 0:
             raise ReachError(f"--fuzz must be a positive number of frames, got {args.fuzz}")
@@ -125,11 +215,14 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(results))
         return 0
+    machine = results["machine"]
+    print(f"{machine['cpu_model']}, {machine['cpus']} CPUs")
     for loop in results["loop"]:
-        print(f"CAN loop at {loop['rate_hz']:g} Hz, {loop['motors']} mock motors ({loop['robot']}), "
+        load = f"load {loop['load']} busy {loop['load_kind']}(es)" if loop["load"] else "no added load"
+        print(f"CAN loop at {loop['rate_hz']:g} Hz, {loop['motors']} mock motors ({loop['robot']}), {load}, "
               f"{loop['duration_s']} s:")
         for key, value in loop.items():
-            if key not in ("robot", "motors", "rate_hz", "duration_s"):
+            if key not in ("robot", "motors", "rate_hz", "duration_s", "load", "load_kind"):
                 print(f"  {key:>26}: {value}")
     if "fuzz" in results:
         print("receive-path fuzz:")
@@ -149,7 +242,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--fuzz", type=int, default=0, metavar="N",
                         help="also inject N random/corrupted frames (e.g. 100000)")
     parser.add_argument("--rt-priority", type=int, default=None, metavar="P",
-                        help="SCHED_FIFO priority 1..99 for the control/receive threads (Linux, needs permission)")
+                        help="SCHED_FIFO priority 1..99 for the control/receive threads (Linux, needs permission; "
+                             "the figures say what each thread got)")
+    parser.add_argument("--load", type=nonneg_int, default=0, metavar="N",
+                        help="also measure each rate beside N busy loops started and stopped by the benchmark")
+    parser.add_argument("--load-kind", choices=LOAD_KINDS, default="process",
+                        help="busy processes (other programs) or Python threads in this process (work sharing the "
+                             "control loop's process and its GIL); default process")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=run)

@@ -1,0 +1,50 @@
+"""`reach-stack bench can --load N` measures each rate idle and beside N busy loops it starts and stops itself.
+
+No timing thresholds: the timing goals are measured by the benchmark, not asserted here.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import threading
+
+import pytest
+
+from reach_stack.benchmarks.can import busy_load
+from reach_stack.cli import main
+
+
+@pytest.mark.parametrize("kind", ["process", "thread"])
+def test_bench_can_reports_the_loop_with_and_without_load(kind: str, capsys) -> None:
+    argv = ["bench", "can", "--rate", "250", "--duration", "0.3", "--load", "1", "--load-kind", kind, "--json"]
+    assert main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    idle, loaded = result["loop"]
+    assert (idle["load"], idle["load_kind"], loaded["load"], loaded["load_kind"]) == (0, None, 1, kind)
+    for row in (idle, loaded):
+        assert row["status_after"] == "active" and row["achieved_rate_hz"] > 0 and row["missed_periods"] >= 0
+        assert row["jitter_p99_ms"] >= row["jitter_p50_ms"] >= 0
+    assert result["machine"]["cpus"] >= 1 and result["machine"]["cpu_model"]
+    assert multiprocessing.active_children() == []
+
+
+def test_busy_loads_stop_on_exit() -> None:
+    threads = threading.active_count()
+    with busy_load(2, "process", max_s=5.0):
+        assert len(multiprocessing.active_children()) == 2
+    with busy_load(1, "thread", max_s=5.0):
+        assert threading.active_count() == threads + 1
+    assert multiprocessing.active_children() == [] and threading.active_count() == threads
+
+
+def test_bench_can_reports_what_the_realtime_request_got(capsys) -> None:
+    assert main(["bench", "can", "--rate", "250", "--duration", "0.2", "--rt-priority", "10", "--json"]) == 0
+    (row,) = json.loads(capsys.readouterr().out)["loop"]
+    assert set(row["realtime_threads"]) == {"can-arm-rx", "can-arm-control"}
+    assert all(v == "SCHED_FIFO 10" or v.startswith("refused") for v in row["realtime_threads"].values())
+
+
+def test_bench_can_refuses_a_bad_priority(capsys) -> None:
+    assert main(["bench", "can", "--rate", "250", "--rt-priority", "120"]) == 1
+    assert "--rt-priority must be a SCHED_FIFO priority in 1..99" in capsys.readouterr().err
