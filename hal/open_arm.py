@@ -16,11 +16,14 @@ import numpy as np
 
 from hal.arm import MOTION_MODES, Arm, ArmConfig
 from hal.can.arm import CanArmConfig, CanArmStats
+from hal.can.cia402.arm import Cia402ArmConfig, Cia402ArmStats
 from hal.errors import ArmSpecError
 from hal.sim.scene import SimScene
 from robots.description import RobotDescription, scaled
 
 BACKENDS = ("can", "sim")
+PROTOCOLS = ("mit", "cia402")
+"""The protocols a CAN arm speaks: the MIT actuator protocol, or CiA 402 servo drives over CANopen."""
 MOCK_FEEDBACK_TIMEOUT_S = 0.5
 """The mock motors share the CPU with the renderer and the policy: a loaded machine can stall their threads
 for a tenth of a second, so a simulated CAN arm watches its feedback with this looser timeout [s]."""
@@ -33,9 +36,11 @@ class ArmSpec:
     backend: "sim" (pybullet, physics path) or "can" (python-can). mock: a CAN arm of simulated motors
     on a private virtual bus behind a pybullet plant. interface / channel / bitrate: the python-can bus
     (None: python-can's own configuration, e.g. ~/.canrc; "virtual" with mock). codec: the motors' MIT
-    frame layout (None: the joint map's). joint_map: the calibration file (motor ids, directions, gear
-    ratios, zero offsets); needed on a real arm. link_scale: the simulated arm's links x this (sim and
-    mock; the model stays nominal). camera: a real arm's OpenCV source (index, file or URL).
+    frame layout (None: the joint map's). protocol: "mit" (MIT actuator frames) or "cia402" (CiA 402
+    drives over CANopen; units from their EDS). joint_map: the calibration file (motor or node ids,
+    directions, gear ratios, zero offsets; for cia402 a hal.can.cia402 joint map); needed on a real arm.
+    link_scale: the simulated arm's links x this (sim and mock; the model stays nominal). camera: a real
+    arm's OpenCV source (index, file or URL).
     control_rate_hz [Hz], feedback_timeout_s [s] (None: the backend's default). motion: "smooth" (ruckig,
     real time) or "direct" (the simulation's kinematic fast path for training). Raises ArmSpecError.
     """
@@ -46,6 +51,7 @@ class ArmSpec:
     channel: str | None = None
     bitrate: int | None = None
     codec: str | None = None
+    protocol: str = "mit"
     joint_map: str | Path | None = None
     link_scale: float = 1.0
     camera: str | None = None
@@ -61,6 +67,15 @@ class ArmSpec:
                                "does not use it: drop mock, or use backend 'can'")
         if self.interface is not None:
             _check_interface(self.interface)
+        if self.protocol not in PROTOCOLS:
+            raise ArmSpecError(f"unknown CAN protocol {self.protocol!r}; choose one of: {', '.join(PROTOCOLS)} "
+                               "(mit: MIT actuator frames, cia402: CiA 402 servo drives over CANopen)")
+        if self.protocol != "mit" and self.backend != "can":
+            raise ArmSpecError(f"protocol {self.protocol!r} is how a CAN arm talks to its drives; backend "
+                               f"{self.backend!r} does not use it: drop protocol, or use backend 'can'")
+        if self.codec is not None and self.protocol != "mit":
+            raise ArmSpecError(f"codec {self.codec!r} is an MIT frame layout; a {self.protocol} arm takes its units "
+                               "from the drives' EDS: drop codec")
         if self.codec is not None:
             _check_codec(self.codec)
         if not (np.isfinite(self.link_scale) and self.link_scale > 0):
@@ -98,8 +113,8 @@ class OpenedArm:
     plant: SimScene | None = None
     plant_pose: Callable[[], np.ndarray] | None = None
     teleport: Callable[[np.ndarray], None] | None = None
-    can_config: CanArmConfig | None = None
-    can_stats: CanArmStats | None = None
+    can_config: CanArmConfig | Cia402ArmConfig | None = None
+    can_stats: CanArmStats | Cia402ArmStats | None = None
 
     def close(self) -> None:
         """Close the arm (and a plant made for it)."""
@@ -114,6 +129,8 @@ def open_arm(description: RobotDescription, spec: ArmSpec) -> OpenedArm:
     """
     if spec.backend == "sim":
         return _open_sim(description, spec)
+    if spec.protocol == "cia402":
+        return _open_mock_cia402(description, spec) if spec.mock else _open_real_cia402(description, spec)
     if spec.mock:
         return _open_mock_can(description, spec)
     return _open_real_can(description, spec)
@@ -152,20 +169,57 @@ def _open_mock_can(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
                      can_stats=arm.stats)
 
 
-def _open_real_can(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
+def _open_mock_cia402(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
+    from hal.can.cia402.mock import MockCia402CanArm
+
+    plant = SimScene(_plant_description(model, spec.link_scale))
+    timeout = spec.feedback_timeout_s or MOCK_FEEDBACK_TIMEOUT_S
+    config = Cia402ArmConfig(interface=spec.interface or "virtual", channel=spec.channel, bitrate=spec.bitrate,
+                             joint_map=spec.joint_map, feedback_timeout_s=timeout, heartbeat_timeout_s=timeout)
+    try:
+        arm = MockCia402CanArm(model, _arm_config(spec), config, plant=plant, owns_plant=True)
+        _connect(arm)
+    except BaseException:
+        plant.close()
+        raise
+    return OpenedArm(arm, plant=plant, plant_pose=arm.mock.joint_positions, can_config=arm.can_config,
+                     can_stats=arm.stats)
+
+
+def _open_real_cia402(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
+    from hal.can.cia402.arm import Cia402Arm
+
+    camera = _real_arm_camera(spec)
+    timeout = {"feedback_timeout_s": spec.feedback_timeout_s} if spec.feedback_timeout_s else {}
+    config = Cia402ArmConfig(interface=spec.interface, channel=spec.channel, bitrate=spec.bitrate,
+                             joint_map=spec.joint_map, **timeout)
+    arm = Cia402Arm(model, _arm_config(spec), config, camera=camera)
+    _connect(arm)
+    return OpenedArm(arm, can_config=arm.can_config, can_stats=arm.stats)
+
+
+def _real_arm_camera(spec: ArmSpec):
+    """The OpenCV camera of a real CAN arm; raises ArmSpecError when the spec lacks the joint map or camera."""
     from hal.camera import OpenCVCamera
-    from hal.can.arm import CanArm
 
     if spec.joint_map is None:
-        raise ArmSpecError("a real CAN arm needs its calibration file: pass --joint-map FILE (motor ids, directions, "
-                           "gear ratios, zero offsets); see `reach-stack mock-arm --help`")
+        ids = "node ids" if spec.protocol == "cia402" else "motor ids"
+        raise ArmSpecError(f"a real CAN arm needs its calibration file: pass --joint-map FILE ({ids}, directions, "
+                           "gear ratios, zero offsets); see `reach-stack mock-arm --help` and docs/can.md")
     if spec.camera is None:
         raise ArmSpecError("a real CAN arm needs a camera: pass --camera INDEX|FILE|URL (OpenCV)")
+    source: int | str = int(spec.camera) if spec.camera.isdigit() else spec.camera
+    return OpenCVCamera(source, timeout_s=1.0, max_age_s=0.5)
+
+
+def _open_real_can(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
+    from hal.can.arm import CanArm
+
+    camera = _real_arm_camera(spec)
     timeout = {"feedback_timeout_s": spec.feedback_timeout_s} if spec.feedback_timeout_s else {}
     can_config = CanArmConfig(interface=spec.interface, channel=spec.channel, bitrate=spec.bitrate, codec=spec.codec,
                               joint_map=spec.joint_map, **timeout)
-    source: int | str = int(spec.camera) if spec.camera.isdigit() else spec.camera
-    arm = CanArm(model, _arm_config(spec), can_config, camera=OpenCVCamera(source, timeout_s=1.0, max_age_s=0.5))
+    arm = CanArm(model, _arm_config(spec), can_config, camera=camera)
     _connect(arm)
     return OpenedArm(arm, can_config=arm.can_config, can_stats=arm.stats)
 

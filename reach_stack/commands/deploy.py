@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
                          "its own: drop it (calibrate them with `reach-stack calibrate kinematics`)")
     spec = ArmSpec(backend=args.backend, mock=args.mock, interface=args.interface, channel=args.channel,
                    bitrate=args.bitrate, joint_map=args.joint_map, link_scale=args.link_scale, camera=args.camera,
-                   feedback_timeout_s=args.feedback_timeout)
+                   feedback_timeout_s=args.feedback_timeout, protocol=args.protocol)
     notes = [check_deploy_target(model, spec, checkpoint.metadata, target) if target is not None else None,
              link_scale_note(checkpoint.metadata, spec.link_scale)]
     for note in filter(None, notes):
@@ -123,6 +123,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="catalogue robot name or a user robot config .toml/.json (default puma560)")
     parser.add_argument("--backend", default="sim", help="sim or can (default sim)")
     parser.add_argument("--mock", action="store_true", help="CAN: simulated motors on a virtual bus")
+    parser.add_argument("--protocol", default="mit",
+                        help="CAN: mit (MIT actuator frames, default) or cia402 (CiA 402 drives over CANopen)")
     parser.add_argument("--interface", default=None, help="python-can interface (virtual, socketcan, ...)")
     parser.add_argument("--channel", default=None, help="python-can channel (e.g. can0)")
     parser.add_argument("--bitrate", type=int, default=None, help="CAN bitrate")

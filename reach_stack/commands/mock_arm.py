@@ -15,21 +15,31 @@ def run(args: argparse.Namespace) -> int:
     from hal.can.joint_map import JointMap
     from hal.can.mock import MockArm
     from hal.sim.scene import SimScene
+    from reach_stack.errors import ReachError
     from robots.description import scaled
     from robots.user_robot import resolve_robot
 
     model = resolve_robot(args.robot)
-    joint_map = JointMap.load(args.joint_map) if args.joint_map else JointMap.default_for(model)
+    if args.protocol == "cia402":
+        from hal.can.cia402.joint_map import Cia402JointMap
+        from hal.can.cia402.mock import MockCia402Arm
+
+        maps, make, ids_of, label = Cia402JointMap, MockCia402Arm, (lambda m: m.node_ids), "CiA 402 node ids"
+    elif args.protocol == "mit":
+        maps, make, ids_of, label = JointMap, MockArm, (lambda m: m.motor_ids), "motor ids"
+    else:
+        raise ReachError(f"unknown --protocol {args.protocol!r}; choose mit or cia402")
+    joint_map = maps.load(args.joint_map) if args.joint_map else maps.default_for(model)
     if args.write_joint_map:
         print(f"wrote the joint map (calibration file) to {joint_map.save(args.write_joint_map)}")
     plant = SimScene(model if args.link_scale == 1.0 else scaled(model, args.link_scale))
-    mock = MockArm(model, joint_map, plant=plant, interface=args.interface, channel=args.channel)
+    mock = make(model, joint_map, plant=plant, interface=args.interface, channel=args.channel)
     if args.interface == "virtual":
         print("note: python-can's virtual bus is in-process only; another process cannot reach these motors. "
               "`reach-stack deploy --backend can --mock` runs motors and controller in one process; "
               "use --interface socketcan for a separate process.")
-    ids = ", ".join(f"0x{m:02x}" for m in joint_map.motor_ids)
-    print(f"mock {model.name} (links x{args.link_scale:g}) on {args.interface}:{mock.channel}, motor ids {ids}; "
+    ids = ", ".join(f"0x{m:02x}" for m in ids_of(joint_map))
+    print(f"mock {model.name} (links x{args.link_scale:g}) on {args.interface}:{mock.channel}, {label} {ids}; "
           "Ctrl-C stops")
     end = time.monotonic() + args.duration if args.duration else None
     with mock:
@@ -51,6 +61,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="catalogue robot name or a user robot config .toml/.json (default puma560)")
     parser.add_argument("--link-scale", type=positive_float, default=1.0,
                         help="the simulated arm's link-length factor (the 'real' arm that differs from the model)")
+    parser.add_argument("--protocol", default="mit",
+                        help="mit (MIT actuator motors, default) or cia402 (CiA 402 servo drives over CANopen)")
     parser.add_argument("--interface", default="virtual", help="python-can interface (virtual, socketcan)")
     parser.add_argument("--channel", default=None, help="channel (default: a fresh virtual channel)")
     parser.add_argument("--joint-map", default=None, help="calibration file to use (default: the mock's map)")
