@@ -210,6 +210,7 @@ class Cia402Arm(Arm):
         self._hold_counts: np.ndarray | None = None
         self._enable_grace_until_s = 0.0
         self._cycled = False
+        self._configured = False
         self._send_failure_run = 0
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
@@ -251,12 +252,14 @@ class Cia402Arm(Arm):
         self._hold_counts = None
         self._send_failure_run = 0
         self._controlword[:] = CW_DISABLE_VOLTAGE
+        self._configured = False  # every drive's PDOs mapped: cycles can be sent
         try:
             self._nodes = [self._add_node(network, i, jm.node_id) for i, jm in enumerate(self.joint_map.joints)]
             for node in self._nodes:
                 node.nmt.state = "PRE-OPERATIONAL"
             for i, node in enumerate(self._nodes):
                 self._configure(i, node)
+            self._configured = True
             for node in self._nodes:
                 node.nmt.state = "OPERATIONAL"
             self._wait_operational(cfg.connect_timeout_s)
@@ -408,14 +411,14 @@ class Cia402Arm(Arm):
         if network is None:
             return
         try:
-            if self._nodes and len(self._nodes) == self.joint_map.n_joints:
+            if self._configured:
                 self._controlword[:] = CW_DISABLE_VOLTAGE
                 self._cycle(network, "stop_frames_sent")
-                for node in self._nodes:
-                    with contextlib.suppress(Exception):
-                        node.nmt.state = "PRE-OPERATIONAL"
+            for node in self._nodes:
+                with contextlib.suppress(Exception):
+                    node.nmt.state = "PRE-OPERATIONAL"
         finally:
-            self._nodes = []
+            self._nodes, self._configured = [], False
             with contextlib.suppress(Exception):
                 network.disconnect()
 

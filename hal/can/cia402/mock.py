@@ -152,6 +152,7 @@ class MockCia402Drive:
 
     def detach(self) -> None:
         """Stop the heartbeat and leave the network."""
+        self.set_silent(False)  # its SDO server subscribed again, which leaving the network unsubscribes
         self.node.nmt.stop_heartbeat()
         network = self.node.network
         if self.node.has_network():
@@ -308,7 +309,7 @@ class MockCia402Drive:
             return
         if self._following_since is None:
             self._following_since = now
-        if now - self._following_since > timeout_s:
+        if now - self._following_since >= timeout_s:
             self._enter_fault(FOLLOWING_ERROR_CODE)
 
     def _enter_fault(self, code: int) -> None:
