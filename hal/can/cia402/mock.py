@@ -189,8 +189,6 @@ class MockCia402Drive:
         return values.get(index)
 
     def _on_read(self, index: int, subindex: int, od) -> int | None:
-        if self.silent:
-            raise SdoAbortedError(0x05040000)  # never reached: a silent drive's SDO server is unsubscribed
         with self._lock:
             self._advance()
             return self._live(index)
