@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import threading
+import time
 
 import pytest
 
@@ -48,3 +49,36 @@ def test_bench_can_reports_what_the_realtime_request_got(capsys) -> None:
 def test_bench_can_refuses_a_bad_priority(capsys) -> None:
     assert main(["bench", "can", "--rate", "250", "--rt-priority", "120"]) == 1
     assert "--rt-priority must be a SCHED_FIFO priority in 1..99" in capsys.readouterr().err
+
+
+def test_a_refused_realtime_priority_is_reported_and_the_loop_runs(monkeypatch, caplog) -> None:
+    import logging
+
+    import hal.can.arm as can_arm
+    from hal.arm import ArmConfig
+    from hal.can.arm import CanArmConfig
+    from hal.can.mock import MockCanArm
+    from robots.catalogue import get_robot
+
+    def refuse(*args):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(can_arm.os, "sched_setscheduler", refuse)
+    arm = MockCanArm(get_robot("puma560"), ArmConfig(control_rate_hz=250.0),
+                     CanArmConfig(feedback_timeout_s=0.5, realtime_priority=10))
+    with caplog.at_level(logging.WARNING, logger="hal.can.arm"), arm:
+        ticks = len(arm.tick_times_s)
+        time.sleep(0.1)
+        assert len(arm.tick_times_s) > ticks
+    assert set(arm.realtime_status.values()) == {"refused: [Errno 1] Operation not permitted"}
+    assert "real-time priority 10 refused" in caplog.text
+
+
+def test_bench_can_rt_process_reports_every_thread_and_needs_a_priority(capsys) -> None:
+    assert main(["bench", "can", "--rate", "250", "--duration", "0.2", "--rt-priority", "10", "--rt-process",
+                 "--json"]) == 0
+    (row,) = json.loads(capsys.readouterr().out)["loop"]
+    assert row["rt_process"] is True
+    assert set(row["realtime_threads"]) == {"can-arm-rx", "can-arm-control", "main", "mock-motor-bus"}
+    assert main(["bench", "can", "--rt-process"]) == 1
+    assert "pass --rt-priority P" in capsys.readouterr().err

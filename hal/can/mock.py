@@ -294,6 +294,12 @@ class MockMotorBus:
             self._thread.join(timeout=2.0)
             self._thread = None
 
+    @property
+    def thread_id(self) -> int | None:
+        """Native id of the answering thread (None while stopped), e.g. for os.sched_setscheduler."""
+        thread = self._thread
+        return thread.native_id if thread is not None and thread.is_alive() else None
+
     def __enter__(self) -> MockMotorBus:
         return self.start()
 

@@ -104,23 +104,53 @@ def _cpu_times() -> tuple[float, float] | None:
     return sum(values) - idle, sum(values)
 
 
+def _set_fifo(native_id: int, priority: int) -> str:
+    """SCHED_FIFO for one thread of this process (its native id; 0: the caller); what it got."""
+    try:
+        os.sched_setscheduler(native_id, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        return f"refused: {exc}"
+    return f"SCHED_FIFO {priority}"
+
+
+@contextlib.contextmanager
+def _realtime_process(arm: MockCanArm, priority: int | None) -> Iterator[dict[str, str]]:
+    """The benchmark's main thread and the mock motors' thread at SCHED_FIFO `priority` for the body (the
+    main thread back to normal scheduling after): every thread of the process real-time, no GIL holder
+    left to preempt. Yields what each got ({} for None)."""
+    if priority is None:
+        yield {}
+        return
+    got = {"main": _set_fifo(0, priority)}
+    if (mock_thread := arm.mock.bus.thread_id) is not None:
+        got["mock-motor-bus"] = _set_fifo(mock_thread, priority)
+    try:
+        yield got
+    finally:
+        with contextlib.suppress(AttributeError, OSError):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def measure_loop(robot: str, rate_hz: float, duration_s: float, seed: int = 0,
-                 realtime_priority: int | None = None, load: int = 0, load_kind: str = "process") -> dict[str, Any]:
+                 realtime_priority: int | None = None, load: int = 0, load_kind: str = "process",
+                 rt_process: bool = False) -> dict[str, Any]:
     """Control-loop figures of a CanArm on simulated motors at `rate_hz` for `duration_s` seconds,
-    beside `load` busy loops of `load_kind` ("process" or "thread"). Raises ReachError for a bad kind."""
+    beside `load` busy loops of `load_kind` ("process" or "thread"). rt_process: every thread of this
+    process at `realtime_priority`, not only the arm's. Raises ReachError for a bad kind."""
     description = resolve_robot(robot)
     can_config = CanArmConfig(feedback_timeout_s=0.5, realtime_priority=realtime_priority)
     load_average = os.getloadavg()[0]
     with busy_load(load, load_kind, duration_s + 5.0):
         arm = MockCanArm(description, ArmConfig(control_rate_hz=rate_hz), can_config, seed=seed)
-        result = _run_loop(arm, rate_hz, duration_s)
+        result = _run_loop(arm, rate_hz, duration_s, realtime_priority if rt_process else None)
     return {"robot": robot, "motors": description.n_joints, "rate_hz": rate_hz, "load": load,
             "load_kind": load_kind if load else None, "realtime_priority": realtime_priority,
+            "rt_process": rt_process,
             "load_average_1min_before": round(load_average, 2), **result}
 
 
-def _run_loop(arm: MockCanArm, rate_hz: float, duration_s: float) -> dict[str, Any]:
-    with arm:
+def _run_loop(arm: MockCanArm, rate_hz: float, duration_s: float, process_priority: int | None) -> dict[str, Any]:
+    with arm, _realtime_process(arm, process_priority) as process_realtime:
         swing = _SWING_FRACTION * arm.config.max_step_rad * np.ones(arm.n_joints)
         time.sleep(0.2)  # warm-up: threads started, first periods done
         n0 = len(arm.tick_times_s)
@@ -138,7 +168,7 @@ def _run_loop(arm: MockCanArm, rate_hz: float, duration_s: float) -> dict[str, A
         ticks = np.array(list(arm.tick_times_s)[n0:])
         tx = arm.stats.commands_sent + arm.stats.stop_frames_sent - tx0
         rx = arm.stats.frames_received - rx0
-        status, overruns, realtime = arm.status.value, arm.stats.overruns, dict(arm.realtime_status)
+        status, overruns, realtime = arm.status.value, arm.stats.overruns, {**arm.realtime_status, **process_realtime}
     period = 1.0 / rate_hz
     jitter = np.abs(np.diff(ticks) - period)
     p50, p99 = np.percentile(jitter, [50, 99])
@@ -203,10 +233,13 @@ def run(args: argparse.Namespace) -> int:
         raise ReachError(f"--rate and --duration must be positive, got {args.rate} Hz and {args.duration} s")
     if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
         raise ReachError(f"--rt-priority must be a SCHED_FIFO priority in 1..99, got {args.rt_priority}")
+    if args.rt_process and args.rt_priority is None:
+        raise ReachError("--rt-process gives every thread of the benchmark the --rt-priority: pass --rt-priority P")
     loads = [0, args.load] if args.load else [0]
     results: dict[str, Any] = {
         "machine": {"cpu_model": cpu_model(), "cpus": os.cpu_count()},
-        "loop": [measure_loop(args.robot, r, args.duration, args.seed, args.rt_priority, n, args.load_kind)
+        "loop": [measure_loop(args.robot, r, args.duration, args.seed, args.rt_priority, n, args.load_kind,
+                              args.rt_process)
                  for r in args.rate for n in loads]}
     if args.fuzz:
         if args.fuzz < 0:
@@ -244,6 +277,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--rt-priority", type=int, default=None, metavar="P",
                         help="SCHED_FIFO priority 1..99 for the control/receive threads (Linux, needs permission; "
                              "the figures say what each thread got)")
+    parser.add_argument("--rt-process", action="store_true",
+                        help="with --rt-priority: also the benchmark's main thread and the mock motors' thread (the "
+                             "control loop alone in a real-time process, as a separate control process would be)")
     parser.add_argument("--load", type=nonneg_int, default=0, metavar="N",
                         help="also measure each rate beside N busy loops started and stopped by the benchmark")
     parser.add_argument("--load-kind", choices=LOAD_KINDS, default="process",
