@@ -76,6 +76,10 @@ class DQNAgent:
     seed: the one seed of the agent's randomness (network init, exploration, replay sampling).
     num_envs: replay streams, one per vectorised env (`observe_batch`).
     aux_dim: length of the auxiliary vector passed to `observe` (used when config.aux_weight > 0).
+    stop_action: the index of an action that ends the episode with a reward known in every state (the
+    policy's declared arrival), or None. Its Q-value is then trained on every sampled state toward the
+    reward a stop there would earn (passed to `observe` as stop_obs/stop_next), not only where it was taken,
+    and exploration never draws it at random: a random stop would cut episodes short.
     tuning: how updates run (precision, memory format, threads, the subnormal sweep); default: chosen for
     this CPU from the config's fields (None fields chosen, others kept). Calls torch.set_num_threads with
     the chosen thread count (a process-wide setting).
@@ -86,13 +90,19 @@ class DQNAgent:
 
     def __init__(self, config: AgentConfig, n_actions: int, *, seed: int = 0, num_envs: int = 1,
                  aux_dim: int = 0, joint_dim: int = 0, sweep_subnormals: bool | None = None,
-                 tuning: UpdateTuning | None = None) -> None:
+                 tuning: UpdateTuning | None = None, stop_action: int | None = None) -> None:
+        if stop_action is not None and not 0 <= stop_action < n_actions:
+            raise ConfigError(f"stop_action must be an action index in 0..{n_actions - 1}, got {stop_action}")
+        if stop_action is not None and n_actions < 2:
+            raise ConfigError("an agent with a stop action needs at least one other action to explore with")
         if config.aux_weight > 0 and aux_dim < 1:
             raise ConfigError("aux_weight > 0 (the fast preset's auxiliary loss) needs aux_dim >= 1, the length of "
                               "the per-frame auxiliary vector you will pass to observe(); without one, set "
                               "aux_weight=0 (dataclasses.replace(config, aux_weight=0.0))")
         self.config = config
         self.n_actions = n_actions
+        self.stop_action = stop_action
+        self._explore_actions = np.asarray([a for a in range(n_actions) if a != stop_action], dtype=np.int64)
         self.aux_dim = aux_dim if config.aux_weight > 0 else 0
         self.joint_dim = joint_dim
         self.tuning = tuning or choose_update_tuning(VariantRequest(
@@ -121,7 +131,7 @@ class DQNAgent:
         self._aug_gen = torch.Generator().manual_seed(int(explore_seq.generate_state(1)[0]) ^ 0x5EED)
         self.replay = ReplayBuffer(config.replay_capacity, n_step=config.n_step, gamma=config.gamma,
                                    num_envs=num_envs, rng=np.random.default_rng(replay_seq), aux_dim=self.aux_dim,
-                                   joint_dim=joint_dim)
+                                   joint_dim=joint_dim, stop_values=stop_action is not None)
         self.env_steps = 0
         self.updates = 0
         self.episodes = 0
@@ -167,7 +177,8 @@ class DQNAgent:
         pixels, joints = split_observation(obs, self.joint_dim)
         n = len(pixels)
         explore = np.zeros(n, bool) if greedy else self.explore_rng.random(n) < self.epsilon(step)
-        random_actions = self.explore_rng.integers(0, self.n_actions, size=n) if explore.any() else None
+        random_actions = (self._explore_actions[self.explore_rng.integers(0, len(self._explore_actions), size=n)]
+                          if explore.any() else None)
         actions = np.empty(n, dtype=np.int64)
         if not explore.all():
             keep = ~explore
@@ -187,13 +198,15 @@ class DQNAgent:
     def observe(self, obs: np.ndarray | dict[str, np.ndarray], action: int, reward: float,
                 next_obs: np.ndarray | dict[str, np.ndarray],
                 terminated: bool, truncated: bool, env_index: int = 0,
-                aux_obs: np.ndarray | None = None, aux_next: np.ndarray | None = None) -> list[dict[str, float]]:
+                aux_obs: np.ndarray | None = None, aux_next: np.ndarray | None = None,
+                stop_obs: float | None = None, stop_next: float | None = None) -> list[dict[str, float]]:
         """Store one env step and run the updates the cadence calls for; returns their stats.
 
-        aux_obs/aux_next: the auxiliary vectors at obs and next_obs (needed when aux_dim > 0).
+        aux_obs/aux_next: the auxiliary vectors at obs and next_obs (needed when aux_dim > 0);
+        stop_obs/stop_next: the rewards a stop would earn there (needed with a stop action).
         """
         self.replay.add(obs, action, reward, next_obs, terminated, truncated, env_index,
-                        aux_obs=aux_obs, aux_next=aux_next)
+                        aux_obs=aux_obs, aux_next=aux_next, stop_obs=stop_obs, stop_next=stop_next)
         ended = bool(terminated or truncated)
         self._count_step(ended)
         return self._pay_updates(ended)
@@ -266,6 +279,7 @@ class DQNAgent:
         """Total loss, Q_online(s) and the auxiliary MSE (None without an aux head).
 
         Total = Huber loss of Q_online(s, a) against the (Double) DQN n-step target
+        (+ with a stop action, the Huber loss of Q_online(s, stop) against the known stop reward at s)
         + aux_weight * MSE of the aux head's prediction of `batch.aux`.
         """
         fmt, bf16 = self._memory_format, self._bf16
@@ -287,12 +301,23 @@ class DQNAgent:
         q = self.online.out(features)
         q_taken = q.gather(1, batch.actions[:, None]).squeeze(1)
         loss = F.smooth_l1_loss(q_taken, target, beta=self.config.huber_delta)
+        if self.stop_action is not None:
+            if batch.stop_values is None:
+                raise PolicyError("the agent has a stop action but its replay buffer keeps no stop values")
+            loss = loss + self._stop_value_loss(q[:, self.stop_action], batch.stop_values)
         if self.aux_head is None:
             return loss, q.detach(), None
         if batch.aux is None:
             raise PolicyError("the agent has an aux head but its replay buffer keeps no aux vectors")
         aux_loss = F.mse_loss(self.aux_head(features), batch.aux)
         return loss + self.config.aux_weight * aux_loss, q.detach(), aux_loss.detach()
+
+    def _stop_value_loss(self, q_stop: torch.Tensor, stop_values: torch.Tensor) -> torch.Tensor:
+        """Huber loss of the stop's Q-values against the known stop rewards, samples above the batch's lowest
+        stop value (near the target, rare) weighted by 1 + stop_upweight."""
+        per_sample = F.smooth_l1_loss(q_stop, stop_values, beta=self.config.huber_delta, reduction="none")
+        weights = 1.0 + self.config.stop_upweight * (stop_values > stop_values.min()).float()
+        return (weights * per_sample).sum() / weights.sum()
 
     def _update_target(self) -> None:
         c = self.config
@@ -387,6 +412,9 @@ class DQNAgent:
                 f"the replay buffer keeps aux vectors of {self.replay.aux_dim} values but the agent needs "
                 f"{self.aux_dim}; delete the replay file or use the run's config"
             )
+        if self.replay.keeps_stop_values != (self.stop_action is not None):
+            raise PolicyError("the replay buffer and the agent disagree on the stop action's values; delete the "
+                              "replay file or use the run's config")
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
         if self.aux_head is not None:

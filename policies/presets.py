@@ -81,6 +81,8 @@ class AgentConfig:
     aux_weight: float = 0.0  # weight of the auxiliary MSE on the features (0: off); target: tool-to-target offset
     ema_decay: float = 0.0  # the policy is a Polyak average of the online weights: decay per update after a
     # warm-up (0: off; 0.9998 averages over at most ~5000 updates = 20k env steps at train_freq 4)
+    stop_upweight: float = 20.0  # agents with a stop action: extra weight of the stop-value loss on samples whose
+    # stop value is above the batch's lowest (near the target; ~1-3 % of frames, else the mean swamps them)
 
     def __post_init__(self) -> None:
         _check(self.network in list_networks(), "network", self.network,
@@ -101,6 +103,7 @@ class AgentConfig:
         _check(0 <= self.augment_shift_px <= 16, "augment_shift_px", self.augment_shift_px, "in 0..16")
         _check(self.aux_weight >= 0.0, "aux_weight", self.aux_weight, ">= 0")
         _check(0.0 <= self.ema_decay < 1.0, "ema_decay", self.ema_decay, "in [0, 1)")
+        _check(0.0 <= self.stop_upweight <= 1000.0, "stop_upweight", self.stop_upweight, "in [0, 1000]")
         _check(self.epsilon_decay_steps >= 0, "epsilon_decay_steps", self.epsilon_decay_steps, ">= 0")
         _check(self.num_threads is None or (type(self.num_threads) is int and self.num_threads >= 1),
                "num_threads", self.num_threads, "an integer >= 1, or None (chosen for this CPU)")

@@ -52,7 +52,8 @@ class Batch:
     obs, next_obs: uint8 (B, 4, 84, 84); actions: int64 (B,); returns: float32 (B,) n-step
     discounted reward sums; discounts: float32 (B,) = gamma^m * (1 - terminated), the factor of
     the bootstrapped value of next_obs; aux: float32 (B, aux_dim) at obs, or None (aux_dim 0);
-    joints, next_joints: float32 (B, joint_dim) at obs and next_obs, or None (joint_dim 0).
+    joints, next_joints: float32 (B, joint_dim) at obs and next_obs, or None (joint_dim 0);
+    stop_values: float32 (B,) the reward a stop action would earn at obs, or None (a buffer without them).
     """
 
     obs: torch.Tensor
@@ -63,6 +64,7 @@ class Batch:
     aux: torch.Tensor | None = None
     joints: torch.Tensor | None = None
     next_joints: torch.Tensor | None = None
+    stop_values: torch.Tensor | None = None
 
 
 _SLOT_FIELDS: dict[str, type] = {
@@ -80,12 +82,14 @@ class ReplayBuffer:
     n_step >= 1, 0 < gamma <= 1. `rng`: a seeded numpy Generator (or an int seed) for sampling.
     aux_dim: length of the per-frame auxiliary vector (0: none).
     joint_dim: joint angles per observation (0: pixel observations; else {"pixels", "joints"} dicts).
+    stop_values: each frame also holds the reward a stop action would earn in its state (the value of a
+    terminal action known without taking it; `policies.agent` trains the stop's Q-value on it).
     Raises ConfigError for bad settings.
     """
 
     def __init__(self, capacity: int, *, n_step: int = 1, gamma: float = 0.99, num_envs: int = 1,
                  rng: np.random.Generator | int = 0, spec: ObservationSpec = OBSERVATION_SPEC,
-                 aux_dim: int = 0, joint_dim: int = 0) -> None:
+                 aux_dim: int = 0, joint_dim: int = 0, stop_values: bool = False) -> None:
         if num_envs < 1:
             raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
         if aux_dim < 0 or joint_dim < 0:
@@ -111,6 +115,8 @@ class ReplayBuffer:
         self.aux = np.zeros((num_envs, slots, aux_dim), dtype=np.float32)
         self.joint_dim = joint_dim
         self.joints = np.zeros((num_envs, slots, joint_dim), dtype=np.float32)
+        self.keeps_stop_values = stop_values
+        self.stop_values = np.zeros((num_envs, slots if stop_values else 0), dtype=np.float32)
         self._slot = {name: np.zeros((num_envs, slots), dtype=dtype) for name, dtype in _SLOT_FIELDS.items()}
         self._slot["stamp"].fill(-1)
         self._cursor = np.zeros(num_envs, dtype=np.int64)  # next slot to write
@@ -132,14 +138,16 @@ class ReplayBuffer:
 
     def add(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray,
             terminated: bool, truncated: bool, env_index: int = 0,
-            aux_obs: np.ndarray | None = None, aux_next: np.ndarray | None = None) -> None:
+            aux_obs: np.ndarray | None = None, aux_next: np.ndarray | None = None,
+            stop_obs: float | None = None, stop_next: float | None = None) -> None:
         """Store one transition of stream `env_index`; only the newest frame of each stack is kept.
 
         `obs` must continue the stream: the first observation of an episode is its first frame
         repeated (FrameStack.reset), later ones end with the previous `next_obs`'s newest frame.
         With aux_dim > 0, `aux_obs`/`aux_next` are the auxiliary vectors at obs and next_obs
-        (`aux_obs` is stored only at an episode's first step).
-        Raises ReplayError otherwise, or for a bad env_index, action, observation or aux vector.
+        (`aux_obs` is stored only at an episode's first step); with stop values, `stop_obs`/`stop_next` are
+        the rewards a stop would earn at obs and next_obs, likewise.
+        Raises ReplayError otherwise, or for a bad env_index, action, observation, aux vector or stop value.
         """
         if not 0 <= env_index < self.num_envs:
             raise ReplayError(f"env_index {env_index} out of range 0..{self.num_envs - 1}")
@@ -148,6 +156,7 @@ class ReplayBuffer:
         obs, joints_obs = self._split(obs)
         next_obs, joints_next = self._split(next_obs)
         aux_obs, aux_next = self._checked_aux(aux_obs), self._checked_aux(aux_next)
+        stop_obs, stop_next = self._checked_stop(stop_obs), self._checked_stop(stop_next)
         e = env_index
         if not self._in_episode[e]:
             if not (obs == obs[-1]).all():
@@ -155,7 +164,7 @@ class ReplayBuffer:
                     "an episode's first observation must be its first frame repeated (FrameStack.reset); "
                     "if this env's previous episode was cut short, call end_episode(env_index) first"
                 )
-            self._write_frame(e, obs[-1], pos=0, aux=aux_obs, joints=joints_obs)
+            self._write_frame(e, obs[-1], pos=0, aux=aux_obs, joints=joints_obs, stop=stop_obs)
             self._in_episode[e] = True
         prev = (self._cursor[e] - 1) % self.slots
         if not np.array_equal(self.frames[e, prev], obs[-1]):
@@ -170,7 +179,8 @@ class ReplayBuffer:
         slot["terminated"][e, prev] = terminated
         slot["truncated"][e, prev] = truncated
         self._stored += 1
-        self._write_frame(e, next_obs[-1], pos=int(slot["pos"][e, prev]) + 1, aux=aux_next, joints=joints_next)
+        self._write_frame(e, next_obs[-1], pos=int(slot["pos"][e, prev]) + 1, aux=aux_next, joints=joints_next,
+                          stop=stop_next)
         if terminated or truncated:
             self._in_episode[e] = False
 
@@ -191,6 +201,15 @@ class ReplayBuffer:
             raise ReplayError(f"aux vector must be {self.aux_dim} finite values, got {aux!r}")
         return vector
 
+    def _checked_stop(self, value: float | None) -> float | None:
+        """`value` as a finite float; None when the buffer keeps no stop values. Raises ReplayError."""
+        if not self.keeps_stop_values:
+            return None
+        if value is None or not np.isfinite(value):
+            raise ReplayError(f"this buffer keeps stop values: pass stop_obs and stop_next as finite rewards, "
+                              f"got {value!r}")
+        return float(value)
+
     def end_episode(self, env_index: int = 0) -> None:
         """Close stream `env_index`'s episode without a terminal step (e.g. an env reset early).
 
@@ -199,7 +218,7 @@ class ReplayBuffer:
         self._in_episode[env_index] = False
 
     def _write_frame(self, e: int, frame: np.ndarray, pos: int, aux: np.ndarray | None = None,
-                     joints: np.ndarray | None = None) -> None:
+                     joints: np.ndarray | None = None, stop: float | None = None) -> None:
         c = self._cursor[e]
         slot = self._slot
         if slot["has_next"][e, c]:
@@ -209,6 +228,8 @@ class ReplayBuffer:
             self.aux[e, c] = aux
         if joints is not None:
             self.joints[e, c] = joints
+        if stop is not None:
+            self.stop_values[e, c] = stop
         slot["stamp"][e, c] = self._count[e]
         slot["pos"][e, c] = pos
         slot["has_next"][e, c] = False
@@ -306,6 +327,7 @@ class ReplayBuffer:
             aux=torch.from_numpy(self.aux[env, idx]) if self.aux_dim else None,
             joints=torch.from_numpy(self.joints[env, idx]) if self.joint_dim else None,
             next_joints=torch.from_numpy(self.joints[env, next_idx]) if self.joint_dim else None,
+            stop_values=torch.from_numpy(self.stop_values[env, idx]) if self.keeps_stop_values else None,
         )
 
     # -- memory and persistence ---------------------------------------------------------------
@@ -313,11 +335,12 @@ class ReplayBuffer:
     def memory_report(self, episode_steps: int = 75) -> dict[str, float]:
         """Bytes per transition here vs naive `obs`+`next_obs` stacks, for episodes of `episode_steps`."""
         fields_bytes = sum(np.dtype(t).itemsize for t in _SLOT_FIELDS.values())
-        per_slot = int(np.prod(self.spec.frame_shape)) + fields_bytes + 4 * (self.aux_dim + self.joint_dim)
+        per_slot = (int(np.prod(self.spec.frame_shape)) + fields_bytes
+                    + 4 * (self.aux_dim + self.joint_dim + int(self.keeps_stop_values)))
         here = per_slot * (episode_steps + 1) / episode_steps
         # naive: obs + next_obs stacks, int64 action, float32 reward, two bool flags
         naive = 2 * int(np.prod(self.spec.shape)) + 8 + 4 + 2
-        allocated = self.frames.nbytes + self.aux.nbytes + self.joints.nbytes + sum(
+        allocated = self.frames.nbytes + self.aux.nbytes + self.joints.nbytes + self.stop_values.nbytes + sum(
             a.nbytes for a in self._slot.values())
         return {"bytes_per_transition": here, "naive_bytes_per_transition": float(naive),
                 "ratio": naive / here, "allocated_bytes": float(allocated)}
@@ -329,10 +352,11 @@ class ReplayBuffer:
         state["frames"] = self.frames[:, :used]
         state["aux"] = self.aux[:, :used]
         state["joints"] = self.joints[:, :used]
+        state["stop_values"] = self.stop_values[:, :used]
         state.update(cursor=self._cursor, count=self._count, in_episode=self._in_episode)
         settings = {"capacity": self.capacity, "n_step": self.n_step, "gamma": self.gamma,
                     "num_envs": self.num_envs, "spec": self.spec.to_dict(), "stored": self._stored,
-                    "aux_dim": self.aux_dim, "joint_dim": self.joint_dim,
+                    "aux_dim": self.aux_dim, "joint_dim": self.joint_dim, "stop_values": self.keeps_stop_values,
                     "rng": self.rng.bit_generator.state}
         state["settings"] = np.array(json.dumps(settings))
         return state
@@ -344,7 +368,8 @@ class ReplayBuffer:
             settings = json.loads(str(state["settings"]))
             buffer = cls(settings["capacity"], n_step=settings["n_step"], gamma=settings["gamma"],
                          num_envs=settings["num_envs"], spec=ObservationSpec(**settings["spec"]),
-                         aux_dim=settings.get("aux_dim", 0), joint_dim=settings.get("joint_dim", 0))
+                         aux_dim=settings.get("aux_dim", 0), joint_dim=settings.get("joint_dim", 0),
+                         stop_values=settings.get("stop_values", False))
             buffer.rng.bit_generator.state = settings["rng"]
             used = state["frames"].shape[1]
             buffer.frames[:, :used] = state["frames"]
@@ -352,6 +377,8 @@ class ReplayBuffer:
                 buffer.aux[:, :used] = state["aux"]
             if buffer.joint_dim:
                 buffer.joints[:, :used] = state["joints"]
+            if buffer.keeps_stop_values:
+                buffer.stop_values[:, :used] = state["stop_values"]
             for name in _SLOT_FIELDS:
                 buffer._slot[name][:, :used] = state[f"slot_{name}"]
             buffer._cursor[:] = state["cursor"]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +27,8 @@ from policies.policy import Policy
 from reach_stack.env import ReachEnv
 from reach_stack.errors import ReachError, unknown
 from reach_stack.policy_files import checkpoint_policy, policy_env_config, revisit_guarded
-from reach_stack.rollout import Episode, rollout
+from reach_stack.rollout import STOP, Episode, rollout
+from reach_stack.seeds import Purpose, SeedStream
 from reach_stack.targets import fixed_target
 from reach_stack.world import World, world_for
 from robots.description import RobotDescription, scaled
@@ -137,7 +139,10 @@ def run_supervised_episode(env: ReachEnv, supervisor: Any, seed: int, target_m: 
         if decision.held and env.arm.status is not ArmStatus.ACTIVE:
             ended_by = f"fault: {decision.reason}"
             break
-        if distance < env.config.success_threshold_m:
+        if decision.action is not None and env.is_stop(decision.action):
+            ended_by = STOP
+            break
+        if env.config.terminate_on_success and distance < env.config.success_threshold_m:  # --oracle-stop only
             ended_by = "reached" + (" (fallback)" if decision.driver.value == "fallback" else "")
             break
         if decision.fallback is not None and decision.fallback.done:
@@ -147,7 +152,18 @@ def run_supervised_episode(env: ReachEnv, supervisor: Any, seed: int, target_m: 
             obs = env.observe()
         except CameraError as exc:
             obs = exc
-    return Episode(distance, distance < env.config.success_threshold_m, steps, 0.0, ended_by, frames=frames)
+    within = distance < env.config.success_threshold_m
+    declared = ended_by in (STOP, "fallback done")  # the policy's stop, or the fallback's own "done"
+    success = within and (declared or env.config.terminate_on_success or not env.action_set.has_stop)
+    return Episode(distance, success, steps, 0.0, ended_by, frames=frames, ground_truth=info["ground_truth"])
+
+
+def hold_drift_m(env: ReachEnv, hold_s: float) -> float:
+    """How far the end effector moves [m] while the arm holds its setpoint for `hold_s` seconds after a stop
+    (the world's position: the simulator's truth, or the nominal model's FK of the measured joints)."""
+    before = env.world.ee_position().position_m
+    time.sleep(hold_s)
+    return float(np.linalg.norm(env.world.ee_position().position_m - before))
 
 
 def _keep(frames: list[np.ndarray], frame: np.ndarray | None) -> None:
@@ -163,10 +179,12 @@ def make_supervisor(env: ReachEnv, q_values: Callable[[np.ndarray], np.ndarray])
     return Supervisor(q_values, IKFallback(env.arm.description), action_delta=env.action_delta)
 
 
-def deploy_env(arm: OpenedArm, world: World, metadata: CheckpointMetadata, targets: str) -> ReachEnv:
-    """The reaching env a policy needs (its action set and observation) over an already connected arm
-    (smooth motion: real-time on CAN)."""
-    return ReachEnv(arm=arm, world=world, config=policy_env_config(metadata, targets))
+def deploy_env(arm: OpenedArm, world: World, metadata: CheckpointMetadata, targets: str,
+               oracle_stop: bool = False) -> ReachEnv:
+    """The reaching env a policy needs (its action set, observation and rig) over an already connected arm
+    (smooth motion: real-time on CAN). Episodes end on the policy's stop (`oracle_stop`: also on the
+    world's distance). Raises ReachError for a policy without a stop action unless `oracle_stop`."""
+    return ReachEnv(arm=arm, world=world, config=policy_env_config(metadata, targets, oracle_stop))
 
 
 def check_deploy_target(model: RobotDescription, spec: ArmSpec, metadata: CheckpointMetadata,
@@ -179,7 +197,7 @@ def check_deploy_target(model: RobotDescription, spec: ArmSpec, metadata: Checkp
     ReachError when the closest tool position is farther from `target_m` [m] than the success threshold.
     """
     arm = model if spec.link_scale == 1.0 else scaled(model, spec.link_scale)
-    config = policy_env_config(metadata, "random")
+    config = policy_env_config(metadata, "random", oracle_stop=True)  # its threshold and targets only
     joints = list(arm.policy_joints)
     kinematics = Kinematics(arm)
     result = kinematics.ik(target_m, joints=joints, tol_m=config.success_threshold_m / 10)
@@ -217,13 +235,17 @@ def link_scale_note(metadata: CheckpointMetadata, arm_link_scale: float) -> str 
 
 @dataclass(frozen=True)
 class DeployRun:
-    """What to run once the arm is up: episodes from seed `seed` (+1 each), at `target_m` [m] or targets
-    drawn by `targets` ("random", "fixed", "lattice"); the policy behind the revisit guard (the default of
-    `eval` and `deploy`) or, with `fallback="ik"`, under the IK supervisor; the first `record` episodes
-    recorded; the CAN traffic logged to `can_log` (CAN backends only). `cut_camera_after`: fault injection."""
+    """What to run once the arm is up: episodes from seed `seed` (+1 each; None: the CLI's seed stream,
+    which no training run draws from), at `target_m` [m] or targets drawn by `targets` ("random", "fixed",
+    "lattice"); the policy behind the revisit guard (the default of `eval` and `deploy`) or, with
+    `fallback="ik"`, under the IK supervisor; the first `record` episodes recorded; the CAN traffic logged to
+    `can_log` (CAN backends only). Episodes end at the policy's stop or the step limit; `oracle_stop` also
+    ends them on the world's distance (the simulator's truth, or on a real arm the nominal model's FK).
+    After a stop the arm holds for `hold_after_stop_s` and the drift is measured. `cut_camera_after`: fault
+    injection."""
 
     episodes: int = 3
-    seed: int = 777
+    seed: int | None = None
     target_m: np.ndarray | None = None
     targets: str = "random"
     revisit_guard: bool = True
@@ -231,8 +253,17 @@ class DeployRun:
     record: int = 1
     can_log: Path | None = None
     cut_camera_after: int | None = None
+    oracle_stop: bool = False
+    hold_after_stop_s: float = 0.0
+
+    @property
+    def stream(self) -> SeedStream:
+        """The episodes' seeds."""
+        return SeedStream(Purpose.CLI, 0) if self.seed is None else SeedStream.explicit(self.seed)
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.hold_after_stop_s <= 60.0:
+            raise ReachError(f"the hold after a stop is 0..60 s, got {self.hold_after_stop_s}")
         if self.fallback not in ("none", "ik"):
             raise unknown("fallback", self.fallback, ["none", "ik"])
         if self.revisit_guard and self.fallback == "ik":
@@ -251,6 +282,7 @@ class DeployResult:
     switches: list[dict[str, Any]] = field(default_factory=list)
     can_log: Path | None = None
     can_frames_sent: int | None = None  # command frames the CAN backend sent (None: not a CAN arm)
+    hold_drifts_m: list[float] = field(default_factory=list)  # per stopped episode, over the hold [m]
 
     @property
     def faulted(self) -> bool:
@@ -287,11 +319,13 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: 
     not come up, ReachError for a bad setup; a fault during an episode ends it and the run instead.
     """
     policy = checkpoint_policy(checkpoint)
+    policy_env_config(checkpoint.metadata, run.targets, run.oracle_stop)  # refused before the arm comes up
     opened, world = open_backend(model, spec)
     arm = opened.arm
     episodes: list[Episode] = []
+    drifts: list[float] = []
     try:
-        env = deploy_env(opened, world, checkpoint.metadata, run.targets)
+        env = deploy_env(opened, world, checkpoint.metadata, run.targets, run.oracle_stop)
         guard = revisit_guarded(policy, env) if run.revisit_guard else None
         supervisor = make_supervisor(env, policy.q_values) if run.fallback == "ik" else None
         if run.cut_camera_after is not None:
@@ -300,13 +334,16 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: 
             for ep in range(run.episodes):
                 line = status(ep) if status is not None else None
                 record = ep < run.record
+                seed = run.stream.seed(ep)
                 if supervisor is not None:
-                    episode = run_supervised_episode(env, supervisor, seed=run.seed + ep, target_m=run.target_m,
+                    episode = run_supervised_episode(env, supervisor, seed=seed, target_m=run.target_m,
                                                      record=record, status=line)
                 else:
-                    episode = run_episode(env, guard or policy, seed=run.seed + ep, target_m=run.target_m,
+                    episode = run_episode(env, guard or policy, seed=seed, target_m=run.target_m,
                                           record=record, status=line)
                 episodes.append(episode)
+                if episode.ended_by == STOP and run.hold_after_stop_s > 0:
+                    drifts.append(hold_drift_m(env, run.hold_after_stop_s))
                 if episode_done is not None:
                     episode_done(ep, episode)
                 if episode.faulted:
@@ -319,5 +356,5 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: 
     switches = ([{"tick": e.tick, "to": e.target.value, "reason": e.reason} for e in supervisor.events]
                 if supervisor is not None else [])
     return DeployResult(episodes, driver, guard.revised_total if guard is not None else None, switches, logged,
-                        frames_sent)
+                        frames_sent, drifts)
 

@@ -3,8 +3,20 @@
 Observation: 4 stacked 84x84 grayscale uint8 frames from the arm's camera (the
 `policies.observation` pipeline, the same for sim and hardware frames). Actions: a
 discrete set of joint-angle changes of the policy joints (`reach_stack.actions`).
-Reward: `reach_stack.rewards` by name. Episodes last 75 steps (the paper) and end on
-success by default, since the paper's action set has no "stay" action.
+Reward: `reach_stack.rewards` by name. Episodes last at most 75 steps (the paper).
+
+How an episode ends before the step limit:
+- the policy's own stop: with an action set that has a `stop` action, taking it ends the episode and the
+  arm holds where it is (nothing is sent; the HAL holds its setpoint). The episode succeeds when the
+  distance d at the stop is below the threshold t. The stop earns max(-false_stop_penalty,
+  stop_bonus * (1 - d / t)): up to `stop_bonus` at the target, falling linearly to 0 at the threshold and
+  to the penalty beyond it (3 cm for the defaults and t = 2 cm), so a stop closer in is worth more and the
+  value of stopping is a graded function of the distance rather than a step. Nothing else ends the episode:
+  the policy decides when it has arrived.
+- the simulator oracle (`terminate_on_success`, the paper's protocol): the episode ends, and succeeds, the
+  moment the distance falls below the threshold. The policy never says "here"; a real arm has no such signal.
+With neither (no stop action, no oracle), an episode runs to the step limit and succeeds when it ends
+within the threshold.
 
 With `joint_input` the observation is a dict: "pixels" (the frame stack above) and "joints", the
 measured angles of the policy joints normalised to [-1, 1] over their limits (float32), which the
@@ -13,8 +25,9 @@ networks' optional joint input reads. The encoders give them on a real arm as in
 Where the target is, the end effector and the distance between them, resets and recordings come from the
 `reach_stack.world.World`: the sim backend (and the mock CAN arm's plant) know the end effector exactly; on a
 real arm the distance is the nominal model's estimate. `info` carries distance_m, ground_truth (whether
-distance_m is ground truth or a model estimate), ee_position_m, target_m, success and the applied (clamped)
-joint delta.
+distance_m is ground truth or a model estimate), ee_position_m, target_m, within_threshold (distance_m below
+the threshold now), stopped (the policy took its stop action this step), success (the episode's success under
+the rules above, as of this step) and the applied (clamped) joint delta.
 """
 
 from __future__ import annotations
@@ -32,6 +45,7 @@ from policies.observation import FrameStack, ObservationSpec
 from reach_stack.actions import make_action_set
 from reach_stack.errors import ReachError
 from reach_stack.rewards import get_reward
+from reach_stack.scene_objects import DEFAULT_RIG, rig_looks
 from reach_stack.targets import TargetConfig, get_target_sampler
 from reach_stack.world import World, world_for
 from robots.description import RobotDescription
@@ -50,17 +64,30 @@ class ReachConfig:
     target: TargetConfig = field(default_factory=TargetConfig)
     max_steps: int = 75
     success_threshold_m: float = 0.02
-    terminate_on_success: bool = True
+    terminate_on_success: bool = True  # the simulator oracle ends the episode (module docstring)
+    stop_bonus: float = 2.0  # reward of a stop at the target (action sets with `stop`; module docstring)
+    false_stop_penalty: float = 1.0  # the most a stop outside the threshold costs
     frame_stack: int = 4
+    rig: str = DEFAULT_RIG  # how target and tool marker look (reach_stack.scene_objects.RIGS)
     joint_input: bool = False  # observations as {"pixels", "joints"} (module docstring)
 
     def validate(self) -> None:
         """Resolve every name once, so a typo fails at construction with the valid choices."""
         make_action_set(self.action_set)
+        rig_looks(self.rig)
         get_reward(self.reward)
         get_target_sampler(self.targets)
         if self.max_steps <= 0 or self.success_threshold_m <= 0 or self.reward_scale_m <= 0:
             raise ReachError("max_steps, success_threshold_m and reward_scale_m must be positive")
+        if not (np.isfinite(self.stop_bonus) and self.stop_bonus > 0 and np.isfinite(self.false_stop_penalty)
+                and self.false_stop_penalty >= 0):
+            raise ReachError(f"stop_bonus must be positive and false_stop_penalty >= 0 (both finite), got "
+                             f"{self.stop_bonus}, {self.false_stop_penalty}")
+
+    @property
+    def policy_stops(self) -> bool:
+        """Whether episodes end on the policy's own stop action (the action set has one)."""
+        return make_action_set(self.action_set).has_stop
 
 
 class ReachEnv(gym.Env):
@@ -89,7 +116,7 @@ class ReachEnv(gym.Env):
             self.arm.connect()
         if self.arm.status is not ArmStatus.ACTIVE:
             self.arm.enable()
-        self.world: World = world if world is not None else world_for(opened)
+        self.world: World = world if world is not None else world_for(opened, looks=rig_looks(self.config.rig))
         self.description = self.arm.description
         self.action_set = make_action_set(self.config.action_set, len(self.description.policy_joints))
         self._reward_fn = get_reward(self.config.reward)
@@ -126,18 +153,41 @@ class ReachEnv(gym.Env):
         if not self.action_space.contains(action):
             raise ReachError(f"action {action!r} is not in 0..{self.action_set.n_actions - 1}")
         joints = list(self.description.policy_joints)
-        applied = self.arm.send_joint_delta(self.action_delta(int(action)))
-        self.arm.settle()
+        stopped = self.is_stop(int(action))
+        if stopped:  # the arm holds its setpoint: nothing is sent
+            applied = np.zeros(self.description.n_joints)
+        else:
+            applied = self.arm.send_joint_delta(self.action_delta(int(action)))
+            self.arm.settle()
         self._steps += 1
         d_prev, self._distance = self._distance, self._measure_distance()
         reward = self._reward_fn(d_prev, self._distance, self.config.reward_scale_m)
-        success = self._distance < self.config.success_threshold_m
-        if success:
+        within = self._distance < self.config.success_threshold_m
+        if within:
             reward += self.config.success_bonus
-        terminated = bool(success and self.config.terminate_on_success)
+        if stopped:
+            reward += self._stop_value(self._distance)
+        terminated = stopped or bool(within and self.config.terminate_on_success)
         truncated = bool(self._steps >= self.config.max_steps and not terminated)
         obs = self.observe()
-        return obs, float(reward), terminated, truncated, self._info(applied=np.asarray(applied)[joints])
+        return obs, float(reward), terminated, truncated, self._info(applied=np.asarray(applied)[joints],
+                                                                      stopped=stopped)
+
+    def stop_reward(self, info: dict[str, Any]) -> float:
+        """The reward the stop action would earn in the state `info` describes (as `step` pays it: no
+        motion, the success bonus within the threshold and the stop's own reward): what training learns the
+        stop's value from in every state, without taking it there."""
+        bonus = self.config.success_bonus if info["within_threshold"] else 0.0
+        return bonus + self._stop_value(float(info["distance_m"]))
+
+    def _stop_value(self, distance_m: float) -> float:
+        """The stop's own reward at `distance_m` (module docstring)."""
+        graded = self.config.stop_bonus * (1.0 - distance_m / self.config.success_threshold_m)
+        return max(-self.config.false_stop_penalty, graded)
+
+    def is_stop(self, action: int) -> bool:
+        """Whether `action` is the policy's stop (declared arrival)."""
+        return self.action_set.stop_index is not None and action == self.action_set.stop_index
 
     def action_delta(self, action: int) -> np.ndarray:
         """The joint delta [rad] (one value per joint) of discrete `action`."""
@@ -202,13 +252,23 @@ class ReachEnv(gym.Env):
     def _measure_distance(self) -> float:
         return self.world.distance().metres
 
-    def _info(self, applied: np.ndarray) -> dict[str, Any]:
+    def _info(self, applied: np.ndarray, stopped: bool = False) -> dict[str, Any]:
+        within = self._distance < self.config.success_threshold_m
         return {
             "distance_m": self._distance,
             "ground_truth": self.world.distance().truth,
             "ee_position_m": self.world.ee_position().position_m,
             "target_m": self.world.target_estimate(),
-            "success": self._distance < self.config.success_threshold_m,
+            "within_threshold": within,
+            "stopped": stopped,
+            "success": self._success(within, stopped),
             "applied_delta_rad": applied,
             "steps": self._steps,
         }
+
+    def _success(self, within: bool, stopped: bool) -> bool:
+        """The episode's success as of this step (module docstring): at the policy's stop where it can
+        stop, on entry where the oracle ends episodes, else where the episode ends."""
+        if self.action_set.has_stop and not self.config.terminate_on_success:
+            return within and stopped
+        return within

@@ -10,8 +10,11 @@ import torch
 from policies.checkpoint import Checkpoint, CheckpointMetadata, load_checkpoint
 from policies.policy import QNetworkPolicy, QPolicy
 from policies.revisit import JointKey, RevisitGuard, frame_key
+from reach_stack.actions import make_action_set
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.errors import ReachError
+from reach_stack.scene_objects import DEFAULT_RIG
+from reach_stack.seeds import training_overlap
 
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 
@@ -44,14 +47,44 @@ def load_policy(spec: str, robot: str) -> Checkpoint:
     return load_checkpoint(resolve_policy(spec, robot), expect={"robot": robot})
 
 
-def policy_env_config(metadata: CheckpointMetadata, targets: str) -> ReachConfig:
-    """The task settings a policy acts in: its action set, observation (joint input or not) and the
-    success threshold it was trained to (episodes end there; the env's default for files without one),
-    with `targets`."""
+def policy_env_config(metadata: CheckpointMetadata, targets: str, oracle_stop: bool = False) -> ReachConfig:
+    """The task settings a policy acts in: its action set, observation (joint input or not), its rig and the
+    success threshold it was trained to (the env's default for files without one), with `targets`.
+
+    Episodes end on the policy's own stop (or at the step limit), never on a distance; `oracle_stop` ends them
+    also, as successes, when the simulator's true distance falls below the threshold (the paper's protocol).
+    Raises ReachError for a policy without a stop action unless `oracle_stop`: it cannot say when it has
+    arrived.
+    """
     trained = metadata.extra.get("success_threshold_m")
     threshold = {} if trained is None else {"success_threshold_m": float(trained)}
+    if not oracle_stop and not make_action_set(metadata.action_set).has_stop:
+        raise ReachError(
+            f"this policy's action set {metadata.action_set!r} has no stop action: it cannot declare that it has "
+            "arrived, so nothing but the step limit would end an episode. Evaluate or deploy it with --oracle-stop "
+            "(episodes end, as successes, when the simulator's true distance falls below the threshold: a signal a "
+            "real arm does not have), or train a policy with a stop (`reach-stack train`, the default)")
     return ReachConfig(action_set=metadata.action_set, targets=targets, joint_input=metadata.joint_dim > 0,
+                       terminate_on_success=oracle_stop, rig=str(metadata.extra.get("rig", DEFAULT_RIG)),
                        **threshold)
+
+
+def training_seed_overlap(metadata: CheckpointMetadata, seeds: list[int]) -> str | None:
+    """A warning when episode `seeds` replay episodes the policy was trained on (None when they do not):
+    its run's TRAIN stream, or for a file that drew episodes as `seed + episode` (no `seed_stream` in its
+    metadata), the seeds from its run seed up to its env steps (an upper bound on its episodes)."""
+    run_seed = metadata.extra.get("seed")
+    if not isinstance(run_seed, int):
+        return None
+    legacy = None if "seed_stream" in metadata.extra else metadata.env_steps
+    hits = training_overlap(seeds, run_seed, legacy)
+    if not hits:
+        return None
+    stream = metadata.extra.get("seed_stream", f"seeds {run_seed}..{run_seed + metadata.env_steps} "
+                                                "(seed + episode, as this file was trained)")
+    return (f"{len(hits)} of {len(seeds)} episode seeds (first {hits[0]}) may be training episodes of this policy "
+            f"(its training stream: {stream}); the figures would not be held out. Leave --seed out (the CLI's "
+            f"own stream) or pick other seeds")
 
 
 def checkpoint_policy(checkpoint: Checkpoint, threads: int | None = None) -> QNetworkPolicy:

@@ -36,6 +36,29 @@ class TargetLooks:
     marker_rgba: RGBA | None = (0.1, 0.9, 0.3, 1.0)
 
 
+RIGS: dict[str, TargetLooks] = {
+    # the looks the catalogue policies were trained with: the tool marker vanishes inside the target ball
+    # within 3 cm of its centre, so the last centimetres of a reach are invisible in the pixels
+    "classic-v1": TargetLooks(),
+    # a smaller target and a dark tool marker: the marker stays visible (as a dark crescent on the bright
+    # ball, or the ball's edge beside it) down to 1 cm from the centre, inside the 2 cm success threshold
+    "marker-v1": TargetLooks(radius_m=0.04, marker_radius_m=0.03, marker_rgba=(0.05, 0.05, 0.55, 1.0)),
+}
+"""How the task's bodies look, by versioned name (a name never changes meaning). A policy learns the looks
+it was trained with: its file records the rig name, and eval and deploy draw that rig."""
+DEFAULT_RIG = "classic-v1"
+
+
+def rig_looks(name: str) -> TargetLooks:
+    """The looks of rig `name`. Raises UnknownNameError listing the valid names."""
+    from reach_stack.errors import unknown
+
+    try:
+        return RIGS[name]
+    except KeyError:
+        raise unknown("rig", name, sorted(RIGS)) from None
+
+
 class TargetBodies:
     """The target balls, their shadows and the tool marker, added to `scene` (one set per scene)."""
 

@@ -39,12 +39,14 @@ from policies.errors import NonFiniteError, PolicyError
 from policies.observation import OBSERVATION_SPEC
 from policies.policy import Policy, QNetworkPolicy
 from policies.presets import AgentConfig, get_preset, resolve_preset_name, stored_preset_name
+from reach_stack.actions import make_action_set, with_stop
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.errors import ReachError
 from reach_stack.evaluate import EvalResult, evaluate
 from reach_stack.plots import plot_reward_curve
 from reach_stack.policy_files import revisit_guarded
 from reach_stack.runs import LEGACY_REPLAY, CsvLog, RunFolder, replay_name
+from reach_stack.seeds import MAX_RUN_SEED, Purpose, SeedStream
 from robots.description import RobotDescription, scaled
 from robots.user_robot import resolve_robot
 
@@ -52,7 +54,7 @@ log = logging.getLogger(__name__)
 
 EPOCH_FIELDS = ["step", "epoch", "episodes", "avg_reward_per_step", "avg_episode_return", "success_rate",
                 "final_distance_cm", "epsilon", "loss", "q_mean", "updates", "wall_s", "steps_per_s", "aux_loss"]
-EVAL_FIELDS = ["step", "wall_s", "train_wall_s", "success_rate", "final_distance_cm_mean",
+EVAL_FIELDS = ["step", "wall_s", "train_wall_s", "success_rate", "first_passage_rate", "final_distance_cm_mean",
                "final_distance_cm_median", "final_distance_cm_p90", "mean_return", "mean_episode_length",
                "success_threshold_cm", "online_success_rate", "online_final_distance_cm_mean",
                "guarded_success_rate", "guarded_final_distance_cm_mean"]
@@ -63,7 +65,6 @@ GOAL_POLICIES = ("greedy", "guarded")
 """Which evaluation `stop_at_success` judges: the plain greedy policy, or the same behind the revisit guard."""
 CURRICULUM_PROMOTE = 0.8  # an epoch with this training success rate tightens the threshold ...
 CURRICULUM_FACTOR = 0.8  # ... by this factor, down to TrainConfig.success_threshold_final_m
-EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never share seeds with training episodes
 AUX_DIM = 3
 REPLAY_KEY = "replay_file"  # training-state metadata: the replay file saved with it (None: none)
 AUX_SCALE_M = 0.1  # auxiliary targets in decimetres: offsets of up to ~1 m stay O(1) for the MSE
@@ -79,7 +80,12 @@ def aux_target(info: dict[str, Any]) -> np.ndarray:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """One training run. `action_set` 'auto': 'fine' for random targets, else the paper's.
+    """One training run. `action_set` 'auto': 'fine' for random targets, else the paper's, with the `stop`
+    action by which the policy declares arrival (episodes end on it: `reach_stack.env`). With
+    `terminate_on_success` (`--oracle-stop`) the simulator oracle ends episodes instead and 'auto' adds no
+    stop. Episode seeds come from the run seed's TRAIN stream, evaluations during training from its
+    TRAIN_EVAL stream and the final report (`heldout_episodes`, after training stops) from HELDOUT
+    (`reach_stack.seeds`): none shares a target with another.
 
     `preset` holds a versioned preset name once constructed: an alias (`fast`) becomes its newest
     version (`fast-v2`), so the run folder and checkpoints record what the run trained with. Raises
@@ -96,8 +102,11 @@ class TrainConfig:
     success_bonus: float = 0.0
     success_threshold_m: float = 0.02
     success_threshold_final_m: float | None = None  # set: a threshold curriculum from success_threshold_m to this
-    terminate_on_success: bool = True
+    terminate_on_success: bool = False  # the simulator oracle ends episodes (--oracle-stop); else the policy's stop
+    stop_bonus: float = ReachConfig.stop_bonus
+    false_stop_penalty: float = ReachConfig.false_stop_penalty
     joint_input: bool = False  # the policy also reads its joint angles (ReachConfig.joint_input)
+    rig: str = ReachConfig.rig  # how target and tool marker look (reach_stack.scene_objects.RIGS)
     steps: int = 30_000
     seed: int = 0
     link_scale: float = 1.0
@@ -108,6 +117,7 @@ class TrainConfig:
     stop_at_success: float | None = None
     goal_policy: str = "greedy"  # the evaluation stop_at_success judges (GOAL_POLICIES)
     save_replay: bool = True
+    heldout_episodes: int = 100  # the final evaluation on the HELDOUT stream, after training (0: none)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "preset", resolve_preset_name(self.preset))
@@ -115,6 +125,14 @@ class TrainConfig:
             if getattr(self, name) <= 0:
                 raise ReachError(f"--{name.replace('_', '-')} must be a positive integer, "
                                  f"got {getattr(self, name)}")
+        if self.heldout_episodes < 0:
+            raise ReachError(f"--heldout-episodes must be >= 0, got {self.heldout_episodes}")
+        if not 0 <= self.seed <= MAX_RUN_SEED:
+            raise ReachError(f"--seed must be in 0..{MAX_RUN_SEED}, got {self.seed}")
+        if not self.terminate_on_success and not make_action_set(self.resolved_action_set).has_stop:
+            raise ReachError(f"action set {self.action_set!r} has no stop action, so nothing would end an episode "
+                             f"before the step limit: use {with_stop(self.action_set)!r}, or --oracle-stop to "
+                             "end episodes on the simulator's true distance")
         if not np.isfinite(self.link_scale) or self.link_scale <= 0:
             raise ReachError(f"link scale must be positive, got {self.link_scale}")
         if self.stop_at_success is not None and not 0 < self.stop_at_success <= 1:
@@ -136,10 +154,16 @@ class TrainConfig:
 
     @property
     def resolved_action_set(self) -> str:
-        """The action set used: 'auto' picks 'fine' for continuous random targets."""
+        """The action set used: 'auto' picks 'fine' for continuous random targets (else 'paper'), with the
+        stop action unless the oracle ends episodes."""
         if self.action_set != "auto":
             return self.action_set
-        return "fine" if self.targets == "random" else "paper"
+        base = "fine" if self.targets == "random" else "paper"
+        return base if self.terminate_on_success else with_stop(base)
+
+    def stream(self, purpose: Purpose) -> SeedStream:
+        """The run's episode seeds for `purpose` (TRAIN, TRAIN_EVAL, HELDOUT)."""
+        return SeedStream(purpose, self.seed)
 
 
 def robot_description(config: TrainConfig) -> RobotDescription:
@@ -158,7 +182,9 @@ def reach_config(config: TrainConfig) -> ReachConfig:
     """The task settings of a run's envs."""
     return ReachConfig(action_set=config.resolved_action_set, reward=config.reward, targets=config.targets,
                        success_bonus=config.success_bonus, success_threshold_m=config.success_threshold_m,
-                       terminate_on_success=config.terminate_on_success, joint_input=config.joint_input)
+                       terminate_on_success=config.terminate_on_success, stop_bonus=config.stop_bonus,
+                       false_stop_penalty=config.false_stop_penalty, joint_input=config.joint_input,
+                       rig=config.rig)
 
 
 def resolve_agent_config(config: TrainConfig, overrides: Mapping[str, Any] | None = None) -> AgentConfig:
@@ -177,7 +203,7 @@ def stored_train_config(train: Mapping[str, Any], agent: Mapping[str, Any], **ch
     """The TrainConfig of a stored run config (its "train" and "agent" sections) with `changes` applied: a
     bare preset name stored before names were versioned is read as the version of that time that the
     stored agent settings match (`policies.presets.stored_preset_name`), never as today's newest."""
-    fields = {**train, **changes}
+    fields = {"terminate_on_success": True, **train, **changes}  # a run stored before stops: the oracle's
     if "preset" in fields:
         fields["preset"] = stored_preset_name(fields["preset"], agent)
     return TrainConfig(**fields)
@@ -213,6 +239,7 @@ class TrainResult:
     best_success: float
     reached_goal_at_step: int | None
     interrupted: bool = False
+    heldout: dict[str, Any] = dataclasses.field(default_factory=dict)  # the final held-out evaluation
 
 
 class Trainer:
@@ -243,7 +270,8 @@ class Trainer:
         self.eval_env = make_env(config, self.description)
         # int(): gymnasium gives a numpy int, which torch.load(weights_only=True) refuses in the training state
         self.agent = DQNAgent(agent_config, int(self.env.action_space.n), seed=config.seed,
-                              aux_dim=AUX_DIM if agent_config.aux_weight > 0 else 0, joint_dim=self.joint_dim)
+                              aux_dim=AUX_DIM if agent_config.aux_weight > 0 else 0, joint_dim=self.joint_dim,
+                              stop_action=self.env.action_set.stop_index)
         self.metrics = CsvLog(self.run.path / "metrics.csv", EPOCH_FIELDS)
         self.evals = CsvLog(self.run.path / "eval.csv", EVAL_FIELDS)
         self.best_success = -1.0
@@ -280,6 +308,8 @@ class Trainer:
             preset=self.config.preset, link_scale=self.config.link_scale, env_steps=self.agent.env_steps,
             observation={**OBSERVATION_SPEC.to_dict(), **({"joints": self.joint_dim} if self.joint_dim else {})},
             extra={"targets": self.config.targets, "reward": self.config.reward, "seed": self.config.seed,
+                   "seed_stream": self.config.stream(Purpose.TRAIN).describe(), "episodes": self.agent.episodes,
+                   "oracle_stop": self.config.terminate_on_success, "rig": self.config.rig,
                    "best_success": self.best_success, "success_threshold_m": self.threshold_m,
                    "ema_decay": self.agent_config.ema_decay,
                    "wall_s": self.wall_offset_s,
@@ -381,9 +411,12 @@ class Trainer:
         wall_before_s, train_wall_before_s = self.wall_offset_s, self.train_wall_offset_s
         start = time.perf_counter()
         eval_time = 0.0
-        obs, info = self.env.reset(seed=cfg.seed + agent.episodes)
+        train_seeds = cfg.stream(Purpose.TRAIN)
+        obs, info = self.env.reset(seed=train_seeds.seed(agent.episodes))
         with_aux = agent.aux_dim > 0
         aux = aux_target(info) if with_aux else None
+        stop_value = self.env.stop_reward if agent.stop_action is not None else None
+        stop = None if stop_value is None else stop_value(info)
         epoch = _EpochStats()
         last_eval: dict[str, Any] = self._goal_met_when_saved()
         reached_at: int | None = agent.env_steps if last_eval else None
@@ -397,14 +430,16 @@ class Trainer:
                 action = agent.act(obs, agent.env_steps)
                 next_obs, reward, terminated, truncated, info = self.env.step(action)
                 aux_next = aux_target(info) if with_aux else None
+                stop_next = None if stop_value is None else stop_value(info)
                 stats = agent.observe(obs, action, reward, next_obs, terminated, truncated,
-                                      aux_obs=aux, aux_next=aux_next)
+                                      aux_obs=aux, aux_next=aux_next, stop_obs=stop, stop_next=stop_next)
                 epoch.add(reward, stats)
-                obs, aux = next_obs, aux_next
+                obs, aux, stop = next_obs, aux_next, stop_next
                 if terminated or truncated:
                     epoch.end_episode(info)
-                    obs, info = self.env.reset(seed=cfg.seed + agent.episodes)
+                    obs, info = self.env.reset(seed=train_seeds.seed(agent.episodes))
                     aux = aux_target(info) if with_aux else None
+                    stop = None if stop_value is None else stop_value(info)
                 bar.update(1)
                 step = agent.env_steps
                 wall = wall_before_s + time.perf_counter() - start
@@ -453,14 +488,16 @@ class Trainer:
         self.save(wall, train_wall)
         plot_reward_curve(self.metrics.rows(), self.evals.rows(), self.run.path / "reward_curve.png",
                           title=f"{self.description.name} / {cfg.arch} / {cfg.preset} / {cfg.targets} targets")
-        if last_eval:
+        heldout = self._heldout_eval() if not interrupted else {}
+        if last_eval or heldout:
             self.run.write_json("eval_summary.json", {**last_eval, "env_steps": agent.env_steps,
                                                       "wall_s": round(wall, 2),
-                                                      "train_wall_s": round(train_wall, 2)})
+                                                      "train_wall_s": round(train_wall, 2),
+                                                      **({"heldout": heldout} if heldout else {})})
         if self._tb is not None:
             self._tb.close()
         return TrainResult(self.run.path, agent.env_steps, wall, train_wall, last_eval,
-                           self.best_success, reached_at, interrupted)
+                           self.best_success, reached_at, interrupted, heldout)
 
     def _meets_goal(self, summary: Mapping[str, Any]) -> bool:
         """Whether an evaluation's success rate (of `goal_policy`) meets `stop_at_success` (a curriculum
@@ -494,7 +531,7 @@ class Trainer:
 
     def _evaluate(self, step: int, wall_s: float, train_wall_s: float) -> dict[str, Any]:
         result = evaluate(self.policy(), self.eval_env, self.config.eval_episodes,
-                          seed=self.config.seed + EVAL_SEED_OFFSET)
+                          seed=self.config.stream(Purpose.TRAIN_EVAL))
         summary = {**result.summary(), "success_threshold_cm": round(100 * self.threshold_m, 3),
                    **self._guarded_eval()}
         self.evals.append({"step": step, "wall_s": round(wall_s, 2), "train_wall_s": round(train_wall_s, 2),
@@ -523,9 +560,22 @@ class Trainer:
     def _on_the_eval_episodes(self, policy: Policy, prefix: str) -> dict[str, float]:
         """`policy` on the evaluation's episodes: `{prefix}_success_rate` and `{prefix}_final_distance_cm_mean`."""
         summary = evaluate(policy, self.eval_env, self.config.eval_episodes,
-                           seed=self.config.seed + EVAL_SEED_OFFSET).summary()
+                           seed=self.config.stream(Purpose.TRAIN_EVAL)).summary()
         return {f"{prefix}_success_rate": summary["success_rate"],
                 f"{prefix}_final_distance_cm_mean": summary["final_distance_cm_mean"]}
+
+    def _heldout_eval(self) -> dict[str, Any]:
+        """The run's report: the final policy, greedy and behind the revisit guard, on `heldout_episodes`
+        episodes of the HELDOUT stream, which nothing during training saw or was judged on ({} for 0)."""
+        episodes = self.config.heldout_episodes
+        if episodes == 0:
+            return {}
+        t0 = time.perf_counter()
+        stream = self.config.stream(Purpose.HELDOUT)
+        greedy = evaluate(self.policy(), self.eval_env, episodes, seed=stream).summary()
+        guarded = evaluate(revisit_guarded(self.policy(), self.eval_env), self.eval_env, episodes, seed=stream)
+        return {"greedy": greedy, "guarded": guarded.summary(), "eval_wall_s": round(time.perf_counter() - t0, 2),
+                "success_threshold_cm": round(100 * self.threshold_m, 3)}
 
     def _set_threshold(self, threshold_m: float) -> None:
         """Use `threshold_m` [m] as the success threshold of both envs (the curriculum's current one)."""

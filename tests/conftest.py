@@ -34,7 +34,7 @@ def tiny_train_config(**changes):
     from reach_stack.train import TrainConfig
 
     base = {"targets": "fixed", "steps": 300, "epoch_steps": 50, "eval_every_steps": 150, "eval_episodes": 2,
-            "checkpoint_every_steps": 100}
+            "checkpoint_every_steps": 100, "heldout_episodes": 0}
     return TrainConfig(**{**base, **changes})
 
 
@@ -80,7 +80,8 @@ def tiny_run(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def reaching_run(tmp_path_factory, request):
-    """Run folder of a puma560 fixed-target policy trained (fast preset, seed 0) to 100 % eval success.
+    """Run folder of a puma560 fixed-target policy trained (fast preset, seed 0) to 100 % eval success, with
+    the simulator oracle ending its episodes (the paper's protocol; evaluate and deploy it with oracle_stop).
 
     ~7000-9000 env steps, ~60-90 s on a loaded 2-core machine, trained once per test run: pytest-xdist
     workers share it through a file lock. Fails loudly if the goal is not reached. Treat it as read-only.
@@ -100,7 +101,7 @@ def reaching_run(tmp_path_factory, request):
             return out
         torch.set_num_threads(1)
         config = TrainConfig(targets="fixed", steps=12_000, stop_at_success=1.0, eval_every_steps=1000,
-                             eval_episodes=1, seed=0)
+                             eval_episodes=1, seed=0, terminate_on_success=True, heldout_episodes=0)
         trainer = Trainer(config, out, agent_overrides={"num_threads": 1}, progress=False)
         try:
             result = trainer.run_training()

@@ -15,7 +15,7 @@ def _run_cli(argv: list[str]) -> tuple[int, dict]:
 
 
 def test_camera_cut_on_the_can_mock_arm_hands_over_to_ik_and_still_reaches(reaching_run, tmp_path):
-    code, summary = _run_cli(["deploy", "--policy", str(reaching_run), "--backend", "can", "--mock",
+    code, summary = _run_cli(["deploy", "--policy", str(reaching_run), "--backend", "can", "--mock", "--oracle-stop",
                               "--target", "fixed", "--fallback", "ik", "--cut-camera-after", "3", "--episodes", "1",
                               "--record", "0", "--out", str(tmp_path), "--json"])
     assert code == 0
@@ -26,7 +26,7 @@ def test_camera_cut_on_the_can_mock_arm_hands_over_to_ik_and_still_reaches(reach
 
 
 def test_without_a_fallback_a_camera_cut_stops_the_arm_and_fails(reaching_run, tmp_path, capsys):
-    code = main(["deploy", "--policy", str(reaching_run), "--backend", "sim", "--target", "fixed",
+    code = main(["deploy", "--policy", str(reaching_run), "--backend", "sim", "--target", "fixed", "--oracle-stop",
                  "--fallback", "none", "--cut-camera-after", "3", "--episodes", "1", "--record", "0",
                  "--out", str(tmp_path), "--json"])
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -36,7 +36,7 @@ def test_without_a_fallback_a_camera_cut_stops_the_arm_and_fails(reaching_run, t
 
 
 def test_with_a_healthy_camera_the_policy_drives_and_no_switch_happens(reaching_run, tmp_path, capsys):
-    code = main(["deploy", "--policy", str(reaching_run), "--backend", "sim", "--target", "fixed",
+    code = main(["deploy", "--policy", str(reaching_run), "--backend", "sim", "--target", "fixed", "--oracle-stop",
                  "--fallback", "ik", "--episodes", "1", "--record", "0", "--out", str(tmp_path), "--json"])
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert code == 0

@@ -191,8 +191,7 @@ def test_eval_reports_the_success_threshold_the_policy_was_trained_to(tiny_run, 
     assert summary["success_threshold_cm"] == 0.55 and summary["distance_source"].startswith("simulator ground truth")
     assert main(["eval", "--policy", str(precise), "--targets", "fixed", "--episodes", "1", "--record", "0",
                  "--out", str(tmp_path)]) == 0
-    assert ("(final distance < 0.55 cm, the policy's own threshold; the simulator's true distance, on which episodes "
-            "end)") in capsys.readouterr().out
+    assert "(distance at the end < 0.55 cm, the simulator's true distance)" in capsys.readouterr().out
 
 
 def test_deploy_refuses_the_revisit_guard_with_the_ik_fallback_before_connecting(tiny_run, tmp_path, capsys,
@@ -267,3 +266,26 @@ def test_deploy_refuses_a_link_scale_for_a_real_can_arm_before_connecting(tiny_r
     run_dir, _, _ = tiny_run
     assert _deploy(run_dir, tmp_path, "--backend", "can", "--link-scale", "1.1") == 1
     assert "--link-scale sets the links of a simulated arm" in capsys.readouterr().err
+
+
+def test_eval_refuses_a_policy_without_a_stop_and_says_how_to_evaluate_it(tmp_path, capsys):
+    assert main(["eval", "--policy", "pretrained", "--episodes", "1", "--out", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert "has no stop action" in err and "--oracle-stop" in err
+
+
+def test_eval_reports_stops_first_passage_and_the_seed_stream_it_drew_from(tiny_run, tmp_path, capsys):
+    run_dir, _, _ = tiny_run
+    assert _eval(run_dir, tmp_path, "--record", "0") == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["seed_stream"]["name"] == "cli:0" and summary["oracle_stop"] is False
+    assert sum(summary["stops"].values()) == 2 and summary["stops"]["oracle"] == 0
+    assert {"first_passage_rate", "steps_to_stop_mean", "seconds_to_stop_mean"} <= set(summary)
+    assert "no episode ends on it" in summary["distance_source"]
+
+
+def test_eval_warns_when_explicit_seeds_may_be_the_policys_training_episodes(tmp_path, capsys):
+    assert main(["eval", "--policy", "pretrained", "--oracle-stop", "--episodes", "1", "--seed", "3", "--record", "0",
+                 "--out", str(tmp_path), "--json"]) == 0
+    err = capsys.readouterr().err
+    assert "may be training episodes of this policy" in err and "seed + episode" in err

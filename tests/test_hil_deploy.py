@@ -61,7 +61,7 @@ def _cli_json_in_process(argv: list[str]) -> tuple[int, dict]:
 
 def _deploy_argv(run_dir, out, backend: str, *extra: str) -> list[str]:
     argv = ["deploy", "--policy", str(run_dir), "--robot", "puma560", "--backend", backend, "--target", "fixed",
-            "--json", "--out", str(out), *extra]
+            "--json", "--out", str(out), "--oracle-stop", *extra]
     return argv + (["--mock"] if backend == "can" else [])
 
 
@@ -147,7 +147,7 @@ def test_a_silent_motor_mid_episode_stops_the_arm_and_ends_the_episode_as_a_faul
     opened, scene = open_backend(PUMA, ArmSpec(backend="can", mock=True))
     arm = opened.arm
     try:
-        env = deploy_env(opened, scene, checkpoint.metadata, "fixed")
+        env = deploy_env(opened, scene, checkpoint.metadata, "fixed", oracle_stop=True)
         silent_id = arm.mock.joint_map.motor_ids[2]
         policy = _SilenceMotorAt(checkpoint_policy(checkpoint), lambda: arm, joint=2, step=3)
         report = run_episode(env, policy, seed=0)

@@ -211,7 +211,7 @@ def shipped_frames():
     from reach_stack.policy_files import load_policy, policy_env_config
 
     checkpoint = load_policy("pretrained", "puma560")
-    env = ReachEnv(robot="puma560", config=policy_env_config(checkpoint.metadata, "random"))
+    env = ReachEnv(robot="puma560", config=policy_env_config(checkpoint.metadata, "random", oracle_stop=True))
     rng = np.random.default_rng(1)
     pixels, joints = [], []
     try:

@@ -23,7 +23,8 @@ def test_a_shipped_policy_exists_for_each_catalogue_robot_with_its_metadata(robo
 @pytest.mark.parametrize("robot", ROBOTS)
 def test_a_shipped_policy_ends_far_closer_to_random_targets_than_chance(robot):
     checkpoint = load_policy("pretrained", robot)
-    env = ReachEnv(robot=robot, config=policy_env_config(checkpoint.metadata, "random"))  # its observation kind
+    env = ReachEnv(robot=robot, config=policy_env_config(checkpoint.metadata, "random",
+                                                                 oracle_stop=True))  # its observation kind
     rng = np.random.default_rng(0)
     try:
         trained = evaluate(checkpoint_policy(checkpoint), env, episodes=10, seed=424242)
@@ -50,7 +51,7 @@ def _eval_cli(tmp_path, *flags: str) -> None:
     from reach_stack.cli import main
 
     args = ["eval", "--robot", "puma560", "--episodes", "1", "--seed", str(LOOPING_EPISODE), "--record", "0",
-            "--out", str(tmp_path), "--json", *flags]
+            "--out", str(tmp_path), "--json", "--oracle-stop", *flags]
     assert main(args) == 0
 
 

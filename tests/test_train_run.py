@@ -28,7 +28,7 @@ def test_config_json_holds_resolved_train_agent_and_env_sections(tiny_run, tiny_
     assert config["train"]["steps"] == 300 and config["train"]["targets"] == "fixed"
     for key, value in tiny_training.agent.items():
         assert config["agent"][key] == value, key
-    assert config["env"]["action_set"] == "paper"  # 'auto' resolved for fixed targets
+    assert config["env"]["action_set"] == "paper+stop"  # 'auto' resolved for fixed targets, with the stop
     assert config["env"]["targets"] == "fixed"
 
 
@@ -65,9 +65,9 @@ def test_metrics_csv_has_one_row_per_epoch_and_eval_csv_one_per_evaluation(tiny_
 def test_latest_and_best_checkpoints_load_with_the_run_metadata(tiny_run):
     run_dir, result, _ = tiny_run
     latest = load_checkpoint(run_dir / "checkpoints" / "latest.pt",
-                             expect={"robot": "puma560", "action_set": "paper", "network": "drl1"})
+                             expect={"robot": "puma560", "action_set": "paper+stop", "network": "drl1"})
     meta = latest.metadata
-    assert (meta.preset, meta.n_actions, meta.env_steps) == ("fast-v2", 6, 300)  # the version `fast` named
+    assert (meta.preset, meta.n_actions, meta.env_steps) == ("fast-v2", 7, 300)  # the version `fast` named
     assert meta.env_steps == result.env_steps
     best = load_checkpoint(run_dir / "checkpoints" / "best.pt", expect={"robot": "puma560"})
     assert best.metadata.env_steps in (150, 300)  # saved at the evaluation that set the best success

@@ -31,7 +31,8 @@ def run(args: argparse.Namespace) -> int:
 
     from policies.presets import get_preset
     from reach_stack.evaluate import evaluate
-    from reach_stack.train import EVAL_SEED_OFFSET, TrainConfig, make_env
+    from reach_stack.seeds import Purpose
+    from reach_stack.train import TrainConfig, make_env
     from robots.user_robot import robot_spec
 
     torch.set_num_threads(args.threads or _our_threads())
@@ -53,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
                 return True
             t0 = time.perf_counter()
             policy = lambda obs: int(self.model.predict(obs, deterministic=True)[0])  # noqa: E731
-            result = evaluate(policy, eval_env, task["eval_episodes"], seed=args.seed + EVAL_SEED_OFFSET)
+            result = evaluate(policy, eval_env, task["eval_episodes"], seed=cfg.stream(Purpose.TRAIN_EVAL))
             self.eval_s += time.perf_counter() - t0
             self.last = result.summary()
             print(f"sb3 step {self.num_timesteps}: eval success {self.last['success_rate']:.0%}", flush=True)

@@ -18,7 +18,7 @@ def run(args: argparse.Namespace) -> int:
     from reach_stack.deploy import DeployRun, check_deploy_target, deploy, link_scale_note
     from reach_stack.errors import ReachError
     from reach_stack.media import write_mp4
-    from reach_stack.policy_files import load_policy, policy_env_config
+    from reach_stack.policy_files import load_policy, policy_env_config, training_seed_overlap
     from robots.user_robot import resolve_robot
 
     if args.mock and args.backend != "can":
@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     mode = args.target[0] if len(args.target) == 1 and not _is_number(args.target[0]) else None
     target = None if mode else _target(args.target)
     # a bad target mode, or a target out of reach, is refused before the backend connects: nothing moves
-    policy_env_config(checkpoint.metadata, mode or "fixed").validate()
+    policy_env_config(checkpoint.metadata, mode or "fixed", oracle_stop=args.oracle_stop).validate()
     if args.backend == "can" and not args.mock and args.link_scale != 1.0:
         raise ReachError("--link-scale sets the links of a simulated arm (--backend sim, or --mock); a real arm has "
                          "its own: drop it (calibrate them with `reach-stack calibrate kinematics`)")
@@ -47,7 +47,12 @@ def run(args: argparse.Namespace) -> int:
     run_plan = DeployRun(episodes=args.episodes, seed=args.seed, target_m=target, targets=mode or "fixed",
                          revisit_guard=args.fallback != "ik" if args.revisit_guard is None else args.revisit_guard,
                          fallback=args.fallback, record=args.record, cut_camera_after=args.cut_camera_after,
+                         oracle_stop=args.oracle_stop, hold_after_stop_s=_hold_s(args),
                          can_log=out / "can_log.asc" if args.backend == "can" else None)
+
+    overlap = training_seed_overlap(checkpoint.metadata, run_plan.stream.seeds(args.episodes))
+    if overlap:
+        print(f"warning: {overlap}", file=sys.stderr)
 
     def print_episode(ep: int, report) -> None:
         if not args.json:
@@ -62,7 +67,16 @@ def run(args: argparse.Namespace) -> int:
         "backend": args.backend + ("+mock" if args.backend == "can" and args.mock else ""),
         "robot": args.robot, "link_scale": args.link_scale, "episodes": len(result.episodes),
         "success_rate": result.success_rate,
+        "stops": _stops(result.episodes),
+        "first_passage_rate": float(np.mean([e.first_passage for e in result.episodes])) if result.episodes else None,
         "final_distance_cm_mean": float(distances.mean() * 100) if result.episodes else None,
+        "final_distance_cm_median": float(np.median(distances) * 100) if result.episodes else None,
+        "final_distance_cm_p90": float(np.percentile(distances, 90) * 100) if result.episodes else None,
+        "steps_to_stop_mean": _mean([e.steps for e in result.episodes if e.ended_by == "stop"]),
+        "seconds_to_stop_mean": _mean([e.seconds for e in result.episodes if e.ended_by == "stop"]),
+        "hold_drift_mm_max": round(1000 * max(result.hold_drifts_m), 4) if result.hold_drifts_m else None,
+        "seed_stream": run_plan.stream.to_dict(),
+        "oracle_stop": args.oracle_stop,
         "distance_source": "simulator ground truth" if result.ground_truth else "nominal-model FK estimate",
         "faulted": result.faulted,
         "revisit_guard": run_plan.revisit_guard,
@@ -74,13 +88,38 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"{summary['backend']}: success {summary['success_rate']:.0%} over {len(result.episodes)} episodes, "
-              f"mean final distance {summary['final_distance_cm_mean']:.2f} cm ({summary['distance_source']}); "
-              f"policy: {result.driver}")
+        ending = "the oracle's distance or the policy's stop" if args.oracle_stop else "the policy's own stop"
+        print(f"{summary['backend']}: success {summary['success_rate']:.0%} over {len(result.episodes)} episodes "
+              f"(ended at {ending}: {summary['stops']}), mean final distance "
+              f"{summary['final_distance_cm_mean']:.2f} cm ({summary['distance_source']}); policy: {result.driver}; "
+              f"seeds {run_plan.stream.describe()}")
+        if summary["hold_drift_mm_max"] is not None:
+            print(f"  after each stop the arm held {_hold_s(args):g} s: largest drift "
+                  f"{summary['hold_drift_mm_max']:.3f} mm")
         for event in summary["switches"]:
             print(f"  switch at tick {event['tick']} to {event['to']}: {event['reason']}")
         print(f"  video {summary['video']}" + (f", CAN log {summary['can_log']}" if summary["can_log"] else ""))
     return 1 if summary["faulted"] else 0
+
+
+def _hold_s(args: argparse.Namespace) -> float:
+    if args.hold_after_stop is not None:
+        return args.hold_after_stop
+    return 1.0 if args.backend == "can" else 0.0
+
+
+def _stops(episodes) -> dict[str, int]:
+    from reach_stack.evaluate import STOP_KINDS
+
+    counts = dict.fromkeys(STOP_KINDS.values(), 0)
+    for episode in episodes:
+        kind = STOP_KINDS.get(episode.ended_by.split(":")[0].split(" (")[0], "fallback")  # "fallback done"
+        counts[kind] = counts.get(kind, 0) + 1
+    return counts
+
+
+def _mean(values: list[float]) -> float | None:
+    return round(float(sum(values) / len(values)), 4) if values else None
 
 
 def _is_number(text: str) -> bool:
@@ -146,7 +185,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "tried there instead of looping (default on, off with --fallback ik, whose "
                              "supervisor drives greedily and hands over when progress stops)")
     parser.add_argument("--episodes", type=positive_int, default=3, help="episodes (default 3)")
-    parser.add_argument("--seed", type=nonneg_int, default=777, help="seed of the first episode")
+    parser.add_argument("--seed", type=nonneg_int, default=None,
+                        help="seed of the first episode, then +1 each (default: the CLI's own seed stream, which no "
+                             "training run draws from)")
+    parser.add_argument("--oracle-stop", action="store_true",
+                        help="also end each episode, as a success, when the world's distance falls below the "
+                             "threshold: the simulator's truth (sim, mock), the nominal model's FK on a real arm. "
+                             "Needed for policy files without a stop action")
+    parser.add_argument("--hold-after-stop", type=positive_float, default=None, metavar="S",
+                        help="after the policy's stop, hold the arm S seconds and report the end effector's drift "
+                             "(default 1 on CAN, 0 on sim)")
     parser.add_argument("--record", type=nonneg_int, default=1, help="episodes recorded to the MP4 (default 1)")
     parser.add_argument("--out", default="deploy_out", help="folder for deploy.mp4 and can_log.asc")
     parser.add_argument("--json", action="store_true", help="print one JSON object")

@@ -33,7 +33,9 @@ def run(args: argparse.Namespace) -> int:
                          link_scale=args.link_scale, eval_every_steps=args.eval_every,
                          eval_episodes=args.eval_episodes, checkpoint_every_steps=args.checkpoint_every,
                          stop_at_success=args.stop_at_success, goal_policy=args.goal_policy,
-                         success_bonus=args.success_bonus,
+                         success_bonus=args.success_bonus, terminate_on_success=args.oracle_stop,
+                         stop_bonus=args.stop_bonus, false_stop_penalty=args.false_stop_penalty,
+                         heldout_episodes=args.heldout_episodes, rig=args.rig,
                          success_threshold_m=args.success_threshold_cm / 100, joint_input=args.joint_input,
                          success_threshold_final_m=None if args.threshold_curriculum_cm is None
                          else args.threshold_curriculum_cm / 100)
@@ -48,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     summary = {"run_dir": str(result.run_dir), "env_steps": result.env_steps, "wall_s": round(result.wall_s, 1),
                "train_wall_s": round(result.train_wall_s, 1), "best_eval_success": result.best_success,
                "reached_goal_at_step": result.reached_goal_at_step, "last_eval": result.last_eval,
-               "interrupted": result.interrupted}
+               "heldout": result.heldout, "interrupted": result.interrupted}
     if args.json:
         print(json.dumps(summary))
     else:
@@ -57,11 +59,21 @@ def run(args: argparse.Namespace) -> int:
         print(f"  checkpoints:  {result.run_dir / 'checkpoints'} (latest.pt, best.pt)")
         if result.last_eval:
             e = result.last_eval
-            print(f"  evaluation:   success {e['success_rate']:.0%}, final distance mean "
+            print(f"  last training-time evaluation: success {e['success_rate']:.0%}, final distance mean "
                   f"{e['final_distance_cm_mean']:.2f} cm, median {e['final_distance_cm_median']:.2f} cm")
+        if result.heldout:
+            for name in ("greedy", "guarded"):
+                h = result.heldout[name]
+                print(f"  held-out ({h['seed_stream']}, {h['episodes']} episodes), {name}: success "
+                      f"{h['success_rate']:.0%} at {_ending(config)}, first passage {h['first_passage_rate']:.0%}, "
+                      f"final distance median {h['final_distance_cm_median']:.2f} cm")
         if result.interrupted:
             print(f"  interrupted: continue with `reach-stack train --out {result.run_dir} --resume`")
     return 130 if result.interrupted else 0
+
+
+def _ending(config) -> str:
+    return "the oracle's stop (simulator truth)" if config.terminate_on_success else "the policy's stop"
 
 
 def _validate_names(config) -> None:
@@ -94,7 +106,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "the newest: fast (default) or paper; the run records the version")
     parser.add_argument("--targets", default="random", help="target mode: fixed, random or lattice")
     parser.add_argument("--action-set", default="auto",
-                        help="paper, fine, paper+noop, fine+noop; auto = fine for random targets, else paper")
+                        help="paper, fine, with +noop and/or +stop (e.g. fine+stop); auto = fine for random targets, "
+                             "else paper, with the stop action (none with --oracle-stop)")
+    parser.add_argument("--oracle-stop", action="store_true",
+                        help="end each episode, as a success, when the simulator's true distance falls below the "
+                             "threshold (the paper's protocol; a real arm has no such signal). Default: the policy "
+                             "declares arrival with its stop action")
+    parser.add_argument("--rig", default="classic-v1",
+                        help="how the target and the tool marker look: classic-v1 (default; the marker vanishes "
+                             "inside the target within 3 cm) or marker-v1 (smaller target, dark marker visible "
+                             "down to 1 cm)")
+    parser.add_argument("--stop-bonus", type=float, default=2.0,
+                        help="reward of a stop within the threshold (default 2)")
+    parser.add_argument("--false-stop-penalty", type=float, default=1.0,
+                        help="cost of a stop outside the threshold (default 1)")
+    parser.add_argument("--heldout-episodes", type=nonneg_int, default=100,
+                        help="episodes of the final held-out evaluation after training, on seeds nothing during "
+                             "training saw (default 100; 0: none)")
     parser.add_argument("--reward", default="distance",
                         help="distance (default), paper (the sign reward) or log-distance (scale-free, for "
                              "precise finishes)")
@@ -113,7 +141,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "revisit guard, as eval and deploy run it (eval.csv has both)")
     parser.add_argument("--success-bonus", type=float, default=0.0, help="reward added on success (default 0)")
     parser.add_argument("--success-threshold-cm", type=positive_float, default=2.0,
-                        help="an episode succeeds (and ends) within this distance [cm] (default 2)")
+                        help="an episode succeeds when the policy stops within this distance [cm] (default 2)")
     parser.add_argument("--threshold-curriculum-cm", type=positive_float, default=None, metavar="CM",
                         help="tighten the success threshold by x0.8 after each epoch with >= 80%% training "
                              "success, down to CM (e.g. 0.5 for sub-centimetre finishes with the fine set)")

@@ -1,0 +1,63 @@
+"""Episode seed streams: disjoint by construction across purposes and run seeds, decodable, and the
+evaluations of a run drawn from its own streams (reach_stack.seeds)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from reach_stack.errors import ReachError
+from reach_stack.seeds import MAX_RUN_SEED, Purpose, SeedStream, parse_stream, stream_of, training_overlap
+
+STREAMED = [p for p in Purpose if p is not Purpose.EXPLICIT]
+
+
+@given(st.sampled_from(STREAMED), st.sampled_from(STREAMED), st.integers(0, MAX_RUN_SEED),
+       st.integers(0, MAX_RUN_SEED), st.integers(0, 10**6), st.integers(0, 10**6))
+def test_two_streams_share_a_seed_only_when_they_are_the_same_stream(p1, p2, r1, r2, i1, i2):
+    a, b = SeedStream(p1, r1).seed(i1), SeedStream(p2, r2).seed(i2)
+    assert (a == b) == ((p1, r1, i1) == (p2, r2, i2))
+    assert stream_of(a) == (p1, r1, i1)
+
+
+def test_run_seeds_zero_and_one_share_no_evaluation_target():
+    zero, one = SeedStream(Purpose.TRAIN_EVAL, 0).seeds(100), SeedStream(Purpose.TRAIN_EVAL, 1).seeds(100)
+    assert not set(zero) & set(one)
+
+
+def test_explicit_seeds_count_up_from_the_given_one_as_documented_seed_sets_need():
+    assert SeedStream.explicit(98765).seeds(3) == [98765, 98766, 98767]
+    assert stream_of(98765) == (Purpose.EXPLICIT, 98765, 0)
+    assert not set(SeedStream.explicit(0).seeds(1000)) & set(SeedStream(Purpose.TRAIN, 0).seeds(1000))
+
+
+def test_a_stream_is_named_and_parsed_back():
+    stream = SeedStream(Purpose.HELDOUT, 3)
+    assert stream.describe() == "heldout:3" and parse_stream("heldout:3") == stream
+    assert json.loads(json.dumps(stream.to_dict()))["purpose"] == "heldout"
+    with pytest.raises(ReachError, match="PURPOSE:RUN_SEED"):
+        parse_stream("later:1")
+    with pytest.raises(ReachError, match="0..16777215"):
+        SeedStream(Purpose.TRAIN, MAX_RUN_SEED + 1)
+
+
+def test_training_overlap_finds_the_run_stream_and_legacy_seed_plus_episode_seeds():
+    train = SeedStream(Purpose.TRAIN, 2).seeds(5)
+    assert training_overlap(train, run_seed=2) == train
+    assert training_overlap(train, run_seed=3) == []
+    assert training_overlap([10, 500, 5000], run_seed=0, legacy_episodes=1000) == [10, 500]
+
+
+def test_a_run_trains_and_evaluates_on_its_own_streams_and_reports_a_held_out_evaluation(tiny_training, tmp_path):
+    from policies.checkpoint import load_checkpoint
+
+    result, _ = tiny_training.train(tmp_path / "run", heldout_episodes=2, seed=5)
+    meta = load_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt").metadata
+    assert meta.extra["seed_stream"] == "train:5" and meta.extra["episodes"] >= 1
+    summary = json.loads((tmp_path / "run" / "eval_summary.json").read_text())
+    assert summary["heldout"]["greedy"]["seed_stream"] == "heldout:5"
+    assert summary["heldout"]["greedy"]["episodes"] == 2 and "stops" in summary["heldout"]["guarded"]
+    assert result.heldout == summary["heldout"]
