@@ -203,7 +203,8 @@ def stored_train_config(train: Mapping[str, Any], agent: Mapping[str, Any], **ch
     """The TrainConfig of a stored run config (its "train" and "agent" sections) with `changes` applied: a
     bare preset name stored before names were versioned is read as the version of that time that the
     stored agent settings match (`policies.presets.stored_preset_name`), never as today's newest."""
-    fields = {"terminate_on_success": True, **train, **changes}  # a run stored before stops: the oracle's
+    # a run stored before declared stops ended episodes on the oracle, and had no held-out evaluation
+    fields = {"terminate_on_success": True, "heldout_episodes": 0, **train, **changes}
     if "preset" in fields:
         fields["preset"] = stored_preset_name(fields["preset"], agent)
     return TrainConfig(**fields)

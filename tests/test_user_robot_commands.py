@@ -113,7 +113,7 @@ def test_a_user_arm_renders_trains_resumes_evaluates_and_deploys_to_the_mock_can
     assert main(["train", "--out", str(run), "--resume", "--steps", "120", *TINY]) == 0
     assert _json_line(capsys.readouterr().out)["env_steps"] == 120
     meta = load_checkpoint(run / "checkpoints" / "latest.pt").metadata
-    assert (meta.robot, meta.env_steps, meta.n_actions) == ("desk_arm", 120, 6)  # 3 policy joints, paper set
+    assert (meta.robot, meta.env_steps, meta.n_actions) == ("desk_arm", 120, 7)  # 3 policy joints, paper set + stop
 
     assert main(["eval", "--policy", str(run), "--robot", str(arm_config), "--targets", "fixed", "--episodes", "1",
                  "--record", "0", "--out", str(tmp_path / "eval"), "--json"]) == 0

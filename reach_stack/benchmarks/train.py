@@ -2,8 +2,12 @@
 
 Tasks: `fixed` (the paper's fixed target, goal 100 % success) and `random` (continuous random
 targets with the fine action set, goal 95 %). Each run trains in a temporary (or given) run
-folder with `stop_at_success`, so the figure is the training wall-clock until the greedy
-evaluation first met the goal; evaluation time is reported separately and excluded. Every run names the
+folder with `stop_at_success`, so the figure is the training wall-clock until the training-time
+evaluation (its own seed stream) first met the goal; evaluation time is reported separately and excluded.
+The success that counts is then measured on a held-out evaluation after training (the run seed's HELDOUT
+stream, which nothing during training saw; `reach_stack.seeds`), greedy and guarded. Success is the policy's
+own stop within 2 cm; `--oracle-stop` measures the paper's protocol (episodes end on the simulator's true
+distance) instead. Every run names the
 CPU it ran on and the update variant the agent chose there (policies.update_variant); `--precision`,
 `--memory-format` and `--threads` force one, to compare.
 """
@@ -47,7 +51,9 @@ def run(args: argparse.Namespace) -> int:
                                  seed=seed, preset=args.preset, eval_every_steps=task["eval_every"],
                                  eval_episodes=task["eval_episodes"], checkpoint_every_steps=10_000,
                                  stop_at_success=task["goal"], goal_policy=args.goal_policy,
-                                 success_bonus=args.success_bonus, joint_input=args.joint_input)
+                                 success_bonus=args.success_bonus, joint_input=args.joint_input,
+                                 terminate_on_success=args.oracle_stop, rig=args.rig,
+                                 heldout_episodes=args.heldout_episodes)
             trainer = Trainer(config, out, agent_overrides=overrides, progress=not args.json)
             tuning = trainer.agent.tuning
             if not args.json:
@@ -60,6 +66,10 @@ def run(args: argparse.Namespace) -> int:
             "seed": seed, "reached_goal": result.reached_goal_at_step is not None,
             "steps_to_goal": result.reached_goal_at_step, "train_wall_s_to_goal": round(result.train_wall_s, 1),
             "wall_s_incl_eval": round(result.wall_s, 1),
+            "eval_wall_s": round(result.wall_s - result.train_wall_s, 1),
+            "heldout": result.heldout,
+            "heldout_success": result.heldout.get("greedy", {}).get("success_rate"),
+            "heldout_guarded_success": result.heldout.get("guarded", {}).get("success_rate"),
             "steps_per_s": round(result.env_steps / max(result.train_wall_s, 1e-9), 1),
             "last_eval_success": result.last_eval.get("success_rate"),
             "last_eval_guarded_success": result.last_eval.get("guarded_success_rate"),
@@ -67,15 +77,20 @@ def run(args: argparse.Namespace) -> int:
             "updates": {k: v for k, v in tuning.to_dict().items() if k != "cpu"},
         })
     summary = {"task": args.task, "robot": args.robot, "preset": args.preset, "goal": task["goal"],
+               "episode_end": "the simulator oracle" if args.oracle_stop else "the policy's stop",
                "goal_policy": args.goal_policy, "cpu": probe_cpu().to_dict(), "runs": results}
     if args.json:
         print(json.dumps(summary))
     else:
         for r in results:
             status = f"goal at {r['steps_to_goal']} steps" if r["reached_goal"] else "goal NOT reached"
-            print(f"seed {r['seed']}: {status}, training wall-clock {r['train_wall_s_to_goal']} s "
-                  f"({r['wall_s_incl_eval']} s with evaluation), {r['steps_per_s']} env steps/s "
+            print(f"seed {r['seed']}: {status} (training-time evaluation), training wall-clock "
+                  f"{r['train_wall_s_to_goal']} s, evaluation {r['eval_wall_s']} s, {r['steps_per_s']} env steps/s "
                   f"[{r['updates']['variant']}, {r['updates']['threads']} threads]")
+            if r["heldout"]:
+                print(f"  held-out ({r['heldout']['greedy']['seed_stream']}, {r['heldout']['greedy']['episodes']} "
+                      f"episodes, ended at {summary['episode_end']}): greedy {r['heldout_success']:.0%}, "
+                      f"guarded {r['heldout_guarded_success']:.0%}")
         print(f"CPU: {probe_cpu().describe()}")
     return 0
 
@@ -106,6 +121,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--goal-policy", choices=["greedy", "guarded"], default="greedy",
                         help="the evaluation the goal is judged on: the plain greedy policy (default) or the same "
                              "behind the revisit guard, as `reach-stack eval` runs it (both are in eval.csv)")
+    parser.add_argument("--oracle-stop", action="store_true",
+                        help="episodes end, as successes, on the simulator's true distance (the paper's protocol) "
+                             "instead of the policy's stop")
+    parser.add_argument("--rig", default="classic-v1", help="how target and tool marker look (classic-v1, marker-v1)")
+    parser.add_argument("--heldout-episodes", type=nonneg_int, default=100,
+                        help="episodes of the held-out evaluation after training (default 100)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="agent overrides")
     parser.add_argument("--threads", type=positive_int, default=None,
                         help="torch threads (default: chosen for this CPU)")

@@ -17,6 +17,10 @@ from reach_stack.train import TrainConfig
 EXPERIMENT_PRESET = "fast-v1"
 """The preset version every experiment run trains with (the reported results were made with it)."""
 
+EXPERIMENT_ORACLE_STOP = True
+"""The experiments reproduce the paper's protocol: an episode ends, as a success, when the simulator's true
+distance falls below the threshold (its policies have no stop action). Their figures say so."""
+
 FULL_AGENT: Mapping[str, Any] = {"num_threads": 1}
 """AgentConfig overrides of the full runs: one torch thread (a runtime field, not part of a run's definition)."""
 
@@ -51,7 +55,8 @@ class TrainBudget:
     def train_config(self, **fields: Any) -> TrainConfig:
         """A TrainConfig with this budget and the given run fields (robot, seed, link_scale, ...)."""
         counts = {k: v for k, v in self.to_dict().items() if k != "agent"}
-        return TrainConfig(**counts, save_replay=False, **fields)
+        return TrainConfig(**counts, save_replay=False, terminate_on_success=EXPERIMENT_ORACLE_STOP,
+                           heldout_episodes=0, **fields)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain form, kept in job parameters (so a job's result says what budget made it)."""

@@ -26,7 +26,7 @@ from policies.checkpoint import CheckpointMetadata, checksum, load_checkpoint
 from reach_stack.deploy import deploy_env, open_backend, run_episode
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.experiments import tables
-from reach_stack.experiments.budgets import TrainBudget, quick_budget, stored_params
+from reach_stack.experiments.budgets import EXPERIMENT_ORACLE_STOP, TrainBudget, quick_budget, stored_params
 from reach_stack.experiments.errors import DeploymentFaultError
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
 from reach_stack.experiments.sensitivity import (
@@ -165,7 +165,7 @@ def _mock_can_env(model: RobotDescription, level: float, metadata: CheckpointMet
     Raises HalError when the arm does not come up (the arm is closed again if the env cannot be built)."""
     opened, scene = open_backend(model, ArmSpec(backend="can", mock=True, link_scale=level))
     try:
-        return deploy_env(opened, scene, metadata, "fixed")
+        return deploy_env(opened, scene, metadata, "fixed", oracle_stop=EXPERIMENT_ORACLE_STOP)
     except BaseException:
         opened.close()
         raise
