@@ -3,7 +3,10 @@
 All modes place targets at end-effector positions of the arm itself, so every target is
 reachable: `fixed` (the paper's: one fixed pose), `random` (continuous joint offsets from
 home, sampled each episode), `lattice` (random, but on the 5 deg lattice around home so
-the paper's action set can reach it exactly).
+the paper's action set can reach it exactly). A held-out region of the workspace: `random-outside-region`
+trains on random targets outside it, `region` tests on targets inside it (`TargetConfig.region_deg`, a wedge
+of the first policy joint's offsets), so an evaluation can ask whether the policy generalises to a part of
+the workspace it never saw.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from reach_stack.errors import unknown
+from reach_stack.errors import ReachError, unknown
 from robots.description import RobotDescription, nominal
 from robots.workspace import ee_positions
 
@@ -26,6 +29,14 @@ class TargetConfig:
 
     fixed_offset_deg: tuple[float, ...] = (20.0, -15.0, 15.0)
     span_deg: tuple[float, ...] = (40.0, 25.0, 25.0)
+    region_deg: tuple[float, float] = (20.0, 40.0)  # the held-out wedge: first policy joint's offset [lo, hi]
+
+    def __post_init__(self) -> None:
+        lo, hi = self.region_deg
+        span = self.span_deg[0]
+        if not -span <= lo < hi <= span or (lo == -span and hi == span):
+            raise ReachError(f"region_deg {self.region_deg} must be a proper sub-interval [lo, hi] of the first "
+                             f"policy joint's span [-{span}, {span}] deg")
 
 
 def _joints_from_offsets(desc: RobotDescription, offsets_deg: np.ndarray) -> np.ndarray:
@@ -60,10 +71,31 @@ def lattice_target(desc: RobotDescription, cfg: TargetConfig, rng: np.random.Gen
     return ee_positions(desc, _joints_from_offsets(desc, (k * LATTICE_STEP_DEG)[None].astype(float)))[0]
 
 
+def outside_region_target(desc: RobotDescription, cfg: TargetConfig, rng: np.random.Generator) -> np.ndarray:
+    """A `random` target whose first policy joint's offset lies outside `region_deg` (uniform over the rest)."""
+    span = np.asarray(cfg.span_deg)
+    offsets = rng.uniform(-span, span)
+    lo, hi = cfg.region_deg
+    below, above = lo + span[0], span[0] - hi  # widths of the two allowed intervals
+    u = rng.uniform(0.0, below + above)
+    offsets[0] = -span[0] + u if u < below else hi + (u - below)
+    return ee_positions(desc, _joints_from_offsets(desc, offsets[None]))[0]
+
+
+def region_target(desc: RobotDescription, cfg: TargetConfig, rng: np.random.Generator) -> np.ndarray:
+    """A `random` target whose first policy joint's offset lies inside `region_deg` (the held-out wedge)."""
+    span = np.asarray(cfg.span_deg)
+    offsets = rng.uniform(-span, span)
+    offsets[0] = rng.uniform(*cfg.region_deg)
+    return ee_positions(desc, _joints_from_offsets(desc, offsets[None]))[0]
+
+
 TARGET_MODES: dict[str, TargetSampler] = {
     "fixed": fixed_target,
     "random": random_target,
     "lattice": lattice_target,
+    "random-outside-region": outside_region_target,
+    "region": region_target,
 }
 
 

@@ -71,6 +71,7 @@ AUX_SCALE_M = 0.1  # auxiliary targets in decimetres: offsets of up to ~1 m stay
 
 
 RUNTIME_KEY = "runtime"
+CONTINUOUS_TARGETS = ("random", "random-outside-region", "region")  # target modes 'auto' gives the fine set
 
 
 def aux_target(info: dict[str, Any]) -> np.ndarray:
@@ -158,7 +159,7 @@ class TrainConfig:
         stop action unless the oracle ends episodes."""
         if self.action_set != "auto":
             return self.action_set
-        base = "fine" if self.targets == "random" else "paper"
+        base = "fine" if self.targets in CONTINUOUS_TARGETS else "paper"
         return base if self.terminate_on_success else with_stop(base)
 
     def stream(self, purpose: Purpose) -> SeedStream:

@@ -61,3 +61,28 @@ def test_a_run_trains_and_evaluates_on_its_own_streams_and_reports_a_held_out_ev
     assert summary["heldout"]["greedy"]["seed_stream"] == "heldout:5"
     assert summary["heldout"]["greedy"]["episodes"] == 2 and "stops" in summary["heldout"]["guarded"]
     assert result.heldout == summary["heldout"]
+
+
+def test_a_held_out_region_is_never_a_training_target_and_is_where_region_targets_lie():
+    import numpy as np
+
+    from reach_stack.targets import TargetConfig, outside_region_target, region_target
+    from robots.catalogue import get_robot
+    from robots.kinematics import Kinematics
+
+    desc, cfg = get_robot("puma560"), TargetConfig()
+    rng = np.random.default_rng(0)
+    joint = desc.policy_joints[0]
+    kin = Kinematics(desc)
+
+    def first_offset_deg(target):  # the first policy joint's angle that reaches the target, from home
+        q = kin.ik(target, joints=list(desc.policy_joints), tol_m=1e-4, restarts=0).q
+        return np.degrees(q[joint] - desc.home[joint])
+
+    outside = [first_offset_deg(outside_region_target(desc, cfg, rng)) for _ in range(20)]
+    inside = [first_offset_deg(region_target(desc, cfg, rng)) for _ in range(20)]
+    lo, hi = cfg.region_deg
+    assert all(not lo - 0.5 < o < hi + 0.5 for o in outside)
+    assert all(lo - 0.5 <= o <= hi + 0.5 for o in inside)
+    with pytest.raises(ReachError, match="sub-interval"):
+        TargetConfig(region_deg=(30.0, 60.0))
