@@ -106,7 +106,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--policy", default="pretrained", help="checkpoint file, run folder, or 'pretrained'")
     parser.add_argument("--robot", default="puma560",
                         help="catalogue robot name or a user robot config .toml/.json (default puma560)")
-    parser.add_argument("--targets", default="random", help="target mode: fixed, random (default), lattice, or region: the held-out wedge a run "
+    parser.add_argument("--targets", default="random",
+                        help="target mode: fixed, random (default), lattice, or region: the held-out wedge a run "
                              "trained with --targets random-outside-region never saw")
     parser.add_argument("--episodes", type=positive_int, default=50, help="episodes (default 50)")
     parser.add_argument("--seed", type=nonneg_int, default=None,

@@ -104,7 +104,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--preset", default="fast",
                         help="agent hyper-parameters: a preset version (fast-v1, fast-v2, paper-v1) or an alias of "
                              "the newest: fast (default) or paper; the run records the version")
-    parser.add_argument("--targets", default="random", help="target mode: fixed, random, lattice, or random-outside-region (random targets "
+    parser.add_argument("--targets", default="random",
+                        help="target mode: fixed, random, lattice, or random-outside-region (random targets "
                              "except a held-out wedge of the workspace; evaluate on it with eval --targets region)")
     parser.add_argument("--action-set", default="auto",
                         help="paper, fine, with +noop and/or +stop (e.g. fine+stop); auto = fine for random targets, "
