@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from hal.arm import MOTION_MODES, Arm, ArmConfig
-from hal.can.arm import CanArmConfig, CanArmStats
+from hal.can.arm import CanArmConfig, CanArmStats, validate_fd
 from hal.can.cia402.arm import Cia402ArmConfig, Cia402ArmStats
 from hal.errors import ArmSpecError
 from hal.sim.scene import SimScene
@@ -41,6 +41,9 @@ class ArmSpec:
     directions, gear ratios, zero offsets; for cia402 a hal.can.cia402 joint map); needed on a real arm.
     link_scale: the simulated arm's links x this (sim and mock; the model stays nominal). camera: a real
     arm's OpenCV source (index, file or URL).
+    fd: open the bus as CAN FD and send FD frames (MIT protocol only). data_bitrate: the FD data phase's
+    rate [bit/s] (fd only; at least `bitrate`). bitrate_switch: FD frames switch to the data bitrate (fd only;
+    None: True with fd).
     control_rate_hz [Hz], feedback_timeout_s [s] (None: the backend's default). motion: "smooth" (ruckig,
     real time) or "direct" (the simulation's kinematic fast path for training). Raises ArmSpecError.
     """
@@ -58,6 +61,9 @@ class ArmSpec:
     control_rate_hz: float = 250.0
     feedback_timeout_s: float | None = None
     motion: str = "smooth"
+    fd: bool = False
+    data_bitrate: int | None = None
+    bitrate_switch: bool | None = None
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -91,6 +97,7 @@ class ArmSpec:
             raise ArmSpecError("motion 'direct' (teleported poses) exists in simulation only; a CAN arm moves 'smooth'")
         if self.feedback_timeout_s is not None and not self.feedback_timeout_s > 0:
             raise ArmSpecError(f"feedback_timeout_s must be positive, got {self.feedback_timeout_s}")
+        check_fd_settings(self.backend, self.protocol, self.fd, self.bitrate, self.data_bitrate, self.bitrate_switch)
 
     @property
     def is_real(self) -> bool:
@@ -158,7 +165,7 @@ def _open_mock_can(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
     plant = SimScene(_plant_description(model, spec.link_scale))
     can_config = CanArmConfig(interface=spec.interface or "virtual", channel=spec.channel, bitrate=spec.bitrate,
                               codec=spec.codec, joint_map=spec.joint_map,
-                              feedback_timeout_s=spec.feedback_timeout_s or MOCK_FEEDBACK_TIMEOUT_S)
+                              feedback_timeout_s=spec.feedback_timeout_s or MOCK_FEEDBACK_TIMEOUT_S, **_fd_args(spec))
     try:
         arm = MockCanArm(model, _arm_config(spec), can_config, plant=plant, owns_plant=True)
         _connect(arm)
@@ -218,10 +225,33 @@ def _open_real_can(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
     camera = _real_arm_camera(spec)
     timeout = {"feedback_timeout_s": spec.feedback_timeout_s} if spec.feedback_timeout_s else {}
     can_config = CanArmConfig(interface=spec.interface, channel=spec.channel, bitrate=spec.bitrate, codec=spec.codec,
-                              joint_map=spec.joint_map, **timeout)
+                              joint_map=spec.joint_map, **timeout, **_fd_args(spec))
     arm = CanArm(model, _arm_config(spec), can_config, camera=camera)
     _connect(arm)
     return OpenedArm(arm, can_config=arm.can_config, can_stats=arm.stats)
+
+
+def _fd_args(spec: ArmSpec) -> dict[str, object]:
+    return {"fd": spec.fd, "data_bitrate": spec.data_bitrate, "bitrate_switch": spec.bitrate_switch}
+
+
+def check_fd_settings(backend: str, protocol: str, fd: bool, bitrate: int | None, data_bitrate: int | None,
+                      bitrate_switch: bool | None) -> None:
+    """Raise ArmSpecError unless the CAN FD settings fit together: FD on a CAN arm of MIT motors, data_bitrate
+    and bitrate_switch only with fd, data_bitrate [bit/s] a positive integer not below bitrate [bit/s]."""
+    from hal.can.errors import CanConfigError
+
+    flags = "(command line: --fd, --data-bitrate, --bitrate)"
+    if fd is True and backend != "can":
+        raise ArmSpecError(f"fd (CAN FD) sets the bus of a CAN arm; backend {backend!r} has none: drop fd "
+                           "(--fd), or use backend 'can'")
+    if fd is True and protocol != "mit":
+        raise ArmSpecError(f"fd (CAN FD) is supported for MIT motors only; a {protocol} arm talks classic CANopen "
+                           "(the canopen library has no CANopen FD): drop fd (--fd)")
+    try:
+        validate_fd(CanArmConfig(bitrate=bitrate, fd=fd, data_bitrate=data_bitrate, bitrate_switch=bitrate_switch))
+    except CanConfigError as exc:
+        raise ArmSpecError(f"{exc} {flags}") from None
 
 
 def _connect(arm: Arm) -> None:

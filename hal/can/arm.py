@@ -855,12 +855,12 @@ def _validate_config(cfg: CanArmConfig) -> None:
     if not (math.isfinite(cfg.mode_probe_timeout_s) and cfg.mode_probe_timeout_s > 0):
         raise CanConfigError("mode_probe_timeout_s must be a positive number of seconds, got "
                              f"{cfg.mode_probe_timeout_s!r}")
-    _validate_fd(cfg)
+    validate_fd(cfg)
     if cfg.max_bus_errors < 1:
         raise CanConfigError(f"max_bus_errors must be >= 1, got {cfg.max_bus_errors}")
 
 
-def _validate_fd(cfg: CanArmConfig) -> None:
+def validate_fd(cfg: CanArmConfig) -> None:
     """Raise CanConfigError for FD settings without fd=True or a data bitrate below the nominal one."""
     if not isinstance(cfg.fd, bool):
         raise CanConfigError(f"fd must be True or False, got {cfg.fd!r}")

@@ -462,7 +462,8 @@ class MockArm:
     Motors start at the home pose. `channel` is where a CanArm connects (same `interface`).
     With a `plant`, `camera` renders the motors' actual joint positions (hal.camera.SimCamera).
     `bus` gives direct access to fault injection (MockMotorBus). `control_modes`: {motor id: mode}
-    of drives configured in another mode than "mit". `fd`: open the bus as a CAN FD bus.
+    of drives configured in another mode than "mit". `fd`: open the bus as a CAN FD bus (`data_bitrate`:
+    its data-phase rate [bit/s], where the interface takes one).
     """
 
     def __init__(
@@ -477,9 +478,11 @@ class MockArm:
         seed: int = 0,
         control_modes: Mapping[int, str] | None = None,
         fd: bool = False,
+        data_bitrate: int | None = None,
     ) -> None:
         self.description = description
         self.fd = fd
+        self.data_bitrate = data_bitrate
         self.joint_map = joint_map or JointMap.default_for(description)
         self.joint_map.check_fits(description)
         self.interface = interface
@@ -511,7 +514,8 @@ class MockArm:
     def start(self) -> MockArm:
         """Start answering on the bus (reopens it after close(); the motors keep their state)."""
         if self._can_bus is None:
-            self._can_bus = open_bus(interface=self.interface, channel=self.channel, fd=self.fd)
+            self._can_bus = open_bus(interface=self.interface, channel=self.channel, fd=self.fd,
+                                     data_bitrate=self.data_bitrate)
             self.bus.bus = self._can_bus
         self.bus.start()
         return self

@@ -36,7 +36,8 @@ def run(args: argparse.Namespace) -> int:
                          "its own: drop it (calibrate them with `reach-stack calibrate kinematics`)")
     spec = ArmSpec(backend=args.backend, mock=args.mock, interface=args.interface, channel=args.channel,
                    bitrate=args.bitrate, joint_map=args.joint_map, link_scale=args.link_scale, camera=args.camera,
-                   feedback_timeout_s=args.feedback_timeout, protocol=args.protocol)
+                   feedback_timeout_s=args.feedback_timeout, protocol=args.protocol, fd=args.fd,
+                   data_bitrate=args.data_bitrate)
     notes = [check_deploy_target(model, spec, checkpoint.metadata, target) if target is not None else None,
              link_scale_note(checkpoint.metadata, spec.link_scale)]
     for note in filter(None, notes):
@@ -166,7 +167,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="CAN: mit (MIT actuator frames, default) or cia402 (CiA 402 drives over CANopen)")
     parser.add_argument("--interface", default=None, help="python-can interface (virtual, socketcan, ...)")
     parser.add_argument("--channel", default=None, help="python-can channel (e.g. can0)")
-    parser.add_argument("--bitrate", type=int, default=None, help="CAN bitrate")
+    parser.add_argument("--bitrate", type=int, default=None, help="CAN bitrate [bit/s] (nominal rate with --fd)")
+    parser.add_argument("--fd", action="store_true", help="CAN: open the bus as CAN FD, FD frames (MIT protocol)")
+    parser.add_argument("--data-bitrate", type=int, default=None, metavar="BIT_S",
+                        help="CAN FD data-phase bitrate [bit/s], with --fd (e.g. 5000000)")
     parser.add_argument("--joint-map", default=None, help="CAN calibration file (motor ids, directions, ...)")
     parser.add_argument("--feedback-timeout", type=positive_float, default=None, metavar="S",
                         help="CAN feedback watchdog [s] (default 0.1 on hardware, 0.5 with --mock)")

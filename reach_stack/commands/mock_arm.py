@@ -14,6 +14,7 @@ def run(args: argparse.Namespace) -> int:
 
     from hal.can.joint_map import JointMap
     from hal.can.mock import MockArm
+    from hal.open_arm import check_fd_settings
     from hal.sim.scene import SimScene
     from reach_stack.errors import ReachError
     from robots.description import scaled
@@ -29,18 +30,20 @@ def run(args: argparse.Namespace) -> int:
         maps, make, ids_of, label = JointMap, MockArm, (lambda m: m.motor_ids), "motor ids"
     else:
         raise ReachError(f"unknown --protocol {args.protocol!r}; choose mit or cia402")
+    check_fd_settings("can", args.protocol, args.fd, None, args.data_bitrate, None)  # ArmSpecError: what to drop
+    fd = {"fd": True, "data_bitrate": args.data_bitrate} if args.fd else {}
     joint_map = maps.load(args.joint_map) if args.joint_map else maps.default_for(model)
     if args.write_joint_map:
         print(f"wrote the joint map (calibration file) to {joint_map.save(args.write_joint_map)}")
     plant = SimScene(model if args.link_scale == 1.0 else scaled(model, args.link_scale))
-    mock = make(model, joint_map, plant=plant, interface=args.interface, channel=args.channel)
+    mock = make(model, joint_map, plant=plant, interface=args.interface, channel=args.channel, **fd)
     if args.interface == "virtual":
         print("note: python-can's virtual bus is in-process only; another process cannot reach these motors. "
               "`reach-stack deploy --backend can --mock` runs motors and controller in one process; "
               "use --interface socketcan for a separate process.")
     ids = ", ".join(f"0x{m:02x}" for m in ids_of(joint_map))
-    print(f"mock {model.name} (links x{args.link_scale:g}) on {args.interface}:{mock.channel}, {label} {ids}; "
-          "Ctrl-C stops")
+    print(f"mock {model.name} (links x{args.link_scale:g}) on {args.interface}:{mock.channel}"
+          f"{' (CAN FD)' if args.fd else ''}, {label} {ids}; Ctrl-C stops")
     end = time.monotonic() + args.duration if args.duration else None
     with mock:
         try:
@@ -65,6 +68,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="mit (MIT actuator motors, default) or cia402 (CiA 402 servo drives over CANopen)")
     parser.add_argument("--interface", default="virtual", help="python-can interface (virtual, socketcan)")
     parser.add_argument("--channel", default=None, help="channel (default: a fresh virtual channel)")
+    parser.add_argument("--fd", action="store_true", help="MIT motors on a CAN FD bus, answering with FD frames")
+    parser.add_argument("--data-bitrate", type=int, default=None, metavar="BIT_S",
+                        help="CAN FD data-phase bitrate [bit/s], with --fd (where the interface takes one)")
     parser.add_argument("--joint-map", default=None, help="calibration file to use (default: the mock's map)")
     parser.add_argument("--write-joint-map", default=None, help="write the joint map to this JSON file")
     parser.add_argument("--duration", type=positive_float, default=None, help="seconds to run (default: until Ctrl-C)")
