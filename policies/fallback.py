@@ -2,10 +2,11 @@
 
 The goal comes from damped-least-squares IK (`robots.kinematics.Kinematics`) on a model of the arm —
 the nominal description, or the calibrated one (`calibration.kinematic.calibrated_description`).
-The arm is then moved by the SAME interface the learned policy uses: `send_joint_delta` steps no
-larger than the arm's step cap, each followed by `settle()`, so the front's limits, clamping and
-ruckig smoothing apply unchanged. `step(arm, target)` is one tick (the supervisor's unit);
-`reach(arm, target)` runs ticks until done.
+Each tick is a joint delta no larger than the arm's step cap towards the IK goal, applied through the
+SAME interface the learned policy uses (`send_joint_delta`, then `settle()`), so the front's limits,
+clamping and ruckig smoothing apply unchanged. `command(arm, target)` decides one tick and moves nothing
+(the supervisor's unit: the episode loop applies it); `step(arm, target)` decides and applies one tick;
+`reach(arm, target)` runs steps until done.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hal.arm import Arm
+from policies.command import ArmView
 from policies.errors import ConfigError
 from robots.description import RobotDescription
 from robots.kinematics import IKResult, Kinematics
@@ -62,6 +64,20 @@ class FallbackStep:
     distance_m: float
 
 
+@dataclass(frozen=True)
+class FallbackCommand:
+    """One tick decided, nothing sent: the joint delta to send [rad] (capped to the arm's step cap), whether
+    the IK goal is reached once it is applied (done; also when the arm applied nothing of the last delta),
+    whether the IK converged, its residual [m] and the model's ee-to-target distance at the measured joints
+    before the move [m]."""
+
+    delta_rad: np.ndarray
+    done: bool
+    ik_success: bool
+    residual_m: float
+    distance_m: float
+
+
 class IKFallback:
     """Reach targets with IK on `description` (the arm's nominal or calibrated model)."""
 
@@ -73,10 +89,11 @@ class IKFallback:
         self.joints: tuple[int, ...] = tuple(joints)
         self._plan: IKResult | None = None
         self._plan_target: np.ndarray | None = None
+        self._sent_from: np.ndarray | None = None  # the goal a nonzero delta of `command` was sent from
 
     def reset(self) -> None:
         """Forget the current plan (a new episode or target)."""
-        self._plan, self._plan_target = None, None
+        self._plan, self._plan_target, self._sent_from = None, None, None
 
     def distance_m(self, q_rad: Sequence[float] | np.ndarray, target_m: np.ndarray) -> float:
         """The model's ee-to-target distance [m] at joints `q_rad`."""
@@ -92,12 +109,38 @@ class IKFallback:
         self._plan, self._plan_target = result, np.asarray(target_m, dtype=np.float64).copy()
         return result
 
-    def _check_arm(self, arm: Arm) -> None:
+    def _check_arm(self, arm: ArmView) -> None:
         if arm.n_joints != self.description.n_joints:
             raise ConfigError(
                 f"fallback model '{self.description.name}' has {self.description.n_joints} joints, the arm "
                 f"'{arm.description.name}' {arm.n_joints}: give the fallback the arm's (calibrated) model"
             )
+
+    def _planned(self, arm: ArmView, target: np.ndarray) -> IKResult:
+        """The plan for `target`, re-solved from the arm's goal when there is none or the target moved."""
+        moved = self._plan_target is None or np.linalg.norm(target - self._plan_target) > self.config.replan_distance_m
+        return self.plan(target, arm.goal_rad) if moved or self._plan is None else self._plan
+
+    def command(self, arm: ArmView, target_m: Sequence[float] | np.ndarray) -> FallbackCommand:
+        """Decide one tick towards `target_m` [m]: (re)plan if needed, the capped joint delta; sends nothing.
+
+        Done when the delta reaches the IK goal, when there is nothing left to send, or when the arm applied
+        nothing of the last delta (a limit holds it). Raises ConfigError for a model that does not match the
+        arm, robots TargetError for a bad target.
+        """
+        self._check_arm(arm)
+        target = np.asarray(target_m, dtype=np.float64)
+        goal = arm.goal_rad
+        plan = self._planned(arm, target)
+        cap = arm.config.max_step_rad
+        delta = np.clip(plan.q - goal, -cap, cap)
+        stuck = self._sent_from is not None and np.array_equal(goal, self._sent_from)
+        if stuck:
+            delta = np.zeros_like(delta)
+        self._sent_from = goal if np.any(delta) else None
+        done = bool(stuck or not np.any(delta) or np.max(np.abs(plan.q - goal - delta)) <= GOAL_REACHED_RAD)
+        distance = self.distance_m(arm.read_state().positions_rad, target)
+        return FallbackCommand(delta, done, bool(plan.success), plan.residual_m, distance)
 
     def step(self, arm: Arm, target_m: Sequence[float] | np.ndarray) -> FallbackStep:
         """One tick towards `target_m` [m]: (re)plan if needed, send one capped joint delta, settle.
@@ -108,11 +151,9 @@ class IKFallback:
         self._check_arm(arm)
         target = np.asarray(target_m, dtype=np.float64)
         goal = arm.goal_rad
-        moved = self._plan_target is None or np.linalg.norm(target - self._plan_target) > self.config.replan_distance_m
-        plan = self.plan(target, goal) if moved or self._plan is None else self._plan
+        plan = self._planned(arm, target)
         cap = arm.config.max_step_rad
-        delta = np.clip(plan.q - goal, -cap, cap)
-        applied = arm.send_joint_delta(delta)
+        applied = arm.send_joint_delta(np.clip(plan.q - goal, -cap, cap))
         state = arm.settle(timeout_s=self.config.settle_timeout_s)
         done = bool(np.max(np.abs(plan.q - arm.goal_rad)) <= GOAL_REACHED_RAD or not np.any(applied))
         distance = self.distance_m(state.positions_rad, target)
