@@ -1,18 +1,23 @@
-"""The supervisor: each tick decides whether the learned policy or the IK fallback drives.
+"""The supervisor: each tick decides whether the learned policy or the IK fallback commands the arm.
 
-A small state machine with two drivers, POLICY and FALLBACK. It starts with the policy and hands
-over to the fallback — within the same tick — on the first of these triggers:
+A small state machine with two drivers, POLICY and FALLBACK, that returns a `policies.command.Command`
+each tick and never moves the arm itself: it reads the arm (`ArmView`: status, goal, measured joints) and
+the episode loop (`reach_stack.rollout`) applies the command through the `hal.Arm` front. A policy tick
+commands the policy's action index (`Command.act`, the stop included); a fallback tick the IK fallback's
+capped joint delta (`Command.joint_delta`, `done` on the IK goal's last step); a hold commands nothing
+(`Command.hold`, with the reason). It starts with the policy and hands over to the fallback — within the
+same tick — on the first of these triggers:
 
 - the camera frame is missing or stale (the tick receives a hal CameraError, or None);
-- the policy's Q-values are not all finite;
+- the policy's Q-values are not all finite (or the policy raises NonFiniteError);
 - no progress: the model's ee-to-target distance has not improved by `min_progress_m` for
   `no_progress_ticks` policy ticks;
 - a user request (`request_fallback()`).
 
 The hand-over is latched (the fallback finishes the reach; `reset()` gives the policy back). While the
-arm is not ACTIVE (stopped, faulted, disabled) the supervisor never switches and sends nothing: the
-tick is a hold, and a pending trigger acts once the arm is active again. Without a target (the tracker
-lost it) the fallback holds too. Every switch is logged (logging WARNING) and kept in `events`.
+arm is not ACTIVE (stopped, faulted, disabled) the supervisor never switches and commands a hold, and a
+pending trigger acts once the arm is active again. Without a target (the tracker lost it) the fallback
+holds too. Every switch is logged (logging WARNING) and kept in `events`.
 """
 
 from __future__ import annotations
@@ -24,11 +29,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hal.arm import Arm
-from hal.errors import ArmFaultError, CameraError
+from hal.errors import CameraError
 from hal.types import ArmStatus
-from policies.errors import ConfigError
-from policies.fallback import FallbackStep, IKFallback
+from policies.command import ArmView, Command, Seen
+from policies.errors import ConfigError, NonFiniteError
+from policies.fallback import FallbackCommand, IKFallback
 
 logger = logging.getLogger(__name__)
 
@@ -43,12 +48,11 @@ class Driver(enum.Enum):
 @dataclass(frozen=True)
 class SupervisorConfig:
     """no_progress_ticks: policy ticks without improvement before the fallback takes over (0: off).
-    min_progress_m: how much the distance must shrink to count as progress. settle_timeout_s: settle
-    limit after a policy action (arm time)."""
+    min_progress_m: how much the distance [m] must shrink to count as progress. Raises ConfigError for a
+    negative value."""
 
     no_progress_ticks: int = 25
     min_progress_m: float = 0.005
-    settle_timeout_s: float = 10.0
 
     def __post_init__(self) -> None:
         if self.no_progress_ticks < 0:
@@ -69,40 +73,42 @@ class SwitchEvent:
 
 @dataclass(frozen=True)
 class Decision:
-    """What one tick did. driver: who drove (or would have, when held). action: the policy's action
-    index (policy ticks). applied_rad: the joint delta applied (None when nothing was sent). held: no
-    command this tick, `reason` says why. switched: this tick handed over (reason: the trigger).
-    fallback: the fallback's step report. q_values: the policy output, when it ran."""
+    """What one tick decided. command: what the episode loop applies. driver: who commands (or would have,
+    when held). switched: this tick handed over (reason: the trigger). fallback: the fallback's report of
+    its command. q_values: the policy output, when it ran."""
 
     tick: int
     driver: Driver
-    action: int | None = None
-    applied_rad: np.ndarray | None = None
-    held: bool = False
+    command: Command
     switched: bool = False
     reason: str | None = None
-    fallback: FallbackStep | None = None
+    fallback: FallbackCommand | None = None
     q_values: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def action(self) -> int | None:
+        """The policy's action index (policy ticks), else None."""
+        return self.command.action
+
+    @property
+    def held(self) -> bool:
+        """Whether the tick commands nothing (`reason` says why)."""
+        return self.command.holds
 
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
-ActionDelta = Callable[[int], np.ndarray]
 
 
 class Supervisor:
-    """Policy or fallback, per tick.
+    """Policy or fallback, per tick; a `policies.command.Commander` the episode loop drives.
 
-    policy_fn(observation) -> Q-values (one per action). action_delta(action) -> joint delta [rad]
-    (length n_joints) that the supervisor sends for the chosen action; without it, policy ticks only
-    decide (the caller applies `Decision.action`).
+    policy_fn(observation) -> Q-values (one per action); the policy's command is their argmax.
     """
 
-    def __init__(self, policy_fn: PolicyFn, fallback: IKFallback, config: SupervisorConfig | None = None,
-                 action_delta: ActionDelta | None = None) -> None:
+    def __init__(self, policy_fn: PolicyFn, fallback: IKFallback, config: SupervisorConfig | None = None) -> None:
         self.policy_fn = policy_fn
         self.fallback = fallback
         self.config = config or SupervisorConfig()
-        self.action_delta = action_delta
         self.events: list[SwitchEvent] = []
         self.reset()
 
@@ -119,8 +125,12 @@ class Supervisor:
         """Ask for the fallback; it takes over at the next tick where the arm is active."""
         self._user_reason = reason
 
+    def command(self, seen: Seen, arm: ArmView, target_m: np.ndarray | None) -> Command:
+        """The tick's command (`tick(...).command`; the Commander protocol)."""
+        return self.tick(seen, arm, target_m).command
+
     # ------------------------------------------------------------------ triggers
-    def _progress_trigger(self, arm: Arm, target: np.ndarray | None) -> str | None:
+    def _progress_trigger(self, arm: ArmView, target: np.ndarray | None) -> str | None:
         if target is None or self.config.no_progress_ticks == 0:
             return None
         distance = self.fallback.distance_m(arm.read_state().positions_rad, target)
@@ -133,69 +143,67 @@ class Supervisor:
                     f"{self._best_m:.3f} m)")
         return None
 
-    def _switch(self, reason: str) -> None:
+    def _switch(self, reason: str) -> SwitchEvent:
         event = SwitchEvent(self.tick_count, self.driver, Driver.FALLBACK, reason)
         self.events.append(event)
         logger.warning("tick %d: %s -> %s: %s", event.tick, event.source.value, event.target.value, reason)
         self.driver = Driver.FALLBACK
+        return event
 
     # ------------------------------------------------------------------ the tick
-    def tick(self, observation_or_error: np.ndarray | BaseException | None, arm: Arm,
-             target_m: np.ndarray | None) -> Decision:
-        """Decide and act for one tick.
+    def tick(self, seen: Seen | None, arm: ArmView, target_m: np.ndarray | None) -> Decision:
+        """Decide one tick; moves nothing (the caller applies `Decision.command`).
 
-        `observation_or_error`: the stacked observation, or the CameraError the camera raised (None:
-        no frame). `target_m`: the target [m] from the sim or the tracker, None when lost.
-        Errors other than CameraError passed in are re-raised. Arm faults during the tick make it a hold.
+        `seen`: the stacked observation, or the CameraError the camera raised (None: no frame). `target_m`:
+        the target [m] from the world or the tracker, None when lost. Errors other than CameraError passed
+        in are re-raised; so are the policy function's.
         """
         self.tick_count += 1
-        if isinstance(observation_or_error, BaseException) and not isinstance(observation_or_error, CameraError):
-            raise observation_or_error
+        if isinstance(seen, BaseException) and not isinstance(seen, CameraError):
+            raise seen
         if arm.status is not ArmStatus.ACTIVE:
             why = f"arm {arm.status.value}" + (f": {arm.fault_reason}" if arm.fault_reason else "")
-            return Decision(self.tick_count, self.driver, held=True, reason=f"holding, {why}")
+            hold = Command.hold(f"holding, {why}", self.driver.value)
+            return Decision(self.tick_count, self.driver, hold, reason=hold.reason)
         target = None if target_m is None else np.asarray(target_m, dtype=np.float64)
-        try:
-            if self.driver is Driver.POLICY:
-                decision = self._policy_tick(observation_or_error, arm, target)
-                if decision is not None:
-                    return decision
-            return self._fallback_tick(arm, target, switched=self.events[-1] if self._just_switched() else None)
-        except ArmFaultError as exc:
-            return Decision(self.tick_count, self.driver, held=True, reason=f"holding, arm faulted: {exc}")
+        switched = None
+        if self.driver is Driver.POLICY:
+            decision, switched = self._policy_tick(seen, arm, target)
+            if decision is not None:
+                return decision
+        return self._fallback_tick(arm, target, switched)
 
-    def _just_switched(self) -> bool:
-        return bool(self.events) and self.events[-1].tick == self.tick_count
-
-    def _policy_tick(self, obs: np.ndarray | BaseException | None, arm: Arm, target: np.ndarray | None
-                     ) -> Decision | None:
-        """Run the policy, or switch (returns None: the fallback drives this tick)."""
+    def _policy_tick(self, seen: Seen | None, arm: ArmView, target: np.ndarray | None
+                     ) -> tuple[Decision | None, SwitchEvent | None]:
+        """The policy's command, or the switch (no decision: the fallback commands this tick)."""
         q_values = None
         reason = self._user_reason
-        if reason is None and (obs is None or isinstance(obs, BaseException)):
-            reason = f"camera frame missing: {obs}" if obs is not None else "camera frame missing"
+        if reason is None and (seen is None or isinstance(seen, CameraError)):
+            reason = f"camera frame missing: {seen}" if seen is not None else "camera frame missing"
         if reason is None:
-            q_values = np.asarray(self.policy_fn(obs), dtype=np.float64)
-            if q_values.size == 0 or not np.all(np.isfinite(q_values)):
-                reason = f"non-finite Q-values {np.round(q_values, 3).tolist()}"
+            try:
+                q_values = np.asarray(self.policy_fn(seen), dtype=np.float64)
+            except NonFiniteError as exc:  # a policy that checks its own output
+                reason = f"non-finite Q-values: {exc}"
+            else:
+                if q_values.size == 0 or not np.all(np.isfinite(q_values)):
+                    reason = f"non-finite Q-values {np.round(q_values, 3).tolist()}"
         if reason is None:
             reason = self._progress_trigger(arm, target)
         if reason is not None:
             self._user_reason = None
-            self._switch(reason)
-            return None
-        action = int(np.argmax(q_values))
-        applied = None
-        if self.action_delta is not None:
-            applied = arm.send_joint_delta(self.action_delta(action))
-            arm.settle(timeout_s=self.config.settle_timeout_s)
-        return Decision(self.tick_count, Driver.POLICY, action=action, applied_rad=applied, q_values=q_values)
+            return None, self._switch(reason)
+        command = Command.act(int(np.argmax(q_values)), Driver.POLICY.value)
+        return Decision(self.tick_count, Driver.POLICY, command, q_values=q_values), None
 
-    def _fallback_tick(self, arm: Arm, target: np.ndarray | None, switched: SwitchEvent | None) -> Decision:
+    def _fallback_tick(self, arm: ArmView, target: np.ndarray | None, switched: SwitchEvent | None) -> Decision:
         reason = switched.reason if switched else None
+        source = Driver.FALLBACK.value
         if target is None:
-            return Decision(self.tick_count, Driver.FALLBACK, held=True, switched=switched is not None,
-                            reason=reason or "holding, no target (tracker lost it)")
-        step = self.fallback.step(arm, target)
-        return Decision(self.tick_count, Driver.FALLBACK, applied_rad=step.applied_rad,
-                        switched=switched is not None, reason=reason, fallback=step)
+            hold = Command.hold(reason or "holding, no target (tracker lost it)", source)
+            return Decision(self.tick_count, Driver.FALLBACK, hold, switched=switched is not None,
+                            reason=hold.reason)
+        report = self.fallback.command(arm, target)
+        command = Command.joint_delta(report.delta_rad, done=report.done, source=source)
+        return Decision(self.tick_count, Driver.FALLBACK, command, switched=switched is not None, reason=reason,
+                        fallback=report)

@@ -1,7 +1,10 @@
 """Deploying a trained policy through the HAL: to the sim backend or to a CAN arm (real or mock).
 
 The policy sees the same observations as in training (the env's camera pipeline), and its
-actions go through the same `hal.Arm` front (limits, step cap, ruckig smoothing). The arm comes from
+actions go through the same `hal.Arm` front (limits, step cap, ruckig smoothing). Every episode is one
+`rollout`: of the policy (behind the revisit guard by default), or with `fallback="ik"` of the IK supervisor,
+which returns a command each tick (the policy's action, the fallback's joint delta, or a hold) that the env
+applies through the same front. The arm comes from
 `hal.open_arm(description, ArmSpec)`: `sim` (pybullet, physics path) or `can` (python-can; `mock=True`
 puts simulated motors with a pybullet plant on a private virtual bus).
 """
@@ -19,11 +22,12 @@ from typing import Any
 import can
 import numpy as np
 
-from hal.errors import ArmFaultError, CameraError, HalError
 from hal.open_arm import ArmSpec, OpenedArm, open_arm
-from hal.types import ArmStatus
 from policies.checkpoint import Checkpoint, CheckpointMetadata
+from policies.command import Commander
+from policies.fallback import IKFallback
 from policies.policy import Policy
+from policies.supervisor import Supervisor
 from reach_stack.env import ReachEnv
 from reach_stack.errors import ReachError, unknown
 from reach_stack.policy_files import checkpoint_policy, policy_env_config, revisit_guarded
@@ -77,13 +81,16 @@ def recording_frame(env: ReachEnv, info: dict[str, Any]) -> np.ndarray | None:
     return env.world.record(RECORD_SIZE_PX, RECORD_SIZE_PX)
 
 
-def run_episode(env: ReachEnv, policy: Policy, seed: int, target_m: np.ndarray | None = None,
-                record: bool = False, status: Callable[[str], None] | None = None) -> Episode:
-    """One deployed episode of `policy` on `env` (`rollout`): a HAL fault or camera failure stops the arm
-    and ends it. `status` gets a line per step (step, distance)."""
+def run_episode(env: ReachEnv, policy: Policy | Commander, seed: int, target_m: np.ndarray | None = None,
+                record: bool = False, status: Callable[[str], None] | None = None,
+                driver: Callable[[], str] | None = None) -> Episode:
+    """One deployed episode of `policy` (a Policy, or a Commander: the IK supervisor) on `env` (`rollout`): a
+    HAL fault or a camera failure the policy cannot take stops the arm and ends it. `status` gets a line per
+    step (step, `driver()` when given: who commanded it, distance)."""
     def show(steps: int, info: dict[str, Any]) -> None:
         if status is not None:
-            status(f"step {steps:3d}  distance {info['distance_m'] * 100:6.2f} cm")
+            who = f"{driver():8s} " if driver is not None else ""
+            status(f"step {steps:3d}  {who}distance {info['distance_m'] * 100:6.2f} cm")
 
     return rollout(env, policy, seed, target_m=target_m, frame=recording_frame if record else None, status=show)
 
@@ -109,55 +116,6 @@ class CameraCut:
         return getattr(self._camera, name)
 
 
-def run_supervised_episode(env: ReachEnv, supervisor: Any, seed: int, target_m: np.ndarray | None = None,
-                           record: bool = False, status: Callable[[str], None] | None = None) -> Episode:
-    """One episode where a `policies.supervisor.Supervisor` picks policy or IK fallback each tick.
-
-    The camera may fail mid-episode (the supervisor then hands over within the tick); the
-    fallback uses the world's target estimate (the placed or given target).
-    """
-    options = {"target_m": target_m} if target_m is not None else None
-    try:
-        obs, info = env.reset(seed=seed, options=options)
-    except (ArmFaultError, CameraError, HalError) as exc:
-        log.error("episode stopped on the way home: %s", exc)
-        return Episode(float("nan"), False, 0, 0.0, f"fault: {exc}")
-    supervisor.reset()
-    target = info["target_m"]
-    frames: list[np.ndarray] = []
-    if record:
-        _keep(frames, recording_frame(env, info))
-    steps, ended_by, distance = 0, "step limit", info["distance_m"]
-    while steps < env.config.max_steps:
-        decision = supervisor.tick(obs, env.arm, target)
-        steps += 1
-        distance = env.distance_m()
-        if record:
-            _keep(frames, recording_frame(env, info))
-        if status is not None:
-            status(f"step {steps:3d}  {decision.driver.value:8s} distance {distance * 100:6.2f} cm")
-        if decision.held and env.arm.status is not ArmStatus.ACTIVE:
-            ended_by = f"fault: {decision.reason}"
-            break
-        if decision.action is not None and env.is_stop(decision.action):
-            ended_by = STOP
-            break
-        if env.config.terminate_on_success and distance < env.config.success_threshold_m:  # --oracle-stop only
-            ended_by = "reached" + (" (fallback)" if decision.driver.value == "fallback" else "")
-            break
-        if decision.fallback is not None and decision.fallback.done:
-            ended_by = "fallback done"
-            break
-        try:
-            obs = env.observe()
-        except CameraError as exc:
-            obs = exc
-    within = distance < env.config.success_threshold_m
-    declared = ended_by in (STOP, "fallback done")  # the policy's stop, or the fallback's own "done"
-    success = within and (declared or env.config.terminate_on_success or not env.action_set.has_stop)
-    return Episode(distance, success, steps, 0.0, ended_by, frames=frames, ground_truth=info["ground_truth"])
-
-
 def hold_drift_m(env: ReachEnv, hold_s: float) -> float:
     """How far the end effector moves [m] while the arm holds its setpoint for `hold_s` seconds after a stop
     (the world's position: the simulator's truth, or the nominal model's FK of the measured joints)."""
@@ -166,17 +124,10 @@ def hold_drift_m(env: ReachEnv, hold_s: float) -> float:
     return float(np.linalg.norm(env.world.ee_position().position_m - before))
 
 
-def _keep(frames: list[np.ndarray], frame: np.ndarray | None) -> None:
-    if frame is not None:
-        frames.append(frame)
-
-
-def make_supervisor(env: ReachEnv, q_values: Callable[[np.ndarray], np.ndarray]) -> Any:
-    """A Supervisor over the policy's Q-values and an IK fallback on the arm's model."""
-    from policies.fallback import IKFallback
-    from policies.supervisor import Supervisor
-
-    return Supervisor(q_values, IKFallback(env.arm.description), action_delta=env.action_delta)
+def make_supervisor(env: ReachEnv, q_values: Callable[[np.ndarray], np.ndarray]) -> Supervisor:
+    """A Supervisor over the policy's Q-values and an IK fallback on the arm's model: a Commander `rollout`
+    drives (it returns commands; the env applies them)."""
+    return Supervisor(q_values, IKFallback(env.arm.description))
 
 
 def deploy_env(arm: OpenedArm, world: World, metadata: CheckpointMetadata, targets: str,
@@ -305,6 +256,18 @@ class DeployResult:
         return [f for e in self.episodes for f in e.frames]
 
 
+def _driver_of(supervisor: Supervisor | None) -> Callable[[], str] | None:
+    """Who commands the supervisor's current tick, for the status line (None without a supervisor)."""
+    if supervisor is None:
+        return None
+    chosen = supervisor
+
+    def driver() -> str:
+        return chosen.driver.value
+
+    return driver
+
+
 EpisodeDone = Callable[[int, Episode], None]
 """(episode index, the episode) -> None: called after each episode (a CLI prints it)."""
 
@@ -335,12 +298,9 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: 
                 line = status(ep) if status is not None else None
                 record = ep < run.record
                 seed = run.stream.seed(ep)
-                if supervisor is not None:
-                    episode = run_supervised_episode(env, supervisor, seed=seed, target_m=run.target_m,
-                                                     record=record, status=line)
-                else:
-                    episode = run_episode(env, guard or policy, seed=seed, target_m=run.target_m,
-                                          record=record, status=line)
+                decider = supervisor if supervisor is not None else guard or policy
+                episode = run_episode(env, decider, seed=seed, target_m=run.target_m,
+                                      record=record, status=line, driver=_driver_of(supervisor))
                 episodes.append(episode)
                 if episode.ended_by == STOP and run.hold_after_stop_s > 0:
                     drifts.append(hold_drift_m(env, run.hold_after_stop_s))

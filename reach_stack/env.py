@@ -26,8 +26,12 @@ Where the target is, the end effector and the distance between them, resets and 
 `reach_stack.world.World`: the sim backend (and the mock CAN arm's plant) know the end effector exactly; on a
 real arm the distance is the nominal model's estimate. `info` carries distance_m, ground_truth (whether
 distance_m is ground truth or a model estimate), ee_position_m, target_m, within_threshold (distance_m below
-the threshold now), stopped (the policy took its stop action this step), success (the episode's success under
-the rules above, as of this step) and the applied (clamped) joint delta.
+the threshold now), stopped (the policy took its stop action this step), declared (the stop, or a commander's
+`done` command: the IK fallback's end of its reach), success (the episode's success under the rules above, as
+of this step) and the applied (clamped) joint delta.
+
+Besides the gym `step(action)`, `apply(command)` takes any `policies.command.Command` (an action, a joint delta,
+a hold) through the same arm front and scoring, without reading the camera; `observe()` reads it.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ import numpy as np
 from hal.arm import Arm
 from hal.open_arm import ArmSpec, OpenedArm, open_arm
 from hal.types import ArmStatus
+from policies.command import Command
 from policies.observation import FrameStack, ObservationSpec
 from reach_stack.actions import make_action_set
 from reach_stack.errors import ReachError
@@ -50,6 +55,17 @@ from reach_stack.targets import TargetConfig, get_target_sampler
 from reach_stack.world import World, world_for
 from robots.description import RobotDescription
 from robots.user_robot import resolve_robot
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    """One applied command scored (`ReachEnv.apply`): the reward, whether the episode ended (terminated: the
+    stop, a declared end or the oracle; truncated: the step limit) and the step's info."""
+
+    reward: float
+    terminated: bool
+    truncated: bool
+    info: dict[str, Any]
 
 
 @dataclass(frozen=True)
@@ -150,14 +166,33 @@ class ReachEnv(gym.Env):
         return obs, self._info(applied=np.zeros(len(self.description.policy_joints)))
 
     def step(self, action):
+        """Take discrete `action` (gym): `apply(Command.act(action))`, then read the next observation.
+
+        Raises ReachError for an action outside the action set, hal errors of the arm and the camera.
+        """
         if not self.action_space.contains(action):
             raise ReachError(f"action {action!r} is not in 0..{self.action_set.n_actions - 1}")
+        outcome = self.apply(Command.act(int(action)))
+        return self.observe(), outcome.reward, outcome.terminated, outcome.truncated, outcome.info
+
+    def apply(self, command: Command) -> StepOutcome:
+        """Apply one tick's `command` through the arm front and score it; the camera is not read (`observe`).
+
+        ACTION: the action's joint delta, or for the stop nothing (the arm holds; the episode ends).
+        JOINT_DELTA: the delta [rad] as given (the arm caps and clamps it); its `done` ends the episode, as the
+        stop does. HOLD: nothing is sent. Every command is one step of the episode. Raises ReachError for an
+        action outside the action set, the hal errors of `send_joint_delta` / `settle`.
+        """
         joints = list(self.description.policy_joints)
-        stopped = self.is_stop(int(action))
-        if stopped:  # the arm holds its setpoint: nothing is sent
-            applied = np.zeros(self.description.n_joints)
-        else:
-            applied = self.arm.send_joint_delta(self.action_delta(int(action)))
+        stopped = command.action is not None and self.is_stop(command.action)
+        applied = np.zeros(self.description.n_joints)
+        if command.action is not None and not stopped:
+            if not self.action_space.contains(command.action):
+                raise ReachError(f"action {command.action!r} is not in 0..{self.action_set.n_actions - 1}")
+            applied = self.arm.send_joint_delta(self.action_delta(command.action))
+            self.arm.settle()
+        elif command.delta_rad is not None:
+            applied = self.arm.send_joint_delta(command.delta_rad)
             self.arm.settle()
         self._steps += 1
         d_prev, self._distance = self._distance, self._measure_distance()
@@ -167,11 +202,11 @@ class ReachEnv(gym.Env):
             reward += self.config.success_bonus
         if stopped:
             reward += self._stop_value(self._distance)
-        terminated = stopped or bool(within and self.config.terminate_on_success)
+        declared = stopped or command.done
+        terminated = declared or bool(within and self.config.terminate_on_success)
         truncated = bool(self._steps >= self.config.max_steps and not terminated)
-        obs = self.observe()
-        return obs, float(reward), terminated, truncated, self._info(applied=np.asarray(applied)[joints],
-                                                                      stopped=stopped)
+        info = self._info(applied=np.asarray(applied)[joints], stopped=stopped, declared=declared)
+        return StepOutcome(float(reward), terminated, truncated, info)
 
     def stop_reward(self, info: dict[str, Any]) -> float:
         """The reward the stop action would earn in the state `info` describes (as `step` pays it: no
@@ -252,7 +287,7 @@ class ReachEnv(gym.Env):
     def _measure_distance(self) -> float:
         return self.world.distance().metres
 
-    def _info(self, applied: np.ndarray, stopped: bool = False) -> dict[str, Any]:
+    def _info(self, applied: np.ndarray, stopped: bool = False, declared: bool = False) -> dict[str, Any]:
         within = self._distance < self.config.success_threshold_m
         return {
             "distance_m": self._distance,
@@ -261,14 +296,16 @@ class ReachEnv(gym.Env):
             "target_m": self.world.target_estimate(),
             "within_threshold": within,
             "stopped": stopped,
-            "success": self._success(within, stopped),
+            "declared": declared,
+            "success": self._success(within, declared),
             "applied_delta_rad": applied,
             "steps": self._steps,
         }
 
-    def _success(self, within: bool, stopped: bool) -> bool:
-        """The episode's success as of this step (module docstring): at the policy's stop where it can
-        stop, on entry where the oracle ends episodes, else where the episode ends."""
+    def _success(self, within: bool, declared: bool) -> bool:
+        """The episode's success as of this step (module docstring): at the policy's stop (or a commander's
+        declared end) where it can stop, on entry where the oracle ends episodes, else where the episode
+        ends."""
         if self.action_set.has_stop and not self.config.terminate_on_success:
-            return within and stopped
+            return within and declared
         return within
