@@ -43,7 +43,7 @@ class JointCheck:
 
 @dataclass(frozen=True)
 class CheckReport:
-    """The checks of every joint of a map, in joint order."""
+    """The checks of every joint of a map, in joint order (codec "cia402": motor ids are CANopen node ids)."""
 
     robot: str
     codec: str
@@ -58,7 +58,8 @@ class CheckReport:
     @property
     def problems(self) -> list[str]:
         """Every problem, each naming its joint and motor id."""
-        return [f"joint '{j.joint}' (motor id {j.motor_id}): {p}" for j in self.joints for p in j.problems]
+        label = "node" if self.codec == "cia402" else "motor id"
+        return [f"joint '{j.joint}' ({label} {j.motor_id}): {p}" for j in self.joints for p in j.problems]
 
 
 def check_joint_map(bus: can.BusABC, joint_map: JointMap, description: RobotDescription, timeout_s: float = 0.05,
@@ -115,7 +116,7 @@ def _check_joint(jm: JointMotor, info: MotorInfo | None, joint_map: JointMap, in
     if position is None and info.feedback is None:
         notes.append("position not read (passive probe)" if passive_only else "position not read")
     if position is not None:
-        _check_position(position, limits, home_tolerance_rad, problems)
+        check_position(position, limits, home_tolerance_rad, problems)
     return JointCheck(jm.joint, jm.motor_id, jm.feedback_id, info, position, tuple(problems), tuple(notes))
 
 
@@ -138,8 +139,10 @@ def _joint_position(info: MotorInfo, jm: JointMotor, joint_map: JointMap, index:
     return float(q[index])
 
 
-def _check_position(q: float, limits: tuple[float, float, float], home_tolerance_rad: float | None,
-                    problems: list[str]) -> None:
+def check_position(q: float, limits: tuple[float, float, float], home_tolerance_rad: float | None,
+                   problems: list[str]) -> None:
+    """Append to `problems` when joint position `q` [rad] is outside (lower, upper) of `limits` [rad], or
+    further than `home_tolerance_rad` [rad] from their home (None: not checked)."""
     lower, upper, home = limits
     if not lower <= q <= upper:
         problems.append(f"is at {math.degrees(q):.1f} deg, outside the joint limits [{math.degrees(lower):.1f}, "

@@ -9,9 +9,12 @@ name with the joint-map codecs whose motors they find, lazily imported like the 
   it finds CubeMars and CyberGear drives too and gives the raw feedback (the position once the
   model is known). Not passive: a drive that answers goes limp.
 
-A CiA 402 prober plugs in with `register_prober("cia402", "hal.can.cia402_probe:Cia402Prober",
-codecs=("cia402",), required_mode="csp")`: its `probe` returns `MotorInfo` per node id that
-answered (SDO reads of 0x1000/0x1008/0x100A/0x6061 give protocol, model, firmware and mode).
+- "cia402" (passive, hal.can.cia402.probe): SDO reads through canopen's SDO client: device type
+  0x1000 (protocol "cia402", or "canopen" for another profile), device name 0x1008 (model),
+  hardware / software version 0x1009 / 0x100A, mode of operation display 0x6061 ("csp" is 8).
+
+A further protocol family plugs in the same way, with `register_prober(name, "module:Class",
+codecs=(...), required_mode=...)`.
 
 `scan` merges what the probers found per id; `check_modes` is the read-only mode check a CanArm
 runs at connect (raises MotorModeError); the joint-map check is hal.can.check.
@@ -105,9 +108,10 @@ class ProberEntry:
 
 _PROBERS: dict[str, ProberEntry] = {
     "damiao": ProberEntry("hal.can.probers:DamiaoProber", ("mit",)),
+    "cia402": ProberEntry("hal.can.cia402.probe:Cia402Prober", ("cia402",)),
     "mit": ProberEntry("hal.can.probers:MitProber", ("mit",)),
 }
-REQUIRED_MODES: dict[str, str] = {"mit": "mit"}
+REQUIRED_MODES: dict[str, str] = {"mit": "mit", "cia402": "csp"}
 """The control mode a joint-map codec drives its motors in."""
 
 

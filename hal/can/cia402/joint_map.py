@@ -33,6 +33,16 @@ MAX_NODE_ID = 127
 _KEYS = ("joint", "node_id", "direction", "gear_ratio", "zero_offset_rad")
 
 
+def file_protocol(path: str | Path) -> str:
+    """"cia402" when the JSON file at `path` says `"protocol": "cia402"`, else "mit" (an MIT joint map, or a
+    file that cannot be read: hal.can.joint_map's loader then says what is wrong with it)."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return "mit"
+    return PROTOCOL if isinstance(data, Mapping) and data.get("protocol") == PROTOCOL else "mit"
+
+
 @dataclass(frozen=True)
 class Cia402Joint:
     """One joint's drive: CANopen node id (1..127), direction (+1/-1), gear ratio (motor/joint), zero [rad]."""
