@@ -141,8 +141,8 @@ def test_deploy_drives_the_shipped_policy_through_cia402_mock_drives(tmp_path):
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         code = main(["deploy", "--policy", "pretrained", "--robot", "puma560", "--backend", "can", "--mock",
-                     "--protocol", "cia402", "--episodes", "1", "--record", "0", "--target", "fixed", "--json",
-                     "--out", str(tmp_path)])
+                     "--protocol", "cia402", "--oracle-stop", "--episodes", "1", "--record", "0", "--target", "fixed",
+                     "--json", "--out", str(tmp_path)])
     summary = json.loads(out.getvalue().strip().splitlines()[-1])
     assert code == 0 and not summary["faulted"] and summary["episodes"] == 1, (summary, err.getvalue()[-2000:])
     assert summary["backend"] == "can+mock" and summary["distance_source"] == "simulator ground truth"
@@ -151,5 +151,6 @@ def test_deploy_drives_the_shipped_policy_through_cia402_mock_drives(tmp_path):
 
 
 def test_deploy_refuses_an_unknown_protocol_before_anything_moves(tmp_path, capsys):
-    assert main(["deploy", "--backend", "can", "--mock", "--protocol", "ethercat", "--out", str(tmp_path)]) != 0
+    assert main(["deploy", "--backend", "can", "--mock", "--protocol", "ethercat", "--oracle-stop", "--out",
+                 str(tmp_path)]) != 0
     assert "unknown CAN protocol 'ethercat'; choose one of: mit, cia402" in capsys.readouterr().err
