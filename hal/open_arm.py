@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,6 +21,10 @@ from hal.can.cia402.arm import Cia402ArmConfig, Cia402ArmStats
 from hal.errors import ArmSpecError
 from hal.sim.scene import SimScene
 from robots.description import RobotDescription, scaled
+
+if TYPE_CHECKING:
+    from hal.can.cia402.mock import MockCia402CanArm
+    from hal.can.mock import MockCanArm
 
 BACKENDS = ("can", "sim")
 PROTOCOLS = ("mit", "cia402")
@@ -159,38 +164,38 @@ def _open_sim(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
     return OpenedArm(arm, plant=arm.scene, teleport=arm.teleport)
 
 
-def _open_mock_can(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
-    from hal.can.mock import MockCanArm
-
+def _open_with_plant(model: RobotDescription, spec: ArmSpec,
+                     make_arm: Callable[[SimScene], MockCanArm | MockCia402CanArm]) -> OpenedArm:
+    """Connect `make_arm(plant)`, an arm that owns a new plant of `model`; the plant is closed if that raises."""
     plant = SimScene(_plant_description(model, spec.link_scale))
-    can_config = CanArmConfig(interface=spec.interface or "virtual", channel=spec.channel, bitrate=spec.bitrate,
-                              codec=spec.codec, joint_map=spec.joint_map,
-                              feedback_timeout_s=spec.feedback_timeout_s or MOCK_FEEDBACK_TIMEOUT_S, **_fd_args(spec))
     try:
-        arm = MockCanArm(model, _arm_config(spec), can_config, plant=plant, owns_plant=True)
+        arm = make_arm(plant)
         _connect(arm)
     except BaseException:
         plant.close()
         raise
     return OpenedArm(arm, plant=plant, plant_pose=arm.mock.joint_positions, can_config=arm.can_config,
                      can_stats=arm.stats)
+
+
+def _open_mock_can(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
+    from hal.can.mock import MockCanArm
+
+    can_config = CanArmConfig(interface=spec.interface or "virtual", channel=spec.channel, bitrate=spec.bitrate,
+                              codec=spec.codec, joint_map=spec.joint_map,
+                              feedback_timeout_s=spec.feedback_timeout_s or MOCK_FEEDBACK_TIMEOUT_S, **_fd_args(spec))
+    return _open_with_plant(model, spec, lambda plant: MockCanArm(model, _arm_config(spec), can_config, plant=plant,
+                                                                  owns_plant=True))
 
 
 def _open_mock_cia402(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
     from hal.can.cia402.mock import MockCia402CanArm
 
-    plant = SimScene(_plant_description(model, spec.link_scale))
     timeout = spec.feedback_timeout_s or MOCK_FEEDBACK_TIMEOUT_S
     config = Cia402ArmConfig(interface=spec.interface or "virtual", channel=spec.channel, bitrate=spec.bitrate,
                              joint_map=spec.joint_map, feedback_timeout_s=timeout, heartbeat_timeout_s=timeout)
-    try:
-        arm = MockCia402CanArm(model, _arm_config(spec), config, plant=plant, owns_plant=True)
-        _connect(arm)
-    except BaseException:
-        plant.close()
-        raise
-    return OpenedArm(arm, plant=plant, plant_pose=arm.mock.joint_positions, can_config=arm.can_config,
-                     can_stats=arm.stats)
+    return _open_with_plant(model, spec, lambda plant: MockCia402CanArm(model, _arm_config(spec), config, plant=plant,
+                                                                        owns_plant=True))
 
 
 def _open_real_cia402(model: RobotDescription, spec: ArmSpec) -> OpenedArm:

@@ -111,3 +111,21 @@ def reaching_run(tmp_path_factory, request):
             f"the fixed-target policy did not reach 100 % eval success in {config.steps} steps: {result.last_eval}")
         done.write_text(str(result.reached_goal_at_step))
     return out
+
+
+def _wait_until(predicate, timeout_s: float = 2.0) -> bool:
+    """True as soon as `predicate()` holds (polled every 5 ms), else its value after `timeout_s` [s]."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return predicate()
+
+
+@pytest.fixture
+def wait_until():
+    """`wait_until(predicate, timeout_s=2.0) -> bool`: poll `predicate` until it holds or `timeout_s` [s] passes."""
+    return _wait_until

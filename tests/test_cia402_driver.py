@@ -34,15 +34,6 @@ def _config(**overrides) -> Cia402ArmConfig:
     return Cia402ArmConfig(**values)
 
 
-def _wait(predicate, timeout_s: float = 2.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
-
-
 def _eds_variant(tmp_path: Path, name: str, edit) -> Path:
     text = edit(SHIPPED_EDS.read_text())
     path = tmp_path / name
@@ -58,7 +49,7 @@ def arm():
 
 
 # ---------------------------------------------------------------------- state machine
-def test_connect_configures_the_drives_and_enable_walks_them_to_operation_enabled(arm):
+def test_connect_configures_the_drives_and_enable_walks_them_to_operation_enabled(arm, wait_until):
     arm.connect()
     drives = arm.mock.drives.values()
     assert all(d.node.nmt.state == "OPERATIONAL" and d.mode == 8 for d in drives)
@@ -68,17 +59,17 @@ def test_connect_configures_the_drives_and_enable_walks_them_to_operation_enable
     assert all(d.state == "OPERATION ENABLED" for d in drives)
     assert all(state_of(arm.node(i).statusword) == "OPERATION ENABLED" for i in range(arm.n_joints))
     arm.disable()
-    assert _wait(lambda: all(d.state == "SWITCH ON DISABLED" for d in drives))
+    assert wait_until(lambda: all(d.state == "SWITCH ON DISABLED" for d in drives))
 
 
-def test_a_drive_fault_faults_the_arm_and_enable_resets_it_once_the_cause_is_gone(arm):
+def test_a_drive_fault_faults_the_arm_and_enable_resets_it_once_the_cause_is_gone(arm, wait_until):
     arm.connect()
     arm.enable()
     drive = arm.mock.drive(2)
     drive.inject_fault(0x4310, persistent=True)
-    assert _wait(lambda: arm.status is ArmStatus.FAULT)
+    assert wait_until(lambda: arm.status is ArmStatus.FAULT)
     assert "node 2" in arm.fault_reason and "0x4310" in arm.fault_reason
-    assert _wait(lambda: all(d.state != "OPERATION ENABLED" for d in arm.mock.drives.values()))  # stopped
+    assert wait_until(lambda: all(d.state != "OPERATION ENABLED" for d in arm.mock.drives.values()))  # stopped
     arm.reset_fault()
     with pytest.raises(DriveFaultError, match=r"node 2 \(joint 'joint2'\) error code 0x603F = 0x4310"):
         arm.enable()  # the fault reset (controlword bit 7) does not clear a fault whose cause remains
@@ -88,11 +79,11 @@ def test_a_drive_fault_faults_the_arm_and_enable_resets_it_once_the_cause_is_gon
     assert arm.status is ArmStatus.ACTIVE and drive.state == "OPERATION ENABLED" and drive.error_code == 0
 
 
-def test_an_emcy_faults_the_arm_naming_the_node_code_and_meaning(arm):
+def test_an_emcy_faults_the_arm_naming_the_node_code_and_meaning(arm, wait_until):
     arm.connect()
     arm.enable()
     arm.mock.drive(5).inject_fault(0x8611)
-    assert _wait(lambda: arm.status is ArmStatus.FAULT)
+    assert wait_until(lambda: arm.status is ArmStatus.FAULT)
     assert re.search(r"node 5 .*EMCY 0x8611 \(Monitoring", arm.fault_reason), arm.fault_reason
     assert arm.stats.emcy_received >= 1
     arm.reset_fault()
@@ -129,7 +120,7 @@ def test_a_joint_commanded_beyond_its_limit_is_clamped_by_the_front(arm):
 
 
 # ---------------------------------------------------------------------- heartbeat consumer
-def test_a_lost_heartbeat_faults_the_arm_and_stops_the_drives_within_the_consumer_time():
+def test_a_lost_heartbeat_faults_the_arm_and_stops_the_drives_within_the_consumer_time(wait_until):
     """Heartbeat consumer 0.1 s, period 4 ms: the stop controlword leaves within 0.1 s + one period (+ margin)."""
     consumer_s = 0.1
     a = MockCia402CanArm(PUMA, cia402_config=_config(heartbeat_timeout_s=consumer_s, feedback_timeout_s=2.0))
@@ -152,14 +143,14 @@ def test_a_lost_heartbeat_faults_the_arm_and_stops_the_drives_within_the_consume
         watcher.start()
         lost_at.append(time.time())
         a.mock.drive(3).set_silent()
-        assert _wait(lambda: a.status is ArmStatus.FAULT, timeout_s=2.0)
+        assert wait_until(lambda: a.status is ArmStatus.FAULT, timeout_s=2.0)
         watcher.join(timeout=2.0)
         listener.shutdown()
         assert "heartbeat" in a.fault_reason and "[3]" in a.fault_reason
         assert stop_frames, "no stop controlword on the bus"
         # the last heartbeat came up to one heartbeat period before the loss; generous margin for a loaded CI box
         assert stop_frames[0] - lost_at[0] < consumer_s + a.config.dt_s + 0.25
-        assert _wait(lambda: a.mock.drive(1).state == "SWITCH ON DISABLED")
+        assert wait_until(lambda: a.mock.drive(1).state == "SWITCH ON DISABLED")
     finally:
         a.close()
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import time
 
 import can
 import canopen
@@ -25,15 +24,6 @@ from reach_stack.cli import main
 from robots.catalogue import get_robot
 
 PUMA = get_robot("puma560")
-
-
-def _wait(predicate, timeout_s: float = 2.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
 
 
 @pytest.fixture
@@ -66,15 +56,15 @@ def test_the_state_machine_follows_the_controlword(bench):
         assert _statusword_state(node) & (0x4F if state == "SWITCH ON DISABLED" else 0x6F) == bits, state
 
 
-def test_a_fault_on_demand_sends_an_emcy_and_a_fault_reset_clears_it(bench):
+def test_a_fault_on_demand_sends_an_emcy_and_a_fault_reset_clears_it(bench, wait_until):
     mock, _, node = bench
     drive = mock.drive(1)
     drive.inject_fault(0x4310)
-    assert _wait(lambda: any(e.code == 0x4310 and e.register & 0x01 for e in node.emcy.log))
+    assert wait_until(lambda: any(e.code == 0x4310 and e.register & 0x01 for e in node.emcy.log))
     assert int(node.sdo[0x6041].raw) & 0x4F == 0x08 and int(node.sdo[0x603F].raw) == 0x4310
     node.sdo[0x6040].raw = 0x80  # fault reset (rising edge of bit 7)
     assert drive.state == "SWITCH ON DISABLED" and int(node.sdo[0x603F].raw) == 0
-    assert _wait(lambda: any(e.code == 0 for e in node.emcy.log))  # the drive announces the reset
+    assert wait_until(lambda: any(e.code == 0 for e in node.emcy.log))  # the drive announces the reset
 
 
 def test_an_unsupported_mode_is_refused_with_an_sdo_abort(bench):
@@ -84,7 +74,7 @@ def test_an_unsupported_mode_is_refused_with_an_sdo_abort(bench):
     assert info.value.code == 0x06090030
 
 
-def test_csp_following_stops_at_the_software_position_limit(bench):
+def test_csp_following_stops_at_the_software_position_limit(bench, wait_until):
     mock, _, node = bench
     drive = mock.drive(1)
     node.sdo[0x6060].raw = 8
@@ -92,33 +82,33 @@ def test_csp_following_stops_at_the_software_position_limit(bench):
         node.sdo[0x6040].raw = controlword
     limit = int(node.sdo[0x607D][2].raw)
     node.sdo[0x607A].raw = limit + 100_000  # past the limit
-    assert _wait(lambda: abs(int(node.sdo[0x6064].raw) - limit) <= 1, timeout_s=5.0)
+    assert wait_until(lambda: abs(int(node.sdo[0x6064].raw) - limit) <= 1, timeout_s=5.0)
     word = int(node.sdo[0x6041].raw)
     assert word & SW_INTERNAL_LIMIT and word & SW_FOLLOWS_COMMAND
     assert drive.position <= limit
 
 
-def test_a_following_error_past_the_window_faults_the_drive(bench):
+def test_a_following_error_past_the_window_faults_the_drive(bench, wait_until):
     mock, network, node = bench
     node.sdo[0x6065].raw = 100  # following error window [counts]
     node.sdo[0x6066].raw = 0  # time out [ms]
     node.sdo[0x6060].raw = 8
     node.nmt.state = "OPERATIONAL"  # the drive takes its windows on entering OPERATIONAL
-    assert _wait(lambda: mock.drive(1).node.nmt.state == "OPERATIONAL")
+    assert wait_until(lambda: mock.drive(1).node.nmt.state == "OPERATIONAL")
     for controlword in (0x06, 0x07, 0x0F):
         node.sdo[0x6040].raw = controlword
     node.sdo[0x607A].raw = int(node.sdo[0x6064].raw) + 50_000  # a jump no drive follows within the window
     network.sync.transmit()
-    assert _wait(lambda: any(e.code == FOLLOWING_ERROR_CODE for e in node.emcy.log))
+    assert wait_until(lambda: any(e.code == FOLLOWING_ERROR_CODE for e in node.emcy.log))
     assert mock.drive(1).state == "FAULT"
 
 
-def test_heartbeat_boot_up_and_nmt_state_are_produced(bench):
+def test_heartbeat_boot_up_and_nmt_state_are_produced(bench, wait_until):
     mock, network, node = bench
     node.sdo[0x1017].raw = 10  # producer heartbeat time [ms]
     assert node.nmt.wait_for_heartbeat(timeout=1.0) == "PRE-OPERATIONAL"
     node.nmt.state = "OPERATIONAL"
-    assert _wait(lambda: node.nmt.wait_for_heartbeat(timeout=1.0) == "OPERATIONAL")
+    assert wait_until(lambda: node.nmt.wait_for_heartbeat(timeout=1.0) == "OPERATIONAL")
     mock.drive(1).set_silent()
     with pytest.raises(canopen.nmt.NmtError):
         node.nmt.wait_for_heartbeat(timeout=0.2)

@@ -66,7 +66,9 @@ import numpy as np
 from hal.arm import Arm, ArmConfig
 from hal.camera import Camera
 from hal.can.bus import open_bus
+from hal.can.bus_driver import BusDriver
 from hal.can.codec import Codec, Feedback, MotorCommand, Special, get_codec
+from hal.can.counters import Counters
 from hal.can.errors import CanBusError, CanConfigError, CanError, FrameError, MotorNotAnsweringError
 from hal.can.joint_map import JointMap
 from hal.can.scan import check_modes
@@ -153,8 +155,8 @@ _MODE_CHECKS = ("lenient", "strict", "off")
 
 
 @dataclass
-class CanArmStats:
-    """Counters of the CAN backend (read them any time; they only grow)."""
+class CanArmStats(Counters):
+    """Counters of the CAN backend, counted by the receive, send and control threads (read them any time)."""
 
     frames_received: int = 0  # counted after the frame is handled, so the other counters already show it
     feedback_accepted: int = 0
@@ -172,13 +174,6 @@ class CanArmStats:
     stop_frames_sent: int = 0
     codec_clamps: int = 0
     overruns: int = 0
-    # the receive, send and control threads all count: one lock keeps the increments whole
-    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
-
-    def count(self, name: str, n: int = 1) -> None:
-        """Add `n` to counter `name` (thread-safe). Raises AttributeError for an unknown counter."""
-        with self._lock:
-            setattr(self, name, getattr(self, name) + n)
 
     @property
     def rejected(self) -> int:
@@ -227,7 +222,7 @@ def _resolve_joint_map(source: JointMap | str | Path | None, description: RobotD
     return JointMap.load(source)
 
 
-class CanArm(Arm):
+class CanArm(BusDriver, Arm):
     """An arm whose joints are MIT-protocol motors on a python-can bus (real or the mock arm's)."""
 
     def __init__(self, description: RobotDescription, config: ArmConfig | None = None,
@@ -397,16 +392,6 @@ class CanArm(Arm):
         cfg = self.can_config
         return Tracking(lag_s=cfg.tracking_lag_s, max_sample_age_s=cfg.max_feedback_age_s + cfg.feedback_timeout_s)
 
-    def _monitor_now_s(self) -> float:
-        return time.time()  # the clock of the bus timestamps
-
-    def _driver_sample_times_s(self, state: ArmState) -> np.ndarray:
-        with self._state_lock:
-            return self._measured.bus_ts.copy()
-
-    def _advance(self) -> None:
-        time.sleep(self._period_s)
-
     # ------------------------------------------------------------------ threads
     def _start_thread(self, target: Callable[[], None], name: str) -> None:
         priority = self.can_config.realtime_priority
@@ -457,7 +442,6 @@ class CanArm(Arm):
                 "in the calibration file")
 
     def _control_loop(self, stopping: threading.Event) -> None:
-        period = self._period_s
         deadline = time.perf_counter()
         while not stopping.is_set():
             self.tick_times_s.append(time.perf_counter())
@@ -467,11 +451,7 @@ class CanArm(Arm):
             except Exception as exc:  # the loop must survive anything a period throws
                 log.exception("CAN control period failed")
                 self._request_fault(f"control loop error: {exc!r}")
-            deadline += period
-            now = time.perf_counter()
-            if now > deadline:
-                self.stats.count("overruns")
-                deadline += math.ceil((now - deadline) / period) * period
+            deadline = self._next_deadline(deadline)
             deadline = self._wait_until(deadline, stopping)
 
     def _retry_failed(self, stopping: threading.Event) -> None:
@@ -609,16 +589,6 @@ class CanArm(Arm):
         ids = [j.motor_id for j, s in zip(self.joint_map.joints, silent, strict=True) if s]
         return (f"feedback watchdog: no fresh feedback from motor id(s) {ids} for more than "
                 f"{self.can_config.feedback_timeout_s} s; check the bus and the drives, then reset_fault()")
-
-    def _request_fault(self, reason: str) -> None:
-        with self._fault_lock:
-            if self._pending_fault is None:
-                self._pending_fault = reason
-
-    def _take_pending_fault(self) -> str | None:
-        with self._fault_lock:
-            reason, self._pending_fault = self._pending_fault, None
-        return reason
 
     # ------------------------------------------------------------------ receive path
     def _receive_loop(self, bus: can.BusABC | None, stopping: threading.Event) -> None:

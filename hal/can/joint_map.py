@@ -31,11 +31,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from hal.can.codec import get_codec
 from hal.can.errors import CalibrationFileError, CanError
 from hal.can.motor_models import MotorModel, get_model, model_from_dict, model_to_dict
+from hal.can.transmission import Transmission, check_gearing
 from robots.description import RobotDescription
 from robots.files import atomic_write_text
 
@@ -66,7 +65,7 @@ class JointMotor:
 
 
 @dataclass(frozen=True)
-class JointMap:
+class JointMap(Transmission):
     """The motors of one robot, in joint order, and the codec they speak."""
 
     robot: str
@@ -86,25 +85,6 @@ class JointMap:
         """Command CAN ids in joint order."""
         return tuple(j.motor_id for j in self.joints)
 
-    def _arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        scale = np.array([j.direction * j.gear_ratio for j in self.joints], dtype=np.float64)
-        offset = np.array([j.zero_offset_rad for j in self.joints], dtype=np.float64)
-        return scale, offset
-
-    def to_motor(
-        self, positions_rad: np.ndarray, velocities_rad_s: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Joint positions [rad] and velocities [rad/s] -> motor positions and velocities."""
-        scale, offset = self._arrays()
-        return scale * np.asarray(positions_rad) + offset, scale * np.asarray(velocities_rad_s)
-
-    def to_joint(
-        self, positions_rad: np.ndarray, velocities_rad_s: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Motor positions [rad] and velocities [rad/s] -> joint positions and velocities."""
-        scale, offset = self._arrays()
-        return (np.asarray(positions_rad) - offset) / scale, np.asarray(velocities_rad_s) / scale
-
     def check_fits(self, description: RobotDescription) -> None:
         """Raise CalibrationFileError unless this map belongs to `description` (robot name; one entry per
         joint, named and ordered as its joints) and its joint range maps inside each motor's position
@@ -120,9 +100,7 @@ class JointMap:
                 f"'{description.name}' has {description.n_joints}"
             )
         self._check_names(description)
-        lo, _ = self.to_motor(description.lower, np.zeros(self.n_joints))
-        hi, _ = self.to_motor(description.upper, np.zeros(self.n_joints))
-        for jm, a, b in zip(self.joints, np.minimum(lo, hi), np.maximum(lo, hi), strict=True):
+        for jm, a, b in zip(self.joints, *self.motor_limits_rad(description), strict=True):
             m = jm.motor_model
             if a < m.p_min_rad or b > m.p_max_rad:
                 raise CalibrationFileError(
@@ -304,14 +282,7 @@ def _validate(jmap: JointMap) -> None:
             raise CalibrationFileError(
                 f"joint '{j.joint}': feedback_id {j.feedback_id} must be in 0..{MAX_STANDARD_ID}"
             )
-        if j.direction not in (1, -1):
-            raise CalibrationFileError(f"joint '{j.joint}': direction must be 1 or -1, got {j.direction}")
-        if not (math.isfinite(j.gear_ratio) and j.gear_ratio > 0):
-            raise CalibrationFileError(
-                f"joint '{j.joint}': gear_ratio must be a positive number, got {j.gear_ratio}"
-            )
-        if not math.isfinite(j.zero_offset_rad):
-            raise CalibrationFileError(f"joint '{j.joint}': zero_offset_rad must be finite")
+        check_gearing(j)
     names = [j.joint for j in jmap.joints]
     ids = list(jmap.motor_ids)
     for label, values in (("joint names", names), ("motor ids", ids)):

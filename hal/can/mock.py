@@ -28,7 +28,6 @@ import time
 import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Protocol
 
 import can
 import numpy as np
@@ -42,18 +41,11 @@ from hal.can.damiao import MODE_CODES, REGISTER_ID, Register, encode_reply, pars
 from hal.can.errors import CanError, FrameError
 from hal.can.joint_map import JointMap
 from hal.can.mit import OVER_TEMPERATURE_CODE
+from hal.can.mock_base import MockOwner, Plant, PlantMock
 from hal.can.motor_models import MotorModel
 from robots.description import RobotDescription
 
 Clock = Callable[[], float]
-
-
-class Plant(Protocol):
-    """What MockArm needs of a simulated plant (e.g. a pybullet scene of the same robot)."""
-
-    def set_joint_positions(self, q_rad: np.ndarray) -> None: ...
-
-    def render(self) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -456,7 +448,7 @@ def unique_channel(prefix: str = "reach-stack-mock") -> str:
     return f"{prefix}-{uuid.uuid4().hex[:12]}"
 
 
-class MockArm:
+class MockArm(PlantMock):
     """One simulated motor per joint of `description`, answering on a CAN bus.
 
     Motors start at the home pose. `channel` is where a CanArm connects (same `interface`).
@@ -465,6 +457,8 @@ class MockArm:
     of drives configured in another mode than "mit". `fd`: open the bus as a CAN FD bus (`data_bitrate`:
     its data-phase rate [bit/s], where the interface takes one).
     """
+
+    camera_name = "can-mock"
 
     def __init__(
         self,
@@ -504,13 +498,6 @@ class MockArm:
         self.bus = MockMotorBus(None, self.motors, clock=clock, seed=seed)
         self._camera: SimCamera | None = None
 
-    @property
-    def camera(self) -> SimCamera | None:
-        """A SimCamera rendering the plant at the motors' actual positions (None without a plant)."""
-        if self.plant is not None and self._camera is None:
-            self._camera = SimCamera(self.render, name="can-mock")
-        return self._camera
-
     def start(self) -> MockArm:
         """Start answering on the bus (reopens it after close(); the motors keep their state)."""
         if self._can_bus is None:
@@ -528,29 +515,14 @@ class MockArm:
             self._can_bus = None
             self.bus.bus = None
 
-    def __enter__(self) -> MockArm:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
     def joint_positions(self) -> np.ndarray:
         """Actual joint positions [rad] of the motors, through the joint map."""
         motor = self.bus.joint_order_positions(self.joint_map.motor_ids)
         q, _ = self.joint_map.to_joint(motor, np.zeros_like(motor))
         return q
 
-    def render(self) -> np.ndarray:
-        """Push the actual joint positions to the plant and render it (H x W x 3 uint8)."""
-        if self.plant is None:
-            raise CanError("this MockArm has no plant; pass plant=... to render a camera")
-        q = self.joint_positions()
-        with self._plant_lock:
-            self.plant.set_joint_positions(q)
-            return self.plant.render()
 
-
-class MockCanArm(CanArm):
+class MockCanArm(MockOwner, CanArm):
     """A CanArm with its own MockArm on a private virtual-bus channel: the whole CAN stack, no hardware.
 
     `connect()` starts the simulated motors, then connects; `close()` closes both. The camera is the
@@ -567,24 +539,8 @@ class MockCanArm(CanArm):
         self.mock = MockArm(description, jmap, plant, interface=interface, channel=cfg.channel,
                             motor_config=motor_config, seed=seed, fd=cfg.fd)
         cfg = replace(cfg, interface=interface, channel=self.mock.channel, joint_map=jmap)
-        self._owns_plant = owns_plant  # True: close() closes the plant too (it was made for this arm)
+        self._owns_plant = owns_plant
         super().__init__(description, config, cfg, camera=self.mock.camera)
-
-    def _driver_connect(self) -> None:
-        self.mock.start()
-        try:
-            super()._driver_connect()
-        except BaseException:
-            self.mock.close()
-            raise
-
-    def _driver_close(self) -> None:
-        try:
-            super()._driver_close()
-        finally:
-            self.mock.close()
-            if self._owns_plant and self.mock.plant is not None and hasattr(self.mock.plant, "close"):
-                self.mock.plant.close()
 
 
 class FrameFuzzer:

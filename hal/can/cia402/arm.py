@@ -46,9 +46,11 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 from hal.arm import Arm, ArmConfig
 from hal.camera import Camera
 from hal.can.bus import open_bus
+from hal.can.bus_driver import BusDriver
 from hal.can.cia402.drive import CIA402_PROFILE, CSP_MODE, DriveDictionary, load_drive_dictionary
 from hal.can.cia402.errors import DriveFaultError, DriveStateError, EdsError, SdoAbortError
 from hal.can.cia402.joint_map import Cia402JointMap
+from hal.can.counters import Counters
 from hal.can.errors import CanBusError, CanConfigError, MotorNotAnsweringError
 from hal.monitor import Tracking
 from hal.types import ArmState, ArmStatus
@@ -121,7 +123,7 @@ class Cia402ArmConfig:
 
 
 @dataclass
-class Cia402ArmStats:
+class Cia402ArmStats(Counters):
     """Counters of the CiA 402 backend (they only grow)."""
 
     syncs_sent: int = 0
@@ -132,12 +134,6 @@ class Cia402ArmStats:
     emcy_received: int = 0
     send_failures: int = 0
     overruns: int = 0
-    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
-
-    def count(self, name: str, n: int = 1) -> None:
-        """Add `n` to counter `name` (thread-safe)."""
-        with self._lock:
-            setattr(self, name, getattr(self, name) + n)
 
 
 @dataclass
@@ -184,7 +180,7 @@ def next_controlword(state: str, target: str = OPERATION_ENABLED) -> int | None:
     return State402.TRANSITIONTABLE.get((state, step))
 
 
-class Cia402Arm(Arm):
+class Cia402Arm(BusDriver, Arm):
     """An arm whose joints are CiA 402 servo drives in cyclic synchronous position mode on a CANopen bus."""
 
     def __init__(self, description: RobotDescription, config: ArmConfig | None = None,
@@ -538,16 +534,6 @@ class Cia402Arm(Arm):
         cfg = self.can_config
         return Tracking(lag_s=cfg.tracking_lag_s, max_sample_age_s=2 * cfg.feedback_timeout_s)
 
-    def _monitor_now_s(self) -> float:
-        return time.time()  # the clock of the bus timestamps
-
-    def _driver_sample_times_s(self, state: ArmState) -> np.ndarray:
-        with self._state_lock:
-            return self._measured.bus_ts.copy()
-
-    def _advance(self) -> None:
-        time.sleep(self._period_s)
-
     def motor_torques_nm(self) -> np.ndarray:
         """Last reported torque actual values 0x6077 [N·m, motor side] (0 without a rated torque)."""
         with self._state_lock:
@@ -596,16 +582,6 @@ class Cia402Arm(Arm):
                             "reset_fault() and enable() (which resets the drive's fault)")
 
     # ------------------------------------------------------------------ supervision
-    def _request_fault(self, reason: str) -> None:
-        with self._fault_lock:
-            if self._pending_fault is None:
-                self._pending_fault = reason
-
-    def _take_pending_fault(self) -> str | None:
-        with self._fault_lock:
-            reason, self._pending_fault = self._pending_fault, None
-        return reason
-
     def _watch_armed(self) -> bool:
         """Supervision runs while connected, except in a FAULT raised by fault() (its stop is sent)."""
         return self.status is not ArmStatus.DISCONNECTED and not (self.status is ArmStatus.FAULT
@@ -692,7 +668,6 @@ class Cia402Arm(Arm):
     def _control_loop(self, stopping: threading.Event) -> None:
         network = self._network
         assert network is not None
-        period = self._period_s
         deadline = time.perf_counter()
         while not stopping.is_set():
             try:
@@ -700,10 +675,6 @@ class Cia402Arm(Arm):
             except Exception as exc:  # the loop must survive anything a period throws
                 log.exception("CiA 402 control period failed")
                 self._request_fault(f"control loop error: {exc!r}")
-            deadline += period
-            now = time.perf_counter()
-            if now > deadline:
-                self.stats.count("overruns")
-                deadline += math.ceil((now - deadline) / period) * period
+            deadline = self._next_deadline(deadline)
             stopping.wait(max(0.0, deadline - time.perf_counter()))
 

@@ -15,15 +15,13 @@ Entries are bound to the robot's joints by name and order, as in hal.can.joint_m
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from hal.can.errors import CalibrationFileError
+from hal.can.transmission import Transmission, check_gearing
 from robots.description import RobotDescription
 from robots.files import atomic_write_text
 
@@ -55,7 +53,7 @@ class Cia402Joint:
 
 
 @dataclass(frozen=True)
-class Cia402JointMap:
+class Cia402JointMap(Transmission):
     """The drives of one robot in joint order, and the EDS they are described by (None: the shipped one)."""
 
     robot: str
@@ -66,12 +64,7 @@ class Cia402JointMap:
         for j in self.joints:
             if isinstance(j.node_id, bool) or not isinstance(j.node_id, int) or not 1 <= j.node_id <= MAX_NODE_ID:
                 raise CalibrationFileError(f"joint '{j.joint}': node_id {j.node_id!r} must be in 1..{MAX_NODE_ID}")
-            if j.direction not in (1, -1):
-                raise CalibrationFileError(f"joint '{j.joint}': direction must be 1 or -1, got {j.direction!r}")
-            if not (math.isfinite(j.gear_ratio) and j.gear_ratio > 0):
-                raise CalibrationFileError(f"joint '{j.joint}': gear_ratio must be positive, got {j.gear_ratio!r}")
-            if not math.isfinite(j.zero_offset_rad):
-                raise CalibrationFileError(f"joint '{j.joint}': zero_offset_rad must be finite")
+            check_gearing(j)
         ids = list(self.node_ids)
         dupes = sorted({i for i in ids if ids.count(i) > 1})
         if dupes:
@@ -87,20 +80,6 @@ class Cia402JointMap:
         """CANopen node ids in joint order."""
         return tuple(j.node_id for j in self.joints)
 
-    def _scale_offset(self) -> tuple[np.ndarray, np.ndarray]:
-        return (np.array([j.direction * j.gear_ratio for j in self.joints], dtype=np.float64),
-                np.array([j.zero_offset_rad for j in self.joints], dtype=np.float64))
-
-    def to_motor(self, positions_rad: np.ndarray, velocities_rad_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Joint positions [rad] / velocities [rad/s] -> motor side."""
-        scale, offset = self._scale_offset()
-        return scale * np.asarray(positions_rad) + offset, scale * np.asarray(velocities_rad_s)
-
-    def to_joint(self, positions_rad: np.ndarray, velocities_rad_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Motor positions [rad] / velocities [rad/s] -> joint side."""
-        scale, offset = self._scale_offset()
-        return (np.asarray(positions_rad) - offset) / scale, np.asarray(velocities_rad_s) / scale
-
     def check_fits(self, description: RobotDescription, motor_range_rad: tuple[float, float]) -> None:
         """Raise CalibrationFileError unless the map names the robot's joints in order and the joint limits map
         inside the drives' software position limits `motor_range_rad` [rad]."""
@@ -111,9 +90,7 @@ class Cia402JointMap:
         if names != expected:
             raise CalibrationFileError(f"CiA 402 joint map for '{description.name}' lists joints {names}, the robot's "
                                        f"are {expected}; give one entry per joint, named and ordered as the robot's")
-        lo, _ = self.to_motor(description.lower, np.zeros(self.n_joints))
-        hi, _ = self.to_motor(description.upper, np.zeros(self.n_joints))
-        for j, a, b in zip(self.joints, np.minimum(lo, hi), np.maximum(lo, hi), strict=True):
+        for j, a, b in zip(self.joints, *self.motor_limits_rad(description), strict=True):
             if a < motor_range_rad[0] or b > motor_range_rad[1]:
                 raise CalibrationFileError(
                     f"joint '{j.joint}' (node {j.node_id}): its limits map to motor positions [{a:.3f}, {b:.3f}] rad, "

@@ -29,8 +29,8 @@ from hal.can.bus import open_bus
 from hal.can.cia402.arm import Cia402Arm, Cia402ArmConfig
 from hal.can.cia402.drive import CSP_MODE, DriveDictionary, load_drive_dictionary
 from hal.can.cia402.joint_map import Cia402JointMap
-from hal.can.errors import CanError
-from hal.can.mock import Plant, unique_channel
+from hal.can.mock import unique_channel
+from hal.can.mock_base import MockOwner, Plant, PlantMock
 from robots.description import RobotDescription
 
 Clock = Callable[[], float]
@@ -350,13 +350,15 @@ class MockCia402Drive:
                     node.nmt.start_heartbeat(heartbeat_ms)
 
 
-class MockCia402Arm:
+class MockCia402Arm(PlantMock):
     """One simulated CiA 402 drive per joint of `description`, on their own canopen network.
 
     Drives start at the home pose. `channel` is where a Cia402Arm connects (same `interface`). With a
     `plant`, `camera` renders the drives' actual joint positions. `absent` node ids get no drive (a node that
     does not answer). `drive(node_id)` gives access to fault injection.
     """
+
+    camera_name = "cia402-mock"
 
     def __init__(self, description: RobotDescription, joint_map: Cia402JointMap | None = None,
                  plant: Plant | None = None, interface: str = "virtual", channel: str | None = None,
@@ -383,13 +385,6 @@ class MockCia402Arm:
             raise KeyError(f"no mock CiA 402 drive with node id {node_id}; drives: {sorted(self.drives)}")
         return self.drives[node_id]
 
-    @property
-    def camera(self) -> SimCamera | None:
-        """A SimCamera rendering the plant at the drives' actual positions (None without a plant)."""
-        if self.plant is not None and self._camera is None:
-            self._camera = SimCamera(self.render, name="cia402-mock")
-        return self._camera
-
     def start(self) -> MockCia402Arm:
         """Open the bus and boot the drives (idempotent; the drives keep their positions)."""
         if self.network is None:
@@ -410,12 +405,6 @@ class MockCia402Arm:
             drive.detach()
         network.disconnect()
 
-    def __enter__(self) -> MockCia402Arm:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
     def joint_positions(self) -> np.ndarray:
         """Actual joint positions [rad] of the drives (the home pose for an absent one)."""
         home, _ = self.joint_map.to_motor(self.description.home, np.zeros(self.description.n_joints))
@@ -424,17 +413,8 @@ class MockCia402Arm:
         q, _ = self.joint_map.to_joint(motor, np.zeros_like(motor))
         return q
 
-    def render(self) -> np.ndarray:
-        """Pose the plant at the drives' positions and render it (H x W x 3 uint8). Raises CanError without one."""
-        if self.plant is None:
-            raise CanError("this MockCia402Arm has no plant; pass plant=... to render a camera")
-        q = self.joint_positions()
-        with self._plant_lock:
-            self.plant.set_joint_positions(q)
-            return self.plant.render()
 
-
-class MockCia402CanArm(Cia402Arm):
+class MockCia402CanArm(MockOwner, Cia402Arm):
     """A Cia402Arm with its own MockCia402Arm on a private virtual channel: CANopen end to end, no hardware.
 
     `connect()` starts the drives, then connects; `close()` closes both (and the plant when `owns_plant`).
@@ -456,19 +436,3 @@ class MockCia402CanArm(Cia402Arm):
         cfg = replace(cfg, interface=interface, channel=self.mock.channel, joint_map=jmap)
         self._owns_plant = owns_plant
         super().__init__(description, config, cfg, camera=self.mock.camera)
-
-    def _driver_connect(self) -> None:
-        self.mock.start()
-        try:
-            super()._driver_connect()
-        except BaseException:
-            self.mock.close()
-            raise
-
-    def _driver_close(self) -> None:
-        try:
-            super()._driver_close()
-        finally:
-            self.mock.close()
-            if self._owns_plant and self.mock.plant is not None and hasattr(self.mock.plant, "close"):
-                self.mock.plant.close()
