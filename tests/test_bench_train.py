@@ -8,7 +8,7 @@ import pytest
 from reach_stack.cli import main
 
 SMALL = ["--steps", "150", "--threads", "1", "--set", "learning_starts=50", "--set", "batch_size=8",
-         "--set", "replay_capacity=1000", "--json"]
+         "--set", "replay_capacity=1000", "--heldout-episodes", "1", "--json"]
 
 
 def test_a_bench_run_without_out_reports_its_figures_and_removes_its_temporary_folder(tmp_path, monkeypatch,

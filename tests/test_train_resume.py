@@ -261,7 +261,7 @@ def _train_argv(out: Path, steps: int, *extra: str) -> list[str]:
     return ["train", "--robot", "puma560", "--targets", "fixed", "--steps", str(steps), "--checkpoint-every", "100",
             "--eval-every", "200", "--eval-episodes", "1", "--threads", "1", "--set", "learning_starts=50",
             "--set", "batch_size=8", "--set", "replay_capacity=2000", "--set", "epsilon_decay_steps=200",
-            "--out", str(out), "--no-progress", "--json", *extra]
+            "--heldout-episodes", "0", "--out", str(out), "--no-progress", "--json", *extra]
 
 
 def test_sigkill_after_the_first_checkpoint_then_resume_via_cli(tmp_path, capsys):

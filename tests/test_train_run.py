@@ -73,7 +73,7 @@ def test_latest_and_best_checkpoints_load_with_the_run_metadata(tiny_run):
     assert best.metadata.env_steps in (150, 300)  # saved at the evaluation that set the best success
     net = latest.build_network()
     q = net(torch.zeros(1, 4, 84, 84, dtype=torch.uint8))
-    assert q.shape == (1, 6)
+    assert q.shape == (1, 7)  # the paper's 6 moves and the stop
 
 
 def test_reward_curve_png_and_eval_summary_are_written(tiny_run):

@@ -84,6 +84,7 @@ def _json_line(text: str) -> dict:
 
 
 TINY = ["--targets", "fixed", "--eval-every", "60", "--eval-episodes", "1", "--checkpoint-every", "60",
+        "--heldout-episodes", "1",
         "--set", "learning_starts=30", "--set", "batch_size=8", "--set", "replay_capacity=500",
         "--set", "epsilon_decay_steps=100", "--threads", "1", "--precision", "fp32", "--memory-format", "nchw",
         "--no-progress", "--json"]

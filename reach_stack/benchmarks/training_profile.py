@@ -24,16 +24,18 @@ from reach_stack.cli_args import (
     update_variant_overrides,
 )
 
-# stage -> (end of the defining file's path, function name); cumulative time of that function
-STAGES: dict[str, tuple[str, str]] = {
-    "env step (render + kinematics + reward)": ("reach_stack/env.py", "step"),
-    "  render (pybullet TinyRenderer)": ("hal/sim/scene.py", "render"),
-    "act (greedy forward pass)": ("policies/agent.py", "q_values"),
-    "updates": ("policies/agent.py", "update"),
-    "  replay sampling": ("policies/replay.py", "sample"),
-    "  loss (DrQ shift + forward passes)": ("policies/agent.py", "_loss"),
-    "  backward": ("torch/_tensor.py", "backward"),
-    "  optimizer step (Adam)": ("torch/optim/adam.py", "step"),
+# stage -> (end of the defining file's path, function names); the summed cumulative time of those functions.
+# An env step is `apply` (the command, kinematics, reward) plus `observe` (the camera frame): `step` calls both,
+# and rollout (the evaluations) calls them directly.
+STAGES: dict[str, tuple[str, tuple[str, ...]]] = {
+    "env step (render + kinematics + reward)": ("reach_stack/env.py", ("apply", "observe")),
+    "  render (pybullet TinyRenderer)": ("hal/sim/scene.py", ("render",)),
+    "act (greedy forward pass)": ("policies/agent.py", ("q_values",)),
+    "updates": ("policies/agent.py", ("update",)),
+    "  replay sampling": ("policies/replay.py", ("sample",)),
+    "  loss (DrQ shift + forward passes)": ("policies/agent.py", ("_loss",)),
+    "  backward": ("torch/_tensor.py", ("backward",)),
+    "  optimizer step (Adam)": ("torch/optim/adam.py", ("step",)),
 }
 
 
@@ -42,8 +44,8 @@ def stage_times(stats: pstats.Stats) -> dict[str, float]:
     found = dict.fromkeys(STAGES, 0.0)
     for (filename, _line, function), (_cc, _nc, _tt, cumulative, _callers) in stats.stats.items():  # type: ignore[attr-defined]
         path = filename.replace("\\", "/")
-        for stage, (suffix, name) in STAGES.items():
-            if function == name and path.endswith(suffix):
+        for stage, (suffix, names) in STAGES.items():
+            if function in names and path.endswith(suffix):
                 found[stage] += cumulative
     return found
 
@@ -56,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     overrides = {**parse_agent_overrides(args.set, args.threads), **update_variant_overrides(args)}
     config = TrainConfig(robot=robot_spec(args.robot), targets=args.targets, steps=args.steps, seed=args.seed,
                          eval_every_steps=args.steps, eval_episodes=1, checkpoint_every_steps=args.steps,
-                         save_replay=False)
+                         save_replay=False, heldout_episodes=0)  # the profile is of training
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(config, Path(tmp) / "run", agent_overrides=overrides, progress=False)
         profiler = cProfile.Profile()

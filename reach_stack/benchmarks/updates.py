@@ -34,6 +34,7 @@ from policies.networks import list_networks
 from policies.numerics import count_subnormals, optimizer_moments, zero_subnormals_
 from policies.observation import OBSERVATION_SPEC
 from policies.presets import AgentConfig, get_preset
+from reach_stack.actions import make_action_set
 from reach_stack.errors import ReachError
 from reach_stack.runs import LEGACY_REPLAY, RunFolder
 from reach_stack.train import AUX_DIM, REPLAY_KEY
@@ -192,7 +193,8 @@ def run_state_agent(run_dir: Path, threads: int | None, sweep_subnormals: bool |
         raise ReachError(f"{run_dir} was saved without its replay: there is nothing to sample updates from")
     config = dataclasses.replace(AgentConfig(**folder.read_config()["agent"]), num_threads=threads)
     agent = DQNAgent(config, meta.n_actions, aux_dim=AUX_DIM if config.aux_weight > 0 else 0,
-                     joint_dim=meta.joint_dim, sweep_subnormals=sweep_subnormals)
+                     joint_dim=meta.joint_dim, sweep_subnormals=sweep_subnormals,
+                     stop_action=make_action_set(meta.action_set).stop_index)
     agent.replay = load_replay(folder.replay_file(replay_name))  # before the state: it restores the sampler
     load_training_state(folder.training_state, agent)
     return agent
