@@ -100,11 +100,6 @@ class ReachConfig:
             raise ReachError(f"stop_bonus must be positive and false_stop_penalty >= 0 (both finite), got "
                              f"{self.stop_bonus}, {self.false_stop_penalty}")
 
-    @property
-    def policy_stops(self) -> bool:
-        """Whether episodes end on the policy's own stop action (the action set has one)."""
-        return make_action_set(self.action_set).has_stop
-
 
 class ReachEnv(gym.Env):
     """Reach a target with the end effector, seeing camera pixels (and, optionally, its joint angles)."""

@@ -9,7 +9,7 @@ the oracle would have counted) is reported beside it for comparison.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from functools import partial
 
@@ -22,7 +22,16 @@ from reach_stack.rollout import FAULT, REACHED, STEP_LIMIT, STOP, Episode, rollo
 from reach_stack.seeds import SeedStream
 
 STOP_KINDS = {STOP: "policy", REACHED: "oracle", STEP_LIMIT: "step_limit", FAULT: "fault"}
-"""The `stops` keys of a summary, by the rollout's `ended_by`."""
+"""The `stops` keys of a summary, by the rollout's `ended_by` (its part before ':' or ' ('); any other
+ending, the IK fallback's "fallback done", counts as "fallback"."""
+
+
+def stop_counts(ended_by: Iterable[str]) -> dict[str, int]:
+    """How many episodes ended by each cause: policy (its stop), oracle, step_limit, fault, fallback."""
+    counts = dict.fromkeys([*STOP_KINDS.values(), "fallback"], 0)
+    for ended in ended_by:
+        counts[STOP_KINDS.get(ended.split(":")[0].split(" (")[0], "fallback")] += 1
+    return counts
 
 
 @dataclass
@@ -45,11 +54,8 @@ class EvalResult:
         return float(np.mean(self.successes)) if self.successes.size else 0.0
 
     def stops(self) -> dict[str, int]:
-        """How many episodes ended by each cause: policy (its stop), oracle, step_limit, fault."""
-        counts = dict.fromkeys(STOP_KINDS.values(), 0)
-        for ended in self.ended_by:
-            counts[STOP_KINDS[ended.split(":")[0]]] += 1
-        return counts
+        """How many episodes ended by each cause (`stop_counts`)."""
+        return stop_counts(self.ended_by)
 
     def summary(self) -> dict[str, float]:
         """Success rate, how episodes ended, first-passage rate, final distances in cm (mean, median, p90),

@@ -1,5 +1,6 @@
 """Episode seed streams, disjoint by construction: training episodes, training-time evaluation, the final
-held-out evaluation, benchmarks and the CLI's defaults never share an episode seed.
+held-out evaluation and the CLI's defaults never share an episode seed (a benchmark's runs draw from their
+run seed's streams).
 
 An episode seed is one integer that `ReachEnv.reset(seed=...)` turns into its target. A stream's seeds are
 `purpose << 56 | run_seed << 32 | index`: the purpose code in the top byte, the run seed in the next 24
@@ -29,8 +30,7 @@ class Purpose(enum.IntEnum):
     TRAIN = 1  # training episodes
     TRAIN_EVAL = 2  # evaluations during training (best.pt, the goal, the curves)
     HELDOUT = 3  # the final evaluation a training run reports, after training stops
-    BENCH = 4  # benchmarks
-    CLI = 5  # the defaults of `eval`, `deploy` and `demo` when no --seed is given
+    CLI = 4  # the defaults of `eval`, `deploy` and `demo` when no --seed is given
 
 
 @dataclass(frozen=True)
@@ -84,17 +84,6 @@ def stream_of(seed: int) -> tuple[Purpose, int, int]:
         return Purpose.EXPLICIT, seed, 0
     return Purpose(purpose), (seed >> INDEX_BITS) & MAX_RUN_SEED, seed & MAX_INDEX
 
-
-def parse_stream(text: str) -> SeedStream:
-    """A stream from `PURPOSE:RUN_SEED` (e.g. `heldout:0`, `cli:3`, `explicit:98765`).
-
-    Raises ReachError naming the valid purposes.
-    """
-    name, _, number = text.partition(":")
-    names = {p.name.lower(): p for p in Purpose}
-    if name.lower() not in names or not number.strip().isdigit():
-        raise ReachError(f"a seed stream is PURPOSE:RUN_SEED with PURPOSE one of {', '.join(names)}, got {text!r}")
-    return SeedStream(names[name.lower()], int(number))
 
 
 def training_overlap(seeds: list[int], run_seed: int, legacy_episodes: int | None = None) -> list[int]:

@@ -181,7 +181,7 @@ def test_feedback_loss_sends_stop_frames_within_one_period_after_the_timeout() -
     # 2-core machine (the other test worker) delays thread wake-ups by milliseconds, so this test bounds the
     # lateness functionally (a watchdog checked only every few periods fails it); the one-period figure is
     # the benchmark's to measure on a quiet machine (`reach-stack bench adversarial`: e-stop p99).
-    assert p50 <= PERIOD_S and p90 <= 3 * PERIOD_S, f"late by {np.round(np.sort(lateness) * 1e3, 2)} ms"
+    assert p50 <= PERIOD_S / 2 and p90 <= 3 * PERIOD_S, f"late by {np.round(np.sort(lateness) * 1e3, 2)} ms"
 
 
 def test_one_silent_motor_faults_the_arm_naming_it() -> None:

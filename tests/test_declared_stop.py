@@ -183,3 +183,10 @@ def test_after_a_stop_the_mock_can_arm_holds_within_a_millimetre_over_one_second
         assert hold_drift_m(env, 1.0) <= 0.001
     finally:
         opened.arm.close()
+
+
+def test_every_way_an_episode_ends_is_counted_under_its_cause():
+    from reach_stack.evaluate import stop_counts
+
+    counts = stop_counts(["stop", "reached", "reached (fallback)", "step limit", "fault: camera cut", "fallback done"])
+    assert counts == {"policy": 1, "oracle": 2, "step_limit": 1, "fault": 1, "fallback": 1}

@@ -10,7 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from reach_stack.errors import ReachError
-from reach_stack.seeds import MAX_RUN_SEED, Purpose, SeedStream, parse_stream, stream_of, training_overlap
+from reach_stack.seeds import MAX_RUN_SEED, Purpose, SeedStream, stream_of, training_overlap
 
 STREAMED = [p for p in Purpose if p is not Purpose.EXPLICIT]
 
@@ -34,12 +34,10 @@ def test_explicit_seeds_count_up_from_the_given_one_as_documented_seed_sets_need
     assert not set(SeedStream.explicit(0).seeds(1000)) & set(SeedStream(Purpose.TRAIN, 0).seeds(1000))
 
 
-def test_a_stream_is_named_and_parsed_back():
+def test_a_stream_is_named_in_reports():
     stream = SeedStream(Purpose.HELDOUT, 3)
-    assert stream.describe() == "heldout:3" and parse_stream("heldout:3") == stream
+    assert stream.describe() == "heldout:3"
     assert json.loads(json.dumps(stream.to_dict()))["purpose"] == "heldout"
-    with pytest.raises(ReachError, match="PURPOSE:RUN_SEED"):
-        parse_stream("later:1")
     with pytest.raises(ReachError, match="0..16777215"):
         SeedStream(Purpose.TRAIN, MAX_RUN_SEED + 1)
 

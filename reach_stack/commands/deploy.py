@@ -17,6 +17,7 @@ def run(args: argparse.Namespace) -> int:
     from hal.open_arm import ArmSpec
     from reach_stack.deploy import DeployRun, check_deploy_target, deploy, link_scale_note
     from reach_stack.errors import ReachError
+    from reach_stack.evaluate import stop_counts
     from reach_stack.media import write_mp4
     from reach_stack.policy_files import load_policy, policy_env_config, training_seed_overlap
     from robots.user_robot import resolve_robot
@@ -68,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
         "backend": args.backend + ("+mock" if args.backend == "can" and args.mock else ""),
         "robot": args.robot, "link_scale": args.link_scale, "episodes": len(result.episodes),
         "success_rate": result.success_rate,
-        "stops": _stops(result.episodes),
+        "stops": stop_counts(e.ended_by for e in result.episodes),
         "first_passage_rate": float(np.mean([e.first_passage for e in result.episodes])) if result.episodes else None,
         "final_distance_cm_mean": float(distances.mean() * 100) if result.episodes else None,
         "final_distance_cm_median": float(np.median(distances) * 100) if result.episodes else None,
@@ -107,16 +108,6 @@ def _hold_s(args: argparse.Namespace) -> float:
     if args.hold_after_stop is not None:
         return args.hold_after_stop
     return 1.0 if args.backend == "can" else 0.0
-
-
-def _stops(episodes) -> dict[str, int]:
-    from reach_stack.evaluate import STOP_KINDS
-
-    counts = dict.fromkeys(STOP_KINDS.values(), 0)
-    for episode in episodes:
-        kind = STOP_KINDS.get(episode.ended_by.split(":")[0].split(" (")[0], "fallback")  # "fallback done"
-        counts[kind] = counts.get(kind, 0) + 1
-    return counts
 
 
 def _mean(values: list[float]) -> float | None:
