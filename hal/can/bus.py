@@ -10,6 +10,9 @@ CAN FD: `fd=True` (and `data_bitrate`, the data-phase rate in bit/s) go to pytho
 `data_bitrate`, the names of its FD-capable interfaces (socketcan takes its rates from
 `ip link`); the virtual bus is opened with protocol CAN_FD. A bus that opens as classic CAN when
 FD was asked is refused: FD frames on it would fail or be lost.
+
+`udp_multicast` (a bus between processes, python-can's; channel 'GROUP[:PORT]') opens as
+hal.can.udp.EchoFreeUdpMulticastBus: like every other interface, a bus never receives its own frames.
 """
 
 from __future__ import annotations
@@ -18,7 +21,9 @@ from typing import Any
 
 import can
 
-from hal.can.errors import CanBusError
+from hal.can.errors import CanBusError, CanConfigError
+from hal.can.udp import INTERFACE as UDP_INTERFACE
+from hal.can.udp import EchoFreeUdpMulticastBus
 
 
 def open_bus(
@@ -49,7 +54,7 @@ def open_bus(
     given.update(kwargs)
     args = {k: v for k, v in given.items() if v is not None}
     try:
-        bus = can.Bus(**args)
+        bus = _open(args)
     except (NotImplementedError, can.CanInterfaceNotImplementedError) as exc:
         if interface is None:
             raise CanBusError(
@@ -61,6 +66,8 @@ def open_bus(
             f"CAN interface {interface!r} is not available: {exc}. Valid interfaces: "
             f"{', '.join(sorted(can.VALID_INTERFACES))} (install the driver for hardware interfaces)"
         ) from None
+    except CanConfigError as exc:
+        raise CanBusError(str(exc)) from None
     except (can.CanError, OSError, ValueError, TypeError) as exc:
         raise CanBusError(
             f"cannot open CAN channel {channel!r} on interface {interface!r}: {exc}. Check the channel "
@@ -75,3 +82,14 @@ def open_bus(
             "`ip link set can0 type can bitrate 1000000 dbitrate 5000000 fd on`). Use an FD adapter, or drop fd"
         )
     return bus
+
+
+def _open(args: dict[str, Any]) -> can.BusABC:
+    """`can.Bus(**args)`, except that udp_multicast (given, or from python-can's configuration) opens without
+    its own frames coming back."""
+    context = args.pop("context", None)
+    config = can.util.load_config(config=args, context=context)
+    if config.get("interface") != UDP_INTERFACE:
+        return can.Bus(**args, **({"context": context} if context is not None else {}))
+    options = {k: v for k, v in config.items() if k not in ("interface", "bitrate")}
+    return EchoFreeUdpMulticastBus(**options)
