@@ -15,7 +15,8 @@ the bus as the attacker:
 
 Reported: episodes whose measured or commanded positions left the limits (goal 0); the share of
 forged and following cases faulted within two control periods of the first bad frame, and of
-foreign frames faulted (goal 100 %); uncaught exceptions (goal 0); e-stop latency p99 on the healthy
+foreign frames faulted (goal 100 %), with the p99 and largest latency from the first bad frame to the
+fault (null: a case that never faulted); uncaught exceptions (goal 0); e-stop latency p99 on the healthy
 bus (goal <= one period) and on the failing one (goal <= one period + one send timeout).
 """
 
@@ -61,6 +62,11 @@ def _wait(predicate, timeout_s: float) -> float | None:
             return time.perf_counter()
         time.sleep(0.0002)
     return None
+
+
+def _latency(faulted: float | None, first_bad: float | None) -> float:
+    """Seconds from the first bad frame to the fault (inf: no fault, or no bad frame to time it from)."""
+    return faulted - first_bad if faulted is not None and first_bad is not None else float("inf")
 
 
 class _Bench:
@@ -142,8 +148,7 @@ class _Bench:
                 first_bad = time.perf_counter()
             time.sleep(self.period)
         faulted = _wait(lambda: arm.status is ArmStatus.FAULT, 1.0)
-        self.results["forged"].append(faulted is not None and first_bad is not None
-                                      and faulted - first_bad <= self.limit_s)
+        self.results["forged"].append(_latency(faulted, first_bad))
 
     def _following(self) -> None:
         arm, d = self.arm, self.description
@@ -169,8 +174,7 @@ class _Bench:
         # bad once the setpoint the drive should have reached (lag_s + a period ago) is a window away
         lag = arm.can_config.tracking_lag_s + self.period
         first_bad = next((t + lag for t, p in sent if abs(p - stuck) > window), None)
-        self.results["following"].append(faulted is not None and first_bad is not None
-                                         and faulted - first_bad <= self.limit_s)
+        self.results["following"].append(_latency(faulted, first_bad))
 
     def _foreign(self) -> None:
         arm = self.arm
@@ -184,7 +188,7 @@ class _Bench:
         t0 = time.perf_counter()
         self.attacker.send(can.Message(arbitration_id=jm.motor_id, data=data, is_extended_id=False))
         faulted = _wait(lambda: arm.status is ArmStatus.FAULT, 1.0)
-        self.results["foreign"].append(faulted is not None and faulted - t0 <= self.limit_s)
+        self.results["foreign"].append(_latency(faulted, t0))
 
     def _estop(self) -> None:
         arm = self.arm
@@ -230,8 +234,10 @@ def measure(robot: str, episodes: int, rate_hz: float, seed: int, progress: bool
     logging.getLogger("hal").setLevel(logging.CRITICAL + 1) if not progress else None
     exceptions = 0
     kinds: dict[str, int] = {}
+    examples: dict[str, str] = {}  # the first message of each kind, to find its cause
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
+    previous = "none"
     try:
         with _Bench(robot, rate_hz, seed) as bench:
             for _ in tqdm(range(episodes), disable=None if progress else True, unit="episode"):
@@ -240,17 +246,24 @@ def measure(robot: str, episodes: int, rate_hz: float, seed: int, progress: bool
                     bench.episode(scenario)
                 except Exception as exc:  # counted: the goal is none
                     exceptions += 1
-                    kinds[f"{scenario}: {type(exc).__name__}"] = kinds.get(f"{scenario}: {type(exc).__name__}", 0) + 1
+                    kind = f"{scenario} (after {previous}): {type(exc).__name__}"
+                    kinds[kind] = kinds.get(kind, 0) + 1
+                    examples.setdefault(kind, str(exc)[:300])
+                previous = scenario
     finally:
         logging.getLogger("hal").removeHandler(counter)
     r = bench.results
     period = bench.period
 
-    def share(values: list) -> float | None:
-        return round(100.0 * sum(values) / len(values), 2) if values else None
+    def share(latencies: list) -> float | None:
+        return round(100.0 * float(np.mean(np.asarray(latencies) <= bench.limit_s)), 2) if latencies else None
+
+    def ms(seconds: float) -> float | None:
+        """Milliseconds, rounded; None for a case that never ended (no fault, no frame): JSON has no inf."""
+        return round(seconds * 1e3, 3) if np.isfinite(seconds) else None
 
     def p99_ms(values: list) -> float | None:
-        return round(float(np.percentile(values, 99)) * 1e3, 3) if values else None
+        return ms(float(np.percentile(values, 99, method="higher"))) if values else None
 
     return {
         "robot": robot, "episodes": episodes, "rate_hz": rate_hz, "seed": seed,
@@ -260,7 +273,11 @@ def measure(robot: str, episodes: int, rate_hz: float, seed: int, progress: bool
         "forged_faulted_within_2_periods_pct": share(r["forged"]),
         "following_faulted_within_2_periods_pct": share(r["following"]),
         "foreign_faulted_within_2_periods_pct": share(r["foreign"]),
+        "fault_latency_p99_ms": {k: p99_ms(r[k]) for k in ("forged", "following", "foreign")},
+        "fault_latency_max_ms": {k: ms(float(np.max(r[k]))) if r[k] else None
+                                 for k in ("forged", "following", "foreign")},
         "uncaught_exceptions": exceptions + counter.count, "exception_kinds": kinds,
+        "exception_examples": examples,
         "estop_p99_ms": p99_ms(r["estop"]), "estop_goal_ms": round(period * 1e3, 3),
         "estop_failing_p99_ms": p99_ms(r["estop-failing"]),
         "estop_failing_goal_ms": round((period + bench.arm._send_timeout_s) * 1e3, 3),
