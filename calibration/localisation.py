@@ -5,7 +5,11 @@
 2. 3-D position, by one of `BACKPROJECTIONS` (one calibrated camera):
    - "plane": the viewing ray through the centroid intersected with a known plane (a table);
    - "sphere": the depth along the ray from the ball's known radius and its apparent size
-     (coarser: the image radius is a few pixels);
+     (coarser: the image radius is a few pixels, and the disc-area radius ignores perspective);
+   - "sphere-outline": the ball's outline is the image of the cone tangent to it, so the rays through
+     its outline all make one angle with the ray to the centre; a least-squares fit of that cone to the
+     outline's rays gives the centre's direction and, with the known radius, its distance, exact off the
+     optical axis too (`sphere_cone`);
    and `triangulate` for two calibrated views (cv2.triangulatePoints, the most accurate).
 3. Tracking: a filterpy KalmanFilter, constant-velocity model, measurement noise from the measured
    detection error, Mahalanobis gating of outliers, and a LOST state after N missed detections.
@@ -37,7 +41,9 @@ class BlobDetectorConfig:
     """Colour threshold around `rgb` (0..1): hue within +-hue_tol_deg, saturation and value (0..1)
     at least min_saturation / min_value. Blobs smaller than min_area_px are ignored, and so are blobs
     filling less than min_fill_ratio of their enclosing circle (a ball partly hidden behind the arm:
-    its centroid would be off by pixels)."""
+    its centroid would be off by pixels). max_outline_deviation: where given, blobs whose outline leaves
+    their moment ellipse by more than this fraction of its minor semi-axis are ignored too (a bite taken
+    out of the ball by an occluder; a polygonal render of a sphere deviates by about 0.04)."""
 
     rgb: RGB = (1.0, 0.95, 0.2)
     hue_tol_deg: float = 12.0
@@ -45,14 +51,38 @@ class BlobDetectorConfig:
     min_value: float = 0.2
     min_area_px: float = 6.0
     min_fill_ratio: float = 0.8
+    max_outline_deviation: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.max_outline_deviation is not None and not self.max_outline_deviation > 0:
+            raise CalibrationError("BlobDetectorConfig.max_outline_deviation must be positive (or None), got "
+                                   f"{self.max_outline_deviation}")
+
+
+@dataclass(frozen=True)
+class Ellipse:
+    """The ellipse with a filled region's area and second moments: centre (x, y) [px], semi-axes along
+    `axes` (two unit column vectors, 2x2, major last) [px]."""
+
+    centre_px: tuple[float, float]
+    semi_axes_px: tuple[float, float]
+    axes: tuple[tuple[float, float], tuple[float, float]]
+
+    def outline(self, n_points: int = 64) -> np.ndarray:
+        """`n_points` points (N, 2) [px] evenly around the ellipse."""
+        phi = np.linspace(0.0, 2.0 * math.pi, n_points, endpoint=False)
+        unit = np.stack([np.cos(phi), np.sin(phi)]) * np.asarray(self.semi_axes_px)[:, None]
+        return (np.asarray(self.centre_px)[:, None] + np.asarray(self.axes) @ unit).T
 
 
 @dataclass(frozen=True)
 class Blob:
-    """One detection: centroid (x, y) [px, OpenCV coordinates], area [px²], equivalent radius [px]."""
+    """One detection: centroid (x, y) [px, OpenCV coordinates], area [px²], equivalent radius [px], and the
+    moment ellipse of the filled region (None where it was not measured)."""
 
     centre_px: tuple[float, float]
     area_px: float
+    ellipse: Ellipse | None = None
 
     @property
     def radius_px(self) -> float:
@@ -74,8 +104,41 @@ def colour_mask(image_rgb: np.ndarray, config: BlobDetectorConfig) -> np.ndarray
     return ok.astype(np.uint8) * 255
 
 
+def moment_ellipse(contour: np.ndarray) -> Ellipse | None:
+    """The moment ellipse of the region a contour (N, 1, 2) [px] encloses, holes filled (a specular highlight
+    inside a ball is still the ball); None for a degenerate region."""
+    x, y, w, h = cv2.boundingRect(contour)
+    filled = np.zeros((h, w), np.uint8)
+    cv2.drawContours(filled, [contour - np.array([x, y])], -1, 1, thickness=cv2.FILLED)
+    m = cv2.moments(filled, binaryImage=True)
+    if m["m00"] < 3:
+        return None
+    cov = np.array([[m["mu20"], m["mu11"]], [m["mu11"], m["mu02"]]]) / m["m00"]
+    variances, axes = np.linalg.eigh(cov)
+    if variances[0] <= 0:
+        return None
+    # a uniform elliptic disc of semi-axes a, b has variances a²/4 and b²/4 along its axes
+    semi = 2.0 * np.sqrt(variances)
+    centre = (x + m["m10"] / m["m00"], y + m["m01"] / m["m00"])
+    return Ellipse((float(centre[0]), float(centre[1])), (float(semi[0]), float(semi[1])),
+                   ((float(axes[0, 0]), float(axes[0, 1])), (float(axes[1, 0]), float(axes[1, 1]))))
+
+
+def outline_deviation(contour: np.ndarray, ellipse: Ellipse) -> float:
+    """The largest distance of the contour's points from the ellipse along its radii, as a fraction of the
+    minor semi-axis (0: the outline is the ellipse)."""
+    rel = contour.reshape(-1, 2).astype(np.float64) - np.asarray(ellipse.centre_px)
+    local = rel @ np.asarray(ellipse.axes)  # coordinates along the two axes
+    scaled = np.linalg.norm(local / np.asarray(ellipse.semi_axes_px), axis=1)
+    # the contour runs through the boundary pixels' centres, half a pixel inside the region's edge
+    radius = np.linalg.norm(local, axis=1)
+    edge = np.where(scaled > 0, radius / np.maximum(scaled, 1e-12), 0.0)
+    return float(np.max(np.abs(radius + 0.5 - edge)) / ellipse.semi_axes_px[0])
+
+
 def detect_blob(image_rgb: np.ndarray, config: BlobDetectorConfig | None = None) -> Blob | None:
-    """The largest blob of the configured colour, or None when there is none big enough."""
+    """The largest blob of the configured colour, or None when there is none big enough (or, with
+    `max_outline_deviation`, whose outline is not an ellipse)."""
     config = config or BlobDetectorConfig()
     contours, _ = cv2.findContours(colour_mask(image_rgb, config), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     best, best_area, best_contour = None, 0.0, None
@@ -91,7 +154,11 @@ def detect_blob(image_rgb: np.ndarray, config: BlobDetectorConfig | None = None)
     _, enclosing_px = cv2.minEnclosingCircle(best_contour)
     if best_area < config.min_fill_ratio * math.pi * (enclosing_px + 0.5) ** 2:
         return None
-    return Blob((float(best[0]), float(best[1])), best_area)
+    ellipse = moment_ellipse(best_contour)
+    if config.max_outline_deviation is not None and (
+            ellipse is None or outline_deviation(best_contour, ellipse) > config.max_outline_deviation):
+        return None
+    return Blob((float(best[0]), float(best[1])), best_area, ellipse)
 
 
 # ---------------------------------------------------------------------------------------- geometry
@@ -138,8 +205,36 @@ def from_sphere_size(blob: Blob, intrinsics: CameraIntrinsics, extrinsics: Camer
     return origin + (config.sphere_radius_m / math.sin(angular)) * d
 
 
+def sphere_cone(blob: Blob, intrinsics: CameraIntrinsics) -> tuple[np.ndarray, float]:
+    """(unit direction of the ball's centre in the camera frame, sine of its angular radius) from the
+    outline: every ray r through the outline makes the cone's half-angle a with the axis d, r.d = cos a,
+    so v = d / cos a solves r.v = 1 in the least-squares sense over the outline's (undistorted) rays.
+    Raises LocalisationError for a blob without an ellipse or an outline no cone fits."""
+    if blob.ellipse is None:
+        raise LocalisationError("the blob has no outline ellipse: detect it with detect_blob")
+    pts = blob.ellipse.outline().reshape(-1, 1, 2)
+    norm = cv2.undistortPoints(pts, intrinsics.matrix, intrinsics.dist).reshape(-1, 2)
+    rays = np.hstack([norm, np.ones((len(norm), 1))])
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    v, *_ = np.linalg.lstsq(rays, np.ones(len(rays)), rcond=None)
+    length = float(np.linalg.norm(v))
+    if not length > 1.0:
+        raise LocalisationError(f"the blob's outline fits no cone (|v| = {length:.4f} <= 1): not a ball's image")
+    return v / length, math.sqrt(1.0 - 1.0 / length**2)
+
+
+def from_sphere_outline(blob: Blob, intrinsics: CameraIntrinsics, extrinsics: CameraExtrinsics,
+                        config: BackProjectionConfig) -> np.ndarray:
+    """Centre at distance R / sin(a) along the axis of the cone tangent to the ball (`sphere_cone`), in the
+    base frame [m]. Raises LocalisationError (see `sphere_cone`)."""
+    direction, sin_a = sphere_cone(blob, intrinsics)
+    centre_cam = (config.sphere_radius_m / sin_a) * direction
+    return extrinsics.R.T @ (centre_cam - extrinsics.t)
+
+
 BackProjection = Callable[[Blob, CameraIntrinsics, CameraExtrinsics, BackProjectionConfig], np.ndarray]
-BACKPROJECTIONS: dict[str, BackProjection] = {"plane": on_plane, "sphere": from_sphere_size}
+BACKPROJECTIONS: dict[str, BackProjection] = {"plane": on_plane, "sphere": from_sphere_size,
+                                              "sphere-outline": from_sphere_outline}
 
 
 def triangulate(pixels: Sequence[Sequence[float]],

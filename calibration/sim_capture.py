@@ -59,9 +59,23 @@ class SimCaptureConfig:
 TINY_RENDERER_PRINCIPAL_OFFSET_PX = (0.5, -0.5)
 
 
+# The outline radius of a sphere as TinyRenderer draws it (a coarse polyhedron, its vertices on the sphere),
+# over the sphere's radius: measured by fitting the tangent cone (calibration.localisation.sphere_cone) to
+# balls of 3, 5 and 8 cm radius at 0.6-1.0 m across the 640x480 image, 81 renders: 0.9634 +- 0.0022 (range
+# 0.959-0.968). A localiser of rendered balls uses this radius; a real ball has a factor of 1.
+TINY_RENDERER_SPHERE_SILHOUETTE = 0.963
+
+
 def camera_name(scene: SimScene) -> str:
-    """The identity written into calibration files for the sim camera."""
-    return f"sim:{scene.description.name}"
+    """The identity written into calibration files for the sim camera. An arm with scaled links frames its
+    camera from its own reach (hal.sim.scene.default_camera_pose): another camera pose, so the name carries the
+    scale ("sim:puma560 links x1.1"; one factor per DH row where they differ)."""
+    desc = scene.description
+    if not desc.link_scale or np.allclose(desc.link_scale, 1.0):
+        return f"sim:{desc.name}"
+    factors = sorted(set(desc.link_scale))
+    scale = f"{factors[0]:g}" if len(factors) == 1 else "(" + ",".join(f"{f:g}" for f in desc.link_scale) + ")"
+    return f"sim:{desc.name} links x{scale}"
 
 
 def sim_camera_truth(scene: SimScene) -> tuple[CameraIntrinsics, CameraExtrinsics]:
