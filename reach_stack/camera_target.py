@@ -232,23 +232,32 @@ def target_detector(looks: TargetLooks) -> BlobDetectorConfig:
     return BlobDetectorConfig(rgb=looks.rgba[:3], max_outline_deviation=TARGET_DETECTOR_OUTLINE_DEVIATION)
 
 
+def target_localiser(calibration: CameraCalibration, looks: TargetLooks, apparent_radius_factor: float = 1.0
+                     ) -> TargetLocaliser:
+    """The localiser of the target ball of `looks` in the calibrated camera's frames: its outline's tangent cone
+    ("sphere-outline") and its radius as it appears (`apparent_radius_factor` x the true radius)."""
+    scene = BackProjectionConfig(sphere_radius_m=looks.radius_m * apparent_radius_factor)
+    return TargetLocaliser(calibration.intrinsics, calibration.extrinsics, "sphere-outline", target_detector(looks),
+                           scene)
+
+
 class CameraTargetWorld:
     """A World whose target is what the camera sees (module docstring). Everything else is `inner`'s: the end
-    effector, resets, recordings, and the distance where `inner` has ground truth (the score); without it the
-    distance is the model's end effector to the estimate."""
+    effector, resets and recordings. `drawn`: `inner` draws the placed target in a simulator (sim, mock plant),
+    so the placed target is the truth the estimate is scored against, and `inner`'s distance is the score;
+    otherwise (a real arm) the distance is the model's end effector to the estimate."""
 
     def __init__(self, inner: World, arm: Arm, frames: Frames, calibration: CameraCalibration,
-                 looks: TargetLooks, config: CameraTargetConfig | None = None) -> None:
+                 looks: TargetLooks, drawn: bool, config: CameraTargetConfig | None = None) -> None:
         self.inner = inner
+        self.drawn = drawn
         self.config = config or CameraTargetConfig()
         self.calibration = calibration
         self.looks = looks
         self._arm = arm
         self._frames = frames
         self._kinematics = Kinematics(calibration.model)
-        radius = looks.radius_m * self.config.apparent_radius_factor
-        self._localiser = TargetLocaliser(calibration.intrinsics, calibration.extrinsics, "sphere-outline",
-                                          target_detector(looks), BackProjectionConfig(sphere_radius_m=radius))
+        self._localiser = target_localiser(calibration, looks, self.config.apparent_radius_factor)
         self._tracker = TargetTracker(self.config.tracker)
         self._fix = TargetFix(TargetStatus.LOST, None, "no frame read yet")
         self._placed: np.ndarray | None = None
@@ -344,8 +353,7 @@ class CameraTargetWorld:
         self._placed = np.asarray(target_m, dtype=float).reshape(3).copy()
         self._tracker.reset()
         self._fix = TargetFix(TargetStatus.LOST, None, "not looked for yet")
-        truth = self._placed if self.inner.true_distance_m() is not None else None
-        self.episodes.append(TargetEpisode(truth))
+        self.episodes.append(TargetEpisode(self._placed if self.drawn else None))
 
     def target_estimate(self) -> np.ndarray:
         """The tracked estimate [m]; NaN (3,) while there is none (LOST: the gate holds the arm)."""
@@ -361,9 +369,9 @@ class CameraTargetWorld:
         return self.inner.ee_position()
 
     def distance(self) -> Distance:
-        """`inner`'s distance where it is ground truth (scored against the real target), else the model's end
+        """`inner`'s distance where it draws the target (the simulator's truth: the score), else the model's end
         effector to the estimate [m] (NaN without one)."""
-        if self.inner.true_distance_m() is not None:
+        if self.drawn:
             return self.inner.distance()
         return Distance(float(np.linalg.norm(self.inner.ee_position().position_m - self.target_estimate())), False)
 
@@ -445,6 +453,44 @@ def camera_target_world(opened: OpenedArm, world: World, calibration_dir: str | 
     config = CameraTargetConfig(max_reprojection_px=max_reprojection_px,
                                 apparent_radius_factor=apparent_radius_factor(opened))
     target_world = CameraTargetWorld(world, opened.arm, localisation_frames(opened, world), calibration, looks,
-                                     config)
+                                     opened.plant is not None, config)
     target_world.calibration_check = target_world.check_calibration()
     return target_world
+
+
+@dataclass(frozen=True)
+class CameraTargetSpec:
+    """What `deploy --calibration` asks for: the calibration folder, the real arm's camera identity (`--camera`;
+    a simulated camera names itself) and the calibration check's threshold [px]."""
+
+    folder: Path
+    camera: str | None = None
+    max_reprojection_px: float = CameraTargetConfig.max_reprojection_px
+
+
+def open_camera_target(opened: OpenedArm, world: World, spec: CameraTargetSpec, rig: str) -> CameraTargetWorld:
+    """`camera_target_world` for a deployment: the target looks are those the world draws (a simulated plant),
+    else the policy's rig's (a real arm's physical target)."""
+    from reach_stack.scene_objects import rig_looks
+    from reach_stack.world import SimWorld
+
+    looks = world.bodies.looks if isinstance(world, SimWorld) else rig_looks(rig)
+    return camera_target_world(opened, world, spec.folder, spec.camera, looks, spec.max_reprojection_px)
+
+
+def target_summary(world: CameraTargetWorld) -> dict[str, object]:
+    """The deploy JSON's account of the camera's target: the check, per-episode records and, where the world
+    draws the target, the localisation error's median and p90 over the episodes with an estimate [cm]."""
+    errors = [e.error_m for e in world.episodes if e.error_m is not None]
+    check = world.calibration_check
+    return {
+        "calibration": str(world.calibration.folder),
+        "calibration_check": None if check is None else {
+            "reprojection_px": None if check.residual_px is None else round(check.residual_px, 2),
+            "max_px": world.config.max_reprojection_px, "note": check.note},
+        "episodes": [e.to_dict() for e in world.episodes],
+        "lost_episodes": sum(e.count(TargetStatus.LOST) > 0 for e in world.episodes),
+        "error_cm_median": round(100 * float(np.median(errors)), 3) if errors else None,
+        "error_cm_p90": round(100 * float(np.percentile(errors, 90)), 3) if errors else None,
+        "error_against": "the simulator's target (truth)" if world.drawn else None,
+    }
