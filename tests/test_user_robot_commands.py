@@ -232,12 +232,20 @@ def test_a_user_arm_is_named_for_policy_files_and_not_as_a_catalogue_arm(tmp_pat
             load_user_robot(path)
 
 
-def test_an_experiment_on_a_user_arm_is_refused_saying_what_to_run_instead(arm_config, tmp_path, capsys):
-    from reach_stack.experiments.errors import ExperimentError
+def test_an_experiment_sweeps_a_user_arm_named_by_its_name(arm_config, tmp_path, capsys):
     from reach_stack.experiments.sweep import resolve_robots
 
-    with pytest.raises(ExperimentError, match="user arm 'desk_arm'.*reach-stack train --robot"):
-        resolve_robots(str(arm_config), ("puma560",))
+    assert resolve_robots(str(arm_config), ("puma560",)) == (str(arm_config.resolve()),)  # workers resolve it
     assert resolve_robots("rv6sl", ("puma560",)) == ("rv6sl",)
-    assert main(["experiment", "robots", "--robot", str(arm_config), "--out", str(tmp_path / "exp")]) == 1
-    assert "catalogue robots" in capsys.readouterr().err and not (tmp_path / "exp").exists()
+    out = tmp_path / "exp"
+    assert main(["experiment", "robots", "--robot", str(arm_config), "--quick", "--seeds", "1", "--out", str(out),
+                 "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["jobs"] == {"done": 1, "skipped": 0, "failed": 0}, summary
+    assert "desk_arm" in json.dumps(summary["summary"]) and str(arm_config) not in json.dumps(summary["summary"])
+    checkpoints = list(out.rglob("best.pt"))
+    assert checkpoints and all("desk_arm" in str(c.relative_to(out)) for c in checkpoints), checkpoints
+    assert load_checkpoint(checkpoints[0]).metadata.robot == "desk_arm"
+    with pytest.raises(RobotConfigError):
+        resolve_robots(str(write_arm(tmp_path / "bad", CONFIG.replace('ee_link = "tool"', 'ee_link = "nope"'))),
+                       ("puma560",))

@@ -63,8 +63,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "Each job writes its own run folder; a restarted sweep skips the finished jobs.")
     parser.add_argument("name", choices=list_experiments(), help="which experiment")
     parser.add_argument("--robot", default=None,
-                        help="catalogue robot name or 'all' (default: the experiment's, e.g. both catalogue arms); "
-                             "a user robot config is refused with the train/eval commands to run instead")
+                        help="catalogue robot name, 'all', or a user robot config .toml/.json (default: the "
+                             "experiment's, e.g. both catalogue arms); jobs and tables are named by the arm's name")
     parser.add_argument("--seeds", type=positive_int, default=None, help="seeds per cell (default 3; 1 with --quick)")
     parser.add_argument("--levels", type=float, nargs="+", default=None, metavar="SCALE",
                         help="link-scale levels (sensitivity, sim-to-real), e.g. --levels 1.1 1.2")

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from reach_stack.experiments import tables
+from reach_stack.experiments.arms import robot_label
 from reach_stack.experiments.budgets import TrainBudget, quick_budget, stored_params
 from reach_stack.experiments.curves import CURVE_CHECK, budget_for, curve_job, group_curves
 from reach_stack.experiments.errors import ExperimentError
@@ -58,7 +59,7 @@ def stages(options: SweepOptions) -> list[list[Job]]:
         for task in TASKS.values():
             budget = (task.quick if options.quick else task.full).to_dict()
             targets = {} if task.targets is None else {"targets": task.targets}
-            jobs += [Job(f"{robot}/{task.job_part}{arch}/s{seed}", curve_job,
+            jobs += [Job(f"{robot_label(robot)}/{task.job_part}{arch}/s{seed}", curve_job,
                          {"robot": robot, "arch": arch, "seed": seed, "budget": budget, **targets},
                          check=CURVE_CHECK, stored_params=stored_params)
                      for arch in NETWORKS for seed in range(options.seeds)]
@@ -72,7 +73,7 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
         runs = [r for r in results if task_of(r["params"]) == name]
         if runs:
             out.append({"task": name, "label": task.label,
-                        **group_curves(runs, lambda p: f"{p['robot']} {p['arch'].upper()}")})
+                        **group_curves(runs, lambda p: f"{robot_label(p['robot'])} {p['arch'].upper()}")})
     return {"tasks": out}
 
 

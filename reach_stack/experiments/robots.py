@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from reach_stack.experiments import tables
+from reach_stack.experiments.arms import robot_label
 from reach_stack.experiments.budgets import stored_params
 from reach_stack.experiments.curves import CURVE_CHECK, budget_for, curve_job, group_curves
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
@@ -16,14 +17,15 @@ ARCH = "drl1"
 def stages(options: SweepOptions) -> list[list[Job]]:
     """One run per robot x seed: the same network, preset and budget for every robot."""
     budget = budget_for(options.quick).to_dict()
-    return [[Job(f"{robot}/s{seed}", curve_job, {"robot": robot, "arch": ARCH, "seed": seed, "budget": budget},
+    return [[Job(f"{robot_label(robot)}/s{seed}", curve_job,
+                 {"robot": robot, "arch": ARCH, "seed": seed, "budget": budget},
                  check=CURVE_CHECK, stored_params=stored_params)
              for robot in options.robots for seed in range(options.seeds)]]
 
 
 def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
     """Curves and finals grouped by robot."""
-    return group_curves(results, lambda p: p["robot"])
+    return group_curves(results, lambda p: robot_label(p["robot"]))
 
 
 def render(summary: dict[str, Any], figures: Path, command: str) -> str:

@@ -29,6 +29,7 @@ import numpy as np
 from calibration.kinematic import KinematicConfig, calibrated_description, identify_link_scales
 from reach_stack.actions import ActionSet, make_action_set
 from reach_stack.experiments import tables
+from reach_stack.experiments.arms import load_arm, robot_label
 from reach_stack.experiments.budgets import TrainBudget, quick_budget, stored_params
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
 from reach_stack.experiments.training import run_is_current, train_and_measure
@@ -36,7 +37,6 @@ from reach_stack.lattice import ActionLattice, floor_distance_m, solve
 from reach_stack.rewards import get_reward
 from reach_stack.targets import TargetConfig, fixed_target
 from reach_stack.train import TrainConfig
-from robots.catalogue import get_robot
 from robots.description import RobotDescription, scaled
 from robots.kinematics import Kinematics
 from robots.workspace import ee_positions
@@ -177,7 +177,7 @@ def lattice_numbers(true_arm: RobotDescription, target_m: np.ndarray, settings: 
 def kinematics_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
     """IK/FK, calibrated IK/FK (one calibration per seed) and lattice numbers of one robot and level."""
     settings = KinematicSettings()
-    nominal = get_robot(params["robot"])
+    nominal = load_arm(params["robot"])
     true_arm = nominal if params["level"] == 1.0 else scaled(nominal, params["level"])
     target = target_of(nominal)
     calibrated, factors = [], []
@@ -203,7 +203,7 @@ def drl_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
 @functools.cache  # a sweep asks once per seed and level; building a lattice takes a moment
 def floor_m(robot: str, level: float, action_set: str) -> float:
     """The action set's floor [m] on `robot` with links x`level`, against the study's target."""
-    nominal = get_robot(robot)
+    nominal = load_arm(robot)
     true_arm = nominal if level == 1.0 else scaled(nominal, level)
     return FLOORS[action_set](true_arm, target_of(nominal), KinematicSettings())
 
@@ -221,15 +221,15 @@ def drl_jobs(robot: str, level: float, seed: int, quick: bool) -> list[Job]:
     """One cell's DRL jobs for one seed: reward x action set at the 2 cm threshold, then the precise jobs."""
     budget = QUICK_BUDGET if quick else FULL_BUDGET
     cell = {"robot": robot, "level": level, "seed": seed}
-    jobs = [Job(f"{robot}/x{level:.2f}/drl-{reward}-{action_set}/s{seed}", drl_job,
+    jobs = [Job(f"{robot_label(robot)}/x{level:.2f}/drl-{reward}-{action_set}/s{seed}", drl_job,
                 {**cell, "reward": reward, "action_set": action_set, "budget": budget.to_dict()},
                 check=partial(run_is_current, drl_run), stored_params=stored_params)
             for reward in REWARDS for action_set in ACTION_SETS]
     for action_set in PRECISE_ACTION_SETS:
         precise = {**cell, "action_set": action_set, **precise_recipe(robot, level, action_set),
                    "budget": (QUICK_BUDGET if quick else PRECISE_BUDGET).to_dict()}
-        jobs.append(Job(f"{robot}/x{level:.2f}/drl-{PRECISE_REWARD}-{action_set}/s{seed}", drl_job, precise,
-                        check=partial(run_is_current, drl_run), stored_params=stored_params))
+        jobs.append(Job(f"{robot_label(robot)}/x{level:.2f}/drl-{PRECISE_REWARD}-{action_set}/s{seed}", drl_job,
+                        precise, check=partial(run_is_current, drl_run), stored_params=stored_params))
     return jobs
 
 
@@ -244,7 +244,7 @@ def stages(options: SweepOptions) -> list[list[Job]]:
     seed x robot x level x (reward x action set, then the precise jobs) (a failed kinematics job does
     not hold it back)."""
     levels = options.levels or LEVELS
-    kinematics = [Job(f"{robot}/x{level:.2f}/kinematics", kinematics_job,
+    kinematics = [Job(f"{robot_label(robot)}/x{level:.2f}/kinematics", kinematics_job,
                       {"robot": robot, "level": level, "seeds": options.seeds})
                   for robot in options.robots for level in levels]
     # seed-major: a sweep stopped part-way has the same number of seeds in (nearly) every cell
@@ -258,7 +258,8 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
     rows: dict[tuple[str, float], dict[str, Any]] = {}
     for payload in results:
         p, r = payload["params"], payload["result"]
-        row = rows.setdefault((p["robot"], p["level"]), {"robot": p["robot"], "level": p["level"], "drl": {}})
+        row = rows.setdefault((p["robot"], p["level"]), {"robot": robot_label(p["robot"]), "level": p["level"],
+                                                          "drl": {}})
         if "ik_fk_cm" in r:
             row.update({k: r[k] for k in ("ik_fk_cm", "floor_paper_cm", "floor_fine_cm", "dp_final_paper_set_cm")})
             row["calibrated_ik_fk_cm"] = tables.mean_std(r["calibrated_ik_fk_cm"])

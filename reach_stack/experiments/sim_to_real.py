@@ -26,6 +26,7 @@ from policies.checkpoint import CheckpointMetadata, checksum, load_checkpoint
 from reach_stack.deploy import deploy_env, open_backend, run_episode
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.experiments import tables
+from reach_stack.experiments.arms import load_arm, robot_label
 from reach_stack.experiments.budgets import EXPERIMENT_ORACLE_STOP, TrainBudget, quick_budget, stored_params
 from reach_stack.experiments.errors import DeploymentFaultError
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
@@ -41,7 +42,6 @@ from reach_stack.experiments.sensitivity import (
 from reach_stack.experiments.training import TRAIN_DIR, run_is_current, train_and_measure
 from reach_stack.policy_files import checkpoint_policy
 from reach_stack.train import TrainConfig
-from robots.catalogue import get_robot
 from robots.description import RobotDescription, scaled
 from robots.files import atomic_write_text
 
@@ -119,9 +119,9 @@ def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: in
     and each arm that did not come up, is kept under "faults". Raises DeploymentFaultError when an
     episode still faults after that.
     """
-    checkpoint = load_checkpoint(checkpoint_path, expect={"robot": robot})
+    checkpoint = load_checkpoint(checkpoint_path, expect={"robot": robot_label(robot)})
     policy = checkpoint_policy(checkpoint, threads=1)
-    model = get_robot(robot)
+    model = load_arm(robot)
     open_env = partial(_mock_can_env, model, level, checkpoint.metadata)
     env: ReachEnv | None = None
     reports, faults = [], []
@@ -180,7 +180,7 @@ def transfer_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> d
         shutil.rmtree(Path(run_dir) / TRAIN_DIR)  # a fine-tune begun from an earlier nominal policy
     atomic_write_text(stamp, current + "\n")
     before = deploy_on_mock(nominal, robot, level, params["episodes"], seed)
-    weights = load_checkpoint(nominal, expect={"robot": robot}).weights
+    weights = load_checkpoint(nominal, expect={"robot": robot_label(robot)}).weights
     tuned = train_and_measure(*finetune_run(params), run_dir, init_weights=weights)
     after = deploy_on_mock(Path(tuned["checkpoint"]), robot, level, params["episodes"], seed)
     return {"nominal_policy": before, "finetuned_policy": after, "finetune": tuned}
@@ -193,11 +193,11 @@ def stages(options: SweepOptions) -> list[list[Job]]:
     first, second = [], []
     for robot in options.robots:
         for seed in range(options.seeds):
-            name = f"{robot}/nominal/s{seed}"
+            name = f"{robot_label(robot)}/nominal/s{seed}"
             first.append(Job(name, nominal_job, {"robot": robot, "seed": seed, "budget": plan["nominal"].to_dict(),
                                                  **precise_recipe(robot, 1.0, ACTION_SET)},
                              check=partial(run_is_current, nominal_run), stored_params=stored_params))
-            second += [Job(f"{robot}/x{level:.2f}/s{seed}", transfer_job,
+            second += [Job(f"{robot_label(robot)}/x{level:.2f}/s{seed}", transfer_job,
                            {"robot": robot, "level": level, "seed": seed, "nominal_job": name,
                             "episodes": plan["episodes"], "budget": plan["finetune"].to_dict(),
                             **precise_recipe(robot, level, ACTION_SET)},
@@ -220,7 +220,7 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
             return [float(v) for p in payloads for v in p["result"][which][key]]
 
         nominal, tuned = pooled("nominal_policy", "final_distance_cm"), pooled("finetuned_policy", "final_distance_cm")
-        rows.append({"robot": robot, "level": level, "seeds": len(payloads),
+        rows.append({"robot": robot_label(robot), "level": level, "seeds": len(payloads),
                      "floor_fine_cm": 100 * floor_m(robot, level, ACTION_SET),
                      "nominal_cm": tables.mean_std(nominal), "nominal_reached": _reached(nominal),
                      "finetuned_cm": tables.mean_std(tuned), "finetuned_reached": _reached(tuned),
@@ -240,7 +240,7 @@ def _reached(final_cm: list[float]) -> float:
 
 def _ik_fk_cm(robot: str, level: float) -> float:
     """The open-loop baseline [cm]: IK on the nominal model, FK of the arm scaled by `level`."""
-    nominal = get_robot(robot)
+    nominal = load_arm(robot)
     return 100 * ik_fk_error_m(nominal, scaled(nominal, level), target_of(nominal))
 
 

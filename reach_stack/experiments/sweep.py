@@ -10,7 +10,7 @@ from reach_stack.experiments.errors import ExperimentError
 from reach_stack.experiments.grid import SweepOptions, open_results
 from reach_stack.experiments.runner import JobOutcome, RunnerConfig, preflight, run_jobs
 from robots.catalogue import get_robot, list_robots
-from robots.user_robot import is_user_robot, resolve_robot
+from robots.user_robot import is_user_robot, resolve_robot, robot_spec
 
 ALL_ROBOTS = "all"
 
@@ -18,19 +18,17 @@ ALL_ROBOTS = "all"
 def resolve_robots(spec: str | None, default: Sequence[str]) -> tuple[str, ...]:
     """`None` -> the experiment's default robots; 'all' -> every registered robot; else one name.
 
-    Raises UnknownRobotError listing the known robots, RobotConfigError for a malformed user robot config,
-    and ExperimentError for a valid one: sweeps name their jobs and results by catalogue robot name.
+    A user robot config comes back as its absolute path (`robots.user_robot.robot_spec`), so every worker
+    process resolves the same arm. Raises UnknownRobotError listing the known robots, RobotConfigError for a
+    malformed user robot config.
     """
     if spec is None:
         return tuple(default)
     if spec == ALL_ROBOTS:
         return tuple(list_robots())
     if is_user_robot(spec):
-        desc = resolve_robot(spec)
-        raise ExperimentError(
-            f"experiments sweep the catalogue robots ({', '.join(list_robots())}), whose jobs are named and rerun by "
-            f"robot name in worker processes; for the user arm '{desc.name}' run `reach-stack train --robot {spec}` "
-            f"per seed and `reach-stack eval --robot {spec}` instead")
+        resolve_robot(spec)  # refused here, before any job runs
+        return (robot_spec(spec),)
     get_robot(spec)
     return (spec,)
 
