@@ -28,6 +28,13 @@ from policies.command import Commander
 from policies.fallback import IKFallback
 from policies.policy import Policy
 from policies.supervisor import Supervisor
+from reach_stack.camera_target import (
+    CameraTargetSpec,
+    CameraTargetWorld,
+    TargetGate,
+    check_target_visible,
+    open_camera_target,
+)
 from reach_stack.env import ReachEnv
 from reach_stack.errors import ReachError, unknown
 from reach_stack.policy_files import checkpoint_policy, policy_env_config, revisit_guarded
@@ -206,6 +213,7 @@ class DeployRun:
     cut_camera_after: int | None = None
     oracle_stop: bool = False
     hold_after_stop_s: float = 0.0
+    camera_target: CameraTargetSpec | None = None  # the target from the camera (reach_stack.camera_target)
 
     @property
     def stream(self) -> SeedStream:
@@ -234,6 +242,7 @@ class DeployResult:
     can_log: Path | None = None
     can_frames_sent: int | None = None  # command frames the CAN backend sent (None: not a CAN arm)
     hold_drifts_m: list[float] = field(default_factory=list)  # per stopped episode, over the hold [m]
+    camera_target: CameraTargetWorld | None = None  # where the target came from the camera: its record
 
     @property
     def faulted(self) -> bool:
@@ -287,8 +296,15 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: 
     arm = opened.arm
     episodes: list[Episode] = []
     drifts: list[float] = []
+    camera = None
     try:
-        env = deploy_env(opened, world, checkpoint.metadata, run.targets, run.oracle_stop)
+        if run.camera_target is not None:  # checked against the arm before the env enables it: nothing moves
+            rig = policy_env_config(checkpoint.metadata, run.targets, run.oracle_stop).rig
+            camera = open_camera_target(opened, world, run.camera_target, rig)
+            if run.target_m is not None:
+                check_target_visible(camera.calibration, run.target_m, camera.looks.radius_m)
+        env = deploy_env(opened, camera if camera is not None else world, checkpoint.metadata, run.targets,
+                         run.oracle_stop)
         guard = revisit_guarded(policy, env) if run.revisit_guard else None
         supervisor = make_supervisor(env, policy.q_values) if run.fallback == "ik" else None
         if run.cut_camera_after is not None:
@@ -299,6 +315,8 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: 
                 record = ep < run.record
                 seed = run.stream.seed(ep)
                 decider = supervisor if supervisor is not None else guard or policy
+                if camera is not None:
+                    decider = TargetGate(decider, camera)
                 episode = run_episode(env, decider, seed=seed, target_m=run.target_m,
                                       record=record, status=line, driver=_driver_of(supervisor))
                 episodes.append(episode)
@@ -315,6 +333,7 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: 
               else "IK fallback supervisor" if supervisor is not None else "plain greedy")
     switches = ([{"tick": e.tick, "to": e.target.value, "reason": e.reason} for e in supervisor.events]
                 if supervisor is not None else [])
-    return DeployResult(episodes, driver, guard.revised_total if guard is not None else None, switches, logged,
-                        frames_sent, drifts)
-
+    result = DeployResult(episodes, driver, guard.revised_total if guard is not None else None, switches, logged,
+                          frames_sent, drifts)
+    result.camera_target = camera
+    return result

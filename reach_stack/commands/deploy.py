@@ -50,7 +50,8 @@ def run(args: argparse.Namespace) -> int:
                          revisit_guard=args.fallback != "ik" if args.revisit_guard is None else args.revisit_guard,
                          fallback=args.fallback, record=args.record, cut_camera_after=args.cut_camera_after,
                          oracle_stop=args.oracle_stop, hold_after_stop_s=_hold_s(args),
-                         can_log=out / "can_log.asc" if args.backend == "can" else None)
+                         can_log=out / "can_log.asc" if args.backend == "can" else None,
+                         camera_target=_camera_target(args))
 
     overlap = training_seed_overlap(checkpoint.metadata, run_plan.stream.seeds(args.episodes))
     if overlap:
@@ -86,7 +87,12 @@ def run(args: argparse.Namespace) -> int:
         "video": str(write_mp4(frames, out / "deploy.mp4", fps=10)) if frames else None,
         "can_log": str(result.can_log) if result.can_log else None,
         "switches": result.switches,
+        "target_source": "camera" if result.camera_target is not None else "given" if target is not None else mode,
     }
+    if result.camera_target is not None:
+        from reach_stack.camera_target import target_summary
+
+        summary["target"] = target_summary(result.camera_target)
     if args.json:
         print(json.dumps(summary))
     else:
@@ -100,8 +106,34 @@ def run(args: argparse.Namespace) -> int:
                   f"{summary['hold_drift_mm_max']:.3f} mm")
         for event in summary["switches"]:
             print(f"  switch at tick {event['tick']} to {event['to']}: {event['reason']}")
+        if "target" in summary:
+            _print_target(summary["target"])
         print(f"  video {summary['video']}" + (f", CAN log {summary['can_log']}" if summary["can_log"] else ""))
     return 1 if summary["faulted"] else 0
+
+
+def _camera_target(args: argparse.Namespace):
+    """The camera-target spec of --calibration (None without it)."""
+    if args.calibration is None:
+        return None
+    from reach_stack.camera_target import CameraTargetSpec
+
+    return CameraTargetSpec(Path(args.calibration), args.camera, args.max_reprojection_px)
+
+
+def _print_target(target: dict) -> None:
+    check = target["calibration_check"]
+    checked = (f"tool marker {check['reprojection_px']:.1f} px from its projection (max {check['max_px']:g})"
+               if check["reprojection_px"] is not None else check["note"])
+    line = f"  target from the camera ({target['calibration']}: {checked}); lost in {target['lost_episodes']} episodes"
+    if target["error_cm_median"] is not None:
+        line += (f"; localisation error against the simulator's target: median {target['error_cm_median']:.2f} cm, "
+                 f"p90 {target['error_cm_p90']:.2f} cm")
+    print(line)
+    for i, episode in enumerate(target["episodes"]):
+        if episode["lost_reason"] is not None:
+            print(f"  episode {i}: the arm held {episode['lost_ticks']} of {episode['ticks']} ticks: "
+                  f"{episode['lost_reason']}")
 
 
 def _hold_s(args: argparse.Namespace) -> float:
@@ -166,6 +198,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--feedback-timeout", type=positive_float, default=None, metavar="S",
                         help="CAN feedback watchdog [s] (default 0.1 on hardware, 0.5 with --mock)")
     parser.add_argument("--camera", default=None, help="real arm: OpenCV camera index, file or URL")
+    parser.add_argument("--calibration", default=None, metavar="DIR",
+                        help="the target from the camera: DIR holds intrinsics.json and extrinsics.json (reach-stack "
+                             "calibrate camera|extrinsics, for this robot and camera; kinematics.json is used when "
+                             "there); the arm holds while the target is lost (docs/camera-target.md)")
+    parser.add_argument("--max-reprojection-px", type=positive_float, default=12.0, metavar="PX",
+                        help="with --calibration: refuse to move when the tool marker lies farther than PX from "
+                             "where the calibration projects it (a camera that moved; default 12, at 640x480)")
     parser.add_argument("--link-scale", type=positive_float, default=1.0,
                         help="the simulated/mock arm's link-length factor (the model stays nominal)")
     parser.add_argument("--target", nargs="+", default=["random"],
