@@ -22,6 +22,12 @@ With `joint_input` the observation is a dict: "pixels" (the frame stack above) a
 measured angles of the policy joints normalised to [-1, 1] over their limits (float32), which the
 networks' optional joint input reads. The encoders give them on a real arm as in simulation.
 
+Domain randomisation (`ReachConfig.randomisation`, `reach_stack.randomisation`; training only, the default
+changes nothing): each reset draws the episode's link lengths, camera pose, light, colours, target size and
+joint-reading offset from the episode seed's own stream, puts them into the simulated scene, and places the
+target by the episode's arm; observed joints then carry the offset and per-step noise. It needs a simulated
+scene (the sim backend); eval and deploy build un-randomised envs.
+
 Where the target is, the end effector and the distance between them, resets and recordings come from the
 `reach_stack.world.World`: the sim backend (and the mock CAN arm's plant) know the end effector exactly; on a
 real arm the distance is the nominal model's estimate. `info` carries distance_m, ground_truth (whether
@@ -36,6 +42,7 @@ a hold) through the same arm front and scoring, without reading the camera; `obs
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
@@ -49,10 +56,11 @@ from policies.command import Command
 from policies.observation import FrameStack, ObservationSpec
 from reach_stack.actions import make_action_set
 from reach_stack.errors import ReachError
+from reach_stack.randomisation import EpisodeDraw, Randomisation, SceneRandomiser, episode_rng
 from reach_stack.rewards import get_reward
 from reach_stack.scene_objects import DEFAULT_RIG, rig_looks
 from reach_stack.targets import TargetConfig, get_target_sampler
-from reach_stack.world import World, world_for
+from reach_stack.world import SimWorld, World, world_for
 from robots.description import RobotDescription
 from robots.user_robot import resolve_robot
 
@@ -86,6 +94,11 @@ class ReachConfig:
     frame_stack: int = 4
     rig: str = DEFAULT_RIG  # how target and tool marker look (reach_stack.scene_objects.RIGS)
     joint_input: bool = False  # observations as {"pixels", "joints"} (module docstring)
+    randomisation: Randomisation = field(default_factory=Randomisation)  # per episode (module docstring)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.randomisation, Mapping):  # a stored config's plain form (config.json "env")
+            object.__setattr__(self, "randomisation", Randomisation.from_dict(self.randomisation))
 
     def validate(self) -> None:
         """Resolve every name once, so a typo fails at construction with the valid choices."""
@@ -116,7 +129,8 @@ class ReachEnv(gym.Env):
         **overrides: Any,
     ) -> None:
         base = config or ReachConfig()
-        self.config = ReachConfig(**{**asdict(base), "target": base.target, **overrides})
+        self.config = ReachConfig(**{**asdict(base), "target": base.target, "randomisation": base.randomisation,
+                                     **overrides})
         self.config.validate()
         if arm is None:
             description = resolve_robot(robot) if isinstance(robot, str) else robot
@@ -143,16 +157,23 @@ class ReachEnv(gym.Env):
         self._target = np.zeros(3)
         self._distance = 0.0
         self._steps = 0
+        self._randomiser = self._scene_randomiser()
+        self._episode_rng = np.random.default_rng()  # reseeded by each seeded reset (reach_stack.randomisation)
+        self._episode_arm = self.description  # the arm of this episode (another where link lengths vary)
+        self._joint_offset = np.zeros(n_policy)  # this episode's offset of the observed joints [rad]
+        self.episode_draw: EpisodeDraw | None = None  # this episode's randomised values (None: not randomised)
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Start an episode at the home pose; `options={"target_m": (x, y, z)}` places the target."""
         super().reset(seed=seed)
+        if self._randomiser is not None:
+            self._randomise(self._randomiser, seed)
         given = (options or {}).get("target_m")
         if given is not None:
             self._target = self._checked_target(given)
         else:
-            self._target = self._sample_target(self.description, self.config.target, self.np_random)
+            self._target = self._sample_target(self._episode_arm, self.config.target, self.np_random)
         self.world.place_target(self._target)
         self.world.reset_pose(self.description.home)
         self._steps = 0
@@ -235,9 +256,21 @@ class ReachEnv(gym.Env):
     def normalised_joints(self) -> np.ndarray:
         """The policy joints' measured angles mapped from [lower, upper] to [-1, 1], float32 (n_policy,)."""
         joints = list(self.description.policy_joints)
-        q = self.arm.read_state().positions_rad[joints]
+        return self._normalised(self.arm.read_state().positions_rad[joints])
+
+    def _normalised(self, q_rad: np.ndarray) -> np.ndarray:
+        joints = list(self.description.policy_joints)
         lower, upper = self.description.lower[joints], self.description.upper[joints]
-        return np.clip(2.0 * (q - lower) / (upper - lower) - 1.0, -1.0, 1.0).astype(np.float32)
+        return np.clip(2.0 * (q_rad - lower) / (upper - lower) - 1.0, -1.0, 1.0).astype(np.float32)
+
+    def observed_joints(self) -> np.ndarray:
+        """What the policy reads of its joints: `normalised_joints`, with a randomised env's episode offset and
+        per-step noise on the angles first (exactly `normalised_joints` without randomisation)."""
+        if self._randomiser is None:
+            return self.normalised_joints()
+        joints = list(self.description.policy_joints)
+        noise = self._episode_rng.normal(0.0, self.config.randomisation.joint_noise_rad, len(joints))
+        return self._normalised(self.arm.read_state().positions_rad[joints] + self._joint_offset + noise)
 
     def set_success_threshold(self, threshold_m: float) -> None:
         """Change where success starts [m] (a threshold curriculum); the next step uses it.
@@ -262,6 +295,27 @@ class ReachEnv(gym.Env):
         self.arm.close()
 
     # ------------------------------------------------------------------ helpers
+    def _scene_randomiser(self) -> SceneRandomiser | None:
+        """The randomiser of this env's scene (None without randomisation). Raises ReachError where the world
+        has no simulated scene, or link lengths vary on an arm without DH rows."""
+        randomisation = self.config.randomisation
+        if randomisation.is_none:
+            return None
+        if not isinstance(self.world, SimWorld):
+            raise ReachError("domain randomisation needs a simulated scene (backend sim); this arm has none: "
+                             "leave randomisation at none for a real arm")
+        return SceneRandomiser(self.world.scene, self.world.bodies, self.description, randomisation)
+
+    def _randomise(self, randomiser: SceneRandomiser, seed: int | None) -> None:
+        """Draw this episode's values (from the seed's stream; without a seed, continuing the last one) and set
+        the scene to them."""
+        if seed is not None:
+            self._episode_rng = episode_rng(seed)
+        n_policy = len(self.description.policy_joints)
+        self.episode_draw = self.config.randomisation.draw(self._episode_rng, self.description.n_joints, n_policy)
+        self._episode_arm = randomiser.apply(self.episode_draw)
+        self._joint_offset = np.asarray(self.episode_draw.joint_offset_rad)
+
     def _checked_target(self, target_m: object) -> np.ndarray:
         try:
             target = np.asarray(target_m, dtype=float)
@@ -274,7 +328,7 @@ class ReachEnv(gym.Env):
     def _with_joints(self, pixels: np.ndarray) -> np.ndarray | dict[str, np.ndarray]:
         if not self.config.joint_input:
             return pixels
-        return {"pixels": pixels, "joints": self.normalised_joints()}
+        return {"pixels": pixels, "joints": self.observed_joints()}
 
     def _frame(self) -> np.ndarray:
         return self.arm.camera.read().image

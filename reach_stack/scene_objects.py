@@ -69,12 +69,46 @@ class TargetBodies:
         self._scene = scene
         self._targets = [scene.add_visual_sphere(self.looks.radius_m, self.looks.rgba)
                          for _ in range(self.looks.n_targets)]
+        self._marker: int | None = None
         if self.looks.marker_rgba is not None:
-            scene.follow_ee(scene.add_visual_sphere(self.looks.marker_radius_m, self.looks.marker_rgba))
-        shadow = self.looks.shadow_rgba
-        self.shadows = ([scene.add_visual_disc(self.looks.radius_m, SHADOW_THICKNESS_M, shadow)
-                         for _ in range(self.looks.n_targets)] if shadow is not None else [])
+            self._marker = scene.add_visual_sphere(self.looks.marker_radius_m, self.looks.marker_rgba)
+            scene.follow_ee(self._marker)
+        self.shadows = self._make_shadows(self.looks)
         self._positions = np.zeros((self.looks.n_targets, 3))
+
+    def _make_shadows(self, looks: TargetLooks) -> list[int]:
+        shadow = looks.shadow_rgba
+        return ([self._scene.add_visual_disc(looks.radius_m, SHADOW_THICKNESS_M, shadow)
+                 for _ in range(looks.n_targets)] if shadow is not None else [])
+
+    def restyle(self, looks: TargetLooks) -> None:
+        """Give the bodies `looks` in place (a domain-randomised episode): colours are changed; another target
+        radius re-creates the target balls and their shadows (a visual shape has a fixed size, ~1 ms each),
+        placed where the old ones were.
+
+        Raises ReachError for looks with another number of targets, marker size, or with a marker or shadows
+        where these have none (or none where these have them).
+        """
+        old = self.looks
+        if (looks.n_targets != old.n_targets or looks.marker_radius_m != old.marker_radius_m
+                or (looks.marker_rgba is None) != (old.marker_rgba is None)
+                or (looks.shadow_rgba is None) != (old.shadow_rgba is None)):
+            raise ReachError("restyle changes colours and the target radius only: the looks must keep the number "
+                             f"of targets ({old.n_targets}), the marker size and whether marker and shadows exist")
+        if looks.radius_m != old.radius_m:
+            for body in (*self._targets, *self.shadows):
+                self._scene.remove_body(body)
+            self._targets = [self._scene.add_visual_sphere(looks.radius_m, looks.rgba)
+                             for _ in range(looks.n_targets)]
+            self.shadows = self._make_shadows(looks)
+            self.place(self._positions)
+        self.looks = looks
+        self.set_color(looks.rgba)
+        if self._marker is not None and looks.marker_rgba is not None:
+            self._scene.set_body_color(self._marker, looks.marker_rgba)
+        if looks.shadow_rgba is not None:
+            for body in self.shadows:
+                self._scene.set_body_color(body, looks.shadow_rgba)
 
     def place(self, positions_m: np.ndarray) -> None:
         """Put the target centres at `positions_m` [m], shape (n_targets, 3), their shadows on the floor below.

@@ -12,7 +12,11 @@ Lengths in metres, angles in radians.
 from __future__ import annotations
 
 import contextlib
+import shutil
+import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -21,7 +25,7 @@ from hal.sim.backdrop import FloorBackdrop, camera_image
 from hal.sim.lighting import LightConfig, Vec3
 from hal.sim.quiet import connect_direct, disconnect, p
 from robots.description import RobotDescription
-from robots.urdf import urdf_file
+from robots.urdf import to_urdf, urdf_file
 from robots.workspace import ee_positions, reach_m
 
 RGBA = tuple[float, float, float, float]
@@ -85,6 +89,41 @@ def camera_matrices(camera: CameraConfig, eye_m: Vec3, look_at_m: Vec3) -> tuple
     projection = p.computeProjectionMatrixFOV(camera.fov_deg, camera.width_px / camera.height_px,
                                               camera.near_m, camera.far_m)
     return list(view), list(projection)
+
+
+def turned_camera(camera: CameraConfig, shift_m: Sequence[float], turn_rad: Sequence[float]) -> CameraConfig:
+    """`camera` (with its eye_m and look_at_m given) moved by `shift_m` [m] along the world axes and turned by
+    (yaw, pitch, roll) `turn_rad` [rad]: yaw about the world z axis, pitch about the camera's right axis, roll
+    about its viewing direction, all through the moved eye. The look-at point stays at the same distance.
+
+    Raises HalError for a camera without a pose or one that looks straight up or down (no right axis).
+    """
+    if camera.eye_m is None or camera.look_at_m is None:
+        raise HalError("turned_camera needs a camera with eye_m and look_at_m (SimScene.camera has them)")
+    eye, look = np.asarray(camera.eye_m, dtype=float), np.asarray(camera.look_at_m, dtype=float)
+    up = np.asarray(camera.up, dtype=float)
+    forward = look - eye
+    distance = float(np.linalg.norm(forward))
+    forward /= distance
+    right = np.cross(forward, up)
+    if np.linalg.norm(right) < 1e-9:
+        raise HalError(f"the camera looks along its up vector {camera.up}: it has no right axis to pitch about")
+    yaw, pitch, roll = (float(a) for a in turn_rad)
+    turn = _rotation(np.array([0.0, 0.0, 1.0]), yaw) @ _rotation(right / np.linalg.norm(right), pitch)
+    forward = turn @ forward
+    up = _rotation(forward, roll) @ (turn @ up)
+    new_eye = eye + np.asarray(shift_m, dtype=float)
+    return replace(camera, eye_m=_vec3(new_eye), look_at_m=_vec3(new_eye + distance * forward), up=_vec3(up))
+
+
+def _rotation(axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    """The rotation matrix by `angle_rad` about the unit vector `axis` (Rodrigues)."""
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + np.sin(angle_rad) * k + (1.0 - np.cos(angle_rad)) * (k @ k)
+
+
+def _vec3(v: np.ndarray) -> Vec3:
+    return float(v[0]), float(v[1]), float(v[2])
 
 
 def project_point(view: list[float], projection: list[float], point_m: np.ndarray) -> np.ndarray | None:
@@ -152,6 +191,8 @@ class SimScene:
                           if self.config.floor_backdrop else None)
         self._floor = self._make_floor()
         self._robot = -1
+        self._scratch: Path | None = None  # folder of the arm URDFs `swap_arm` writes (made at its first call)
+        self._swaps = 0
         self._load_robot(description)
         self._ee_followers: list[int] = []
         self._view: list[float] = []
@@ -180,12 +221,13 @@ class SimScene:
         the backdrop draws it. A body without a visual shape would be drawn from its collision shape."""
         return [*rgba[:3], 0.0] if self._backdrop is not None else list(rgba)
 
-    def _load_robot(self, description: RobotDescription) -> None:
+    def _load_robot(self, description: RobotDescription, urdf_path: Path | None = None) -> None:
+        """Load `description` as the scene's arm (from `urdf_path`, else the shared URDF cache)."""
         if self._robot >= 0:
             p.removeBody(self._robot, physicsClientId=self._client)
         self.description = description
         self._robot = p.loadURDF(
-            str(urdf_file(description)), useFixedBase=True, physicsClientId=self._client,
+            str(urdf_path or urdf_file(description)), useFixedBase=True, physicsClientId=self._client,
             flags=p.URDF_USE_INERTIA_FROM_FILE,
         )
         names = {}
@@ -209,10 +251,33 @@ class SimScene:
         self.set_joint_positions(description.home)
 
     def rebuild(self, description: RobotDescription) -> None:
-        """Swap in another arm (e.g. a scaled one), keeping floor, props and camera."""
+        """Swap in another arm (e.g. a scaled one), keeping floor and props; a camera without a pose of its own
+        is framed anew from the new arm's reach (`default_camera_pose`, ~70 ms)."""
         self._load_robot(description)
         if self.config.camera.eye_m is None:
             self.set_camera(self.config.camera)
+
+    def swap_arm(self, description: RobotDescription) -> None:
+        """Swap in another arm of the same joints (a domain-randomised one), at home, keeping floor, props and
+        the camera where it is, as a real camera stays when the arm changes. About 18 ms for the catalogue
+        arms (URDF text 8, load 9; AMD EPYC, 2 cores): its URDF goes to one scratch file of this scene, not
+        to the shared cache, so a run that swaps every episode leaves no file per arm behind.
+
+        Raises HalError for an arm with other joints, RobotConfigError for a description without DH rows.
+        """
+        if description.joint_names != self.description.joint_names:
+            raise HalError(f"swap_arm needs an arm with the joints {list(self.description.joint_names)}, got "
+                           f"{list(description.joint_names)} ('{description.name}')")
+        if self._scratch is None:
+            self._scratch = Path(tempfile.mkdtemp(prefix="reach_stack_arm_"))
+        self._swaps += 1
+        # a new name each time: pybullet keeps a file it has loaded by its path and would load the old arm again
+        path = self._scratch / f"arm-{self._swaps}.urdf"
+        path.write_text(to_urdf(description), encoding="utf-8")  # read back at once: no fsync, no atomic rename
+        try:
+            self._load_robot(description, path)
+        finally:
+            path.unlink(missing_ok=True)
 
     # ------------------------------------------------------------------ joints
     def set_joint_positions(self, q_rad: np.ndarray) -> None:
@@ -294,6 +359,12 @@ class SimScene:
         """Colour a body made by `add_*`."""
         p.changeVisualShape(body, -1, rgbaColor=list(rgba), physicsClientId=self._client)
 
+    def remove_body(self, body: int) -> None:
+        """Remove a body made by `add_*` (it no longer follows the tool point either)."""
+        if body in self._ee_followers:
+            self._ee_followers.remove(body)
+        p.removeBody(body, physicsClientId=self._client)
+
     def set_body_pose(self, body: int, position_m: np.ndarray,
                       orientation_xyzw: np.ndarray | tuple[float, ...] = (0.0, 0.0, 0.0, 1.0)) -> None:
         """Place a body made by `add_*` (position [m], quaternion x, y, z, w)."""
@@ -366,6 +437,10 @@ class SimScene:
         if self._client >= 0:
             disconnect(self._client)
             self._client = -1
+        scratch = getattr(self, "_scratch", None)  # absent when the constructor failed before it
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
+            self._scratch = None
 
     def __del__(self) -> None:  # best effort: pybullet clients are process resources
         with contextlib.suppress(Exception):  # interpreter shutdown may have torn pybullet down
