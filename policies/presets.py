@@ -21,6 +21,10 @@ later version never changes what an earlier run means.
   net). Tuned on the real env (docs/tuning.md). The auxiliary loss needs a per-frame target vector: a
   DQNAgent built from it needs `aux_dim` (the trainer gives the target's offset from the tool,
   `reach_stack.train.AUX_DIM` = 3 values), or `aux_weight=0` when there is none.
+- `robust-v1` (alias `robust`): the agent settings of `fast-v2`, for runs that train under domain
+  randomisation. A preset holds agent settings only; which randomisation a run of a preset version trains
+  with is the application's (`reach_stack.randomisation.PRESET_RANDOMISATION`: the `robust-v1` randomisation
+  of link lengths, camera pose, light, colours, target size and joint readings).
 
 A run folder written before names were versioned stores a bare `fast` or `paper`:
 `stored_preset_name` reads it as the version of that time whose values its stored agent settings match.
@@ -218,6 +222,9 @@ register_preset("fast-v1", _FAST_V1)
 # 100k-300k); the weight-averaged policy (ema_decay): ahead of its online net at 15 of 20 evaluations over
 # 40k-135k (seed 0), ahead of a run without it at 20k-80k (seed 1), 95 % guarded at 115k steps (benchmark)
 register_preset("fast-v2", replace(_FAST_V1, aux_weight=1.0, ema_decay=0.9998))
+# the randomised episodes are left to the env (module docstring); the agent is fast-v2's until a run under
+# randomisation shows other values learn faster there
+register_preset("robust-v1", get_preset("fast-v2"))
 
 STORED_BARE_NAMES: Mapping[str, tuple[str, ...]] = {"fast": ("fast-v1", "fast-v2"), "paper": ("paper-v1",)}
 """The versions a bare preset name in a stored run can mean, oldest first: those it named before runs

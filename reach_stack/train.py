@@ -45,6 +45,7 @@ from reach_stack.errors import ReachError
 from reach_stack.evaluate import EvalResult, evaluate
 from reach_stack.plots import plot_reward_curve
 from reach_stack.policy_files import revisit_guarded
+from reach_stack.randomisation import get_randomisation, preset_randomisation, randomisation_record
 from reach_stack.runs import LEGACY_REPLAY, CsvLog, RunFolder, replay_name
 from reach_stack.seeds import MAX_RUN_SEED, Purpose, SeedStream
 from robots.description import RobotDescription, scaled
@@ -88,6 +89,11 @@ class TrainConfig:
     TRAIN_EVAL stream and the final report (`heldout_episodes`, after training stops) from HELDOUT
     (`reach_stack.seeds`): none shares a target with another.
 
+    `randomise` names the domain randomisation of its training episodes (`reach_stack.randomisation`; both
+    the training env and the evaluation env during training, the held-out report too): None, the default,
+    becomes the preset's (`robust-v1` for the `robust-v1` preset, `none` for the others), so the run folder
+    and checkpoints record it.
+
     `preset` holds a versioned preset name once constructed: an alias (`fast`) becomes its newest
     version (`fast-v2`), so the run folder and checkpoints record what the run trained with. Raises
     UnknownPresetError (a PolicyError) for an unknown name. A stored run config is read back with
@@ -119,9 +125,13 @@ class TrainConfig:
     goal_policy: str = "greedy"  # the evaluation stop_at_success judges (GOAL_POLICIES)
     save_replay: bool = True
     heldout_episodes: int = 100  # the final evaluation on the HELDOUT stream, after training (0: none)
+    randomise: str | None = None  # a randomisation name (reach_stack.randomisation.RANDOMISATIONS); None: the preset's
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "preset", resolve_preset_name(self.preset))
+        if self.randomise is None:
+            object.__setattr__(self, "randomise", preset_randomisation(self.preset))
+        get_randomisation(self.randomise)  # an unknown name fails here, listing the valid ones
         for name in ("steps", "epoch_steps", "eval_every_steps", "eval_episodes", "checkpoint_every_steps"):
             if getattr(self, name) <= 0:
                 raise ReachError(f"--{name.replace('_', '-')} must be a positive integer, "
@@ -185,7 +195,7 @@ def reach_config(config: TrainConfig) -> ReachConfig:
                        success_bonus=config.success_bonus, success_threshold_m=config.success_threshold_m,
                        terminate_on_success=config.terminate_on_success, stop_bonus=config.stop_bonus,
                        false_stop_penalty=config.false_stop_penalty, joint_input=config.joint_input,
-                       rig=config.rig)
+                       rig=config.rig, randomisation=get_randomisation(str(config.randomise)))
 
 
 def resolve_agent_config(config: TrainConfig, overrides: Mapping[str, Any] | None = None) -> AgentConfig:
@@ -314,6 +324,7 @@ class Trainer:
                    "oracle_stop": self.config.terminate_on_success, "rig": self.config.rig,
                    "best_success": self.best_success, "success_threshold_m": self.threshold_m,
                    "ema_decay": self.agent_config.ema_decay,
+                   "randomisation": randomisation_record(str(self.config.randomise), self.env.config.randomisation),
                    "wall_s": self.wall_offset_s,
                    "train_wall_s": self.train_wall_offset_s},
         )

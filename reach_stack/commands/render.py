@@ -1,38 +1,76 @@
-"""`reach-stack render`: save what the camera sees, so a user can check the scene at a glance."""
+"""`reach-stack render`: save what the camera sees, so a user can check the scene at a glance; with
+`--randomise NAME`, a grid of randomised episodes' first frames (what a policy trained under it sees)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from policies.observation import preprocess_frame
-from reach_stack.cli_args import nonneg_int
+from reach_stack.cli_args import nonneg_int, positive_int
+
+if TYPE_CHECKING:
+    from reach_stack.env import ReachEnv
+
+CELL_PX = 160  # side of each view in a randomised grid
+GRID_COLUMNS = 2  # episodes per row of the grid (each: policy input, colour view)
 
 
 def run(args: argparse.Namespace) -> int:
-    """Write one PNG: the 84x84 policy input (enlarged) beside a larger colour view."""
+    """Write one PNG: the 84x84 policy input (enlarged) beside a larger colour view, for one episode, or for
+    `--episodes` randomised ones in a grid."""
     import gymnasium
+    from tqdm import tqdm
 
     from reach_stack import ENV_ID
+    from reach_stack.randomisation import get_randomisation
 
-    env = gymnasium.make(ENV_ID, robot=args.robot, targets=args.targets, render_mode="rgb_array")
-    env.reset(seed=args.seed)
-    big = env.render()
-    small = env.unwrapped.arm.camera.read().image
-    gray = preprocess_frame(small)
-    env.close()
-    size = big.shape[0]
-    gray_big = cv2.resize(gray, (size, size), interpolation=cv2.INTER_NEAREST)
-    picture = np.concatenate([np.repeat(gray_big[:, :, None], 3, axis=2), big], axis=1)
+    randomisation = get_randomisation(args.randomise or "none")
+    episodes = args.episodes if args.randomise else 1
+    env = gymnasium.make(ENV_ID, robot=args.robot, targets=args.targets, rig=args.rig, randomisation=randomisation,
+                         render_mode="rgb_array")
+    size = CELL_PX if args.randomise else None
+    try:
+        cells = []
+        for i in tqdm(range(episodes), desc="render", unit="episode", disable=None if episodes > 1 else True):
+            env.reset(seed=args.seed + i)
+            cells.append(_cell(env.unwrapped, size))
+    finally:
+        env.close()
+    picture = cells[0] if len(cells) == 1 else _grid(cells, GRID_COLUMNS)
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR)):
         raise OSError(f"could not write {out}: check the folder exists and the extension is .png/.jpg")
-    print(f"wrote {out}: left the 84x84 grayscale policy input (enlarged), right a {size}px colour view")
+    if args.randomise:
+        print(f"wrote {out}: {episodes} episodes randomised by {args.randomise} (seeds {args.seed}.."
+              f"{args.seed + episodes - 1}), each the 84x84 grayscale policy input (enlarged) beside a colour view")
+    else:
+        print(f"wrote {out}: left the 84x84 grayscale policy input (enlarged), right a {picture.shape[0]}px "
+              "colour view")
     return 0
+
+
+def _cell(env: ReachEnv, size_px: int | None) -> np.ndarray:
+    """The env's current policy input (grayscale, enlarged) beside its colour view, `size_px` square each
+    (None: the env's render size)."""
+    big = env.render() if size_px is None else env.world.record(size_px, size_px)
+    gray = preprocess_frame(env.arm.camera.read().image)
+    side = big.shape[0]
+    gray_big = cv2.resize(gray, (side, side), interpolation=cv2.INTER_NEAREST)
+    return np.concatenate([np.repeat(gray_big[:, :, None], 3, axis=2), big], axis=1)
+
+
+def _grid(cells: list[np.ndarray], columns: int) -> np.ndarray:
+    """`cells` (equal shapes) in rows of `columns`, the last row padded with white."""
+    blank = np.full_like(cells[0], 255)
+    rows = [cells[i:i + columns] for i in range(0, len(cells), columns)]
+    rows[-1] = rows[-1] + [blank] * (columns - len(rows[-1]))
+    return np.concatenate([np.concatenate(row, axis=1) for row in rows], axis=0)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -41,6 +79,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--robot", default="puma560",
                         help="catalogue robot name or a user robot config .toml/.json (default: puma560)")
     parser.add_argument("--targets", default="random", help="target mode for the shown target")
-    parser.add_argument("--seed", type=nonneg_int, default=0)
+    parser.add_argument("--rig", default="classic-v1", help="how target and tool marker look: classic-v1 (default) "
+                                                            "or marker-v1")
+    parser.add_argument("--randomise", default=None, metavar="NAME",
+                        help="show episodes under this domain randomisation (robust-v1, as `train --randomise`): a "
+                             "grid of --episodes first frames, seeds --seed, --seed + 1, ...")
+    parser.add_argument("--episodes", type=positive_int, default=8,
+                        help="episodes in the --randomise grid (default 8)")
+    parser.add_argument("--seed", type=nonneg_int, default=0, help="episode seed (the first, with --randomise)")
     parser.add_argument("-o", "--output", default="view.png", help="PNG file to write (default view.png)")
     parser.set_defaults(func=run)

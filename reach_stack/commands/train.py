@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
                          stop_at_success=args.stop_at_success, goal_policy=args.goal_policy,
                          success_bonus=args.success_bonus, terminate_on_success=args.oracle_stop,
                          stop_bonus=args.stop_bonus, false_stop_penalty=args.false_stop_penalty,
-                         heldout_episodes=args.heldout_episodes, rig=args.rig,
+                         heldout_episodes=args.heldout_episodes, rig=args.rig, randomise=args.randomise,
                          success_threshold_m=args.success_threshold_cm / 100, joint_input=args.joint_input,
                          success_threshold_final_m=None if args.threshold_curriculum_cm is None
                          else args.threshold_curriculum_cm / 100)
@@ -102,8 +102,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "(default puma560)")
     parser.add_argument("--arch", default="drl1", help="network: drl1 (smaller) or drl2 (larger), the paper's")
     parser.add_argument("--preset", default="fast",
-                        help="agent hyper-parameters: a preset version (fast-v1, fast-v2, paper-v1) or an alias of "
-                             "the newest: fast (default) or paper; the run records the version")
+                        help="agent hyper-parameters: a preset version (fast-v1, fast-v2, paper-v1, robust-v1) or an "
+                             "alias of the newest: fast (default), paper or robust (fast-v2's agent, trained under the "
+                             "robust-v1 domain randomisation); the run records the version")
+    parser.add_argument("--randomise", default=None, metavar="NAME",
+                        help="domain randomisation of every training episode: none, or robust-v1 (links x0.90-x1.25 "
+                             "each, camera within 3 cm / 3 deg, light, colours, target size, joint-reading offset "
+                             "and noise; see docs/tuning.md). Default: the preset's (robust: robust-v1, else none). "
+                             "eval and deploy never randomise")
     parser.add_argument("--targets", default="random",
                         help="target mode: fixed, random, lattice, or random-outside-region (random targets "
                              "except a held-out wedge of the workspace; evaluate on it with eval --targets region)")
