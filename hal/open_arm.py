@@ -49,7 +49,8 @@ class ArmSpec:
     fd: open the bus as CAN FD and send FD frames (MIT protocol only). data_bitrate: the FD data phase's
     rate [bit/s] (fd only; at least `bitrate`). bitrate_switch: FD frames switch to the data bitrate (fd only;
     None: True with fd).
-    control_rate_hz [Hz], feedback_timeout_s [s] (None: the backend's default). motion: "smooth" (ruckig,
+    control_rate_hz [Hz], feedback_timeout_s [s] (None: the backend's default; for cia402 also the heartbeat
+    consumer time). motion: "smooth" (ruckig,
     real time) or "direct" (the simulation's kinematic fast path for training). Raises ArmSpecError.
     """
 
@@ -202,7 +203,10 @@ def _open_real_cia402(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
     from hal.can.cia402.arm import Cia402Arm
 
     camera = _real_arm_camera(spec)
-    timeout = {"feedback_timeout_s": spec.feedback_timeout_s} if spec.feedback_timeout_s else {}
+    # a given feedback timeout is the heartbeat consumer's time too, as on the mock drives (a stand-in arm in
+    # another process is watched as loosely as the in-process mock)
+    timeout = ({"feedback_timeout_s": spec.feedback_timeout_s, "heartbeat_timeout_s": spec.feedback_timeout_s}
+               if spec.feedback_timeout_s else {})
     config = Cia402ArmConfig(interface=spec.interface, channel=spec.channel, bitrate=spec.bitrate,
                              joint_map=spec.joint_map, **timeout)
     arm = Cia402Arm(model, _arm_config(spec), config, camera=camera)

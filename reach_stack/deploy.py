@@ -38,23 +38,48 @@ from reach_stack.camera_target import (
 from reach_stack.env import ReachEnv
 from reach_stack.errors import ReachError, unknown
 from reach_stack.policy_files import checkpoint_policy, policy_env_config, revisit_guarded
-from reach_stack.rollout import STOP, Episode, rollout
+from reach_stack.rollout import STEP_LIMIT, STOP, Episode, rollout
 from reach_stack.seeds import Purpose, SeedStream
+from reach_stack.stand_in import StandInTruth
 from reach_stack.targets import fixed_target
-from reach_stack.world import World, world_for
+from reach_stack.world import GroundTruth, World, world_for
 from robots.description import RobotDescription, scaled
 from robots.kinematics import Kinematics
 
 log = logging.getLogger(__name__)
 
 
-def open_backend(model: RobotDescription, spec: ArmSpec) -> tuple[OpenedArm, World]:
+def stand_in_truth(spec: ArmSpec, run: DeployRun) -> StandInTruth | None:
+    """The reader of the stand-in's truth `run.score_truth` names (None without one), checked before anything
+    connects: the arm is opened as a real one and the run's target is the stand-in's. Raises ReachError."""
+    if run.score_truth is None:
+        return None
+    if not spec.is_real:
+        raise ReachError("--score-truth reads a stand-in arm's truth (reach-stack mock-arm --serve-truth) and scores "
+                         "a CAN arm opened as a real one (--backend can without --mock); sim and --mock score by their "
+                         "own simulator: drop --score-truth")
+    if run.target_m is None:
+        raise ReachError("--score-truth scores episodes at the stand-in's target: give deploy the same --target X Y Z "
+                         "as `mock-arm --target`")
+    truth = StandInTruth(run.score_truth)
+    truth.check_target(run.target_m)
+    return truth
+
+
+def open_backend(model: RobotDescription, spec: ArmSpec, truth: GroundTruth | None = None) -> tuple[OpenedArm, World]:
     """A connected arm (`hal.open_arm`) and the world the reaching env reads (`world_for`: the simulated one
     where there is one, posed from the mock motors before each read, else the real arm's, without ground
-    truth). Raises ArmSpecError for a spec that misses what its backend needs, HalError when the arm does not
-    come up."""
+    truth, or with `truth`: a stand-in arm's, for scoring). Raises ArmSpecError for a spec that misses what its
+    backend needs, HalError when the arm does not come up, ReachError for a truth beside a plant."""
+    if truth is not None and not spec.is_real:
+        raise ReachError("a stand-in's truth (--score-truth) scores a CAN arm opened as a real one (--backend can "
+                         "without --mock); sim and --mock have their own simulator: drop it")
     opened = open_arm(model, spec)
-    return opened, world_for(opened)
+    try:
+        return opened, world_for(opened, truth=truth)
+    except BaseException:
+        opened.close()
+        raise
 
 
 @contextlib.contextmanager
@@ -200,7 +225,8 @@ class DeployRun:
     `can_log` (CAN backends only). Episodes end at the policy's stop or the step limit; `oracle_stop` also
     ends them on the world's distance (the simulator's truth, or on a real arm the nominal model's FK).
     After a stop the arm holds for `hold_after_stop_s` and the drift is measured. `cut_camera_after`: fault
-    injection."""
+    injection. `score_truth`: the truth URL of a stand-in arm (`mock-arm --serve-truth`), read after each
+    episode to score it, never during one; a real arm has none."""
 
     episodes: int = 3
     seed: int | None = None
@@ -214,6 +240,7 @@ class DeployRun:
     oracle_stop: bool = False
     hold_after_stop_s: float = 0.0
     camera_target: CameraTargetSpec | None = None  # the target from the camera (reach_stack.camera_target)
+    score_truth: str | None = None
 
     @property
     def stream(self) -> SeedStream:
@@ -230,6 +257,27 @@ class DeployRun:
                              "and hands over when progress stops): use one of them")
 
 
+@dataclass(frozen=True)
+class TruthScore:
+    """One episode scored by a stand-in's simulator truth: its true final distance [m] (None after a fault: the
+    stand-in may be gone), and whether it succeeded by it (it ended on its own, at a stop, the oracle or a
+    commander's end, within the success threshold)."""
+
+    final_distance_m: float | None
+    success: bool
+
+
+def score_by_truth(world: World, episode: Episode, threshold_m: float) -> TruthScore | None:
+    """The episode's `TruthScore` from the world's ground truth now (None where it has none, or no target); a
+    faulted episode failed, and its truth is not read. Raises ReachError when the truth cannot be read."""
+    if episode.faulted:
+        return TruthScore(None, False)
+    distance = world.true_distance_m()
+    if distance is None:
+        return None
+    return TruthScore(distance, episode.ended_by != STEP_LIMIT and distance < threshold_m)
+
+
 @dataclass
 class DeployResult:
     """The deployed episodes (a fault ends the run: no episode starts after one), what drove the arm,
@@ -242,6 +290,7 @@ class DeployResult:
     can_log: Path | None = None
     can_frames_sent: int | None = None  # command frames the CAN backend sent (None: not a CAN arm)
     hold_drifts_m: list[float] = field(default_factory=list)  # per stopped episode, over the hold [m]
+    truth_scores: list[TruthScore] = field(default_factory=list)  # per episode, with DeployRun.score_truth
     camera_target: CameraTargetWorld | None = None  # where the target came from the camera: its record
 
     @property
@@ -292,10 +341,12 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: 
     """
     policy = checkpoint_policy(checkpoint)
     policy_env_config(checkpoint.metadata, run.targets, run.oracle_stop)  # refused before the arm comes up
-    opened, world = open_backend(model, spec)
+    truth = stand_in_truth(spec, run)
+    opened, world = open_backend(model, spec, truth)
     arm = opened.arm
     episodes: list[Episode] = []
     drifts: list[float] = []
+    scores: list[TruthScore] = []
     camera = None
     try:
         if run.camera_target is not None:  # checked against the arm before the env enables it: nothing moves
@@ -320,6 +371,9 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: 
                 episode = run_episode(env, decider, seed=seed, target_m=run.target_m,
                                       record=record, status=line, driver=_driver_of(supervisor))
                 episodes.append(episode)
+                if truth is not None:
+                    score = score_by_truth(world, episode, env.config.success_threshold_m)
+                    scores.extend([score] if score is not None else [])
                 if episode.ended_by == STOP and run.hold_after_stop_s > 0:
                     drifts.append(hold_drift_m(env, run.hold_after_stop_s))
                 if episode_done is not None:
@@ -334,6 +388,6 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: 
     switches = ([{"tick": e.tick, "to": e.target.value, "reason": e.reason} for e in supervisor.events]
                 if supervisor is not None else [])
     result = DeployResult(episodes, driver, guard.revised_total if guard is not None else None, switches, logged,
-                          frames_sent, drifts)
+                          frames_sent, drifts, scores)
     result.camera_target = camera
     return result

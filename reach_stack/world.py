@@ -28,7 +28,9 @@ from hal.arm import Arm
 from hal.camera import Camera
 from hal.open_arm import OpenedArm
 from hal.sim.scene import SimScene
+from reach_stack.errors import ReachError
 from reach_stack.scene_objects import TargetBodies, TargetLooks
+from reach_stack.stand_in import TruthReading
 from robots.kinematics import Kinematics
 
 SETTLE_HOME_S = 30.0
@@ -144,19 +146,28 @@ class PlantWorld(SimWorld):
         return self.scene
 
 
+class GroundTruth(Protocol):
+    """Truth from outside a real arm's world, for scoring only: a stand-in arm's simulator
+    (reach_stack.stand_in.StandInTruth). `read()` raises ReachError when it cannot be read."""
+
+    def read(self) -> TruthReading: ...
+
+
 class HardwareWorld:
     """A real arm: the target is given by the user; there is no ground truth.
 
     `ee_position()` / `distance()` come from the nominal model's forward kinematics of the measured joints
     and are flagged `truth=False` (the model may be wrong: that is what kinematic calibration and the learned
-    policy are for); `true_*` are None. `recorder`: a second camera for recordings (None: nothing is
-    recorded); the policy's camera is never read for them.
+    policy are for); `true_*` are None, or with `truth` (a stand-in arm's simulator) its readings, which only
+    scoring reads. `recorder`: a second camera for recordings (None: nothing is recorded); the policy's camera
+    is never read for them.
     """
 
-    def __init__(self, arm: Arm, recorder: Camera | None = None) -> None:
+    def __init__(self, arm: Arm, recorder: Camera | None = None, truth: GroundTruth | None = None) -> None:
         self._arm = arm
         self._kinematics = Kinematics(arm.description)
         self._recorder = recorder
+        self._truth = truth
         self._target = np.zeros(3)
 
     def place_target(self, target_m: np.ndarray) -> None:
@@ -167,13 +178,13 @@ class HardwareWorld:
         """The given target [m]."""
         return self._target.copy()
 
-    def true_ee_position(self) -> None:
-        """None: a real arm has no ground truth."""
-        return None
+    def true_ee_position(self) -> np.ndarray | None:
+        """The stand-in's true tool position [m]; None without one (a real arm has no ground truth)."""
+        return None if self._truth is None else self._truth.read().tool_m
 
-    def true_distance_m(self) -> None:
-        """None: a real arm has no ground truth."""
-        return None
+    def true_distance_m(self) -> float | None:
+        """The stand-in's true distance to its target [m]; None without one (a real arm has no ground truth)."""
+        return None if self._truth is None else self._truth.read().distance_m
 
     def ee_position(self) -> EePosition:
         """A model estimate: nominal forward kinematics of the measured joints [m] (HalError from the arm)."""
@@ -200,12 +211,17 @@ class HardwareWorld:
         return image
 
 
-def world_for(opened: OpenedArm, recorder: Camera | None = None, looks: TargetLooks | None = None) -> World:
+def world_for(opened: OpenedArm, recorder: Camera | None = None, looks: TargetLooks | None = None,
+              truth: GroundTruth | None = None) -> World:
     """The world of an opened arm: `SimWorld` where it moves in its own simulated scene, `PlantWorld` where a
     plant is posed from its motors, `HardwareWorld` where there is no plant (`recorder`: its recording
-    camera; `looks`: the simulated task bodies)."""
+    camera; `looks`: the simulated task bodies; `truth`: a stand-in arm's, for scoring). Raises ReachError for
+    a `truth` beside a plant, which has its own."""
+    if truth is not None and opened.plant is not None:
+        raise ReachError("a stand-in's truth scores an arm without a simulator of its own; this arm has its plant "
+                         "(sim, or --mock): drop the stand-in's truth (--score-truth)")
     if opened.plant is None:
-        return HardwareWorld(opened.arm, recorder)
+        return HardwareWorld(opened.arm, recorder, truth)
     if opened.plant_pose is None:
         return SimWorld(opened.plant, opened.arm, opened.teleport, looks)
     return PlantWorld(opened.plant, opened.arm, opened.plant_pose, opened.teleport, looks)

@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     run_plan = DeployRun(episodes=args.episodes, seed=args.seed, target_m=target, targets=mode or "fixed",
                          revisit_guard=args.fallback != "ik" if args.revisit_guard is None else args.revisit_guard,
                          fallback=args.fallback, record=args.record, cut_camera_after=args.cut_camera_after,
-                         oracle_stop=args.oracle_stop, hold_after_stop_s=_hold_s(args),
+                         oracle_stop=args.oracle_stop, hold_after_stop_s=_hold_s(args), score_truth=args.score_truth,
                          can_log=out / "can_log.asc" if args.backend == "can" else None,
                          camera_target=_camera_target(args))
 
@@ -93,13 +93,15 @@ def run(args: argparse.Namespace) -> int:
         from reach_stack.camera_target import target_summary
 
         summary["target"] = target_summary(result.camera_target)
+    if result.truth_scores:
+        summary.update(_scored_by_truth(result, summary))
     if args.json:
         print(json.dumps(summary))
     else:
         ending = "the oracle's distance or the policy's stop" if args.oracle_stop else "the policy's own stop"
         print(f"{summary['backend']}: success {summary['success_rate']:.0%} over {len(result.episodes)} episodes "
               f"(ended at {ending}: {summary['stops']}), mean final distance "
-              f"{summary['final_distance_cm_mean']:.2f} cm ({summary['distance_source']}); policy: {result.driver}; "
+              f"{_cm(summary['final_distance_cm_mean'])} ({summary['distance_source']}); policy: {result.driver}; "
               f"seeds {run_plan.stream.describe()}")
         if summary["hold_drift_mm_max"] is not None:
             print(f"  after each stop the arm held {_hold_s(args):g} s: largest drift "
@@ -110,6 +112,28 @@ def run(args: argparse.Namespace) -> int:
             _print_target(summary["target"])
         print(f"  video {summary['video']}" + (f", CAN log {summary['can_log']}" if summary["can_log"] else ""))
     return 1 if summary["faulted"] else 0
+
+
+def _scored_by_truth(result, summary: dict) -> dict:
+    """The summary's success and distances by a stand-in's truth (--score-truth); what the run itself measured
+    (the nominal-model FK estimate) moves under "estimated"."""
+    import numpy as np
+
+    distances = np.array([s.final_distance_m for s in result.truth_scores if s.final_distance_m is not None])
+    keys = ("success_rate", "final_distance_cm_mean", "final_distance_cm_median", "final_distance_cm_p90")
+    scored = {
+        "success_rate": float(np.mean([s.success for s in result.truth_scores])),
+        "final_distance_cm_mean": float(distances.mean() * 100) if distances.size else None,
+        "final_distance_cm_median": float(np.median(distances) * 100) if distances.size else None,
+        "final_distance_cm_p90": float(np.percentile(distances, 90) * 100) if distances.size else None,
+    }
+    return {**scored, "estimated": {key: summary[key] for key in keys},
+            "distance_source": "stand-in simulator truth (--score-truth: for scoring only, the episodes ran on the "
+                               "nominal-model FK estimate; a real arm has none)"}
+
+
+def _cm(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.2f} cm"
 
 
 def _camera_target(args: argparse.Namespace):
@@ -196,8 +220,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="CAN FD data-phase bitrate [bit/s], with --fd (e.g. 5000000)")
     parser.add_argument("--joint-map", default=None, help="CAN calibration file (motor ids, directions, ...)")
     parser.add_argument("--feedback-timeout", type=positive_float, default=None, metavar="S",
-                        help="CAN feedback watchdog [s] (default 0.1 on hardware, 0.5 with --mock)")
-    parser.add_argument("--camera", default=None, help="real arm: OpenCV camera index, file or URL")
+                        help="CAN feedback watchdog [s], for CiA 402 also the heartbeat consumer time (default 0.1 on "
+                             "hardware, 0.5 with --mock; give 0.5 for a mock-arm stand-in in another process)")
+    parser.add_argument("--camera", default=None,
+                        help="real arm: OpenCV camera index, file or URL (e.g. a stand-in's "
+                             "http://127.0.0.1:PORT/stream.mjpg)")
+    parser.add_argument("--score-truth", default=None, metavar="URL",
+                        help="score the episodes by a stand-in arm's simulator truth (mock-arm --serve-truth "
+                             "prints its URL), read after each episode, never during one; a real arm has none. "
+                             "Needs --target X Y Z, the stand-in's")
     parser.add_argument("--calibration", default=None, metavar="DIR",
                         help="the target from the camera: DIR holds intrinsics.json and extrinsics.json (reach-stack "
                              "calibrate camera|extrinsics, for this robot and camera; kinematics.json is used when "
