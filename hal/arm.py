@@ -163,6 +163,7 @@ class Arm(ABC):
         )
         self._periods = 0  # control periods run: the default monitor clock
         self._monitor: MotionMonitor | None = None  # built at enable(), when the backend's tracking is known
+        self._period_observers: list[Callable[[], None]] = []
 
     # ------------------------------------------------------------------ properties
     @property
@@ -325,19 +326,26 @@ class Arm(ABC):
         """
         max_periods = math.ceil(timeout_s * self.config.control_rate_hz)
         for _ in range(max_periods + 1):
-            with self._lock:
-                self._require_active("settle()")
-                state = self._driver_read()
-                if self._settled(state):
-                    return state
-                self._periods_since_command = 0  # a caller waiting in settle() is alive: feed the watchdog
+            state = self.poll_settled()
+            if state is not None:
+                return state
             self._advance()
         with self._lock:
-            raise SettleTimeoutError(
-                f"the arm did not settle within {timeout_s} s: goal {np.round(self._goal, 4).tolist()} rad, "
-                f"measured {np.round(state.positions_rad, 4).tolist()} rad; "
-                "allow more time or check the drive (is it following its setpoints?)"
-            )
+            raise SettleTimeoutError(settle_timeout_message(timeout_s, self._goal, self._driver_read()))
+
+    def poll_settled(self) -> ArmState | None:
+        """One look of `settle()`: the measured state when the arm is at its goal and at rest, else None.
+
+        A caller polling this is alive: it feeds the command watchdog. Raises the lifecycle errors of
+        `settle()` (ArmFaultError/ArmStoppedError, ArmNotActiveError, NotConnectedError).
+        """
+        with self._lock:
+            self._require_active("settle()")
+            state = self._driver_read()
+            if self._settled(state):
+                return state
+            self._periods_since_command = 0
+            return None
 
     def stop(self, reason: str = "stop() called") -> None:
         """Brake to rest and latch FAULT: motion commands raise ArmStoppedError until reset_fault().
@@ -387,9 +395,27 @@ class Arm(ABC):
         """One control period: command watchdog, smoother step, `_driver_write(positions, velocities)`.
 
         Writes while ACTIVE, and while braking after stop(); nothing otherwise. A driver write
-        that raises puts the arm in FAULT and re-raises.
+        that raises puts the arm in FAULT and re-raises. Then the period observers run, in every state.
         """
-        self._control_step(monitor=True)
+        try:
+            self._control_step(monitor=True)
+        finally:
+            self._period_done()
+
+    def observe_periods(self, observer: Callable[[], None]) -> None:
+        """Call `observer()` at the end of every control period, in every state, in the thread that runs the
+        period (a threaded backend's control thread): e.g. to publish the state to another process. It must
+        be quick; what it raises is logged and dropped."""
+        self._period_observers.append(observer)
+
+    def _period_done(self) -> None:
+        """Run the period observers (`control_step()` does; a threaded backend whose period is more than
+        the front's step calls it once at the end of each of its periods instead)."""
+        for observer in self._period_observers:
+            try:
+                observer()
+            except Exception:
+                log.exception("a period observer of arm '%s' failed", self.description.name)
 
     def _control_step(self, monitor: bool) -> None:
         """control_step(); monitor=False skips the motion monitor (a stop response that must not wait for it)."""
@@ -583,6 +609,13 @@ class Arm(ABC):
             return
         if self._periods_since_command * self.config.dt_s >= timeout:
             self.stop(f"command watchdog: no command for {timeout} s while moving")
+
+
+def settle_timeout_message(timeout_s: float, goal_rad: np.ndarray, state: ArmState) -> str:
+    """What `SettleTimeoutError` says: the goal and the measured pose, and what to check."""
+    return (f"the arm did not settle within {timeout_s} s: goal {np.round(goal_rad, 4).tolist()} rad, "
+            f"measured {np.round(state.positions_rad, 4).tolist()} rad; "
+            "allow more time or check the drive (is it following its setpoints?)")
 
 
 BackendFactory = Callable[[RobotDescription, ArmConfig], Arm]

@@ -8,6 +8,7 @@ there is one (sim and mock), so the task layer can place and score its targets t
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,9 +17,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from hal.arm import MOTION_MODES, Arm, ArmConfig
+from hal.camera import Camera
 from hal.can.arm import CanArmConfig, CanArmStats, validate_fd
 from hal.can.cia402.arm import Cia402ArmConfig, Cia402ArmStats
+from hal.can.counters import Counters
 from hal.errors import ArmSpecError
+from hal.process_arm import ProcessArm
 from hal.sim.scene import SimScene
 from robots.description import RobotDescription, scaled
 
@@ -46,6 +50,10 @@ class ArmSpec:
     directions, gear ratios, zero offsets; for cia402 a hal.can.cia402 joint map); needed on a real arm.
     link_scale: the simulated arm's links x this (sim and mock; the model stays nominal). camera: a real
     arm's OpenCV source (index, file or URL).
+    control_process: run a real CAN arm's control loop (front, driver threads) in a process of its own
+    (hal.process_arm.ProcessArm), so that inference, rendering and the camera in this process cannot hold
+    it up. realtime_priority: SCHED_FIFO priority 1..99 of the control loop's threads (the whole control
+    process with control_process); None: normal scheduling.
     fd: open the bus as CAN FD and send FD frames (MIT protocol only). data_bitrate: the FD data phase's
     rate [bit/s] (fd only; at least `bitrate`). bitrate_switch: FD frames switch to the data bitrate (fd only;
     None: True with fd).
@@ -70,6 +78,8 @@ class ArmSpec:
     fd: bool = False
     data_bitrate: int | None = None
     bitrate_switch: bool | None = None
+    control_process: bool = False
+    realtime_priority: int | None = None
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -104,6 +114,14 @@ class ArmSpec:
         if self.feedback_timeout_s is not None and not self.feedback_timeout_s > 0:
             raise ArmSpecError(f"feedback_timeout_s must be positive, got {self.feedback_timeout_s}")
         check_fd_settings(self.backend, self.protocol, self.fd, self.bitrate, self.data_bitrate, self.bitrate_switch)
+        if self.control_process and not self.is_real:
+            raise ArmSpecError(
+                "control_process runs a real CAN arm's control loop in a process of its own; a mock arm's motors "
+                "share this process's bus: run `reach-stack mock-arm --interface udp_multicast` in another "
+                "process and deploy to it as to a real arm (docs/can.md), or drop control_process")
+        if self.realtime_priority is not None and not (self.backend == "can" and 1 <= self.realtime_priority <= 99):
+            raise ArmSpecError(f"realtime_priority is a SCHED_FIFO priority 1..99 for a CAN arm's control loop, got "
+                               f"{self.realtime_priority} (backend {self.backend!r})")
 
     @property
     def is_real(self) -> bool:
@@ -118,16 +136,17 @@ class OpenedArm:
     plant_pose: for a plant that the arm does not move itself (the mock CAN motors run their own
     loop), the motors' joint positions [rad] to pose it with before it is read; None when the plant
     is the arm's own scene. teleport: put the joints at a pose [rad] at once (episode resets), where the
-    backend can (the pybullet simulation); None where the arm must move there. can_config / can_stats:
-    a CAN arm's resolved bus settings and its live counters (None for the simulation).
+    backend can (the pybullet simulation); None where the arm must move there. can_config / read_can_stats:
+    a CAN arm's resolved bus settings and a reader of its counters now (None for the simulation). `arm` is
+    a ProcessArm where the spec asked for the control loop in a process of its own.
     """
 
-    arm: Arm
+    arm: Arm | ProcessArm
     plant: SimScene | None = None
     plant_pose: Callable[[], np.ndarray] | None = None
     teleport: Callable[[np.ndarray], None] | None = None
     can_config: CanArmConfig | Cia402ArmConfig | None = None
-    can_stats: CanArmStats | Cia402ArmStats | None = None
+    read_can_stats: Callable[[], CanArmStats | Cia402ArmStats | Counters | None] | None = None
 
     def close(self) -> None:
         """Close the arm (and a plant made for it)."""
@@ -176,7 +195,7 @@ def _open_with_plant(model: RobotDescription, spec: ArmSpec,
         plant.close()
         raise
     return OpenedArm(arm, plant=plant, plant_pose=arm.mock.joint_positions, can_config=arm.can_config,
-                     can_stats=arm.stats)
+                     read_can_stats=lambda: arm.stats)
 
 
 def _open_mock_can(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
@@ -209,9 +228,15 @@ def _open_real_cia402(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
                if spec.feedback_timeout_s else {})
     config = Cia402ArmConfig(interface=spec.interface, channel=spec.channel, bitrate=spec.bitrate,
                              joint_map=spec.joint_map, **timeout)
+    if spec.control_process:
+        return _open_in_process(model, spec, functools.partial(Cia402Arm, model, _arm_config(spec), config), camera,
+                                config)
+    if spec.realtime_priority is not None:
+        raise ArmSpecError("a CiA 402 arm takes realtime_priority for its control process: add control_process "
+                           "(--control-process), or drop realtime_priority")
     arm = Cia402Arm(model, _arm_config(spec), config, camera=camera)
     _connect(arm)
-    return OpenedArm(arm, can_config=arm.can_config, can_stats=arm.stats)
+    return OpenedArm(arm, can_config=arm.can_config, read_can_stats=lambda: arm.stats)
 
 
 def _real_arm_camera(spec: ArmSpec):
@@ -233,11 +258,23 @@ def _open_real_can(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
 
     camera = _real_arm_camera(spec)
     timeout = {"feedback_timeout_s": spec.feedback_timeout_s} if spec.feedback_timeout_s else {}
+    threads_rt = None if spec.control_process else spec.realtime_priority  # else the whole control process
     can_config = CanArmConfig(interface=spec.interface, channel=spec.channel, bitrate=spec.bitrate, codec=spec.codec,
-                              joint_map=spec.joint_map, **timeout, **_fd_args(spec))
+                              joint_map=spec.joint_map, realtime_priority=threads_rt, **timeout, **_fd_args(spec))
+    if spec.control_process:
+        return _open_in_process(model, spec, functools.partial(CanArm, model, _arm_config(spec), can_config), camera,
+                                can_config)
     arm = CanArm(model, _arm_config(spec), can_config, camera=camera)
     _connect(arm)
-    return OpenedArm(arm, can_config=arm.can_config, can_stats=arm.stats)
+    return OpenedArm(arm, can_config=arm.can_config, read_can_stats=lambda: arm.stats)
+
+
+def _open_in_process(model: RobotDescription, spec: ArmSpec, build: Callable[[], Arm], camera: Camera,
+                     config: CanArmConfig | Cia402ArmConfig) -> OpenedArm:
+    """A ProcessArm running `build()`'s arm in a control process of its own, connected (the camera here)."""
+    arm = ProcessArm(model, _arm_config(spec), build, camera=camera, realtime_priority=spec.realtime_priority)
+    arm.connect()
+    return OpenedArm(arm, can_config=config, read_can_stats=lambda: arm.stats)
 
 
 def _fd_args(spec: ArmSpec) -> dict[str, object]:

@@ -380,7 +380,8 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: 
                     episode_done(ep, episode)
                 if episode.faulted:
                     break
-        frames_sent = opened.can_stats.commands_sent if opened.can_stats is not None else None
+        stats = opened.read_can_stats() if opened.read_can_stats is not None else None
+        frames_sent = stats.commands_sent if stats is not None else None
     finally:
         arm.close()
     driver = (f"revisit guard on ({guard.revised_total} actions revised)" if guard is not None

@@ -451,6 +451,7 @@ class CanArm(BusDriver, Arm):
             except Exception as exc:  # the loop must survive anything a period throws
                 log.exception("CAN control period failed")
                 self._request_fault(f"control loop error: {exc!r}")
+            self._period_done()
             deadline = self._next_deadline(deadline)
             deadline = self._wait_until(deadline, stopping)
 
@@ -534,7 +535,7 @@ class CanArm(BusDriver, Arm):
                 return
             braking = self.status is ArmStatus.FAULT and self._stopped and self.is_moving
             if self.status is ArmStatus.ACTIVE or braking:
-                self.control_step()
+                self._control_step(monitor=True)  # the period observers run after _tick
                 self._fault_if(self._take_pending_fault())
             else:
                 self._send_stop_frames()

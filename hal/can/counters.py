@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 
 @dataclass
@@ -16,3 +16,8 @@ class Counters:
         """Add `n` to counter `name` (thread-safe). Raises AttributeError for an unknown counter."""
         with self._lock:
             setattr(self, name, getattr(self, name) + n)
+
+    def snapshot(self) -> dict[str, int]:
+        """Every counter's value now, as a plain dict (it pickles, e.g. across processes)."""
+        with self._lock:
+            return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "_lock"}

@@ -38,7 +38,8 @@ def run(args: argparse.Namespace) -> int:
     spec = ArmSpec(backend=args.backend, mock=args.mock, interface=args.interface, channel=args.channel,
                    bitrate=args.bitrate, joint_map=args.joint_map, link_scale=args.link_scale, camera=args.camera,
                    feedback_timeout_s=args.feedback_timeout, protocol=args.protocol, fd=args.fd,
-                   data_bitrate=args.data_bitrate)
+                   data_bitrate=args.data_bitrate, control_process=args.control_process,
+                   realtime_priority=args.rt_priority)
     notes = [check_deploy_target(model, spec, checkpoint.metadata, target) if target is not None else None,
              link_scale_note(checkpoint.metadata, spec.link_scale)]
     for note in filter(None, notes):
@@ -219,6 +220,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--data-bitrate", type=int, default=None, metavar="BIT_S",
                         help="CAN FD data-phase bitrate [bit/s], with --fd (e.g. 5000000)")
     parser.add_argument("--joint-map", default=None, help="CAN calibration file (motor ids, directions, ...)")
+    parser.add_argument("--control-process", action="store_true",
+                        help="real CAN arm: run its control loop (limits, monitor, ruckig, bus threads) in a process "
+                             "of its own, so that inference and the camera here cannot delay a period (docs/can.md)")
+    parser.add_argument("--rt-priority", type=int, default=None, metavar="P",
+                        help="CAN: SCHED_FIFO priority 1..99 for the control loop (the whole control process with "
+                             "--control-process); where the OS refuses, it runs normally and says so")
     parser.add_argument("--feedback-timeout", type=positive_float, default=None, metavar="S",
                         help="CAN feedback watchdog [s], for CiA 402 also the heartbeat consumer time (default 0.1 on "
                              "hardware, 0.5 with --mock; give 0.5 for a mock-arm stand-in in another process)")

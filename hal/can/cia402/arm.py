@@ -656,7 +656,7 @@ class Cia402Arm(BusDriver, Arm):
                 return
             braking = self.status is ArmStatus.FAULT and self._stopped and self.is_moving
             if self.status is ArmStatus.ACTIVE or braking:
-                self.control_step()
+                self._control_step(monitor=True)  # the period observers run after _tick
             elif self.status is not ArmStatus.DISCONNECTED:
                 self._apply_stop()
             else:  # connecting or closing: SYNCs for the first feedback, the drives switched off
@@ -675,6 +675,7 @@ class Cia402Arm(BusDriver, Arm):
             except Exception as exc:  # the loop must survive anything a period throws
                 log.exception("CiA 402 control period failed")
                 self._request_fault(f"control loop error: {exc!r}")
+            self._period_done()
             deadline = self._next_deadline(deadline)
             stopping.wait(max(0.0, deadline - time.perf_counter()))
 
