@@ -21,8 +21,9 @@ camera or robot (`load_camera_calibration`); a given target the camera cannot se
 calibration that no longer matches, i.e. the tool marker seen more than `max_reprojection_px` from where the
 calibration and the arm model project it (`CameraTargetWorld.check_calibration`). A target not found in a frame
 is a miss: after `tracker.lost_after_misses` misses in a row it is LOST and the gate holds the arm. While the
-tool is within `occlusion_radius_m` of the estimate the arm may cover the (static) ball: misses there do not
-count, and the estimate is held (OCCLUDED).
+tool is within `occlusion_radius_m` of the estimate the arm may cover part of the ball, and a part seen is a
+biased outline (measured: the estimate drifts by 2 cm on the approach): the ball stands still during an
+episode, so there the estimate from the clear views is held and frames are not read (OCCLUDED).
 """
 
 from __future__ import annotations
@@ -127,8 +128,8 @@ def check_target_visible(calibration: CameraCalibration, target_m: np.ndarray, r
 
 class TargetStatus(enum.Enum):
     """TRACKING: the estimate follows this tick's detection. COASTING: a miss or an outlier, the tracker's
-    prediction stands in. OCCLUDED: not seen while the tool is close to it (the arm may cover it): the estimate
-    is held. LOST: no estimate (never seen, or missed too often)."""
+    prediction stands in. OCCLUDED: the tool is close to it (the arm may cover part of it): the estimate is held,
+    the frame not read. LOST: no estimate (never seen, or missed too often)."""
 
     TRACKING = "tracking"
     COASTING = "coasting"
@@ -269,11 +270,11 @@ class CameraTargetWorld:
         """One tick: read a frame, localise the target, update the tracker; the fix is kept for
         `target_estimate` and the episode's record. Raises CalibrationError for a frame of another size
         than the intrinsics', hal CameraError from the camera."""
-        located = self._localiser.locate(self._frames())
         state = self._tracker.state()
-        if located is None and state.position_m is not None and self._tool_near(state.position_m):
-            fix = TargetFix(TargetStatus.OCCLUDED, state.position_m, "the tool may hide the target")
+        if state.position_m is not None and self._tool_near(state.position_m):
+            fix = TargetFix(TargetStatus.OCCLUDED, state.position_m, "the tool is close to the target: estimate held")
         else:
+            located = self._localiser.locate(self._frames())
             state = self._tracker.update(None if located is None else located.position_m)
             fix = self._fix_of(state.status, state.position_m, state.misses, state.outlier)
         self._fix = fix
