@@ -77,6 +77,28 @@ def test_a_udp_multicast_bus_never_receives_its_own_frames_but_every_other_bus_d
             bus.shutdown()
 
 
+@pytest.mark.parametrize("protocol", ["mit", "cia402"])
+def test_arm_and_drives_on_one_udp_multicast_group_are_not_confused_by_their_own_frames(protocol: str) -> None:
+    from hal.open_arm import ArmSpec, open_arm
+    from hal.types import ArmStatus
+
+    opened = open_arm(PUMA, ArmSpec(backend="can", mock=True, protocol=protocol, interface="udp_multicast",
+                                    channel=_fresh_channel()))
+    try:
+        arm = opened.arm
+        arm.enable()
+        goal = PUMA.home + np.deg2rad([5.0, -5.0, 5.0, 0.0, 5.0, 0.0])
+        arm.send_joint_positions(goal)
+        state = arm.settle(timeout_s=10.0)
+        assert arm.status is ArmStatus.ACTIVE, arm.fault_reason
+        assert np.max(np.abs(state.positions_rad - goal)) < np.deg2rad(0.5)
+        assert np.max(np.abs(opened.plant_pose() - goal)) < np.deg2rad(0.5)  # the drives moved there
+        if protocol == "mit":  # the MIT arm would count an echo of its own command frames, and fault on it
+            assert arm.stats.own_echoes == 0 and arm.stats.foreign_commands == 0 and arm.stats.feedback_accepted > 0
+    finally:
+        opened.close()
+
+
 @pytest.mark.parametrize(("channel", "message"), [
     ("10.1.2.3", "is not a multicast group"),
     ("239.1.2.3:70000", "port must be 1..65535"),

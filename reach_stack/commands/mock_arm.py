@@ -10,8 +10,16 @@ from __future__ import annotations
 import argparse
 import contextlib
 import time
+from typing import TYPE_CHECKING
 
 from reach_stack.cli_args import finite_float, nonneg_int, positive_float
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from hal.camera_stream import MjpegServer
+    from hal.can.mock_base import PlantMock
+    from hal.sim.scene import SimScene
 
 
 def run(args: argparse.Namespace) -> int:
@@ -83,7 +91,8 @@ def _channel(interface: str, channel: str | None) -> str | None:
     return f"[{group}]:{port}" if ":" in group else f"{group}:{port}"
 
 
-def _served_camera(args: argparse.Namespace, mock, plant, target):
+def _served_camera(args: argparse.Namespace, mock: PlantMock, plant: SimScene, target: np.ndarray | None
+                   ) -> contextlib.AbstractContextManager[MjpegServer | None]:
     """The MJPEG server of the plant's camera (with /truth where asked), or a context of None without
     --camera-port."""
     if args.camera_port is None:
@@ -98,7 +107,8 @@ def _served_camera(args: argparse.Namespace, mock, plant, target):
                        json_routes=routes)
 
 
-def _print_deploy_hint(args: argparse.Namespace, channel: str | None, server, target) -> None:
+def _print_deploy_hint(args: argparse.Namespace, channel: str | None, server: MjpegServer,
+                       target: np.ndarray | None) -> None:
     from reach_stack.stand_in import TRUTH_PATH
 
     print(f"camera stream: {server.url}")
