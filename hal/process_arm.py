@@ -138,6 +138,7 @@ _CALLS: dict[str, Callable[..., Any]] = {
     "poll_settled": Arm.poll_settled,
     "fault_reason": lambda arm: arm.fault_reason,
     "stats": _stats,
+    "tick_times": lambda arm: list(arm.tick_times_s) if isinstance(arm, BusDriver) else [],
 }
 
 
@@ -150,7 +151,10 @@ class _Publisher:
 
     def publish(self) -> None:
         arm = self.arm
-        state = arm.read_state() if arm.status is not ArmStatus.DISCONNECTED else None
+        try:
+            state: ArmState | None = arm.read_state()
+        except NotConnectedError:  # closed meanwhile: the status says so, the last state stays
+            state = None
         with self._lock:
             self.block.write(arm.status, arm.is_moving, state, arm.goal_rad)
 
@@ -295,6 +299,11 @@ class ProcessArm:
             return None
         cls, values = answer
         return cls(**values)
+
+    def period_starts_s(self) -> list[float]:
+        """When the child's control thread started each of its recent periods [s, its time.perf_counter()]
+        (a CAN backend's `tick_times_s`; empty for others): the loop's timing, measured where it runs."""
+        return self._call("tick_times")
 
     # ------------------------------------------------------------------ lifecycle
     def connect(self) -> ProcessArm:

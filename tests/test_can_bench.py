@@ -8,7 +8,8 @@ from reach_stack.cli import main
 
 
 def test_bench_can_reports_loop_and_fuzz_figures(capsys) -> None:
-    assert main(["bench", "can", "--rate", "250", "--duration", "0.5", "--fuzz", "300", "--json"]) == 0
+    assert main(["bench", "can", "--rate", "250", "--duration", "0.5", "--fuzz", "300", "--protocol", "mit",
+                 "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     (loop,) = result["loop"]
     assert loop["motors"] == 6 and loop["status_after"] == "active"

@@ -18,7 +18,8 @@ from reach_stack.cli import main
 
 @pytest.mark.parametrize("kind", ["process", "thread"])
 def test_bench_can_reports_the_loop_with_and_without_load(kind: str, capsys) -> None:
-    argv = ["bench", "can", "--rate", "250", "--duration", "0.3", "--load", "1", "--load-kind", kind, "--json"]
+    argv = ["bench", "can", "--rate", "250", "--duration", "0.3", "--load", "1", "--load-kind", kind,
+            "--protocol", "mit", "--json"]
     assert main(argv) == 0
     result = json.loads(capsys.readouterr().out)
     idle, loaded = result["loop"]
@@ -40,7 +41,8 @@ def test_busy_loads_stop_on_exit() -> None:
 
 
 def test_bench_can_reports_what_the_realtime_request_got(capsys) -> None:
-    assert main(["bench", "can", "--rate", "250", "--duration", "0.2", "--rt-priority", "10", "--json"]) == 0
+    assert main(["bench", "can", "--rate", "250", "--duration", "0.2", "--rt-priority", "10", "--protocol", "mit",
+                 "--json"]) == 0
     (row,) = json.loads(capsys.readouterr().out)["loop"]
     assert set(row["realtime_threads"]) == {"can-arm-rx", "can-arm-control"}
     assert all(v == "SCHED_FIFO 10" or v.startswith("refused") for v in row["realtime_threads"].values())
@@ -75,10 +77,24 @@ def test_a_refused_realtime_priority_is_reported_and_the_loop_runs(monkeypatch, 
 
 
 def test_bench_can_rt_process_reports_every_thread_and_needs_a_priority(capsys) -> None:
-    assert main(["bench", "can", "--rate", "250", "--duration", "0.2", "--rt-priority", "10", "--rt-process",
-                 "--json"]) == 0
+    assert main(["bench", "can", "--rate", "250", "--duration", "0.2", "--rt-priority", "10", "--protocol", "mit",
+                 "--rt-process", "--json"]) == 0
     (row,) = json.loads(capsys.readouterr().out)["loop"]
     assert row["rt_process"] is True
     assert set(row["realtime_threads"]) == {"can-arm-rx", "can-arm-control", "main", "mock-motor-bus"}
     assert main(["bench", "can", "--rt-process"]) == 1
     assert "pass --rt-priority P" in capsys.readouterr().err
+
+
+def test_bench_can_measures_both_protocols_with_the_loop_in_a_control_process_of_its_own(capsys) -> None:
+    """--control-process: the period starts are the child's control thread's; the motors run in a third process."""
+    assert main(["bench", "can", "--rate", "250", "--duration", "0.5", "--protocol", "mit", "cia402",
+                 "--control-process", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["loop"]
+    assert [(r["protocol"], r["load"]) for r in rows] == [("mit", 0), ("cia402", 0)]
+    for row in rows:
+        assert row["control_process"] is True and row["status_after"] == "active", row
+        assert 0.3 * 250 < row["achieved_rate_hz"] <= 251, row
+        assert row["tx_frames_per_s"] > 0 and row["rx_frames_per_s"] > 0, row
+        assert row["realtime_threads"] == {"control process": "normal"}
+    assert multiprocessing.active_children() == []

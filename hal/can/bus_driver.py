@@ -7,6 +7,7 @@ control thread through one pending-fault slot (the first one wins).
 
 from __future__ import annotations
 
+import collections
 import math
 import threading
 import time
@@ -31,6 +32,7 @@ class BusDriver:
     _fault_lock: threading.Lock
     _pending_fault: str | None
     stats: Counters  # with an `overruns` counter
+    tick_times_s: collections.deque[float]  # when each control period started [s, time.perf_counter()]
 
     def _monitor_now_s(self) -> float:
         return time.time()  # the clock of the bus timestamps

@@ -22,23 +22,32 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import multiprocessing
 import os
 import threading
 import time
-from collections.abc import Iterator
+import uuid
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from typing import Any
 
 import can
 import numpy as np
 
-from hal.arm import ArmConfig
-from hal.can.arm import CanArmConfig
-from hal.can.mock import FrameFuzzer, MockCanArm
+from hal.arm import Arm, ArmConfig
+from hal.can.arm import CanArm, CanArmConfig, CanArmStats
+from hal.can.cia402.arm import Cia402Arm, Cia402ArmConfig, Cia402ArmStats
+from hal.can.cia402.mock import MockCia402Arm, MockCia402CanArm
+from hal.can.counters import Counters
+from hal.can.mock import FrameFuzzer, MockArm, MockCanArm
+from hal.can.udp import INTERFACE as UDP
+from hal.process_arm import ProcessArm
 from policies.cpu import cpu_model
 from reach_stack.cli_args import nonneg_int
 from reach_stack.errors import ReachError
+from robots.description import RobotDescription
 from robots.user_robot import resolve_robot
 
 # Back-and-forth motion: a step of this fraction of max_step_rad on every joint, reversed each swing.
@@ -114,7 +123,7 @@ def _set_fifo(native_id: int, priority: int) -> str:
 
 
 @contextlib.contextmanager
-def _realtime_process(arm: MockCanArm, priority: int | None) -> Iterator[dict[str, str]]:
+def _realtime_process(motor_thread: int | None, priority: int | None) -> Iterator[dict[str, str]]:
     """The benchmark's main thread and the mock motors' thread at SCHED_FIFO `priority` for the body (the
     main thread back to normal scheduling after): every thread of the process real-time, no GIL holder
     left to preempt. Yields what each got ({} for None)."""
@@ -122,8 +131,8 @@ def _realtime_process(arm: MockCanArm, priority: int | None) -> Iterator[dict[st
         yield {}
         return
     got = {"main": _set_fifo(0, priority)}
-    if (mock_thread := arm.mock.bus.thread_id) is not None:
-        got["mock-motor-bus"] = _set_fifo(mock_thread, priority)
+    if motor_thread is not None:
+        got["mock-motor-bus"] = _set_fifo(motor_thread, priority)
     try:
         yield got
     finally:
@@ -131,30 +140,142 @@ def _realtime_process(arm: MockCanArm, priority: int | None) -> Iterator[dict[st
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
+PROTOCOLS = ("mit", "cia402")
+
+
+@dataclass
+class _Rig:
+    """An enabled arm on mock motors and how to read its loop: the period starts of its control thread
+    [s, perf_counter of the process it runs in], its (sent, received) frames, missed periods, the
+    scheduling its threads got, and the mock motors' thread id (for --rt-process)."""
+
+    arm: Arm | ProcessArm
+    ticks: Callable[[], list[float]]
+    frames: Callable[[], tuple[int, int]]
+    overruns: Callable[[], int]
+    realtime: Callable[[], dict[str, str]]
+    motor_thread: int | None
+
+
+def _frames(stats: Counters | None) -> tuple[int, int]:
+    """(frames sent, frames received) by a CAN backend's counters."""
+    if isinstance(stats, CanArmStats):
+        return stats.commands_sent + stats.stop_frames_sent, stats.frames_received
+    if isinstance(stats, Cia402ArmStats):
+        return (stats.commands_sent + stats.stop_frames_sent + stats.syncs_sent,
+                stats.tpdos_received + stats.heartbeats_received)
+    return 0, 0
+
+
+def _overruns(stats: Counters | None) -> int:
+    """Missed control periods by a CAN backend's counters."""
+    return stats.overruns if isinstance(stats, CanArmStats | Cia402ArmStats) else 0
+
+
+@contextlib.contextmanager
+def _in_process_rig(description: RobotDescription, protocol: str, rate_hz: float, priority: int | None,
+                    seed: int) -> Iterator[_Rig]:
+    """A MockCanArm (MIT) or MockCia402CanArm: the arm and its motors in this process, on a virtual bus."""
+    config = ArmConfig(control_rate_hz=rate_hz)
+    if protocol == "mit":
+        arm: CanArm | Cia402Arm = MockCanArm(description, config, CanArmConfig(feedback_timeout_s=0.5,
+                                                                                realtime_priority=priority), seed=seed)
+    else:
+        arm = MockCia402CanArm(description, config, Cia402ArmConfig(feedback_timeout_s=0.5, heartbeat_timeout_s=0.5))
+    with arm:
+        refused = {"arm's threads": "not set: a CiA 402 arm takes a real-time priority in a control process "
+                                    "of its own (--control-process)"} if priority is not None else {}
+
+        def realtime() -> dict[str, str]:
+            return dict(arm.realtime_status) if isinstance(arm, CanArm) else refused
+
+        thread = arm.mock.bus.thread_id if isinstance(arm, MockCanArm) else None
+        yield _Rig(arm, lambda: list(arm.tick_times_s), lambda: _frames(arm.stats), lambda: arm.stats.overruns,
+                   realtime, thread)
+
+
+def _motors_main(description: RobotDescription, protocol: str, channel: str, seed: int, ready: Any,
+                 stop: Any) -> None:
+    """The mock motors (MIT) or drives (CiA 402) on the udp_multicast bus `channel`, until `stop` is set."""
+    motors = (MockArm(description, interface=UDP, channel=channel, seed=seed) if protocol == "mit"
+              else MockCia402Arm(description, interface=UDP, channel=channel))
+    with motors:
+        ready.set()
+        stop.wait()
+
+
+@contextlib.contextmanager
+def _motors_process(description: RobotDescription, protocol: str, channel: str, seed: int) -> Iterator[None]:
+    """Mock motors in a process of their own for the body, as a real arm's drives are outside the deploying
+    process: the load this benchmark adds to its own process then reaches neither them nor the loop."""
+    ctx = multiprocessing.get_context("spawn")
+    ready, stop = ctx.Event(), ctx.Event()
+    process = ctx.Process(target=_motors_main, args=(description, protocol, channel, seed, ready, stop), daemon=True)
+    process.start()
+    try:
+        if not ready.wait(60.0):
+            raise ReachError("the mock motors' process did not come up within 60 s")
+        yield
+    finally:
+        stop.set()
+        process.join(timeout=10.0)
+        if process.is_alive():
+            process.terminate()
+
+
+@contextlib.contextmanager
+def _control_process_rig(description: RobotDescription, protocol: str, rate_hz: float, priority: int | None,
+                         seed: int) -> Iterator[_Rig]:
+    """The arm in a control process of its own (hal.process_arm.ProcessArm, every thread of it at `priority`)
+    and its mock motors in another one, on a udp_multicast bus of a random group and port; this process (and
+    the --load threads) only sends the goals, as a deploying process does."""
+    n = uuid.uuid4().int
+    channel = f"239.74.{n % 250 + 1}.{(n >> 8) % 250 + 1}:{40000 + (n >> 16) % 20000}"
+    config = ArmConfig(control_rate_hz=rate_hz)
+    if protocol == "mit":
+        build: Callable[[], Arm] = functools.partial(
+            CanArm, description, config, CanArmConfig(interface=UDP, channel=channel, feedback_timeout_s=0.5))
+    else:
+        build = functools.partial(Cia402Arm, description, config, Cia402ArmConfig(
+            interface=UDP, channel=channel, feedback_timeout_s=0.5, heartbeat_timeout_s=0.5))
+    with _motors_process(description, protocol, channel, seed):
+        arm = ProcessArm(description, config, build, realtime_priority=priority)
+        with arm:
+            info = arm.info
+            realtime = {"control process": info.realtime if info is not None else "unknown"}
+            yield _Rig(arm, arm.period_starts_s, lambda: _frames(arm.stats), lambda: _overruns(arm.stats),
+                       lambda: realtime, None)
+
+
 def measure_loop(robot: str, rate_hz: float, duration_s: float, seed: int = 0,
                  realtime_priority: int | None = None, load: int = 0, load_kind: str = "process",
-                 rt_process: bool = False) -> dict[str, Any]:
-    """Control-loop figures of a CanArm on simulated motors at `rate_hz` for `duration_s` seconds,
-    beside `load` busy loops of `load_kind` ("process" or "thread"). rt_process: every thread of this
-    process at `realtime_priority`, not only the arm's. Raises ReachError for a bad kind."""
+                 rt_process: bool = False, protocol: str = "mit", control_process: bool = False) -> dict[str, Any]:
+    """Control-loop figures of a CAN arm (`protocol`: MIT motors or CiA 402 drives) on mock motors at `rate_hz`
+    for `duration_s` seconds, beside `load` busy loops of `load_kind` ("process" or "thread", the threads in
+    this process). rt_process: every thread of this process at `realtime_priority`, not only the arm's.
+    control_process: the arm in a ProcessArm's child (every thread of it at `realtime_priority`), the motors
+    in a third process, the load and the goals here. Raises ReachError for a bad kind or protocol."""
+    if protocol not in PROTOCOLS:
+        raise ReachError(f"--protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
     description = resolve_robot(robot)
-    can_config = CanArmConfig(feedback_timeout_s=0.5, realtime_priority=realtime_priority)
     load_average = os.getloadavg()[0]
-    with busy_load(load, load_kind, duration_s + 5.0):
-        arm = MockCanArm(description, ArmConfig(control_rate_hz=rate_hz), can_config, seed=seed)
-        result = _run_loop(arm, rate_hz, duration_s, realtime_priority if rt_process else None)
-    return {"robot": robot, "motors": description.n_joints, "rate_hz": rate_hz, "load": load,
+    rig = _control_process_rig if control_process else _in_process_rig
+    with busy_load(load, load_kind, duration_s + 5.0), rig(description, protocol, rate_hz, realtime_priority,
+                                                             seed) as opened:
+        result = _run_loop(opened, rate_hz, duration_s, realtime_priority if rt_process else None)
+    return {"robot": robot, "protocol": protocol, "motors": description.n_joints, "rate_hz": rate_hz, "load": load,
             "load_kind": load_kind if load else None, "realtime_priority": realtime_priority,
-            "rt_process": rt_process,
+            "rt_process": rt_process, "control_process": control_process,
             "load_average_1min_before": round(load_average, 2), **result}
 
 
-def _run_loop(arm: MockCanArm, rate_hz: float, duration_s: float, process_priority: int | None) -> dict[str, Any]:
-    with arm, _realtime_process(arm, process_priority) as process_realtime:
+def _run_loop(rig: _Rig, rate_hz: float, duration_s: float, process_priority: int | None) -> dict[str, Any]:
+    arm = rig.arm
+    with _realtime_process(rig.motor_thread, process_priority) as process_realtime:
         swing = _SWING_FRACTION * arm.config.max_step_rad * np.ones(arm.n_joints)
         time.sleep(0.2)  # warm-up: threads started, first periods done
-        n0 = len(arm.tick_times_s)
-        tx0, rx0 = arm.stats.commands_sent + arm.stats.stop_frames_sent, arm.stats.frames_received
+        n0 = len(rig.ticks())
+        (tx0, rx0), overruns0 = rig.frames(), rig.overruns()
         cpu0, wall0, stat0 = time.process_time(), time.perf_counter(), _cpu_times()
         sign, next_swing = 1.0, wall0
         while (now := time.perf_counter()) - wall0 < duration_s:
@@ -165,10 +286,10 @@ def _run_loop(arm: MockCanArm, rate_hz: float, duration_s: float, process_priori
         wall = time.perf_counter() - wall0
         cpu = time.process_time() - cpu0
         stat1 = _cpu_times()
-        ticks = np.array(list(arm.tick_times_s)[n0:])
-        tx = arm.stats.commands_sent + arm.stats.stop_frames_sent - tx0
-        rx = arm.stats.frames_received - rx0
-        status, overruns, realtime = arm.status.value, arm.stats.overruns, {**arm.realtime_status, **process_realtime}
+        ticks = np.array(rig.ticks()[n0:])
+        tx, rx = (b - a for a, b in zip((tx0, rx0), rig.frames(), strict=True))
+        status, overruns = arm.status.value, rig.overruns() - overruns0
+        realtime = {**rig.realtime(), **process_realtime}
     period = 1.0 / rate_hz
     jitter = np.abs(np.diff(ticks) - period)
     p50, p99 = np.percentile(jitter, [50, 99])
@@ -239,8 +360,8 @@ def run(args: argparse.Namespace) -> int:
     results: dict[str, Any] = {
         "machine": {"cpu_model": cpu_model(), "cpus": os.cpu_count()},
         "loop": [measure_loop(args.robot, r, args.duration, args.seed, args.rt_priority, n, args.load_kind,
-                              args.rt_process)
-                 for r in args.rate for n in loads]}
+                              args.rt_process, protocol, args.control_process)
+                 for protocol in args.protocol for r in args.rate for n in loads]}
     if args.fuzz:
         if args.fuzz < 0:
             raise ReachError(f"--fuzz must be a positive number of frames, got {args.fuzz}")
@@ -252,10 +373,12 @@ def run(args: argparse.Namespace) -> int:
     print(f"{machine['cpu_model']}, {machine['cpus']} CPUs")
     for loop in results["loop"]:
         load = f"load {loop['load']} busy {loop['load_kind']}(es)" if loop["load"] else "no added load"
-        print(f"CAN loop at {loop['rate_hz']:g} Hz, {loop['motors']} mock motors ({loop['robot']}), {load}, "
-              f"{loop['duration_s']} s:")
+        where = "in a control process of its own" if loop["control_process"] else "in this process"
+        print(f"{loop['protocol']} CAN loop at {loop['rate_hz']:g} Hz {where}, {loop['motors']} mock motors "
+              f"({loop['robot']}), {load}, {loop['duration_s']} s:")
         for key, value in loop.items():
-            if key not in ("robot", "motors", "rate_hz", "duration_s", "load", "load_kind"):
+            if key not in ("robot", "protocol", "motors", "rate_hz", "duration_s", "load", "load_kind",
+                           "control_process"):
                 print(f"  {key:>26}: {value}")
     if "fuzz" in results:
         print("receive-path fuzz:")
@@ -280,6 +403,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--rt-process", action="store_true",
                         help="with --rt-priority: also the benchmark's main thread and the mock motors' thread (the "
                              "control loop alone in a real-time process, as a separate control process would be)")
+    parser.add_argument("--protocol", nargs="+", choices=PROTOCOLS, default=list(PROTOCOLS),
+                        help="which CAN arms to measure: mit (MIT motors), cia402 (CiA 402 drives); default both")
+    parser.add_argument("--control-process", action="store_true",
+                        help="the arm's control loop in a process of its own (hal.process_arm.ProcessArm, as deploy "
+                             "--control-process runs it) and the mock motors in another, on a udp_multicast bus; the "
+                             "--load threads stay in this one; with --rt-priority every thread of the control "
+                             "process is real-time")
     parser.add_argument("--load", type=nonneg_int, default=0, metavar="N",
                         help="also measure each rate beside N busy loops started and stopped by the benchmark")
     parser.add_argument("--load-kind", choices=LOAD_KINDS, default="process",

@@ -25,6 +25,7 @@ the target held at the measured position. A drive that stays in FAULT raises Dri
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import functools
 import logging
@@ -193,6 +194,7 @@ class Cia402Arm(BusDriver, Arm):
         self.units = self.dictionary.units
         self.joint_map.check_fits(description, self.units.position_range_rad)
         self.stats = Cia402ArmStats()
+        self.tick_times_s: collections.deque[float] = collections.deque(maxlen=200_000)  # period starts [s]
         self._network: canopen.Network | None = None
         self._nodes: list[BaseNode402] = []
         self._measured = _Measured(self.joint_map.n_joints)
@@ -670,6 +672,7 @@ class Cia402Arm(BusDriver, Arm):
         assert network is not None
         deadline = time.perf_counter()
         while not stopping.is_set():
+            self.tick_times_s.append(time.perf_counter())
             try:
                 self._tick(network)
             except Exception as exc:  # the loop must survive anything a period throws
