@@ -23,10 +23,12 @@ noise continues the episode's generator step by step. A reset without a seed con
 previous episode (reproducible only with seeds, as the targets are).
 
 Link-length cost: a new arm per episode is a pybullet body rebuilt from its URDF, `SimScene.swap_arm`:
-18 ms on the catalogue arms (8 ms URDF text, 9 ms loadURDF; AMD EPYC, 2 cores shared), against ~90 ms for
-`SimScene.rebuild`, which also frames the camera anew from the arm's reach (70 ms of it). An episode of up to
-75 steps costs far more, so every episode gets its own arm: no pool of pre-built bodies is needed
-(docs/tuning.md, "Domain randomisation").
+15 ms of CPU on the catalogue arms (5 ms URDF text, ~10 ms loadURDF; AMD EPYC, 2 cores shared), against
+60-160 ms for `SimScene.rebuild`, which also frames the camera anew from the arm's reach. A randomised reset
+costs 21 ms against 2.4 ms nominal; a 75-step episode costs ~130 ms of env steps alone and several seconds
+with updates, so every episode gets its own arm: a pool of pre-built bodies or a rebuild every K episodes
+would buy under 2 % of training time. pybullet keeps ~30 kB per loaded-and-removed body (~300 MB over
+10,000 episodes). Figures and commands: docs/tuning.md, "Domain randomisation".
 """
 
 from __future__ import annotations

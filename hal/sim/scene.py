@@ -259,9 +259,10 @@ class SimScene:
 
     def swap_arm(self, description: RobotDescription) -> None:
         """Swap in another arm of the same joints (a domain-randomised one), at home, keeping floor, props and
-        the camera where it is, as a real camera stays when the arm changes. About 18 ms for the catalogue
-        arms (URDF text 8, load 9; AMD EPYC, 2 cores): its URDF goes to one scratch file of this scene, not
-        to the shared cache, so a run that swaps every episode leaves no file per arm behind.
+        the camera where it is, as a real camera stays when the arm changes. About 15 ms of CPU for the
+        catalogue arms (URDF text 5, load ~10; AMD EPYC): its URDF goes to a scratch file of this scene,
+        removed once loaded, not to the shared cache, so a run that swaps every episode leaves no file per
+        arm behind. pybullet keeps ~30 kB per swap.
 
         Raises HalError for an arm with other joints, RobotConfigError for a description without DH rows.
         """
