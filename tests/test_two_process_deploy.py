@@ -77,6 +77,28 @@ def test_a_udp_multicast_bus_never_receives_its_own_frames_but_every_other_bus_d
             bus.shutdown()
 
 
+def test_a_failed_udp_send_names_the_os_error(monkeypatch) -> None:
+    import errno
+
+    bus = open_bus("udp_multicast", _fresh_channel())
+    try:
+        class Refusing:  # python-can's socket, whose sendto fails as the OS may fail it
+            def __init__(self, real) -> None:
+                self.real = real
+
+            def sendto(self, *args):
+                raise OSError(errno.ENOBUFS, "No buffer space available")
+
+            def __getattr__(self, name: str):
+                return getattr(self.real, name)
+
+        monkeypatch.setattr(bus._multicast, "_socket", Refusing(bus._multicast._socket))
+        with pytest.raises(can.CanOperationError, match="failed to send via socket: OSError: .*No buffer space"):
+            bus.send(can.Message(arbitration_id=1, data=b"", is_extended_id=False), timeout=0.01)
+    finally:
+        bus.shutdown()
+
+
 @pytest.mark.parametrize("protocol", ["mit", "cia402"])
 def test_arm_and_drives_on_one_udp_multicast_group_are_not_confused_by_their_own_frames(protocol: str) -> None:
     from hal.open_arm import ArmSpec, open_arm

@@ -74,9 +74,19 @@ class EchoFreeUdpMulticastBus(UdpMulticastBus):
         self.channel_info = f"udp_multicast {group}:{self.port}"
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send `msg` to the group. Raises can.CanOperationError naming the OS error (python-can's says only
+        "failed to send via socket"), can.CanTimeoutError."""
         stamped = copy.copy(msg)
         stamped.channel = self.origin
-        super().send(stamped, timeout)
+        try:
+            super().send(stamped, timeout)
+        except can.CanTimeoutError:
+            raise
+        except can.CanOperationError as exc:
+            cause = exc.__cause__
+            if cause is None:
+                raise
+            raise can.CanOperationError(f"{exc}: {type(cause).__name__}: {cause}") from cause
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         msg, filtered = super()._recv_internal(timeout)
