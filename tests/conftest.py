@@ -22,7 +22,8 @@ def puma560() -> RobotDescription:
     return get_robot("puma560")
 
 
-# -- trained-policy fixtures (tests/test_train_*.py, test_eval_deploy_cli.py, test_hil_deploy.py) -------
+# -- tiny training runs (tests/test_train_*.py, test_eval_deploy_cli.py, test_hil_deploy.py) -------------
+# A test that needs a policy that reaches uses a shipped file (reach_stack.policy_files.pretrained_path).
 
 TINY_AGENT = {"learning_starts": 50, "batch_size": 8, "replay_capacity": 2000, "epsilon_decay_steps": 200,
               "num_threads": 1}
@@ -76,41 +77,6 @@ def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny") / "run"
     result, wall_s = train_tiny(out)
     return out, result, wall_s
-
-
-@pytest.fixture(scope="session")
-def reaching_run(tmp_path_factory, request):
-    """Run folder of a puma560 fixed-target policy trained (fast preset, seed 0) to 100 % eval success, with
-    the simulator oracle ending its episodes (the paper's protocol; evaluate and deploy it with oracle_stop).
-
-    ~7000-9000 env steps, ~60-90 s on a loaded 2-core machine, trained once per test run: pytest-xdist
-    workers share it through a file lock. Fails loudly if the goal is not reached. Treat it as read-only.
-    """
-    import torch
-    from filelock import FileLock
-
-    from reach_stack.train import TrainConfig, Trainer
-
-    shared = tmp_path_factory.getbasetemp()
-    if hasattr(request.config, "workerinput"):  # xdist: the parent folder is this run's, shared by workers
-        shared = shared.parent
-    root = shared / "reaching-run"
-    with FileLock(str(root) + ".lock"):
-        out, done = root / "run", root / "trained"
-        if done.exists():
-            return out
-        torch.set_num_threads(1)
-        config = TrainConfig(targets="fixed", steps=12_000, stop_at_success=1.0, eval_every_steps=1000,
-                             eval_episodes=1, seed=0, terminate_on_success=True, heldout_episodes=0)
-        trainer = Trainer(config, out, agent_overrides={"num_threads": 1}, progress=False)
-        try:
-            result = trainer.run_training()
-        finally:
-            trainer.close()
-        assert result.reached_goal_at_step is not None, (
-            f"the fixed-target policy did not reach 100 % eval success in {config.steps} steps: {result.last_eval}")
-        done.write_text(str(result.reached_goal_at_step))
-    return out
 
 
 def _wait_until(predicate, timeout_s: float = 2.0) -> bool:

@@ -1,7 +1,7 @@
 """Hardware-in-the-loop: a trained policy through `CanArm` to the mock arm on a virtual bus, vs the sim backend.
 
-The policy fixture (tests/conftest.py `reaching_run`) trains puma560 to 100 % success on the fixed
-target (~9000 env steps, ~85-100 s on a loaded 2-core machine), once per session.
+The policy is the shipped puma560 file (`--policy pretrained`): on the fixed target it reaches in 13 steps,
+greedy, with the simulator oracle ending the episode (it has no stop action: `--oracle-stop`).
 """
 
 from __future__ import annotations
@@ -27,12 +27,13 @@ from hal.types import ArmStatus
 from policies.checkpoint import load_checkpoint
 from reach_stack.cli import main
 from reach_stack.deploy import deploy_env, open_backend, run_episode
-from reach_stack.policy_files import checkpoint_policy, load_policy
+from reach_stack.policy_files import checkpoint_policy, pretrained_path
 from robots.catalogue import get_robot
 
 pytestmark = pytest.mark.slow
 
 PUMA = get_robot("puma560")
+PUMA_POLICY = pretrained_path("puma560")  # the shipped file: it reaches the fixed target (module docstring)
 SUCCESS_TOLERANCE = 0.05  # the issue's "within 5 points" of the sim backend
 
 
@@ -59,19 +60,19 @@ def _cli_json_in_process(argv: list[str]) -> tuple[int, dict]:
     return code, json.loads(lines[-1])
 
 
-def _deploy_argv(run_dir, out, backend: str, *extra: str) -> list[str]:
-    argv = ["deploy", "--policy", str(run_dir), "--robot", "puma560", "--backend", backend, "--target", "fixed",
+def _deploy_argv(out, backend: str, *extra: str, target: tuple[str, ...] = ("fixed",)) -> list[str]:
+    argv = ["deploy", "--policy", str(PUMA_POLICY), "--robot", "puma560", "--backend", backend, "--target", *target,
             "--json", "--out", str(out), "--oracle-stop", *extra]
     return argv + (["--mock"] if backend == "can" else [])
 
 
 @pytest.fixture(scope="module")
-def sim_and_can(reaching_run, tmp_path_factory):
+def sim_and_can(tmp_path_factory):
     """The same 3 fixed-target episodes deployed through the sim backend and through CAN to the mock arm."""
     out = tmp_path_factory.mktemp("deploy")
     results = {}
     for backend in ("sim", "can"):
-        code, summary = _cli_json(_deploy_argv(reaching_run, out / backend, backend, "--episodes", "3"))
+        code, summary = _cli_json(_deploy_argv(out / backend, backend, "--episodes", "3"))
         assert code == 0, summary
         results[backend] = summary
     return results
@@ -105,9 +106,11 @@ def test_can_log_replays_with_python_can_and_holds_command_frames(sim_and_can):
     assert feedback > 0
 
 
-def test_deploy_to_a_mock_arm_with_longer_links_runs_and_reports_its_distance(reaching_run, tmp_path):
-    code, summary = _cli_json(_deploy_argv(reaching_run, tmp_path, "can", "--episodes", "1", "--link-scale", "1.1",
-                                           "--record", "0"))
+def test_deploy_to_a_mock_arm_with_longer_links_runs_and_reports_its_distance(tmp_path):
+    # random target, episode seed 98781 (a held-out set of docs/results/pretrained.md): on the x1.1 sim arm the
+    # shipped policy reaches it in 6 steps, where a missed target would run to the 75-step limit
+    code, summary = _cli_json(_deploy_argv(tmp_path, "can", "--episodes", "1", "--link-scale", "1.1", "--seed",
+                                           "98781", "--record", "0", target=("random",)))
     assert code == 0 and not summary["faulted"], summary
     assert summary["link_scale"] == 1.1 and np.isfinite(summary["final_distance_cm_mean"])
     print(f"link scale 1.1 (policy trained on the nominal arm): final distance "
@@ -142,8 +145,8 @@ class _SilenceMotorAt:
             mock.bus.set_silent(mock.joint_map.motor_ids[self.joint])
 
 
-def test_a_silent_motor_mid_episode_stops_the_arm_and_ends_the_episode_as_a_fault(reaching_run):
-    checkpoint = load_checkpoint(reaching_run / "checkpoints" / "best.pt", expect={"robot": "puma560"})
+def test_a_silent_motor_mid_episode_stops_the_arm_and_ends_the_episode_as_a_fault():
+    checkpoint = load_checkpoint(PUMA_POLICY, expect={"robot": "puma560"})
     opened, scene = open_backend(PUMA, ArmSpec(backend="can", mock=True))
     arm = opened.arm
     try:
@@ -166,12 +169,12 @@ def test_a_silent_motor_mid_episode_stops_the_arm_and_ends_the_episode_as_a_faul
         arm.close()
 
 
-def test_deploy_cli_exits_non_zero_and_stops_after_a_fault(reaching_run, tmp_path, monkeypatch):
+def test_deploy_cli_exits_non_zero_and_stops_after_a_fault(tmp_path, monkeypatch):
     opened = []
     real_open, real_greedy = deploy_module.open_backend, deploy_module.checkpoint_policy
 
-    def open_and_remember(model, cfg):
-        opened.append(real_open(model, cfg))
+    def open_and_remember(*args):
+        opened.append(real_open(*args))
         return opened[-1]
 
     def faulting_policy(checkpoint, threads=None):
@@ -179,31 +182,37 @@ def test_deploy_cli_exits_non_zero_and_stops_after_a_fault(reaching_run, tmp_pat
 
     monkeypatch.setattr(deploy_module, "open_backend", open_and_remember)
     monkeypatch.setattr(deploy_module, "checkpoint_policy", faulting_policy)
-    argv = _deploy_argv(reaching_run, tmp_path, "can", "--episodes", "3", "--record", "0")
+    argv = _deploy_argv(tmp_path, "can", "--episodes", "3", "--record", "0")
     code, summary = _cli_json_in_process(argv)
     assert code == 1
     assert summary["faulted"] and summary["episodes"] == 1  # no episode started after the fault
     assert opened[0][0].arm.status is ArmStatus.DISCONNECTED  # closed on the way out
 
 
-def test_deploy_refuses_the_policy_on_another_robot_before_connecting(reaching_run, tmp_path, capsys,
-                                                                     monkeypatch):
+def test_deploy_refuses_the_policy_on_another_robot_before_connecting(tmp_path, capsys, monkeypatch):
     def must_not_open(*args):
         raise AssertionError("a backend was opened for a policy of another robot")
 
     monkeypatch.setattr(deploy_module, "open_backend", must_not_open)
-    assert main(_deploy_argv(reaching_run, tmp_path, "can", "--robot", "rv6sl")) == 1
+    assert main(_deploy_argv(tmp_path, "can", "--robot", "rv6sl")) == 1
     assert "robot: checkpoint has 'puma560', expected 'rv6sl'" in capsys.readouterr().err
 
 
-def test_demo_on_an_already_trained_run_evaluates_and_deploys_over_can(reaching_run, tmp_path):
-    """`reach-stack demo --resume` with the step budget already spent skips training, then evals and deploys."""
-    shutil.copytree(reaching_run, tmp_path / "run")
-    trained_steps = load_policy(str(reaching_run), "puma560").metadata.env_steps
-    code, summary = _cli_json(["demo", "--steps", str(trained_steps), "--resume", "--out", str(tmp_path),
+def test_demo_on_an_already_trained_run_evaluates_and_deploys_over_can(tiny_training, tmp_path):
+    """`reach-stack demo --resume` with the step budget already spent skips training, then evals and deploys.
+
+    The run is a tiny one in the shipped policy's task (fine actions, joint input, the oracle's ends) whose
+    best checkpoint is the shipped puma560 file, so the demo evaluates and deploys a policy that reaches.
+    """
+    run = tmp_path / "run"
+    trained, _ = tiny_training.train(run, steps=50, epoch_steps=50, eval_every_steps=50, eval_episodes=1,
+                                     checkpoint_every_steps=50, action_set="fine", joint_input=True,
+                                     terminate_on_success=True)
+    shutil.copy(PUMA_POLICY, run / "checkpoints" / "best.pt")
+    code, summary = _cli_json(["demo", "--steps", str(trained.env_steps), "--resume", "--out", str(tmp_path),
                                "--no-progress", "--json"])
     assert code == 0, summary
-    assert summary["train_steps"] == trained_steps
+    assert summary["train_steps"] == trained.env_steps
     assert summary["sim_success_rate"] == 1.0 and summary["can_reached"]
     assert summary["can_final_distance_cm"] < 2.0 and summary["can_frames_sent"] > 0
     for key in ("video", "filmstrip", "can_log", "reward_curve"):
