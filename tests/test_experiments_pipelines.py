@@ -86,7 +86,7 @@ def test_report_without_results_says_how_to_make_them(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_sim_to_real_deploys_nominal_and_finetuned_policies_on_a_scaled_mock_can_arm(tmp_path, capsys):
+def test_sim_to_real_deploys_nominal_and_finetuned_policies_on_a_scaled_mock_can_arm(tmp_path, capsys, monkeypatch):
     assert _run("sim-to-real", tmp_path, "--robot", "puma560") == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["jobs"]["done"] == 2  # the nominal run, then one level's transfer
@@ -109,9 +109,22 @@ def test_sim_to_real_deploys_nominal_and_finetuned_policies_on_a_scaled_mock_can
     nominal = tmp_path / "sim-to-real" / "jobs" / "puma560" / "nominal" / "s0" / "train" / "checkpoints" / "latest.pt"
     old = load_checkpoint(nominal)
     save_checkpoint(nominal, {k: v + 0.01 for k, v in old.weights.items()}, old.metadata)
+    import torch
+
+    import reach_stack.experiments.sim_to_real as sim_to_real
+
+    deployed = []  # the mock-arm deployment was measured above; the rerun records what it deploys instead
+
+    def deploy_recorded(checkpoint_path, *args, **kwargs):
+        deployed.append(load_checkpoint(checkpoint_path).weights)
+        return transfer["result"]["nominal_policy"]
+
+    monkeypatch.setattr(sim_to_real, "deploy_on_mock", deploy_recorded)
     assert _run("sim-to-real", tmp_path, "--robot", "puma560") == 0
     again = json.loads(capsys.readouterr().out)
     assert again["jobs"]["skipped"] == 1 and again["jobs"]["done"] == 1  # nominal kept, transfer redone
+    assert len(deployed) == 2  # the retrained nominal policy first, then its fine-tune
+    assert all(torch.equal(deployed[0][k], v + 0.01) for k, v in old.weights.items())
 
 
 def test_an_interrupted_training_job_is_not_recorded_as_finished_and_resumes(tmp_path, monkeypatch):
