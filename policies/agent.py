@@ -14,9 +14,10 @@ a per-frame vector the simulator knows (the trainer gives the target's offset fr
 `aux_weight * MSE` is added to the TD loss. It shapes the features only during training: the head
 is not part of the policy checkpoint, so acting and deployment still use pixels alone.
 
-Joint input (`joint_dim > 0`): observations are {"pixels", "joints"} dicts (ReachEnv with
-joint_input); the replay keeps each frame's joint angles and the networks read them beside the
-conv features, for acting and for both sides of the TD target.
+Observations: `policies.observation.Observation`s (one step) and `ObservationBatch`es (vectorised envs) of the
+agent's `ObservationSpec` (`observation=`, the env's `observation_spec`). Where the spec reads joints, the replay
+keeps each frame's joint angles and the networks read them beside the conv features, for acting and for both
+sides of the TD target.
 
 A NaN/inf loss, Q-value or gradient norm raises NonFiniteError *before* the optimizer step, so
 the weights stay those of the last good update.
@@ -42,7 +43,7 @@ from torch import nn
 from policies.errors import ConfigError, NonFiniteError, PolicyError
 from policies.networks import QNetwork, get_network, scaled_pixels
 from policies.numerics import SWEEP_EVERY_UPDATES, optimizer_moments, zero_subnormals_
-from policies.observation import split_observation
+from policies.observation import OBSERVATION_SPEC, Observation, ObservationBatch, ObservationSpec
 from policies.policy import QNetworkPolicy, network_q_values
 from policies.presets import AgentConfig
 from policies.replay import Batch, ReplayBuffer
@@ -71,7 +72,8 @@ def random_shift(obs: torch.Tensor, pad: int, generator: torch.Generator) -> tor
 
 
 class DQNAgent:
-    """A DQN agent for `n_actions` discrete actions over `(4, 84, 84)` uint8 observations.
+    """A DQN agent for `n_actions` discrete actions over observations of `observation` (default: the paper's
+    `(4, 84, 84)` uint8 pixels).
 
     seed: the one seed of the agent's randomness (network init, exploration, replay sampling).
     num_envs: replay streams, one per vectorised env (`observe_batch`).
@@ -89,7 +91,8 @@ class DQNAgent:
     """
 
     def __init__(self, config: AgentConfig, n_actions: int, *, seed: int = 0, num_envs: int = 1,
-                 aux_dim: int = 0, joint_dim: int = 0, sweep_subnormals: bool | None = None,
+                 aux_dim: int = 0, observation: ObservationSpec = OBSERVATION_SPEC,
+                 sweep_subnormals: bool | None = None,
                  tuning: UpdateTuning | None = None, stop_action: int | None = None) -> None:
         if stop_action is not None and not 0 <= stop_action < n_actions:
             raise ConfigError(f"stop_action must be an action index in 0..{n_actions - 1}, got {stop_action}")
@@ -104,9 +107,9 @@ class DQNAgent:
         self.stop_action = stop_action
         self._explore_actions = np.asarray([a for a in range(n_actions) if a != stop_action], dtype=np.int64)
         self.aux_dim = aux_dim if config.aux_weight > 0 else 0
-        self.joint_dim = joint_dim
+        self.observation_spec = observation
         self.tuning = tuning or choose_update_tuning(VariantRequest(
-            network=config.network, n_actions=n_actions, joint_dim=joint_dim, batch_size=config.batch_size,
+            network=config.network, n_actions=n_actions, observation=observation, batch_size=config.batch_size,
             aux_dim=self.aux_dim, bf16=config.bf16_autocast, channels_last=config.channels_last,
             threads=config.num_threads, sweep_subnormals=sweep_subnormals))
         self.sweep_subnormals = self.tuning.sweep_subnormals
@@ -115,7 +118,7 @@ class DQNAgent:
         init_seq, explore_seq, replay_seq = np.random.SeedSequence(seed).spawn(3)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(init_seq.generate_state(1)[0]))
-            self.online: QNetwork = get_network(config.network, n_actions, joint_dim)
+            self.online: QNetwork = get_network(config.network, n_actions, observation)
             self.aux_head = nn.Linear(self.online.feature_size, self.aux_dim) if self.aux_dim else None
         self._memory_format = torch.channels_last if self.tuning.variant.channels_last else torch.contiguous_format
         self.online.to(memory_format=self._memory_format)
@@ -130,8 +133,8 @@ class DQNAgent:
         self.explore_rng = np.random.default_rng(explore_seq)
         self._aug_gen = torch.Generator().manual_seed(int(explore_seq.generate_state(1)[0]) ^ 0x5EED)
         self.replay = ReplayBuffer(config.replay_capacity, n_step=config.n_step, gamma=config.gamma,
-                                   num_envs=num_envs, rng=np.random.default_rng(replay_seq), aux_dim=self.aux_dim,
-                                   joint_dim=joint_dim, stop_values=stop_action is not None)
+                                   num_envs=num_envs, rng=np.random.default_rng(replay_seq), spec=observation,
+                                   aux_dim=self.aux_dim, stop_values=stop_action is not None)
         self.env_steps = 0
         self.updates = 0
         self.episodes = 0
@@ -151,39 +154,34 @@ class DQNAgent:
         `ema_decay` > 0, else the online network."""
         return self.online if self.ema is None else self.ema
 
-    def q_values(self, obs: np.ndarray | dict[str, np.ndarray], network: QNetwork | None = None) -> np.ndarray:
-        """Q-values `(B, n_actions)` of `network` (default: the online one) for `(4, 84, 84)` or
-        `(B, 4, 84, 84)` uint8 obs (for joint input: a dict of those "pixels" and "joints" `(joint_dim,)`
-        or `(B, joint_dim)`).
+    def q_values(self, obs: Observation | ObservationBatch, network: QNetwork | None = None) -> np.ndarray:
+        """Q-values `(B, n_actions)` of `network` (default: the online one) for one observation (B = 1) or a batch.
 
-        Raises ObservationError for bad input, NonFiniteError for NaN/inf outputs.
+        Raises ObservationError for an observation of another spec, NonFiniteError for NaN/inf outputs.
         """
-        return network_q_values(self.online if network is None else network, obs, self.joint_dim, self._memory_format)
+        return network_q_values(self.online if network is None else network, obs, self._memory_format)
 
     def policy(self, network: QNetwork | None = None) -> QNetworkPolicy:
         """The greedy policy of `network` (default: `policy_net`, the one evaluated and saved), acting as
         the agent does (its memory format, float32, inference mode)."""
-        return QNetworkPolicy(network or self.policy_net, self.joint_dim, self._memory_format)
+        return QNetworkPolicy(network or self.policy_net, self._memory_format)
 
-    def act(self, obs: np.ndarray | dict[str, np.ndarray], step: int, greedy: bool = False) -> int:
+    def act(self, obs: Observation, step: int, greedy: bool = False) -> int:
         """An epsilon-greedy action of the online network for one observation (greedy=True: no exploration)."""
-        pixels, joints = split_observation(obs, self.joint_dim)
-        batch = pixels if joints is None else {"pixels": pixels, "joints": joints}
-        return int(self.act_batch(batch, step, greedy)[0])
+        return int(self.act_batch(self.observation_spec.batch(obs), step, greedy)[0])
 
-    def act_batch(self, obs: np.ndarray | dict[str, np.ndarray], step: int, greedy: bool = False) -> np.ndarray:
-        """Epsilon-greedy actions int64 `(B,)` for a `(B, 4, 84, 84)` batch (or a dict of batches,
-        for joint input), epsilon at env `step`."""
-        pixels, joints = split_observation(obs, self.joint_dim)
-        n = len(pixels)
+    def act_batch(self, obs: ObservationBatch, step: int, greedy: bool = False) -> np.ndarray:
+        """Epsilon-greedy actions int64 `(B,)` for a batch of observations, epsilon at env `step`.
+
+        Raises ObservationError for observations of another spec."""
+        batch = self.observation_spec.batch(obs)
+        n = len(batch)
         explore = np.zeros(n, bool) if greedy else self.explore_rng.random(n) < self.epsilon(step)
         random_actions = (self._explore_actions[self.explore_rng.integers(0, len(self._explore_actions), size=n)]
                           if explore.any() else None)
         actions = np.empty(n, dtype=np.int64)
         if not explore.all():
-            keep = ~explore
-            chosen = pixels[keep] if joints is None else {"pixels": pixels[keep], "joints": joints[keep]}
-            actions[keep] = self.q_values(chosen).argmax(axis=1)
+            actions[~explore] = self.q_values(batch.select(~explore)).argmax(axis=1)
         if random_actions is not None:
             actions[explore] = random_actions[explore]
         return actions
@@ -195,8 +193,7 @@ class DQNAgent:
         head = list(self.aux_head.parameters()) if self.aux_head is not None else []
         return [*self.online.parameters(), *head]
 
-    def observe(self, obs: np.ndarray | dict[str, np.ndarray], action: int, reward: float,
-                next_obs: np.ndarray | dict[str, np.ndarray],
+    def observe(self, obs: Observation, action: int, reward: float, next_obs: Observation,
                 terminated: bool, truncated: bool, env_index: int = 0,
                 aux_obs: np.ndarray | None = None, aux_next: np.ndarray | None = None,
                 stop_obs: float | None = None, stop_next: float | None = None) -> list[dict[str, float]]:
@@ -211,14 +208,14 @@ class DQNAgent:
         self._count_step(ended)
         return self._pay_updates(ended)
 
-    def observe_batch(self, obs: Any, actions: np.ndarray, rewards: np.ndarray,
-                      next_obs: Any, terminated: np.ndarray, truncated: np.ndarray,
+    def observe_batch(self, obs: ObservationBatch, actions: np.ndarray, rewards: np.ndarray,
+                      next_obs: ObservationBatch, terminated: np.ndarray, truncated: np.ndarray,
                       aux_obs: np.ndarray | None = None, aux_next: np.ndarray | None = None
                       ) -> list[dict[str, float]]:
         """`observe` for one step of `num_envs` vectorised envs (row i is env i; aux rows likewise)."""
         ended_any = False
         for i in range(len(actions)):
-            self.replay.add(_row(obs, i), int(actions[i]), float(rewards[i]), _row(next_obs, i),
+            self.replay.add(obs.row(i), int(actions[i]), float(rewards[i]), next_obs.row(i),
                             bool(terminated[i]), bool(truncated[i]), env_index=i,
                             aux_obs=None if aux_obs is None else aux_obs[i],
                             aux_next=None if aux_next is None else aux_next[i])
@@ -370,7 +367,7 @@ class DQNAgent:
             "optimizer": self.optimizer.state_dict(),
             "config": self.config.to_dict(),
             "n_actions": self.n_actions,
-            "joint_dim": self.joint_dim,
+            "observation": self.observation_spec.to_dict(),
             "counters": {"env_steps": self.env_steps, "updates": self.updates, "episodes": self.episodes,
                          "steps_since_owed": self._steps_since_owed, "owed_updates": self._owed_updates},
             "rng": {
@@ -402,10 +399,11 @@ class DQNAgent:
                 f"the replay buffer has n_step={self.replay.n_step}, gamma={self.replay.gamma} but the config "
                 f"{self.config.n_step}, {self.config.gamma}; delete the replay file or use the run's config"
             )
-        if int(state.get("joint_dim", 0)) != self.joint_dim or self.replay.joint_dim != self.joint_dim:
+        stored_spec = _stored_observation(state)
+        if stored_spec != self.observation_spec or self.replay.spec != self.observation_spec:
             raise PolicyError(
-                f"the training state has joint input {state.get('joint_dim', 0)} and the replay "
-                f"{self.replay.joint_dim}, but the agent {self.joint_dim}; resume with the run's saved config"
+                f"the training state observes {stored_spec} and the replay {self.replay.spec}, but the agent "
+                f"{self.observation_spec}; resume with the run's saved config"
             )
         if self.replay.aux_dim != self.aux_dim:
             raise PolicyError(
@@ -440,9 +438,12 @@ class DQNAgent:
             self._aug_gen.set_state(rng["augment"])
 
 
-def _row(obs: Any, i: int) -> Any:
-    """Row `i` of a batch of observations (pixel arrays, or dicts of arrays)."""
-    return {key: value[i] for key, value in obs.items()} if isinstance(obs, dict) else obs[i]
+def _stored_observation(state: Mapping[str, Any]) -> ObservationSpec:
+    """The observation spec of a `training_state()`: its "observation" table, or for a state that records only
+    a "joint_dim" count (0: pixels only), the paper's pixels with that many joints."""
+    if "observation" in state:
+        return ObservationSpec.from_dict(state["observation"])
+    return ObservationSpec(joints=int(state.get("joint_dim", 0)) or None)
 
 
 # AgentConfig fields that change what is learned only by float rounding: a resumed run may set them anew

@@ -13,6 +13,11 @@ Every metadata field is also checked against its range on load (`validate_metada
 Format version 1 files (the checksum covers the weights or state only) are still read: their
 metadata is checked by range only, and a WARNING says so. `upgrade_checkpoint` re-saves one in the
 current format with the same weights.
+
+The metadata holds the policy's `ObservationSpec` (`CheckpointMetadata.observation`), stored as its plain
+table: frames, height, width, dtype, color and, for a policy that reads joint angles, joints. Every readable
+file of either version, the shipped `reach_stack/pretrained/*.pt` among them, gives its spec from that table
+as it is stored (no joints key: pixels only), so none needs re-saving; the checksum covers the table as stored.
 """
 
 from __future__ import annotations
@@ -35,9 +40,9 @@ import numpy as np
 import torch
 
 from policies.agent import DQNAgent
-from policies.errors import CheckpointError, ReplayError
+from policies.errors import CheckpointError, ObservationError, ReplayError
 from policies.networks import QNetwork, get_network, list_networks
-from policies.observation import OBSERVATION_SPEC
+from policies.observation import OBSERVATION_SPEC, ObservationSpec
 from policies.replay import ReplayBuffer
 from robots.catalogue import list_robots
 from robots.files import atomic_write as _atomic_write
@@ -67,7 +72,11 @@ def code_version() -> str:
 
 @dataclass(frozen=True)
 class CheckpointMetadata:
-    """What a policy was trained for; `load_checkpoint(expect=...)` compares these fields."""
+    """What a policy was trained for; `load_checkpoint(expect=...)` compares these fields.
+
+    observation: the spec of what the policy reads (a plain table is read with `ObservationSpec.from_dict`).
+    Raises CheckpointError for an observation table that is not a spec.
+    """
 
     robot: str
     action_set: str
@@ -76,18 +85,22 @@ class CheckpointMetadata:
     preset: str = ""
     link_scale: float = 1.0  # link-length factor of the robot description (1 = nominal)
     env_steps: int = 0
-    observation: dict[str, Any] = field(default_factory=OBSERVATION_SPEC.to_dict)
+    observation: ObservationSpec = OBSERVATION_SPEC
     code_version: str = field(default_factory=code_version)
     extra: dict[str, Any] = field(default_factory=dict)  # free-form: tensors and plain python types
 
-    @property
-    def joint_dim(self) -> int:
-        """Joint angles the policy reads beside the pixels (0: pixels only; `observation["joints"]`)."""
-        return int(self.observation.get("joints", 0))
+    def __post_init__(self) -> None:
+        if isinstance(self.observation, ObservationSpec):
+            return
+        try:
+            object.__setattr__(self, "observation", ObservationSpec.from_dict(self.observation))
+        except ObservationError as exc:
+            raise CheckpointError(f"metadata field 'observation' is {_shown(self.observation)}, expected "
+                                  f"{_OBSERVATION_RULE} ({exc})") from None
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-python form, as stored."""
-        return asdict(self)
+        """Plain-python form, as stored (the observation as `ObservationSpec.to_dict`)."""
+        return {**asdict(self), "observation": self.observation.to_dict()}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> CheckpointMetadata:
@@ -122,13 +135,14 @@ class Checkpoint:
 
         Raises CheckpointError when the weights do not fit that network (another n_actions or joints).
         """
-        net = get_network(self.metadata.network, self.metadata.n_actions, self.metadata.joint_dim)
+        net = get_network(self.metadata.network, self.metadata.n_actions, self.metadata.observation)
         try:
             net.load_state_dict(self.weights)
         except RuntimeError as exc:  # missing/unexpected keys, shape mismatches
             raise CheckpointError(
                 f"the weights do not fit a {self.metadata.network} network with n_actions="
-                f"{self.metadata.n_actions} and {self.metadata.joint_dim} joint inputs, as the metadata says "
+                f"{self.metadata.n_actions} and {self.metadata.observation.joint_count} joint inputs, as the "
+                "metadata says "
                 f"({(str(exc).splitlines() or [''])[0][:200]}); the file is damaged: use an intact copy"
             ) from exc
         return net.eval()
@@ -172,20 +186,19 @@ def _is_sources(value: Any) -> bool:
         and SHA256_HEX.fullmatch(item["checksum"]) is not None for item in value)
 
 
+_OBSERVATION_RULE = (f"the observation the networks read, {OBSERVATION_SPEC.to_dict()}, with joints an integer "
+                     f"count of joint inputs in [1, {MAX_JOINT_INPUTS}] or absent")
+
+
 def _observation_problem(value: Any) -> str | None:
     """Why `value` is not an observation spec the networks read (None: it is one)."""
-    if not isinstance(value, Mapping):
-        return "a table of the observation's frames, height, width, dtype, color (and joints)"
-    expected = OBSERVATION_SPEC.to_dict()
-    unknown = sorted(map(str, set(value) - set(expected) - {"joints"}))
-    if unknown:
-        return f"only the keys {', '.join([*expected, 'joints'])} (unknown: {', '.join(unknown)})"
-    differ = {k: v for k, v in expected.items() if value.get(k) != v}
-    if differ:
-        return f"the observation the networks read, {expected} (differs in {', '.join(differ)})"
-    joints = value.get("joints", 0)
-    if not _is_int(joints) or not 0 <= joints <= MAX_JOINT_INPUTS:
-        return f"joints: an integer count of joint inputs in [0, {MAX_JOINT_INPUTS}]"
+    if not isinstance(value, ObservationSpec):
+        return _OBSERVATION_RULE
+    if value.pixels_only != OBSERVATION_SPEC:
+        differ = [k for k, v in OBSERVATION_SPEC.to_dict().items() if value.to_dict().get(k) != v]
+        return f"{_OBSERVATION_RULE} (differs in {', '.join(differ)})"
+    if value.joint_count > MAX_JOINT_INPUTS:
+        return _OBSERVATION_RULE
     return None
 
 

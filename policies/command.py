@@ -24,7 +24,8 @@ from hal.arm import ArmConfig
 from hal.errors import CameraError
 from hal.types import ArmState, ArmStatus
 from policies.errors import ConfigError
-from policies.policy import Observation, Policy
+from policies.observation import Observation
+from policies.policy import Policy
 from robots.description import RobotDescription
 
 

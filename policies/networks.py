@@ -8,9 +8,10 @@ output layer: Table 1 lists 18 ReLU units, which is the Atari action count of th
 builds on, and a ReLU cannot output the negative Q-values that the +-1 reward produces. Here the
 head is one *linear* unit per action of the chosen action set (6 for the paper's set).
 
-Optional joint input (`joint_dim > 0`, not in the paper): the arm's measured joint angles,
-normalised to [-1, 1] over their limits, are concatenated with the flattened conv features before
-the hidden fc layer. With `joint_dim = 0` (the default) the networks are exactly Table 1's.
+Each network is built for an `ObservationSpec` (`network.spec`). Where the spec reads joints (not in the
+paper), the arm's measured joint angles, normalised to [-1, 1] over their limits, are concatenated with the
+flattened conv features before the hidden fc layer. For a pixel-only spec (the default) the networks are
+exactly Table 1's.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import torch
 from torch import nn
 
 from policies.errors import ConfigError, UnknownNetworkError
-from policies.observation import OBSERVATION_SPEC
+from policies.observation import OBSERVATION_SPEC, ObservationSpec
 
 PIXEL_SCALE = 1.0 / 255.0
 
@@ -43,22 +44,21 @@ def scaled_pixels(obs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
 class QNetwork(nn.Module):
     """A conv trunk, one hidden fc layer and a linear output: uint8 `(B, 4, 84, 84)` -> float32 Q.
 
+    `spec`: the observation it reads (its `joints` feed the hidden layer beside the conv features).
     `forward(obs, bf16_autocast=True)` runs the trunk and hidden layer under CPU bfloat16 autocast;
     the output layer always runs in float32, so Q-values keep full precision for argmax and loss.
     """
 
     def __init__(self, trunk: nn.Sequential, trunk_features: int, hidden: int, n_actions: int,
-                 joint_dim: int = 0) -> None:
+                 spec: ObservationSpec = OBSERVATION_SPEC) -> None:
         super().__init__()
         if n_actions < 1:
             raise ConfigError(f"n_actions must be >= 1, got {n_actions}")
-        if joint_dim < 0:
-            raise ConfigError(f"joint_dim must be >= 0, got {joint_dim}")
         self.n_actions = n_actions
-        self.joint_dim = joint_dim
+        self.spec = spec
         self.trunk = trunk
         # Flatten stays inside `hidden` (a no-op on the flat input): the state-dict keys of saved policies
-        self.hidden = nn.Sequential(nn.Flatten(), nn.Linear(trunk_features + joint_dim, hidden), nn.ReLU())
+        self.hidden = nn.Sequential(nn.Flatten(), nn.Linear(trunk_features + spec.joint_count, hidden), nn.ReLU())
         self.out = nn.Linear(hidden, n_actions)  # linear: Q-values may be negative (module docstring)
 
     @property
@@ -69,9 +69,9 @@ class QNetwork(nn.Module):
     def features(self, obs: torch.Tensor, bf16_autocast: bool = False,
                  joints: torch.Tensor | None = None) -> torch.Tensor:
         """Hidden-layer features `(B, feature_size)` float32 of a batch of uint8 (or 0..255) observations
-        and, for a network with joint input, their normalised joint angles `(B, joint_dim)`.
+        and, for a network whose spec reads joints, their normalised joint angles `(B, spec.joints)`.
 
-        Raises ConfigError when `joints` is missing (or given) against the network's joint_dim.
+        Raises ConfigError when `joints` is missing (or given) against the network's spec.
         """
         return self.features_of_pixels(scaled_pixels(obs, bf16_autocast), bf16_autocast, joints)
 
@@ -81,7 +81,7 @@ class QNetwork(nn.Module):
         feed several networks)."""
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16_autocast):
             flat = self.trunk(pixels).flatten(1)
-            if self.joint_dim == 0:
+            if self.spec.joints is None:
                 return self.hidden(self._with_joints(flat, joints)).float()
         # joint angles stay float32: bfloat16's 8-bit mantissa would round them to ~1 deg near the limits
         return self.hidden(self._with_joints(flat.float(), joints)).float()
@@ -98,44 +98,45 @@ class QNetwork(nn.Module):
         return self.out(self.features_of_pixels(pixels, bf16_autocast, joints))
 
     def _with_joints(self, flat: torch.Tensor, joints: torch.Tensor | None) -> torch.Tensor:
-        if self.joint_dim == 0:
+        if self.spec.joints is None:
             if joints is not None:
                 raise ConfigError("this network has no joint input: pass pixels only")
             return flat
-        if joints is None or tuple(joints.shape) != (flat.shape[0], self.joint_dim):
+        if joints is None or tuple(joints.shape) != (flat.shape[0], self.spec.joints):
             got = None if joints is None else tuple(joints.shape)
-            raise ConfigError(f"this network takes {self.joint_dim} joint angles per observation beside the "
+            raise ConfigError(f"this network takes {self.spec.joints} joint angles per observation beside the "
                               f"pixels, got {got}")
         return torch.cat([flat, joints.float()], dim=1)
 
 
-def _drl1(n_actions: int, joint_dim: int = 0) -> QNetwork:
+def _drl1(n_actions: int, spec: ObservationSpec = OBSERVATION_SPEC) -> QNetwork:
     """Table 1, smaller network: conv 8x8/4 32 -> conv 4x4/2 64 -> fc 256 -> n_actions."""
-    channels = OBSERVATION_SPEC.frames
+    channels = spec.frames
     trunk = nn.Sequential(
         nn.Conv2d(channels, 32, kernel_size=8, stride=4), nn.ReLU(),  # 20x20x32
         nn.Conv2d(32, 64, kernel_size=4, stride=2), nn.ReLU(),  # 9x9x64
     )
-    return QNetwork(trunk, 9 * 9 * 64, 256, n_actions, joint_dim)
+    return QNetwork(trunk, 9 * 9 * 64, 256, n_actions, spec)
 
 
-def _drl2(n_actions: int, joint_dim: int = 0) -> QNetwork:
+def _drl2(n_actions: int, spec: ObservationSpec = OBSERVATION_SPEC) -> QNetwork:
     """Table 1, larger network: conv 8x8/4 32 -> 4x4/2 64 -> 3x3/1 64 -> fc 512 -> n_actions."""
-    channels = OBSERVATION_SPEC.frames
+    channels = spec.frames
     trunk = nn.Sequential(
         nn.Conv2d(channels, 32, kernel_size=8, stride=4), nn.ReLU(),  # 20x20x32
         nn.Conv2d(32, 64, kernel_size=4, stride=2), nn.ReLU(),  # 9x9x64
         nn.Conv2d(64, 64, kernel_size=3, stride=1), nn.ReLU(),  # 7x7x64
     )
-    return QNetwork(trunk, 7 * 7 * 64, 512, n_actions, joint_dim)
+    return QNetwork(trunk, 7 * 7 * 64, 512, n_actions, spec)
 
 
 _REGISTRY: dict[str, Callable[..., QNetwork]] = {"drl1": _drl1, "drl2": _drl2}
 
 
 def register_network(name: str, factory: Callable[..., QNetwork]) -> None:
-    """Add a network factory under `name`: `factory(n_actions) -> QNetwork`, or
-    `factory(n_actions, joint_dim) -> QNetwork` for one that can take joint input."""
+    """Add a network factory under `name`: `factory(n_actions) -> QNetwork` for the paper's pixel observation, or
+    `factory(n_actions, spec) -> QNetwork` for one built for an `ObservationSpec` (joint input, another frame
+    count)."""
     _REGISTRY[name] = factory
 
 
@@ -144,11 +145,11 @@ def list_networks() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def get_network(name: str, n_actions: int, joint_dim: int = 0) -> QNetwork:
-    """A freshly initialised network `name` with `n_actions` outputs (and `joint_dim` joint inputs).
+def get_network(name: str, n_actions: int, spec: ObservationSpec = OBSERVATION_SPEC) -> QNetwork:
+    """A freshly initialised network `name` with `n_actions` outputs for observations of `spec`.
 
-    Raises UnknownNetworkError (listing the valid names), ConfigError for n_actions < 1 or for joint
-    input to a network whose factory takes n_actions only.
+    Raises UnknownNetworkError (listing the valid names), ConfigError for n_actions < 1, for pixels other
+    than 84 x 84, or for a spec other than the paper's to a network whose factory takes n_actions only.
     """
     try:
         factory = _REGISTRY[name]
@@ -156,9 +157,12 @@ def get_network(name: str, n_actions: int, joint_dim: int = 0) -> QNetwork:
         raise UnknownNetworkError(
             f"unknown network {name!r}; choose one of: {', '.join(list_networks())}"
         ) from None
-    if joint_dim == 0:
+    if spec.frame_shape != OBSERVATION_SPEC.frame_shape:
+        raise ConfigError(f"the networks read {OBSERVATION_SPEC.height} x {OBSERVATION_SPEC.width} frames, the spec "
+                          f"has {spec.height} x {spec.width}: build the observation with the default frame size")
+    if spec == OBSERVATION_SPEC:
         return factory(n_actions)  # one-argument factories (pixels only) keep working
     if len(inspect.signature(factory).parameters) < 2:
-        raise ConfigError(f"network {name!r} cannot take joint input (its factory takes n_actions only): "
-                          "train it without --joint-input")
-    return factory(n_actions, joint_dim)
+        raise ConfigError(f"network {name!r} reads the paper's observation only (its factory takes n_actions "
+                          f"only), not {spec}: train it without --joint-input")
+    return factory(n_actions, spec)

@@ -10,24 +10,21 @@ over attributes bolted onto a function:
 - `EpsilonPolicy(Policy, ...)`: a uniformly random action with probability epsilon (DQN's evaluation);
 - `FunctionPolicy`: any `obs -> action` function as a memoryless policy (`as_policy`).
 
-Observations are what `reach_stack.ReachEnv` gives: a `(4, 84, 84)` uint8 stack, or for a joint-input
-policy a `{"pixels", "joints"}` dict (policies.observation.split_observation).
+Policies act on a typed `policies.observation.Observation` (pixels, and joint angles where the policy's
+`ObservationSpec` reads them); a network policy checks it against its network's spec.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
 from policies.errors import ConfigError, NonFiniteError
 from policies.networks import QNetwork
-from policies.observation import split_observation
-
-Observation = Any
-"""A `(4, 84, 84)` uint8 frame stack, or a {"pixels", "joints"} dict of one (joint-input policies)."""
+from policies.observation import Observation, ObservationBatch
 
 
 @runtime_checkable
@@ -61,31 +58,32 @@ class RecordsReplacedActions(Protocol):
         ...
 
 
-def network_q_values(network: QNetwork, obs: Observation, joint_dim: int,
+def network_q_values(network: QNetwork, obs: Observation | ObservationBatch,
                      memory_format: torch.memory_format = torch.contiguous_format) -> np.ndarray:
     """Q-values `(B, n_actions)` of `network` for one observation or a batch (float32, inference mode).
 
-    Raises ObservationError for an observation of another kind, NonFiniteError for NaN/inf Q-values.
+    Raises ObservationError for an observation that does not fit the network's spec, NonFiniteError for
+    NaN/inf Q-values.
     """
-    pixels, joints = split_observation(obs, joint_dim)
-    batch = torch.from_numpy(pixels).contiguous(memory_format=memory_format)
+    checked = network.spec.batch(obs)
+    batch = torch.from_numpy(checked.pixels).contiguous(memory_format=memory_format)
     with torch.inference_mode():
-        q = network(batch, joints=None if joints is None else torch.from_numpy(joints))
+        q = network(batch, joints=None if checked.joints is None else torch.from_numpy(checked.joints))
     if not torch.isfinite(q).all():
         raise NonFiniteError("the policy network produced NaN/inf Q-values; reload the last good checkpoint")
     return q.numpy()
 
 
 class QNetworkPolicy:
-    """Greedy on a Q-network: `act` is the argmax of `q_values` (ties: the lowest index)."""
+    """Greedy on a Q-network: `act` is the argmax of `q_values` (ties: the lowest index). It reads
+    observations of the network's spec (`network.spec`)."""
 
-    def __init__(self, network: QNetwork, joint_dim: int = 0,
-                 memory_format: torch.memory_format = torch.contiguous_format) -> None:
-        self.network, self.joint_dim, self.memory_format = network, joint_dim, memory_format
+    def __init__(self, network: QNetwork, memory_format: torch.memory_format = torch.contiguous_format) -> None:
+        self.network, self.memory_format = network, memory_format
 
     def q_values(self, obs: Observation) -> np.ndarray:
         """`(n_actions,)` Q-values. Raises ObservationError, NonFiniteError (see network_q_values)."""
-        return network_q_values(self.network, obs, self.joint_dim, self.memory_format)[0]
+        return network_q_values(self.network, obs, self.memory_format)[0]
 
     def act(self, obs: Observation) -> int:
         """The greedy action."""

@@ -20,9 +20,9 @@ Auxiliary targets (`aux_dim > 0`): each slot can also hold a float32 vector desc
 at that frame (e.g. the target's offset from the tool, known in simulation); a sampled batch
 carries the one of its observation's newest frame (`Batch.aux`), for auxiliary losses.
 
-Joint input (`joint_dim > 0`): observations are dicts {"pixels": (4, 84, 84) uint8, "joints":
-(joint_dim,) float32} (`ReachEnv` with joint_input), and each slot keeps its frame's joint angles;
-a batch carries those of obs and of next_obs (`Batch.joints`, `Batch.next_joints`).
+Observations are `policies.observation.Observation`s of the buffer's `ObservationSpec`. Where the spec reads
+joints, each slot keeps its frame's joint angles; a batch carries those of obs and of next_obs (`Batch.joints`,
+`Batch.next_joints`).
 
 Memory: one frame (84*84 = 7056 B) plus 21 B of per-slot fields (and 4 B per aux or joint value),
 and one extra frame per episode for its first observation: ~7.1 kB per transition against 56.4 kB for storing `obs` and
@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from policies.errors import ConfigError, ReplayError
-from policies.observation import OBSERVATION_SPEC, ObservationSpec, split_observation
+from policies.observation import OBSERVATION_SPEC, Observation, ObservationSpec
 
 # Below this acceptance rate of uniform slot draws, sampling switches to an exact validity scan.
 _MIN_ACCEPTANCE = 0.5
@@ -52,7 +52,7 @@ class Batch:
     obs, next_obs: uint8 (B, 4, 84, 84); actions: int64 (B,); returns: float32 (B,) n-step
     discounted reward sums; discounts: float32 (B,) = gamma^m * (1 - terminated), the factor of
     the bootstrapped value of next_obs; aux: float32 (B, aux_dim) at obs, or None (aux_dim 0);
-    joints, next_joints: float32 (B, joint_dim) at obs and next_obs, or None (joint_dim 0);
+    joints, next_joints: float32 (B, spec.joints) at obs and next_obs, or None (a pixel-only spec);
     stop_values: float32 (B,) the reward a stop action would earn at obs, or None (a buffer without them).
     """
 
@@ -80,8 +80,8 @@ class ReplayBuffer:
     capacity: frame slots in all (split evenly over `num_envs` streams); a stream holds about
     `capacity / num_envs * L / (L + 1)` transitions for episodes of L steps.
     n_step >= 1, 0 < gamma <= 1. `rng`: a seeded numpy Generator (or an int seed) for sampling.
+    spec: the observations stored (frames, frame size, and the joint angles kept where it reads them).
     aux_dim: length of the per-frame auxiliary vector (0: none).
-    joint_dim: joint angles per observation (0: pixel observations; else {"pixels", "joints"} dicts).
     stop_values: each frame also holds the reward a stop action would earn in its state (the value of a
     terminal action known without taking it; `policies.agent` trains the stop's Q-value on it).
     Raises ConfigError for bad settings.
@@ -89,11 +89,11 @@ class ReplayBuffer:
 
     def __init__(self, capacity: int, *, n_step: int = 1, gamma: float = 0.99, num_envs: int = 1,
                  rng: np.random.Generator | int = 0, spec: ObservationSpec = OBSERVATION_SPEC,
-                 aux_dim: int = 0, joint_dim: int = 0, stop_values: bool = False) -> None:
+                 aux_dim: int = 0, stop_values: bool = False) -> None:
         if num_envs < 1:
             raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
-        if aux_dim < 0 or joint_dim < 0:
-            raise ConfigError(f"aux_dim and joint_dim must be >= 0, got {aux_dim} and {joint_dim}")
+        if aux_dim < 0:
+            raise ConfigError(f"aux_dim must be >= 0, got {aux_dim}")
         slots = capacity // num_envs
         if slots < spec.frames + n_step + 1:
             raise ConfigError(
@@ -113,8 +113,7 @@ class ReplayBuffer:
         self.frames = np.zeros((num_envs, slots, *spec.frame_shape), dtype=np.uint8)
         self.aux_dim = aux_dim
         self.aux = np.zeros((num_envs, slots, aux_dim), dtype=np.float32)
-        self.joint_dim = joint_dim
-        self.joints = np.zeros((num_envs, slots, joint_dim), dtype=np.float32)
+        self.joints = np.zeros((num_envs, slots, spec.joint_count), dtype=np.float32)
         self.keeps_stop_values = stop_values
         self.stop_values = np.zeros((num_envs, slots if stop_values else 0), dtype=np.float32)
         self._slot = {name: np.zeros((num_envs, slots), dtype=dtype) for name, dtype in _SLOT_FIELDS.items()}
@@ -136,7 +135,7 @@ class ReplayBuffer:
 
     # -- writing -------------------------------------------------------------------------------
 
-    def add(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray,
+    def add(self, obs: Observation, action: int, reward: float, next_obs: Observation,
             terminated: bool, truncated: bool, env_index: int = 0,
             aux_obs: np.ndarray | None = None, aux_next: np.ndarray | None = None,
             stop_obs: float | None = None, stop_next: float | None = None) -> None:
@@ -147,7 +146,8 @@ class ReplayBuffer:
         With aux_dim > 0, `aux_obs`/`aux_next` are the auxiliary vectors at obs and next_obs
         (`aux_obs` is stored only at an episode's first step); with stop values, `stop_obs`/`stop_next` are
         the rewards a stop would earn at obs and next_obs, likewise.
-        Raises ReplayError otherwise, or for a bad env_index, action, observation, aux vector or stop value.
+        Raises ReplayError otherwise, or for a bad env_index, action, aux vector or stop value, and
+        ObservationError for an observation that does not fit the buffer's spec.
         """
         if not 0 <= env_index < self.num_envs:
             raise ReplayError(f"env_index {env_index} out of range 0..{self.num_envs - 1}")
@@ -184,10 +184,10 @@ class ReplayBuffer:
         if terminated or truncated:
             self._in_episode[e] = False
 
-    def _split(self, obs: Any) -> tuple[np.ndarray, np.ndarray | None]:
-        """An observation as (pixels (4, 84, 84), joints (joint_dim,) or None). Raises ObservationError."""
-        pixels, joints = split_observation(obs, self.joint_dim, self.spec)
-        return pixels[0], None if joints is None else joints[0]
+    def _split(self, obs: Observation) -> tuple[np.ndarray, np.ndarray | None]:
+        """An observation as checked (pixels (4, 84, 84), joints (spec.joints,) or None). Raises ObservationError."""
+        checked = self.spec.batch(obs)
+        return checked.pixels[0], None if checked.joints is None else checked.joints[0]
 
     def _checked_aux(self, aux: np.ndarray | None) -> np.ndarray | None:
         """`aux` as float32 (aux_dim,); None when the buffer keeps no aux. Raises ReplayError."""
@@ -325,8 +325,8 @@ class ReplayBuffer:
             next_obs=torch.from_numpy(self.frames[e2, next_slots]),
             discounts=torch.from_numpy(discounts.astype(np.float32)),
             aux=torch.from_numpy(self.aux[env, idx]) if self.aux_dim else None,
-            joints=torch.from_numpy(self.joints[env, idx]) if self.joint_dim else None,
-            next_joints=torch.from_numpy(self.joints[env, next_idx]) if self.joint_dim else None,
+            joints=torch.from_numpy(self.joints[env, idx]) if self.spec.joints else None,
+            next_joints=torch.from_numpy(self.joints[env, next_idx]) if self.spec.joints else None,
             stop_values=torch.from_numpy(self.stop_values[env, idx]) if self.keeps_stop_values else None,
         )
 
@@ -336,7 +336,7 @@ class ReplayBuffer:
         """Bytes per transition here vs naive `obs`+`next_obs` stacks, for episodes of `episode_steps`."""
         fields_bytes = sum(np.dtype(t).itemsize for t in _SLOT_FIELDS.values())
         per_slot = (int(np.prod(self.spec.frame_shape)) + fields_bytes
-                    + 4 * (self.aux_dim + self.joint_dim + int(self.keeps_stop_values)))
+                    + 4 * (self.aux_dim + self.spec.joint_count + int(self.keeps_stop_values)))
         here = per_slot * (episode_steps + 1) / episode_steps
         # naive: obs + next_obs stacks, int64 action, float32 reward, two bool flags
         naive = 2 * int(np.prod(self.spec.shape)) + 8 + 4 + 2
@@ -356,26 +356,32 @@ class ReplayBuffer:
         state.update(cursor=self._cursor, count=self._count, in_episode=self._in_episode)
         settings = {"capacity": self.capacity, "n_step": self.n_step, "gamma": self.gamma,
                     "num_envs": self.num_envs, "spec": self.spec.to_dict(), "stored": self._stored,
-                    "aux_dim": self.aux_dim, "joint_dim": self.joint_dim, "stop_values": self.keeps_stop_values,
+                    "aux_dim": self.aux_dim, "stop_values": self.keeps_stop_values,
                     "rng": self.rng.bit_generator.state}
         state["settings"] = np.array(json.dumps(settings))
         return state
 
     @classmethod
     def from_state_dict(cls, state: dict[str, Any]) -> ReplayBuffer:
-        """The buffer saved by `state_dict`. Raises ReplayError for a malformed state."""
+        """The buffer saved by `state_dict`. Raises ReplayError for a malformed state.
+
+        The spec is the settings' "spec" table; a state that records the joint count as a separate "joint_dim"
+        setting instead of in that table gets it from there (such runs resume as they are).
+        """
         try:
             settings = json.loads(str(state["settings"]))
+            spec = ObservationSpec.from_dict(settings["spec"])
+            if spec.joints is None and settings.get("joint_dim", 0):
+                spec = ObservationSpec.from_dict({**settings["spec"], "joints": settings["joint_dim"]})
             buffer = cls(settings["capacity"], n_step=settings["n_step"], gamma=settings["gamma"],
-                         num_envs=settings["num_envs"], spec=ObservationSpec(**settings["spec"]),
-                         aux_dim=settings.get("aux_dim", 0), joint_dim=settings.get("joint_dim", 0),
+                         num_envs=settings["num_envs"], spec=spec, aux_dim=settings.get("aux_dim", 0),
                          stop_values=settings.get("stop_values", False))
             buffer.rng.bit_generator.state = settings["rng"]
             used = state["frames"].shape[1]
             buffer.frames[:, :used] = state["frames"]
             if buffer.aux_dim:
                 buffer.aux[:, :used] = state["aux"]
-            if buffer.joint_dim:
+            if buffer.spec.joints:
                 buffer.joints[:, :used] = state["joints"]
             if buffer.keeps_stop_values:
                 buffer.stop_values[:, :used] = state["stop_values"]
@@ -385,7 +391,7 @@ class ReplayBuffer:
             buffer._count[:] = state["count"]
             buffer._in_episode[:] = state["in_episode"]
             buffer._stored = int(settings["stored"])
-        except (KeyError, ValueError, TypeError) as exc:
+        except (KeyError, ValueError, TypeError) as exc:  # ObservationError is a ValueError
             raise ReplayError(
                 f"replay state is malformed ({exc}); delete the replay file to start empty") from exc
         return buffer

@@ -17,20 +17,21 @@ from __future__ import annotations
 import hashlib
 from collections import OrderedDict
 from collections.abc import Callable, Hashable
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 
-from policies.errors import ConfigError, NonFiniteError
+from policies.errors import ConfigError, NonFiniteError, ObservationError
+from policies.observation import Observation
 from policies.policy import QFunctionPolicy, QPolicy
 
-QValuesFn = Callable[[Any], np.ndarray]
+QValuesFn = Callable[[Observation], np.ndarray]
 
 
 class StateKey(Protocol):
     """What counts as "the same state" within an episode: obs -> a hashable key; `reset()` per episode."""
 
-    def __call__(self, obs: Any) -> Hashable:
+    def __call__(self, obs: Observation) -> Hashable:
         """The state key of `obs`."""
         ...
 
@@ -67,7 +68,7 @@ class RevisitGuard:
         self.key.reset()
         self.inner.reset()
 
-    def q_values(self, obs: Any) -> np.ndarray:
+    def q_values(self, obs: Observation) -> np.ndarray:
         """The inner policy's Q-values (what the guard ranks)."""
         return self.inner.q_values(obs)
 
@@ -85,7 +86,7 @@ class RevisitGuard:
             self.revised_total -= 1
         self._last = None
 
-    def act(self, obs: Any) -> int:
+    def act(self, obs: Observation) -> int:
         """The greedy action, or in a state left before the best one not yet taken from there."""
         q = np.asarray(self.inner.q_values(obs), dtype=np.float64)
         if q.size == 0 or not np.all(np.isfinite(q)):
@@ -111,7 +112,7 @@ class RevisitGuard:
 
 
 class JointKey:
-    """A state key from a joint-input observation's `"joints"`: the pose in action steps from the episode's
+    """A state key from an observation's `joints`: the pose in action steps from the episode's
     first observation, rounded, `(k1, k2, ...)`.
 
     Discrete joint-step actions move the commanded pose on a lattice of `step` (per joint, in the
@@ -120,7 +121,7 @@ class JointKey:
     ~1 mrad, a 1-degree step is 17 mrad) while poses one step apart never share a key. A pose held at a
     joint limit rounds to the lattice pose nearest it, so repeating a clamped action is a revisit too.
     `reset()` forgets the start pose (RevisitGuard.reset calls it). Raises ConfigError for a
-    non-positive step.
+    non-positive step, ObservationError (on a call) for an observation without joints.
     """
 
     def __init__(self, step: np.ndarray) -> None:
@@ -134,8 +135,11 @@ class JointKey:
         """A new episode: the next observation is the new start pose."""
         self._origin = None
 
-    def __call__(self, obs: Any) -> Hashable:
-        joints = np.asarray(obs["joints"], dtype=np.float64)
+    def __call__(self, obs: Observation) -> Hashable:
+        if obs.joints is None:
+            raise ObservationError("the joint key reads the observation's joint angles, but it has pixels only: "
+                                   "key a pixel-only policy by its frames (frame_key)")
+        joints = np.asarray(obs.joints, dtype=np.float64)
         if self._origin is None:
             self._origin = joints.copy()
         return tuple(np.round((joints - self._origin) / self.step).astype(np.int64).tolist())
@@ -151,9 +155,8 @@ class FrameKey:
     def reset(self) -> None:
         """Nothing to forget: a frame's key does not depend on the episode."""
 
-    def __call__(self, obs: Any) -> Hashable:
-        pixels = obs["pixels"] if isinstance(obs, dict) else obs
-        return hashlib.blake2b(np.ascontiguousarray(np.asarray(pixels)[-1]).tobytes(), digest_size=16).digest()
+    def __call__(self, obs: Observation) -> Hashable:
+        return hashlib.blake2b(np.ascontiguousarray(np.asarray(obs.pixels)[-1]).tobytes(), digest_size=16).digest()
 
 
 frame_key = FrameKey()

@@ -34,6 +34,7 @@ from hal.types import ArmStatus
 from policies.command import ArmView, Command, Seen
 from policies.errors import ConfigError, NonFiniteError
 from policies.fallback import FallbackCommand, IKFallback
+from policies.observation import Observation
 
 logger = logging.getLogger(__name__)
 
@@ -96,7 +97,7 @@ class Decision:
         return self.command.holds
 
 
-PolicyFn = Callable[[np.ndarray], np.ndarray]
+PolicyFn = Callable[[Observation], np.ndarray]
 
 
 class Supervisor:

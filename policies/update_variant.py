@@ -39,6 +39,7 @@ import torch.nn.functional as F
 
 from policies.cpu import CpuInfo, probe_cpu
 from policies.networks import get_network, scaled_pixels
+from policies.observation import OBSERVATION_SPEC, ObservationSpec
 from robots.files import atomic_write_text
 
 log = logging.getLogger(__name__)
@@ -54,7 +55,6 @@ BUSY_LOAD_PER_CORE = 0.25  # a trial taken while other work keeps this share of 
 LOAD_WINDOW_S = 0.2  # how long machine_load watches the other work [s]
 PROC_STAT = Path("/proc/stat")
 TRIAL_ABANDON_RATIO = 3.0  # a candidate whose warm-up is this much slower than the best so far is not timed further
-FRAMES, SIDE = 4, 84
 
 
 @dataclass(frozen=True)
@@ -80,13 +80,14 @@ class UpdateVariant:
 class VariantRequest:
     """What the agent asks for: None in a field means "choose for this CPU".
 
-    The network, action count, joint inputs and batch size shape the trial's updates.
+    The network, action count, observation (its frames and joint inputs) and batch size shape the trial's
+    updates.
     """
 
     network: str
     n_actions: int
-    joint_dim: int
     batch_size: int
+    observation: ObservationSpec = OBSERVATION_SPEC
     aux_dim: int = 0
     bf16: bool | None = None
     channels_last: bool | None = None
@@ -96,7 +97,7 @@ class VariantRequest:
     @property
     def cache_key(self) -> str:
         """The request's part of a cache key (explicit fields narrow the candidates, so they count)."""
-        return (f"{self.network}|{self.n_actions} actions|{self.joint_dim} joints|{self.aux_dim} aux|"
+        return (f"{self.network}|{self.n_actions} actions|{self.observation.joint_count} joints|{self.aux_dim} aux|"
                 f"batch {self.batch_size}|bf16={self.bf16}|channels_last={self.channels_last}|threads={self.threads}")
 
 
@@ -316,14 +317,15 @@ def _trial_update(request: VariantRequest, variant: UpdateVariant) -> Callable[[
     fmt = torch.channels_last if variant.channels_last else torch.contiguous_format
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
-        online = get_network(request.network, request.n_actions, request.joint_dim).to(memory_format=fmt)
+        online = get_network(request.network, request.n_actions, request.observation).to(memory_format=fmt)
         target = copy.deepcopy(online).requires_grad_(False)
         aux_head = torch.nn.Linear(online.feature_size, request.aux_dim) if request.aux_dim else None
         trained = [*online.parameters(), *(aux_head.parameters() if aux_head is not None else [])]
         optimizer = torch.optim.Adam(trained, lr=1e-4, fused=True)
         b = request.batch_size
-        obs_u8, next_u8 = (torch.randint(0, 256, (b, FRAMES, SIDE, SIDE), dtype=torch.uint8) for _ in range(2))
-        joints = torch.rand(b, request.joint_dim) if request.joint_dim else None
+        obs_u8, next_u8 = (torch.randint(0, 256, (b, *request.observation.shape), dtype=torch.uint8)
+                           for _ in range(2))
+        joints = torch.rand(b, request.observation.joints) if request.observation.joints else None
         actions = torch.randint(0, request.n_actions, (b, 1))
         aux = torch.randn(b, request.aux_dim) if request.aux_dim else None
 

@@ -27,7 +27,7 @@ from policies.checkpoint import Checkpoint, CheckpointMetadata
 from policies.command import Commander
 from policies.fallback import IKFallback
 from policies.policy import Policy
-from policies.supervisor import Supervisor
+from policies.supervisor import PolicyFn, Supervisor
 from reach_stack.camera_target import (
     CameraTargetSpec,
     CameraTargetWorld,
@@ -156,7 +156,7 @@ def hold_drift_m(env: ReachEnv, hold_s: float) -> float:
     return float(np.linalg.norm(env.world.ee_position().position_m - before))
 
 
-def make_supervisor(env: ReachEnv, q_values: Callable[[np.ndarray], np.ndarray]) -> Supervisor:
+def make_supervisor(env: ReachEnv, q_values: PolicyFn) -> Supervisor:
     """A Supervisor over the policy's Q-values and an IK fallback on the arm's model: a Commander `rollout`
     drives (it returns commands; the env applies them)."""
     return Supervisor(q_values, IKFallback(env.arm.description))

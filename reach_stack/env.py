@@ -1,7 +1,8 @@
 """`ReachEnv`: the reaching task as a gymnasium environment over any `hal.Arm`.
 
 Observation: 4 stacked 84x84 grayscale uint8 frames from the arm's camera (the
-`policies.observation` pipeline, the same for sim and hardware frames). Actions: a
+`policies.observation` pipeline, the same for sim and hardware frames), and with `joint_input` the arm's
+joint angles; `ReachEnv.observation_spec` says which (module docstring below). Actions: a
 discrete set of joint-angle changes of the policy joints (`reach_stack.actions`).
 Reward: `reach_stack.rewards` by name. Episodes last at most 75 steps (the paper).
 
@@ -18,9 +19,18 @@ How an episode ends before the step limit:
 With neither (no stop action, no oracle), an episode runs to the step limit and succeeds when it ends
 within the threshold.
 
-With `joint_input` the observation is a dict: "pixels" (the frame stack above) and "joints", the
-measured angles of the policy joints normalised to [-1, 1] over their limits (float32), which the
-networks' optional joint input reads. The encoders give them on a real arm as in simulation.
+The env produces observations of its `observation_spec` (`policies.observation.ObservationSpec`): the frame
+stack above and, with `joint_input`, the measured angles of the policy joints normalised to [-1, 1] over their
+limits (float32), which the networks' optional joint input reads; the encoders give them on a real arm as in
+simulation. The spec is made once here; the agent, the replay buffer and the networks are built from it, and a
+policy file stores it.
+
+`reset`, `step` and `observe` return gymnasium's form of an observation, the one `observation_space` describes
+(a Box of the pixels; with `joint_input` a Dict of "pixels" and "joints"), because gymnasium's env checker,
+wrappers and vector envs and stable-baselines3 read the env through that space and would refuse another
+value. The project's own loops (`reach_stack.rollout`, training) turn it into the typed
+`policies.observation.Observation` with `Observation.from_gym`, in one place each, before a policy, the
+agent or the replay buffer reads it.
 
 Domain randomisation (`ReachConfig.randomisation`, `reach_stack.randomisation`; training only, the default
 changes nothing): each reset draws the episode's link lengths, camera pose, light, colours, target size and
@@ -53,7 +63,7 @@ from hal.arm import Arm
 from hal.open_arm import ArmSpec, OpenedArm, open_arm
 from hal.types import ArmStatus
 from policies.command import Command
-from policies.observation import FrameStack, ObservationSpec
+from policies.observation import JOINT_RANGE, FrameStack, Observation, ObservationSpec
 from reach_stack.actions import make_action_set
 from reach_stack.errors import ReachError
 from reach_stack.randomisation import EpisodeDraw, Randomisation, SceneRandomiser, episode_rng
@@ -93,7 +103,7 @@ class ReachConfig:
     false_stop_penalty: float = 1.0  # the most a stop outside the threshold costs
     frame_stack: int = 4
     rig: str = DEFAULT_RIG  # how target and tool marker look (reach_stack.scene_objects.RIGS)
-    joint_input: bool = False  # observations as {"pixels", "joints"} (module docstring)
+    joint_input: bool = False  # observations also hold the policy joints' angles (module docstring)
     randomisation: Randomisation = field(default_factory=Randomisation)  # per episode (module docstring)
 
     def __post_init__(self) -> None:
@@ -112,6 +122,15 @@ class ReachConfig:
                 and self.false_stop_penalty >= 0):
             raise ReachError(f"stop_bonus must be positive and false_stop_penalty >= 0 (both finite), got "
                              f"{self.stop_bonus}, {self.false_stop_penalty}")
+
+
+def gym_space(spec: ObservationSpec) -> gym.spaces.Box | gym.spaces.Dict:
+    """The gymnasium space of observations of `spec`: a uint8 Box of the pixels, or where the spec reads joints a
+    Dict of that Box ("pixels") and a float32 Box in [-1, 1] ("joints")."""
+    pixels = gym.spaces.Box(0, 255, spec.shape, dtype=np.uint8)
+    if spec.joints is None:
+        return pixels
+    return gym.spaces.Dict({"pixels": pixels, "joints": gym.spaces.Box(*JOINT_RANGE, (spec.joints,), dtype=np.float32)})
 
 
 class ReachEnv(gym.Env):
@@ -146,14 +165,13 @@ class ReachEnv(gym.Env):
         self.action_set = make_action_set(self.config.action_set, len(self.description.policy_joints))
         self._reward_fn = get_reward(self.config.reward)
         self._sample_target = get_target_sampler(self.config.targets)
-        self._stack = FrameStack(ObservationSpec(frames=self.config.frame_stack))
+        n_policy = len(self.description.policy_joints)
+        self.observation_spec = ObservationSpec(frames=self.config.frame_stack,
+                                                joints=n_policy if self.config.joint_input else None)
+        self._stack = FrameStack(self.observation_spec)
         self.render_mode = render_mode
         self.action_space = gym.spaces.Discrete(self.action_set.n_actions)
-        pixels = gym.spaces.Box(0, 255, (self.config.frame_stack, 84, 84), dtype=np.uint8)
-        n_policy = len(self.description.policy_joints)
-        self.observation_space = gym.spaces.Dict(
-            {"pixels": pixels, "joints": gym.spaces.Box(-1.0, 1.0, (n_policy,), dtype=np.float32)}
-        ) if self.config.joint_input else pixels
+        self.observation_space = gym_space(self.observation_spec)
         self._target = np.zeros(3)
         self._distance = 0.0
         self._steps = 0
@@ -178,8 +196,8 @@ class ReachEnv(gym.Env):
         self.world.reset_pose(self.description.home)
         self._steps = 0
         self._distance = self._measure_distance()
-        obs = self._with_joints(self._stack.reset(self._frame()))
-        return obs, self._info(applied=np.zeros(len(self.description.policy_joints)))
+        obs = self._observation(self._stack.reset(self._frame()))
+        return obs.to_gym(), self._info(applied=np.zeros(len(self.description.policy_joints)))
 
     def step(self, action):
         """Take discrete `action` (gym): `apply(Command.act(action))`, then read the next observation.
@@ -247,11 +265,10 @@ class ReachEnv(gym.Env):
         return delta
 
     def observe(self) -> np.ndarray | dict[str, np.ndarray]:
-        """Read the camera and push the frame: the next observation (with the joints, for `joint_input`).
-
-        Raises hal CameraError.
+        """Read the camera and push the frame: the next observation, in gymnasium's form (module docstring;
+        `Observation.from_gym` reads it). Raises hal CameraError.
         """
-        return self._with_joints(self._stack.push(self._frame()))
+        return self._observation(self._stack.push(self._frame())).to_gym()
 
     def normalised_joints(self) -> np.ndarray:
         """The policy joints' measured angles mapped from [lower, upper] to [-1, 1], float32 (n_policy,)."""
@@ -325,10 +342,9 @@ class ReachEnv(gym.Env):
             raise ReachError(f"target must be 3 finite numbers X Y Z in metres, got {target_m!r}")
         return target
 
-    def _with_joints(self, pixels: np.ndarray) -> np.ndarray | dict[str, np.ndarray]:
-        if not self.config.joint_input:
-            return pixels
-        return {"pixels": pixels, "joints": self.observed_joints()}
+    def _observation(self, pixels: np.ndarray) -> Observation:
+        """The observation of the env's spec for the frame stack `pixels` (the joints read now where it reads them)."""
+        return Observation(pixels, self.observed_joints() if self.observation_spec.joints else None)
 
     def _frame(self) -> np.ndarray:
         return self.arm.camera.read().image

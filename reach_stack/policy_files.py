@@ -64,9 +64,9 @@ def policy_env_config(metadata: CheckpointMetadata, targets: str, oracle_stop: b
             "arrived, so nothing but the step limit would end an episode. Evaluate or deploy it with --oracle-stop "
             "(episodes end, as successes, when the simulator's true distance falls below the threshold: a signal a "
             "real arm does not have), or train a policy with a stop (`reach-stack train`, the default)")
-    return ReachConfig(action_set=metadata.action_set, targets=targets, joint_input=metadata.joint_dim > 0,
-                       terminate_on_success=oracle_stop, rig=str(metadata.extra.get("rig", DEFAULT_RIG)),
-                       **threshold)
+    return ReachConfig(action_set=metadata.action_set, targets=targets,
+                       joint_input=metadata.observation.joints is not None, terminate_on_success=oracle_stop,
+                       rig=str(metadata.extra.get("rig", DEFAULT_RIG)), **threshold)
 
 
 def training_seed_overlap(metadata: CheckpointMetadata, seeds: list[int]) -> str | None:
@@ -88,14 +88,14 @@ def training_seed_overlap(metadata: CheckpointMetadata, seeds: list[int]) -> str
 
 
 def checkpoint_policy(checkpoint: Checkpoint, threads: int | None = None) -> QNetworkPolicy:
-    """The greedy policy of a loaded policy file (its network, its observation kind); `threads` sets
-    torch's thread count first (None: as it is).
+    """The greedy policy of a loaded policy file (its network, built for the file's observation spec); `threads`
+    sets torch's thread count first (None: as it is).
 
-    Acting raises NonFiniteError on NaN/inf Q-values, ObservationError for an observation of another kind.
+    Acting raises NonFiniteError on NaN/inf Q-values, ObservationError for an observation of another spec.
     """
     if threads is not None:
         torch.set_num_threads(threads)
-    return QNetworkPolicy(checkpoint.build_network(), checkpoint.metadata.joint_dim)
+    return QNetworkPolicy(checkpoint.build_network())
 
 
 def revisit_guarded(policy: QPolicy, env: ReachEnv) -> RevisitGuard:
@@ -106,7 +106,7 @@ def revisit_guarded(policy: QPolicy, env: ReachEnv) -> RevisitGuard:
     for a joint-input policy; the newest camera frame otherwise (exact: simulation only). `rollout`
     resets it at each episode start.
     """
-    if not env.config.joint_input:
+    if env.observation_spec.joints is None:
         return RevisitGuard(policy, frame_key)
     return RevisitGuard(policy, JointKey(observed_joint_step(env)))
 

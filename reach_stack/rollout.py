@@ -2,7 +2,8 @@
 the IK supervisor), the demo and the experiments alike.
 
 reset the env (seed, optional target) -> reset the decider -> each tick: the decider's `Command` for what the
-camera gave, `ReachEnv.apply` it through the arm front, read the camera; until the env ends the episode: the
+camera gave (the env's observation as a typed `policies.observation.Observation`, `Observation.from_gym`),
+`ReachEnv.apply` it through the arm front, read the camera; until the env ends the episode: the
 policy's stop, a commander's declared end (the IK fallback's "done"), the simulator oracle where the env was
 made with one, or the step limit.
 
@@ -26,6 +27,7 @@ import numpy as np
 from hal.errors import ArmFaultError, CameraError, HalError
 from hal.types import ArmStatus
 from policies.command import Command, Commander, Seen, as_commander
+from policies.observation import Observation
 from policies.policy import Policy
 from reach_stack.env import ReachEnv
 
@@ -85,8 +87,8 @@ def rollout(env: ReachEnv, policy: Policy | Commander, seed: int, *, target_m: n
     steps, total, ended_by, passed = 0, 0.0, STEP_LIMIT, False
     start = time.perf_counter()
     try:
-        seen: Seen
-        seen, info = env.reset(seed=seed, options=None if target_m is None else {"target_m": target_m})
+        first, info = env.reset(seed=seed, options=None if target_m is None else {"target_m": target_m})
+        seen: Seen = Observation.from_gym(first)
         decider.reset()
         distances.append(float(info["distance_m"]))
         _record(frames, frame, env, info)
@@ -121,7 +123,7 @@ def rollout(env: ReachEnv, policy: Policy | Commander, seed: int, *, target_m: n
 def _observe(env: ReachEnv) -> Seen:
     """The next observation, or the CameraError the camera raised (the decider sees it next tick)."""
     try:
-        return env.observe()
+        return Observation.from_gym(env.observe())
     except CameraError as exc:
         return exc
 

@@ -36,7 +36,7 @@ from policies.checkpoint import (
     save_training_state,
 )
 from policies.errors import NonFiniteError, PolicyError
-from policies.observation import OBSERVATION_SPEC
+from policies.observation import Observation
 from policies.policy import Policy, QNetworkPolicy
 from policies.presets import AgentConfig, get_preset, resolve_preset_name, stored_preset_name
 from reach_stack.actions import make_action_set, with_stop
@@ -282,7 +282,8 @@ class Trainer:
         self.eval_env = make_env(config, self.description)
         # int(): gymnasium gives a numpy int, which torch.load(weights_only=True) refuses in the training state
         self.agent = DQNAgent(agent_config, int(self.env.action_space.n), seed=config.seed,
-                              aux_dim=AUX_DIM if agent_config.aux_weight > 0 else 0, joint_dim=self.joint_dim,
+                              aux_dim=AUX_DIM if agent_config.aux_weight > 0 else 0,
+                              observation=self.env.observation_spec,
                               stop_action=self.env.action_set.stop_index)
         self.metrics = CsvLog(self.run.path / "metrics.csv", EPOCH_FIELDS)
         self.evals = CsvLog(self.run.path / "eval.csv", EVAL_FIELDS)
@@ -308,17 +309,12 @@ class Trainer:
         this CPU and why. It changes results only by float rounding; a resume on another CPU chooses anew."""
         return {"updates": self.agent.tuning.to_dict()}
 
-    @property
-    def joint_dim(self) -> int:
-        """Joint angles the policy reads beside the pixels (0 without joint input)."""
-        return len(self.description.policy_joints) if self.config.joint_input else 0
-
     def _metadata(self) -> CheckpointMetadata:
         return CheckpointMetadata(
             robot=self.description.name, action_set=self.env.config.action_set,
             n_actions=int(self.env.action_space.n), network=self.agent_config.network,
             preset=self.config.preset, link_scale=self.config.link_scale, env_steps=self.agent.env_steps,
-            observation={**OBSERVATION_SPEC.to_dict(), **({"joints": self.joint_dim} if self.joint_dim else {})},
+            observation=self.env.observation_spec,
             extra={"targets": self.config.targets, "reward": self.config.reward, "seed": self.config.seed,
                    "seed_stream": self.config.stream(Purpose.TRAIN).describe(), "episodes": self.agent.episodes,
                    "oracle_stop": self.config.terminate_on_success, "rig": self.config.rig,
@@ -425,7 +421,7 @@ class Trainer:
         start = time.perf_counter()
         eval_time = 0.0
         train_seeds = cfg.stream(Purpose.TRAIN)
-        obs, info = self.env.reset(seed=train_seeds.seed(agent.episodes))
+        obs, info = self._reset(train_seeds.seed(agent.episodes))
         with_aux = agent.aux_dim > 0
         aux = aux_target(info) if with_aux else None
         stop_value = self.env.stop_reward if agent.stop_action is not None else None
@@ -441,7 +437,8 @@ class Trainer:
         try:
             while reached_at is None and agent.env_steps < cfg.steps:
                 action = agent.act(obs, agent.env_steps)
-                next_obs, reward, terminated, truncated, info = self.env.step(action)
+                gym_next, reward, terminated, truncated, info = self.env.step(action)
+                next_obs = Observation.from_gym(gym_next)
                 aux_next = aux_target(info) if with_aux else None
                 stop_next = None if stop_value is None else stop_value(info)
                 stats = agent.observe(obs, action, reward, next_obs, terminated, truncated,
@@ -450,7 +447,7 @@ class Trainer:
                 obs, aux, stop = next_obs, aux_next, stop_next
                 if terminated or truncated:
                     epoch.end_episode(info)
-                    obs, info = self.env.reset(seed=train_seeds.seed(agent.episodes))
+                    obs, info = self._reset(train_seeds.seed(agent.episodes))
                     aux = aux_target(info) if with_aux else None
                     stop = None if stop_value is None else stop_value(info)
                 bar.update(1)
@@ -541,6 +538,11 @@ class Trainer:
                                    if key not in ("step", "wall_s", "train_wall_s")}
         summary["episodes"] = self.config.eval_episodes
         return summary if self._meets_goal(summary) else {}
+
+    def _reset(self, seed: int) -> tuple[Observation, dict[str, Any]]:
+        """Start a training episode from `seed`: its first observation (typed) and info."""
+        obs, info = self.env.reset(seed=seed)
+        return Observation.from_gym(obs), info
 
     def _evaluate(self, step: int, wall_s: float, train_wall_s: float) -> dict[str, Any]:
         result = evaluate(self.policy(), self.eval_env, self.config.eval_episodes,

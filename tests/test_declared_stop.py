@@ -8,7 +8,9 @@ import pytest
 import torch
 
 from policies.agent import DQNAgent
+from policies.checkpoint import CheckpointMetadata
 from policies.errors import ConfigError, ReplayError
+from policies.observation import Observation, ObservationBatch
 from policies.policy import FunctionPolicy
 from policies.presets import get_preset
 from policies.replay import ReplayBuffer
@@ -123,7 +125,7 @@ def _agent(**changes) -> DQNAgent:
 
 def test_exploration_never_draws_the_stop_at_random():
     agent = _agent(epsilon_start=1.0, epsilon_end=1.0)
-    obs = np.zeros((64, 4, 84, 84), np.uint8)
+    obs = ObservationBatch(np.zeros((64, 4, 84, 84), np.uint8))
     actions = np.concatenate([agent.act_batch(obs, 0) for _ in range(20)])
     assert set(actions.tolist()) == set(range(6))  # every move action, never 6
 
@@ -135,7 +137,7 @@ def test_the_stop_value_is_learned_in_states_where_the_stop_was_never_taken():
     bright, dark = np.full((84, 84), 200, np.uint8), np.zeros((84, 84), np.uint8)
 
     def stack(frame):
-        return np.repeat(frame[None], 4, axis=0)
+        return Observation(np.repeat(frame[None], 4, axis=0))
 
     for episode in range(12):  # bright frames: a stop there pays +2; dark frames: -1; the stop is never taken
         frame = bright if episode % 2 else dark
@@ -146,13 +148,13 @@ def test_the_stop_value_is_learned_in_states_where_the_stop_was_never_taken():
         agent.replay.end_episode(0)
     for _ in range(150):
         agent.update()
-    q = agent.q_values(np.stack([stack(bright), stack(dark)]))
+    q = agent.q_values(ObservationBatch.stack([stack(bright), stack(dark)]))
     assert q[0, 6] > 1.0 and q[1, 6] < 0.0
 
 
 def test_a_replay_with_stop_values_keeps_them_through_its_state_and_refuses_a_missing_one():
     buffer = ReplayBuffer(200, stop_values=True)
-    frame = np.zeros((4, 84, 84), np.uint8)
+    frame = Observation(np.zeros((4, 84, 84), np.uint8))
     buffer.add(frame, 1, 0.0, frame, False, False, stop_obs=-1.0, stop_next=1.5)
     restored = ReplayBuffer.from_state_dict(buffer.state_dict())
     assert restored.keeps_stop_values and restored.stop_values[0, :2].tolist() == [-1.0, 1.5]
@@ -170,12 +172,10 @@ def test_after_a_stop_the_mock_can_arm_holds_within_a_millimetre_over_one_second
     from reach_stack.deploy import deploy_env, hold_drift_m, open_backend
     from robots.catalogue import get_robot
 
-    class Meta:  # the metadata fields deploy_env reads
-        action_set, joint_dim, extra = "paper+stop", 0, {}
-
     opened, world = open_backend(get_robot("puma560"), ArmSpec(backend="can", mock=True))
     try:
-        env = deploy_env(opened, world, Meta(), "fixed")  # type: ignore[arg-type]
+        metadata = CheckpointMetadata(robot="puma560", action_set="paper+stop", n_actions=7, network="drl1")
+        env = deploy_env(opened, world, metadata, "fixed")
         stop = env.action_set.stop_index
         moves = iter([0, 0, 2])
         episode = rollout(env, FunctionPolicy(lambda obs: next(moves, stop)), seed=1)

@@ -9,6 +9,7 @@ import torch.nn.functional as F
 
 from policies.agent import DQNAgent, linear_epsilon
 from policies.errors import NonFiniteError
+from policies.observation import Observation, ObservationBatch
 from policies.presets import AgentConfig
 
 torch.set_num_threads(1)
@@ -28,7 +29,8 @@ def fill(agent: DQNAgent, steps: int, seed: int = 0, episode: int = 5) -> None:
     for t in range(steps):
         nxt = np.concatenate([obs[1:], rng.integers(0, 256, size=(1, 84, 84), dtype=np.uint8)])
         done = (t + 1) % episode == 0
-        agent.replay.add(obs, int(rng.integers(agent.n_actions)), float(rng.uniform(-1, 1)), nxt,
+        agent.replay.add(Observation(obs), int(rng.integers(agent.n_actions)), float(rng.uniform(-1, 1)),
+                         Observation(nxt),
                          done and t % 2 == 0, done and t % 2 == 1)
         obs = random_obs(rng) if done else nxt
 
@@ -59,9 +61,9 @@ def run(agent: DQNAgent, env: SideEnv, steps: int) -> list[int]:
     actions = []
     for _ in range(steps):
         obs = env.reset()
-        action = agent.act(obs, agent.env_steps)
+        action = agent.act(Observation(obs), agent.env_steps)
         nxt, reward, term = env.step(action)
-        agent.observe(obs, action, reward, nxt, term, False)
+        agent.observe(Observation(obs), action, reward, Observation(nxt), term, False)
         actions.append(action)
     return actions
 
@@ -77,7 +79,7 @@ def test_agent_learns_toy_task_with_negative_q_values() -> None:
     config = dataclasses.replace(TINY, epsilon_start=1.0, epsilon_end=0.1, epsilon_decay_steps=100, gamma=0.9)
     agent = DQNAgent(config, 2, seed=0)
     run(agent, SideEnv(1), 250)
-    q = agent.q_values(np.stack([SideEnv.render(0), SideEnv.render(1)]))
+    q = agent.q_values(ObservationBatch(np.stack([SideEnv.render(0), SideEnv.render(1)])))
     assert list(q.argmax(axis=1)) == [0, 1]
     assert q[0, 1] < -0.5 and q[1, 0] < -0.5, q  # a ReLU head could not output these
     assert q[0, 0] > 0.5 and q[1, 1] > 0.5, q
@@ -137,7 +139,7 @@ def test_step_cadence_train_freq_gradient_steps_learning_starts() -> None:
     obs, update_steps = random_obs(rng), []
     for step in range(1, 31):
         nxt = np.concatenate([obs[1:], rng.integers(0, 256, (1, 84, 84), dtype=np.uint8)])
-        stats = agent.observe(obs, 0, 0.0, nxt, False, False)
+        stats = agent.observe(Observation(obs), 0, 0.0, Observation(nxt), False, False)
         if stats:
             update_steps.append((step, len(stats)))
         obs = nxt
@@ -154,7 +156,7 @@ def test_episode_cadence_defers_updates_to_episode_end() -> None:
         obs = random_obs(rng)
         for t in range(10):
             nxt = np.concatenate([obs[1:], rng.integers(0, 256, (1, 84, 84), dtype=np.uint8)])
-            returned.append(len(agent.observe(obs, 0, 0.0, nxt, False, t == 9)))
+            returned.append(len(agent.observe(Observation(obs), 0, 0.0, Observation(nxt), False, t == 9)))
             obs = nxt
     ends = returned[9::10]
     assert sum(returned) == sum(ends) == agent.updates  # nothing mid-episode
@@ -163,19 +165,19 @@ def test_episode_cadence_defers_updates_to_episode_end() -> None:
 
 def test_exploration_is_uniform_at_epsilon_one_and_greedy_is_argmax() -> None:
     agent = DQNAgent(dataclasses.replace(TINY, epsilon_start=1.0, epsilon_end=1.0), 6, seed=4)
-    obs = random_obs(np.random.default_rng(1))
+    obs = Observation(random_obs(np.random.default_rng(1)))
     counts = np.bincount([agent.act(obs, 0) for _ in range(1200)], minlength=6) / 1200
     assert counts.min() > 0.12 and counts.max() < 0.21
     best = int(agent.q_values(obs).argmax())
     assert all(agent.act(obs, 0, greedy=True) == best for _ in range(5))
-    batch = np.stack([random_obs(np.random.default_rng(i)) for i in range(3)])
+    batch = ObservationBatch(np.stack([random_obs(np.random.default_rng(i)) for i in range(3)]))
     np.testing.assert_array_equal(agent.act_batch(batch, 0, greedy=True), agent.q_values(batch).argmax(1))
 
 
 def test_same_seed_same_actions_and_init() -> None:
     a, b = DQNAgent(TINY, 6, seed=9), DQNAgent(TINY, 6, seed=9)
     assert _equal(a.online, b.online)
-    obs = random_obs(np.random.default_rng(0))
+    obs = Observation(random_obs(np.random.default_rng(0)))
     assert [a.act(obs, 0) for _ in range(50)] == [b.act(obs, 0) for _ in range(50)]
     assert not _equal(a.online, DQNAgent(TINY, 6, seed=10).online)
 
@@ -196,7 +198,7 @@ def test_nan_weights_raise_when_acting() -> None:
     with torch.no_grad():
         agent.online.out.bias.fill_(float("nan"))
     with pytest.raises(NonFiniteError, match="checkpoint"):
-        agent.act(random_obs(np.random.default_rng(0)), 10**6, greedy=True)
+        agent.act(Observation(random_obs(np.random.default_rng(0))), 10**6, greedy=True)
 
 
 def test_config_sets_torch_threads() -> None:
@@ -224,10 +226,10 @@ def test_observe_batch_counts_each_env_and_keeps_streams_apart() -> None:
     updates = 0
     for t in range(10):
         nxt = np.concatenate([obs[:, 1:], rng.integers(0, 256, (2, 1, 84, 84), dtype=np.uint8)], axis=1)
-        actions = agent.act_batch(obs, agent.env_steps)
+        actions = agent.act_batch(ObservationBatch(obs), agent.env_steps)
         assert actions.shape == (2,)
-        updates += len(agent.observe_batch(obs, actions, np.zeros(2), nxt, np.zeros(2, bool),
-                                           np.array([t == 9, t == 9])))
+        updates += len(agent.observe_batch(ObservationBatch(obs), actions, np.zeros(2), ObservationBatch(nxt),
+                                           np.zeros(2, bool), np.array([t == 9, t == 9])))
         obs = nxt
     assert agent.env_steps == 20 and agent.episodes == 2 and len(agent.replay) == 20
     assert updates == agent.updates == (20 - 8 + 1) // 2  # accrual from the 8th stored transition
@@ -245,7 +247,7 @@ def test_the_weight_averaged_policy_follows_the_online_weights_by_its_warmed_up_
     for k, v in agent.policy_net.state_dict().items():
         assert torch.allclose(v, expected[k], atol=1e-6)
     assert not torch.equal(agent.policy_net.state_dict()["trunk.0.weight"], agent.online.state_dict()["trunk.0.weight"])
-    obs = random_obs(np.random.default_rng(1))
+    obs = Observation(random_obs(np.random.default_rng(1)))
     assert agent.policy().act(obs) == int(agent.q_values(obs, agent.ema).argmax())
 
 

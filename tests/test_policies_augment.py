@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from hal.arm import ArmConfig
 from hal.loopback import LoopbackArm
 from policies.agent import DQNAgent, random_shift
-from policies.observation import FrameStack
+from policies.observation import FrameStack, Observation
 from policies.presets import get_preset
 from robots.catalogue import get_robot
 
@@ -45,7 +45,7 @@ def _filled_agent(shift: int) -> DQNAgent:
     obs = stack.reset(rng.integers(0, 256, (84, 84, 3), dtype=np.uint8))
     for i in range(60):
         nxt = stack.push(rng.integers(0, 256, (84, 84, 3), dtype=np.uint8))
-        agent.replay.add(obs, int(i % 6), 0.1, nxt, False, False)
+        agent.replay.add(Observation(obs), int(i % 6), 0.1, Observation(nxt), False, False)
         obs = nxt
     return agent
 

@@ -7,7 +7,7 @@ import pytest
 
 from policies.agent import DQNAgent
 from policies.errors import ConfigError, ReplayError
-from policies.observation import FrameStack
+from policies.observation import FrameStack, Observation
 from policies.presets import get_preset
 from policies.replay import ReplayBuffer
 from reach_stack.train import AUX_SCALE_M, aux_target
@@ -31,7 +31,8 @@ def fill(buffer: ReplayBuffer, episodes: int, length: int, start: int = 1) -> in
         fid += 1
         for t in range(length):
             nxt, aux_next = stack.push(frame_for(fid)), aux_for(fid)
-            buffer.add(obs, 0, 0.0, nxt, False, t == length - 1, aux_obs=aux, aux_next=aux_next)
+            buffer.add(Observation(obs), 0, 0.0, Observation(nxt), False, t == length - 1, aux_obs=aux,
+                       aux_next=aux_next)
             obs, aux = nxt, aux_next
             fid += 1
     return fid
@@ -58,9 +59,10 @@ def test_an_aux_buffer_refuses_a_missing_or_malformed_vector() -> None:
     obs = stack.reset(frame_for(1))
     nxt = stack.push(frame_for(2))
     with pytest.raises(ReplayError, match="pass aux_obs and aux_next"):
-        buffer.add(obs, 0, 0.0, nxt, False, False)
+        buffer.add(Observation(obs), 0, 0.0, Observation(nxt), False, False)
     with pytest.raises(ReplayError, match="3 finite values"):
-        buffer.add(obs, 0, 0.0, nxt, False, False, aux_obs=aux_for(1), aux_next=[1.0, np.nan, 0.0])
+        buffer.add(Observation(obs), 0, 0.0, Observation(nxt), False, False, aux_obs=aux_for(1),
+                   aux_next=[1.0, np.nan, 0.0])
     with pytest.raises(ConfigError, match="aux_dim"):
         ReplayBuffer(300, aux_dim=-1)
 
@@ -100,7 +102,8 @@ def test_the_aux_head_learns_its_target_and_stays_out_of_the_policy_weights() ->
         for t in range(25):
             fid = int(rng.integers(0, 200))
             nxt, aux_next = stack.push(frame_for(fid)), aux_for(fid) / 100
-            agent.replay.add(obs, 0, 0.0, nxt, False, t == 24, aux_obs=aux, aux_next=aux_next)
+            agent.replay.add(Observation(obs), 0, 0.0, Observation(nxt), False, t == 24, aux_obs=aux,
+                             aux_next=aux_next)
             obs, aux = nxt, aux_next
     first = np.mean([agent.update()["aux_loss"] for _ in range(5)])
     for _ in range(150):

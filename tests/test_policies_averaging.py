@@ -13,6 +13,7 @@ from policies.averaging import AVERAGED_KEY, average_checkpoints
 from policies.checkpoint import Checkpoint, CheckpointMetadata, checksum, load_checkpoint, save_checkpoint
 from policies.errors import CheckpointError
 from policies.networks import get_network
+from policies.observation import Observation
 from reach_stack.cli import main
 
 META = CheckpointMetadata(robot="puma560", action_set="fine", n_actions=12, network="drl1", preset="fast",
@@ -89,7 +90,7 @@ def test_cli_writes_an_averaged_policy_that_the_checkpoint_policy_loads(tmp_path
     assert "the mean of 3 checkpoints" in capsys.readouterr().out
     loaded = load_policy(str(out), "puma560")
     assert len(loaded.metadata.extra[AVERAGED_KEY]) == 3
-    action = checkpoint_policy(loaded).act(np.zeros((4, 84, 84), np.uint8))
+    action = checkpoint_policy(loaded).act(Observation(np.zeros((4, 84, 84), np.uint8)))
     assert 0 <= action < 12
 
 

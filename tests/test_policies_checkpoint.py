@@ -22,6 +22,7 @@ from policies.checkpoint import (
 )
 from policies.errors import CheckpointError, PolicyError
 from policies.networks import get_network
+from policies.observation import Observation
 from policies.presets import AgentConfig
 
 torch.set_num_threads(1)
@@ -199,9 +200,9 @@ class ChainEnv:
 def play(agent: DQNAgent, env: ChainEnv, obs: np.ndarray, steps: int) -> tuple[list[int], np.ndarray]:
     actions = []
     for _ in range(steps):
-        a = agent.act(obs, agent.env_steps)
+        a = agent.act(Observation(obs), agent.env_steps)
         nxt, r, term, trunc = env.step(a)
-        agent.observe(obs, a, r, nxt, term, trunc)
+        agent.observe(Observation(obs), a, r, Observation(nxt), term, trunc)
         actions.append(a)
         obs = env.reset() if (term or trunc) else nxt
     return actions, obs

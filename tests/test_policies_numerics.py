@@ -7,6 +7,7 @@ import torch
 
 from policies.agent import DQNAgent
 from policies.numerics import SWEEP_EVERY_UPDATES, count_subnormals, optimizer_moments, zero_subnormals_
+from policies.observation import Observation
 from policies.presets import get_preset
 
 SUBNORMAL = float(np.float32(1e-39))
@@ -27,7 +28,7 @@ def _updated_agent(sweep: bool) -> DQNAgent:
                                  learning_starts=8, replay_capacity=100)
     agent = DQNAgent(config, 6, sweep_subnormals=sweep)
     rng = np.random.default_rng(0)
-    obs = np.repeat(rng.integers(0, 256, (1, 84, 84), dtype=np.uint8), 4, axis=0)  # an episode's first stack
+    obs = Observation(np.repeat(rng.integers(0, 256, (1, 84, 84), dtype=np.uint8), 4, axis=0))  # a first stack
     for _ in range(12):
         agent.replay.add(obs, int(rng.integers(6)), 0.0, obs, False, True)  # one-step episodes
     agent.update()

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from policies.errors import ConfigError, ReplayError
-from policies.observation import FrameStack
+from policies.observation import FrameStack, Observation
 from policies.replay import ReplayBuffer
 
 
@@ -21,6 +21,11 @@ def frame_for(i: int) -> np.ndarray:
 
 def frame_id(frame: np.ndarray) -> int:
     return int(frame[0, 0]) + 256 * int(frame[0, 1])
+
+
+def add(buffer: ReplayBuffer, obs: np.ndarray, action: int, reward: float, nxt: np.ndarray, *flags, **kwargs) -> None:
+    """`buffer.add` of the pixel stacks `obs` and `nxt` as observations."""
+    buffer.add(Observation(obs), action, reward, Observation(nxt), *flags, **kwargs)
 
 
 @dataclass
@@ -48,7 +53,7 @@ def fill(buffer: ReplayBuffer, lengths: list[int], terminated: list[bool], last_
             term, trunc = last and terminated[e], last and not terminated[e]
             ep.actions.append(fid % 5)
             ep.rewards.append(float(fid % 7 - 3))
-            buffer.add(ep.obs[t], ep.actions[t], ep.rewards[t], ep.obs[t + 1], term, trunc, env_index)
+            add(buffer, ep.obs[t], ep.actions[t], ep.rewards[t], ep.obs[t + 1], term, trunc, env_index)
         ep.ended, ep.terminated = not (last_unfinished and e == len(lengths) - 1), terminated[e]
         episodes.append(ep)
     return episodes
@@ -123,7 +128,7 @@ def test_n_step_return_bootstraps_on_truncation_not_on_termination() -> None:
         obs = [stack.reset(frame_for(0))] + [stack.push(frame_for(i)) for i in range(1, 5)]
         for t, r in enumerate([1.0, 2.0, 3.0, 4.0]):
             last = t == 3
-            buffer.add(obs[t], 0, r, obs[t + 1], last and terminated, last and not terminated)
+            add(buffer, obs[t], 0, r, obs[t + 1], last and terminated, last and not terminated)
         got = {frame_id(b.obs[-1].numpy()): (float(b.returns), float(b.discounts))
                for b in _all(buffer)}
         assert got[0] == (1.0 + 0.5 * 2.0, 0.25)
@@ -169,7 +174,7 @@ def test_streams_of_vectorised_envs_never_mix() -> None:
         for e in range(2):
             done = t % 6 == 0
             nxt = stacks[e].push(frame_for(1000 * e + t))
-            buffer.add(obs[e], e, float(e), nxt, done, False, env_index=e)
+            add(buffer, obs[e], e, float(e), nxt, done, False, env_index=e)
             inserted[frame_id(obs[e][-1])] = obs[e]
             obs[e] = stacks[e].reset(frame_for(1000 * e + 100 + t)) if done else nxt
     batch = buffer.sample(300)
@@ -205,16 +210,16 @@ def test_inconsistent_input_is_refused() -> None:
     o0 = stack.reset(frame_for(0))
     o1 = stack.push(frame_for(1))
     with pytest.raises(ReplayError, match="first frame repeated"):
-        buffer.add(o1, 0, 0.0, stack.push(frame_for(2)), False, False)
-    buffer.add(o0, 0, 0.0, o1, False, False)
+        add(buffer, o1, 0, 0.0, stack.push(frame_for(2)), False, False)
+    add(buffer, o0, 0, 0.0, o1, False, False)
     with pytest.raises(ReplayError, match="does not continue"):
-        buffer.add(o0, 0, 0.0, o1, False, False)
+        add(buffer, o0, 0, 0.0, o1, False, False)
     buffer.end_episode()
-    buffer.add(o0, 0, 0.0, o1, False, False)  # a new episode after end_episode is fine
+    add(buffer, o0, 0, 0.0, o1, False, False)  # a new episode after end_episode is fine
     with pytest.raises(ReplayError, match="env_index"):
-        buffer.add(o1, 0, 0.0, o1, False, False, env_index=1)
+        add(buffer, o1, 0, 0.0, o1, False, False, env_index=1)
     with pytest.raises(ReplayError, match="action"):
-        buffer.add(o1, -1, 0.0, o1, False, False)
+        add(buffer, o1, -1, 0.0, o1, False, False)
 
 
 def test_bad_settings_are_refused() -> None:

@@ -5,7 +5,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from policies.errors import ConfigError, NonFiniteError
+from policies.errors import ConfigError, NonFiniteError, ObservationError
+from policies.observation import Observation
 from policies.policy import EpsilonPolicy, QFunctionPolicy
 from policies.revisit import JointKey, RevisitGuard, frame_key
 
@@ -15,15 +16,23 @@ LOOPING_Q = {4: [0.0, 1.0, -1.0], 5: [1.0, 0.5, -1.0]}
 MOVES = (-1, +1, 0)
 
 
-def corridor_q(obs: dict) -> np.ndarray:
-    x = int(round(obs["joints"][0]))
+PIXELS = np.zeros((4, 84, 84), np.uint8)
+
+
+def joints_obs(joints) -> Observation:
+    """An observation of blank pixels and `joints`."""
+    return Observation(PIXELS, np.asarray(joints))
+
+
+def corridor_q(obs: Observation) -> np.ndarray:
+    x = int(round(obs.joints[0]))
     return np.asarray(LOOPING_Q.get(x, [0.0, 1.0, -1.0]))
 
 
 def walk(policy, start: int = 3, steps: int = 30) -> list[int]:
     xs = [start]
     for _ in range(steps):
-        xs.append(int(np.clip(xs[-1] + MOVES[policy.act({"joints": np.array([float(xs[-1])])})], 0, 10)))
+        xs.append(int(np.clip(xs[-1] + MOVES[policy.act(joints_obs([float(xs[-1])]))], 0, 10)))
         if xs[-1] == 10:
             break
     return xs
@@ -50,28 +59,28 @@ def test_reset_forgets_the_previous_episode():
     walk(guard)
     guard.reset()
     assert guard.revised == 0 and guard.revised_total == 5
-    first = guard.act({"joints": np.array([5.0])})
+    first = guard.act(joints_obs([5.0]))
     assert first == 0, "a new episode starts greedy in every state"
 
 
 def test_with_every_action_tried_it_falls_back_to_greedy():
     guard = RevisitGuard(lambda obs: np.array([0.2, 0.9, 0.1]), JointKey(np.array([1.0])))
-    obs = {"joints": np.array([0.0])}
+    obs = joints_obs([0.0])
     assert [guard.act(obs) for _ in range(5)] == [1, 0, 2, 1, 1]
 
 
 def test_nan_q_values_raise_like_the_greedy_policy():
     guard = RevisitGuard(lambda obs: np.array([0.0, np.nan]), frame_key)
     with pytest.raises(NonFiniteError, match="NaN"):
-        guard.act(np.zeros((4, 84, 84), np.uint8))
+        guard.act(Observation(PIXELS))
 
 
 def test_memory_is_bounded_oldest_state_first():
     guard = RevisitGuard(lambda obs: np.array([1.0, 0.0]), JointKey(np.array([1.0])), memory=2)
     for x in (0.0, 1.0, 2.0):
-        assert guard.act({"joints": np.array([x])}) == 0
-    assert guard.act({"joints": np.array([0.0])}) == 0, "state 0 was forgotten: greedy again"
-    assert guard.act({"joints": np.array([2.0])}) == 1, "state 2 is remembered: its greedy action was tried"
+        assert guard.act(joints_obs([x])) == 0
+    assert guard.act(joints_obs([0.0])) == 0, "state 0 was forgotten: greedy again"
+    assert guard.act(joints_obs([2.0])) == 1, "state 2 is remembered: its greedy action was tried"
 
 
 @settings(max_examples=300, deadline=None)
@@ -79,22 +88,22 @@ def test_memory_is_bounded_oldest_state_first():
        step=st.sampled_from([0.005, 0.0116, 0.05]))
 def test_joint_keys_count_steps_from_the_start_and_tolerate_noise_below_half_a_step(start, steps, noise, step):
     key = JointKey(np.array([step]))
-    assert key({"joints": np.array([start])}) == (0,)  # the episode's first pose is the origin
-    assert key({"joints": np.array([start + (steps + noise) * step])}) == (steps,)
-    assert key({"joints": np.array([start + (steps + 1 + noise) * step])}) == (steps + 1,)  # one step on
+    assert key(joints_obs([start])) == (0,)  # the episode's first pose is the origin
+    assert key(joints_obs([start + (steps + noise) * step])) == (steps,)
+    assert key(joints_obs([start + (steps + 1 + noise) * step])) == (steps + 1,)  # one step on
 
 
 def test_a_new_episode_gets_a_new_origin():
     key = JointKey(np.array([0.1, 0.1]))
-    assert key({"joints": np.array([0.3, -0.2])}) == (0, 0)
-    assert key({"joints": np.array([0.4, -0.2])}) == (1, 0)
+    assert key(joints_obs([0.3, -0.2])) == (0, 0)
+    assert key(joints_obs([0.4, -0.2])) == (1, 0)
     key.reset()
-    assert key({"joints": np.array([0.4, -0.2])}) == (0, 0)
+    assert key(joints_obs([0.4, -0.2])) == (0, 0)
 
 
 def test_an_action_replaced_by_exploration_is_recorded_as_the_one_taken():
     guard = RevisitGuard(lambda obs: np.array([0.2, 0.9, 0.1]), JointKey(np.array([1.0])))
-    obs = {"joints": np.array([0.0])}
+    obs = joints_obs([0.0])
     assert guard.act(obs) == 1
     guard.taken_instead(2)  # epsilon took action 2 instead of the greedy 1
     assert guard.act(obs) == 1, "the greedy action was never taken from this state: it is still untried"
@@ -106,8 +115,14 @@ def test_frame_key_depends_on_the_newest_frame_only():
     older_changed, newest_changed = stack.copy(), stack.copy()
     older_changed[0, 0, 0] = 9
     newest_changed[-1, 0, 0] = 9
-    assert frame_key(stack) == frame_key(older_changed) != frame_key(newest_changed)
-    assert frame_key({"pixels": stack, "joints": np.zeros(3)}) == frame_key(stack)
+    assert frame_key(Observation(stack)) == frame_key(Observation(older_changed))
+    assert frame_key(Observation(stack)) != frame_key(Observation(newest_changed))
+    assert frame_key(Observation(stack, np.zeros(3, np.float32))) == frame_key(Observation(stack))
+
+
+def test_the_joint_key_refuses_an_observation_without_joints():
+    with pytest.raises(ObservationError, match="pixels only"):
+        JointKey(np.array([1.0]))(Observation(PIXELS))
 
 
 @pytest.mark.parametrize("step", [[0.0], [-1.0], [np.nan], []])
@@ -128,14 +143,14 @@ def test_the_envs_guard_keys_count_the_smallest_action_steps_of_each_joint():
         deltas = np.rad2deg(env.action_set.deltas_rad)
         plus_1deg_j1 = int(np.flatnonzero(np.isclose(deltas[:, 0], 1.0))[0])
         plus_5deg_j2 = int(np.flatnonzero(np.isclose(deltas[:, 1], 5.0))[0])
-        obs, _ = env.reset(seed=3)
+        obs = Observation.from_gym(env.reset(seed=3)[0])
         guard.reset()
         assert guard.key(obs) == (0, 0, 0)
-        obs = env.step(plus_1deg_j1)[0]
+        obs = Observation.from_gym(env.step(plus_1deg_j1)[0])
         assert guard.key(obs) == (1, 0, 0)
-        obs = env.step(plus_5deg_j2)[0]
+        obs = Observation.from_gym(env.step(plus_5deg_j2)[0])
         assert guard.key(obs) == (1, 5, 0)
-        noisy = {**obs, "joints": obs["joints"] + 0.4 * guard.key.step}  # settling error below half a step
+        noisy = Observation(obs.pixels, obs.joints + 0.4 * guard.key.step)  # settling error below half a step
         assert guard.key(noisy) == (1, 5, 0)
     finally:
         env.close()

@@ -28,7 +28,7 @@ NATIVE = dataclasses.replace(EMULATED, model="Xeon with AMX", capability="AVX512
                              bf16_detail="native bfloat16: AMX", subnormal_ratio=9.0)
 UNKNOWN = dataclasses.replace(EMULATED, model="Some ARM", machine="riscv64", capability="DEFAULT", native_bf16=None,
                               bf16_detail="no bfloat16 probe for riscv64")
-REQUEST = VariantRequest(network="drl1", n_actions=6, joint_dim=0, batch_size=32)
+REQUEST = VariantRequest(network="drl1", n_actions=6, batch_size=32)
 REAL_MACHINE_LOAD = uv.machine_load  # the autouse fixture below stubs it
 
 

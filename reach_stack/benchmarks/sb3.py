@@ -107,5 +107,5 @@ def _our_threads() -> int:
     from policies.update_variant import VariantRequest, choose_update_tuning
 
     preset = get_preset("fast")
-    request = VariantRequest(network=preset.network, n_actions=6, joint_dim=0, batch_size=preset.batch_size)
+    request = VariantRequest(network=preset.network, n_actions=6, batch_size=preset.batch_size)
     return choose_update_tuning(request).variant.threads

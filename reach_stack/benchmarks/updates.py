@@ -32,7 +32,7 @@ from policies.checkpoint import load_replay, load_training_state, read_training_
 from policies.cpu import probe_cpu
 from policies.networks import list_networks
 from policies.numerics import count_subnormals, optimizer_moments, zero_subnormals_
-from policies.observation import OBSERVATION_SPEC
+from policies.observation import OBSERVATION_SPEC, Observation
 from policies.presets import AgentConfig, get_preset
 from reach_stack.actions import make_action_set
 from reach_stack.errors import ReachError
@@ -99,7 +99,8 @@ def _filled_agent(arch: str, batch: int, threads: int | None, options: dict[str,
         next_obs = np.concatenate([obs[1:], frames[t + 1][None]])
         last = (t + 1) % EPISODE_STEPS == 0
         aux = {"aux_obs": rng.normal(size=aux_dim), "aux_next": rng.normal(size=aux_dim)} if aux_dim else {}
-        agent.replay.add(obs, int(rng.integers(N_ACTIONS)), float(rng.uniform(-1, 1)), next_obs, False, last, **aux)
+        agent.replay.add(Observation(obs), int(rng.integers(N_ACTIONS)), float(rng.uniform(-1, 1)),
+                         Observation(next_obs), False, last, **aux)
         obs = np.repeat(next_obs[-1:], OBSERVATION_SPEC.frames, axis=0) if last else next_obs
     return agent
 
@@ -107,6 +108,7 @@ def _filled_agent(arch: str, batch: int, threads: int | None, options: dict[str,
 def _measure(agent: DQNAgent, iters: int) -> dict[str, float]:
     obs = agent.replay.sample(1).obs[0].numpy()
     batch = torch.from_numpy(obs[None]).contiguous(memory_format=agent._memory_format)
+    observation = Observation(obs)
 
     def forward(mode: Callable[[], Any]) -> Callable[[], None]:
         def call() -> None:
@@ -116,7 +118,7 @@ def _measure(agent: DQNAgent, iters: int) -> dict[str, float]:
 
     return {
         "update_ms": _median_ms(agent.update, iters),
-        "act_ms": _median_ms(lambda: agent.act(obs, 0, greedy=True), iters),
+        "act_ms": _median_ms(lambda: agent.act(observation, 0, greedy=True), iters),
         "fwd_inference_ms": _median_ms(forward(torch.inference_mode), iters),
         "fwd_no_grad_ms": _median_ms(forward(torch.no_grad), iters),
         "sample_ms": _median_ms(lambda: agent.replay.sample(agent.config.batch_size), iters),
@@ -193,7 +195,7 @@ def run_state_agent(run_dir: Path, threads: int | None, sweep_subnormals: bool |
         raise ReachError(f"{run_dir} was saved without its replay: there is nothing to sample updates from")
     config = dataclasses.replace(AgentConfig(**folder.read_config()["agent"]), num_threads=threads)
     agent = DQNAgent(config, meta.n_actions, aux_dim=AUX_DIM if config.aux_weight > 0 else 0,
-                     joint_dim=meta.joint_dim, sweep_subnormals=sweep_subnormals,
+                     observation=meta.observation, sweep_subnormals=sweep_subnormals,
                      stop_action=make_action_set(meta.action_set).stop_index)
     agent.replay = load_replay(folder.replay_file(replay_name))  # before the state: it restores the sampler
     load_training_state(folder.training_state, agent)
