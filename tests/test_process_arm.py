@@ -21,7 +21,14 @@ import pytest
 from hal.arm import ArmConfig
 from hal.can.arm import CanArm, CanArmConfig, CanArmStats
 from hal.can.mock import MockArm
-from hal.errors import ArmFaultError, ArmSpecError, ArmStoppedError, InvalidCommandError, NotConnectedError
+from hal.errors import (
+    ArmFaultError,
+    ArmNotActiveError,
+    ArmSpecError,
+    ArmStoppedError,
+    InvalidCommandError,
+    NotConnectedError,
+)
 from hal.open_arm import ArmSpec
 from hal.process_arm import ProcessArm
 from hal.types import ArmStatus
@@ -75,6 +82,33 @@ def test_the_child_runs_the_front_its_commands_move_the_motors_and_its_checks_ra
         arm.send_joint_delta(np.full(6, np.nan))
     stats = arm.stats
     assert isinstance(stats, CanArmStats) and stats.commands_sent > 0 and stats.feedback_accepted > 0
+
+
+def test_its_lifecycle_is_the_fronts_from_a_new_arm_to_a_closed_one():
+    channel = _channel()
+    with MockArm(PUMA, interface="udp_multicast", channel=channel):
+        arm = _process_arm(channel)
+        assert arm.status is ArmStatus.DISCONNECTED
+        with pytest.raises(NotConnectedError, match="connect"):
+            arm.read_state()
+        with pytest.raises(NotConnectedError):
+            arm.send_joint_delta(np.zeros(6))
+        with pytest.raises(NotConnectedError):
+            arm.enable()
+        assert arm.connect() is arm and arm.connect() is arm  # a second connect is a no-op: one child
+        assert arm.status is ArmStatus.INACTIVE
+        with pytest.raises(ArmNotActiveError, match="enable"):
+            arm.send_joint_delta(np.zeros(6))
+        arm.enable()
+        arm.disable()
+        assert arm.status is ArmStatus.INACTIVE
+        with pytest.raises(RuntimeError, match="boom"), arm as entered:  # enables; closes on the way out
+            assert entered is arm and arm.status is ArmStatus.ACTIVE
+            raise RuntimeError("boom")
+        assert arm.status is ArmStatus.DISCONNECTED
+        arm.close()  # idempotent
+        with pytest.raises(NotConnectedError):
+            arm.read_state()
 
 
 def test_stop_latches_in_the_child_until_reset_fault(rig):
