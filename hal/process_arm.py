@@ -336,6 +336,10 @@ class ProcessArm:
                 raise
             self._process, self._conn, self._block, self._lost = process, parent_end, block, None
             self.info = ProcessArmInfo(pid=process.pid or -1, realtime=value)
+            if value.startswith("refused"):
+                log.warning("the control process of arm '%s': real-time priority %s %s; it runs with normal "
+                            "scheduling (grant CAP_SYS_NICE or an rtprio limit, docs/can.md)", self.description.name,
+                            self._realtime_priority, value)
         if self.camera is not None:
             try:
                 self.camera.open()
