@@ -3,7 +3,7 @@
 `reach-stack mock-arm --camera-port PORT` runs mock drives on a bus another process reaches (udp_multicast,
 socketcan) and serves the plant's camera as an MJPEG stream (hal.camera_stream.MjpegServer). `StandInScene`
 is what that stream shows: the plant posed at the drives' actual joint positions, with the task's bodies (the
-target ball where the user placed it, its shadow, the tool marker) in the looks of a rig, rendered at the
+target ball where the user placed it, its shadow or stand, the tool marker) in the looks of a rig, rendered at the
 plant camera's resolution (the policy camera's). It also knows the truth: where the tool really is and how far
 from the target, served as JSON at `TRUTH_PATH` when asked (`--serve-truth`).
 

@@ -81,7 +81,7 @@ def _move_and_settle(arm: Arm, q_rad: np.ndarray) -> None:
 class SimWorld:
     """A simulated world: the arm moves in `scene` (the sim backend's own scene), which knows the end effector
     exactly. `teleport`: the backend's (None: resets move the arm home and settle). The task's bodies
-    (target, shadow, tool marker) are added to the scene here: build one world per scene.
+    (target, its shadow or stand, tool marker) are added to the scene here: build one world per scene.
     """
 
     def __init__(self, scene: SimScene, arm: Arm, teleport: Callable[[np.ndarray], None] | None = None,
@@ -96,7 +96,7 @@ class SimWorld:
         return self.scene
 
     def place_target(self, target_m: np.ndarray) -> None:
-        """Put the target ball (and its shadow) at `target_m` [m]. Raises ReachError for a wrong shape."""
+        """Put the target ball (and its shadow or stand) at `target_m` [m]. Raises ReachError for a wrong shape."""
         self.bodies.place(np.asarray(target_m, dtype=float)[None])
 
     def target_estimate(self) -> np.ndarray:

@@ -46,6 +46,22 @@ class CameraConfig:
 
 
 @dataclass(frozen=True)
+class PropGeometry:
+    """A prop's visual shape as the scene holds it: `kind` ("sphere", "cylinder", "box" or "mesh"), `size_m`
+    (sphere: radius; cylinder: length along its axis, radius; box: full extents) [m], the body's position [m]
+    and orientation (x, y, z, w), and its colour."""
+
+    kind: str
+    size_m: tuple[float, ...]
+    position_m: np.ndarray
+    orientation_xyzw: tuple[float, float, float, float]
+    rgba: RGBA
+
+
+_GEOMETRY_KINDS = {p.GEOM_SPHERE: "sphere", p.GEOM_CYLINDER: "cylinder", p.GEOM_BOX: "box", p.GEOM_MESH: "mesh"}
+
+
+@dataclass(frozen=True)
 class SceneConfig:
     """What is in the world besides the arm, and how it looks."""
 
@@ -373,6 +389,18 @@ class SimScene:
             body, [float(x) for x in position_m], [float(x) for x in orientation_xyzw],
             physicsClientId=self._client,
         )
+
+    def prop_geometry(self, body: int) -> PropGeometry:
+        """The visual shape, pose and colour of a body made by `add_*`. Raises HalError for a body without one."""
+        shapes = p.getVisualShapeData(body, physicsClientId=self._client)
+        if not shapes:
+            raise HalError(f"body {body} has no visual shape: props are made by SimScene.add_*")
+        _, _, kind, size, _, _, _, rgba, *_ = shapes[0]
+        position, orientation = p.getBasePositionAndOrientation(body, physicsClientId=self._client)
+        n_sizes = {p.GEOM_SPHERE: 1, p.GEOM_CYLINDER: 2}.get(kind, 3)
+        return PropGeometry(_GEOMETRY_KINDS.get(kind, str(kind)), tuple(float(v) for v in size[:n_sizes]),
+                            np.array(position), tuple(float(v) for v in orientation),
+                            tuple(float(v) for v in rgba))
 
     # ------------------------------------------------------------------ camera and looks
     def set_camera(self, camera: CameraConfig) -> None:

@@ -13,6 +13,7 @@ import time
 from typing import TYPE_CHECKING
 
 from reach_stack.cli_args import finite_float, nonneg_int, positive_float
+from reach_stack.scene_objects import DEFAULT_RIG, RIGS
 
 if TYPE_CHECKING:
     import numpy as np
@@ -157,9 +158,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--target", nargs=3, type=finite_float, default=None, metavar=("X", "Y", "Z"),
                         help="draw the target ball here [m] in the served camera's scene (give deploy the same "
                              "--target); needs --camera-port")
-    parser.add_argument("--rig", default="classic-v1",
+    parser.add_argument("--rig", default=DEFAULT_RIG, choices=sorted(RIGS),
                         help="looks of the target and tool marker, those the policy was trained with (default "
-                             "classic-v1, the shipped policies')")
+                             f"{DEFAULT_RIG}, the shipped policies'; docs/rig.md)")
     parser.add_argument("--serve-truth", action="store_true",
                         help="also serve the simulator's truth (tool, target, distance) as JSON at /truth, for "
                              "deploy --score-truth URL (scoring only; a real arm has none)")

@@ -12,6 +12,7 @@ import numpy as np
 
 from policies.observation import preprocess_frame
 from reach_stack.cli_args import nonneg_int, positive_int
+from reach_stack.scene_objects import DEFAULT_RIG, RIGS
 
 if TYPE_CHECKING:
     from reach_stack.env import ReachEnv
@@ -79,8 +80,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--robot", default="puma560",
                         help="catalogue robot name or a user robot config .toml/.json (default: puma560)")
     parser.add_argument("--targets", default="random", help="target mode for the shown target")
-    parser.add_argument("--rig", default="classic-v1", help="how target and tool marker look: classic-v1 (default) "
-                                                            "or marker-v1")
+    parser.add_argument("--rig", default=DEFAULT_RIG, choices=sorted(RIGS),
+                        help=f"the rig drawn: target ball, what holds it, tool marker (default {DEFAULT_RIG}, the "
+                             "shipped policies'; stand-v1 is one a user can build; docs/rig.md)")
     parser.add_argument("--randomise", default=None, metavar="NAME",
                         help="show episodes under this domain randomisation (robust-v1, as `train --randomise`): a "
                              "grid of --episodes first frames, seeds --seed, --seed + 1, ...")

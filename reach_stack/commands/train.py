@@ -16,6 +16,7 @@ from reach_stack.cli_args import (
     positive_int,
     update_variant_overrides,
 )
+from reach_stack.scene_objects import DEFAULT_RIG, RIGS
 
 
 def run(args: argparse.Namespace) -> int:
@@ -120,10 +121,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="end each episode, as a success, when the simulator's true distance falls below the "
                              "threshold (the paper's protocol; a real arm has no such signal). Default: the policy "
                              "declares arrival with its stop action")
-    parser.add_argument("--rig", default="classic-v1",
-                        help="how the target and the tool marker look: classic-v1 (default; the marker vanishes "
-                             "inside the target within 3 cm) or marker-v1 (smaller target, dark marker visible "
-                             "down to 1 cm)")
+    parser.add_argument("--rig", default=DEFAULT_RIG, choices=sorted(RIGS),
+                        help=f"how the target, what holds it and the tool marker look (default {DEFAULT_RIG}: a "
+                             "shadow disc no real setup has, the marker vanishes inside the target within 3 cm; "
+                             "stand-v1: the ball on a post, a marker visible down to 1 cm, buildable; docs/rig.md)")
     parser.add_argument("--stop-bonus", type=float, default=2.0,
                         help="reward of a stop within the threshold (default 2)")
     parser.add_argument("--false-stop-penalty", type=float, default=1.0,
