@@ -26,6 +26,7 @@ import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import numpy as np
 
@@ -126,7 +127,35 @@ class ClampInfo:
         )
 
 
-class Arm(ABC):
+class EnabledWhileInside:
+    """`with arm:` connects and enables the arm, and closes it on the way out (also when enabling raises)."""
+
+    def connect(self) -> EnabledWhileInside:
+        raise NotImplementedError
+
+    def enable(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self: _A) -> _A:
+        self.connect()
+        try:
+            self.enable()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+_A = TypeVar("_A", bound=EnabledWhileInside)
+
+
+class Arm(EnabledWhileInside, ABC):
     """A robot arm behind one interface; see the module doc and `hal/arm_spec` notes.
 
     Lifecycle: DISCONNECTED -(connect)-> INACTIVE -(enable)-> ACTIVE -(disable)-> INACTIVE;
@@ -268,18 +297,6 @@ class Arm(ABC):
             finally:
                 if self.camera is not None:
                     self.camera.close()
-
-    def __enter__(self) -> Arm:
-        self.connect()
-        try:
-            self.enable()
-        except BaseException:
-            self.close()
-            raise
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # ------------------------------------------------------------------ feedback
     def read_state(self) -> ArmState:

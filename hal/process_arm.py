@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from hal.arm import Arm, ArmConfig, settle_timeout_message
+from hal.arm import Arm, ArmConfig, EnabledWhileInside, settle_timeout_message
 from hal.camera import Camera
 from hal.can.bus_driver import BusDriver
 from hal.can.counters import Counters
@@ -232,7 +232,7 @@ class ProcessArmInfo:
     realtime: str
 
 
-class ProcessArm:
+class ProcessArm(EnabledWhileInside):
     """The `hal.Arm` interface of an arm that `build()` makes and runs in a child process (module doc).
 
     description / config: the arm's model and front settings (the same the child's arm is built with:
@@ -366,18 +366,6 @@ class ProcessArm:
             self._block = None
         if self.camera is not None:
             self.camera.close()
-
-    def __enter__(self) -> ProcessArm:
-        self.connect()
-        try:
-            self.enable()
-        except BaseException:
-            self.close()
-            raise
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # ------------------------------------------------------------------ the Arm interface
     def enable(self) -> None:
