@@ -28,13 +28,21 @@ from policies.errors import (
     UnknownPresetError,
 )
 from policies.networks import QNetwork, get_network, list_networks, register_network
-from policies.observation import OBSERVATION_SPEC, FrameStack, ObservationSpec, preprocess_frame
+from policies.observation import (
+    OBSERVATION_SPEC,
+    FrameStack,
+    Observation,
+    ObservationBatch,
+    ObservationSpec,
+    preprocess_frame,
+)
 from policies.presets import AgentConfig, get_preset, list_presets, register_preset
 from policies.replay import Batch, ReplayBuffer
 
 __all__ = [
     "OBSERVATION_SPEC", "AgentConfig", "Batch", "Checkpoint", "CheckpointError", "CheckpointMetadata",
-    "ConfigError", "DQNAgent", "FrameStack", "NonFiniteError", "ObservationError", "ObservationSpec",
+    "ConfigError", "DQNAgent", "FrameStack", "NonFiniteError", "Observation", "ObservationBatch", "ObservationError",
+    "ObservationSpec",
     "PolicyError", "QNetwork", "ReplayBuffer", "ReplayError", "UnknownNetworkError", "UnknownPresetError",
     "code_version", "get_network", "get_preset", "linear_epsilon", "list_networks", "list_presets",
     "load_checkpoint", "load_replay", "load_training_state", "preprocess_frame", "register_network",

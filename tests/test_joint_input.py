@@ -207,6 +207,9 @@ def test_a_training_state_of_another_joint_input_is_refused():
     counted = {k: v for k, v in state.items() if k != "observation"}  # a state that counts its joints instead
     with pytest.raises(PolicyError, match="training state observes .*joints=3"):
         DQNAgent(config, 6, seed=0).load_training_state({**counted, "joint_dim": JOINTS})
+    resumed = DQNAgent(config, 6, seed=1, observation=SPEC)
+    resumed.load_training_state({**counted, "joint_dim": JOINTS})
+    assert all(torch.equal(v, state["online"][k]) for k, v in resumed.online.state_dict().items())
 
 
 def test_a_spec_checks_a_batch_of_pixels_and_joints():
