@@ -121,6 +121,9 @@ class ObservationSpec:
         unexpected, of another length or not finite.
         """
         if isinstance(obs, Observation):
+            if np.ndim(obs.pixels) != len(self.shape):
+                raise ObservationError(f"one observation's pixels are {self.shape}, got shape {np.shape(obs.pixels)}; "
+                                       "a batch is an ObservationBatch")
             pixels = check_observation_batch(obs.pixels, self)
             joints = None if obs.joints is None else np.asarray(obs.joints, dtype=np.float32)[None]
         elif isinstance(obs, ObservationBatch):

@@ -217,6 +217,8 @@ def test_a_spec_checks_a_batch_of_pixels_and_joints():
     assert batch.pixels.shape == (1, 4, 84, 84) and batch.joints.shape == (1, 3) and batch.joints.dtype == np.float32
     with pytest.raises(ObservationError, match="3 finite values"):
         SPEC.batch(Observation(np.zeros((4, 84, 84), np.uint8), np.zeros(2, np.float32)))
+    with pytest.raises(ObservationError, match="a batch is an ObservationBatch"):
+        OBSERVATION_SPEC.batch(Observation(np.zeros((2, 4, 84, 84), np.uint8)))
 
 
 @pytest.fixture(scope="module")
