@@ -21,7 +21,8 @@ import pinocchio as pin
 from calibration.extrinsics import CameraExtrinsics, look_at_extrinsics
 from calibration.intrinsics import CameraIntrinsics, ChessboardSpec
 from calibration.localisation import RGB
-from hal.sim.scene import CameraConfig, SceneConfig, SimScene
+from hal.sim.scene import CameraConfig, SceneConfig, SimScene, default_camera_pose
+from robots.description import nominal
 from robots.workspace import flange_poses, sample_joint_configurations
 
 
@@ -67,15 +68,24 @@ TINY_RENDERER_SPHERE_SILHOUETTE = 0.963
 
 
 def camera_name(scene: SimScene) -> str:
-    """The identity written into calibration files for the sim camera. An arm with scaled links frames its
-    camera from its own reach (hal.sim.scene.default_camera_pose): another camera pose, so the name carries the
-    scale ("sim:puma560 links x1.1"; one factor per DH row where they differ)."""
+    """The identity written into calibration files for the sim camera: "sim:ROBOT" for the camera of the nominal
+    arm, which a plant with scaled links keeps (hal.open_arm.plant_description: the same camera, the same
+    calibration files). A scene whose scaled arm frames the camera from its own reach (a training scene,
+    hal.sim.scene.default_camera_pose) has another camera pose, so the name carries the scale
+    ("sim:puma560 links x1.1"; one factor per DH row where they differ)."""
     desc = scene.description
-    if not desc.link_scale or np.allclose(desc.link_scale, 1.0):
+    if not desc.link_scale or np.allclose(desc.link_scale, 1.0) or _has_nominal_camera(scene):
         return f"sim:{desc.name}"
     factors = sorted(set(desc.link_scale))
     scale = f"{factors[0]:g}" if len(factors) == 1 else "(" + ",".join(f"{f:g}" for f in desc.link_scale) + ")"
     return f"sim:{desc.name} links x{scale}"
+
+
+def _has_nominal_camera(scene: SimScene) -> bool:
+    """Whether the scene's camera is where the unscaled arm's is (within 1 um)."""
+    eye_m, look_at_m = default_camera_pose(nominal(scene.description))
+    return bool(np.allclose(scene.camera.eye_m, eye_m, atol=1e-6) and
+                np.allclose(scene.camera.look_at_m, look_at_m, atol=1e-6))
 
 
 def sim_camera_truth(scene: SimScene) -> tuple[CameraIntrinsics, CameraExtrinsics]:

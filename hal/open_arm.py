@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -23,8 +23,8 @@ from hal.can.cia402.arm import Cia402ArmConfig, Cia402ArmStats
 from hal.can.counters import Counters
 from hal.errors import ArmSpecError
 from hal.process_arm import ProcessArm
-from hal.sim.scene import SimScene
-from robots.description import RobotDescription, scaled
+from hal.sim.scene import SimScene, default_camera_pose
+from robots.description import CameraPose, RobotDescription, scaled
 
 if TYPE_CHECKING:
     from hal.can.cia402.mock import MockCia402CanArm
@@ -48,7 +48,8 @@ class ArmSpec:
     frame layout (None: the joint map's). protocol: "mit" (MIT actuator frames) or "cia402" (CiA 402
     drives over CANopen; units from their EDS). joint_map: the calibration file (motor or node ids,
     directions, gear ratios, zero offsets; for cia402 a hal.can.cia402 joint map); needed on a real arm.
-    link_scale: the simulated arm's links x this (sim and mock; the model stays nominal). camera: a real
+    link_scale: the simulated arm's links x this (sim and mock; the model and the camera stay nominal:
+    `plant_description`). camera: a real
     arm's OpenCV source (index, file or URL).
     control_process: run a real CAN arm's control loop (front, driver threads) in a process of its own
     (hal.process_arm.ProcessArm), so that inference, rendering and the camera in this process cannot hold
@@ -172,14 +173,21 @@ def _arm_config(spec: ArmSpec) -> ArmConfig:
     return ArmConfig(control_rate_hz=spec.control_rate_hz, motion=spec.motion)
 
 
-def _plant_description(model: RobotDescription, link_scale: float) -> RobotDescription:
-    return model if link_scale == 1.0 else scaled(model, link_scale)
+def plant_description(model: RobotDescription, link_scale: float) -> RobotDescription:
+    """The arm a simulated plant of `model` is: its links x `link_scale`, seen by the camera `model` has (its own,
+    or the one framed from its reach), given explicitly: a real camera stays where it is when the arm differs
+    from its model. (Training scenes frame a scaled arm from its own reach instead: reach_stack.train.)
+    Raises RobotConfigError for a URDF robot with link_scale != 1."""
+    if link_scale == 1.0:
+        return model
+    eye_m, look_at_m = default_camera_pose(model)
+    return replace(scaled(model, link_scale), camera=CameraPose(eye_m, look_at_m))
 
 
 def _open_sim(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
     from hal.sim.arm import SimArm
 
-    arm = SimArm(_plant_description(model, spec.link_scale), _arm_config(spec))
+    arm = SimArm(plant_description(model, spec.link_scale), _arm_config(spec))
     _connect(arm)
     return OpenedArm(arm, plant=arm.scene, teleport=arm.teleport)
 
@@ -187,7 +195,7 @@ def _open_sim(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
 def _open_with_plant(model: RobotDescription, spec: ArmSpec,
                      make_arm: Callable[[SimScene], MockCanArm | MockCia402CanArm]) -> OpenedArm:
     """Connect `make_arm(plant)`, an arm that owns a new plant of `model`; the plant is closed if that raises."""
-    plant = SimScene(_plant_description(model, spec.link_scale))
+    plant = SimScene(plant_description(model, spec.link_scale))
     try:
         arm = make_arm(plant)
         _connect(arm)

@@ -180,6 +180,9 @@ class TrainConfig:
 def robot_description(config: TrainConfig) -> RobotDescription:
     """The (possibly link-scaled) robot of a run: a catalogue arm, or the user arm its config path names.
 
+    A scaled arm's scene camera is framed from the scaled arm's own reach (hal.sim.scene.default_camera_pose),
+    as the policies trained with `--link-scale` (and the sensitivity experiment's) saw it; the plants a policy
+    is deployed on keep the nominal arm's camera instead (hal.open_arm.plant_description).
     Raises UnknownRobotError / RobotConfigError (robots.user_robot.resolve_robot) and HalError when the scene
     camera would not see the end effector at home, before anything is written.
     """

@@ -14,6 +14,7 @@ import pytest
 from calibration.errors import CalibrationFileError
 from calibration.extrinsics import CameraExtrinsics
 from calibration.files import save_result
+from calibration.kinematic import identify_link_scales
 from calibration.localisation import BlobDetectorConfig, detect_blob
 from calibration.sim_capture import TINY_RENDERER_SPHERE_SILHOUETTE, camera_name
 from hal.loopback import LoopbackArm
@@ -41,6 +42,7 @@ from reach_stack.world import Distance, EePosition
 from robots.catalogue import get_robot
 from robots.description import scaled
 from robots.kinematics import Kinematics
+from robots.workspace import ee_positions, sample_joint_configurations
 
 PUMA = get_robot("puma560")
 LOOKS = rig_looks("classic-v1")
@@ -145,16 +147,27 @@ def test_calibration_for_another_camera_or_robot_is_refused_naming_both(tmp_path
         load_camera_calibration(tmp_path / "missing", PUMA, "sim:puma560")
 
 
-def test_a_scaled_mock_arm_has_another_camera():
-    nominal = SimScene(PUMA)
-    longer = SimScene(scaled(PUMA, 1.1))
+def test_a_scaled_mock_arm_keeps_the_nominal_camera_and_its_calibration(tmp_path, truth):
+    """The x1.1 mock arm is seen by the nominal arm's camera: the nominal's intrinsics and extrinsics, with the
+    kinematics of its links, pass the calibration check; a training scene of that arm frames the camera from
+    its longer reach, another camera."""
+    folder = tmp_path / "x1.1"
+    _write(folder, truth)
+    q = sample_joint_configurations(PUMA, 20, np.random.default_rng(3), joints=range(PUMA.n_joints))
+    save_result(folder / "kinematics.json", identify_link_scales(PUMA, q, ee_positions(scaled(PUMA, 1.1), q)))
+    opened, world = open_backend(PUMA, ArmSpec(backend="can", mock=True, link_scale=1.1))
+    trained = SimScene(scaled(PUMA, 1.1))
     try:
-        assert camera_name(nominal) == "sim:puma560"
-        assert camera_name(longer) == "sim:puma560 links x1.1"
-        assert not np.allclose(nominal.camera.eye_m, longer.camera.eye_m)
+        assert camera_name(opened.plant) == "sim:puma560"
+        target_world = open_camera_target(opened, world, CameraTargetSpec(folder), "classic-v1")
+        assert target_world.calibration.kinematic
+        check = target_world.calibration_check
+        assert check is not None and check.residual_px is not None
+        assert check.residual_px < CameraTargetConfig().max_reprojection_px
+        assert camera_name(trained) == "sim:puma560 links x1.1"
     finally:
-        nominal.close()
-        longer.close()
+        opened.close()
+        trained.close()
 
 
 def test_a_target_the_camera_cannot_see_is_refused(truth):

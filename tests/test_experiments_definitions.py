@@ -171,6 +171,9 @@ def test_every_committed_result_reads_as_its_job_now(raw):
     for payload in stored["jobs"]:
         job = jobs[payload["job"]]
         read = payload["params"] if job.stored_params is None else as_json(job.stored_params(payload["params"]))
+        if "plant_camera" in job.params:  # deployed with the camera framed from the scaled arm: not current
+            assert read != as_json(job.params) and "plant_camera" not in read, payload["job"]
+            read = {**read, "plant_camera": job.params["plant_camera"]}
         assert read == as_json(job.params), payload["job"]
 
 

@@ -16,6 +16,7 @@ from hal.sim.scene import SimScene
 from reach_stack.env import ReachEnv
 from reach_stack.errors import ReachError
 from reach_stack.scene_objects import TargetBodies, TargetLooks
+from reach_stack.train import TrainConfig, robot_description
 from reach_stack.world import HardwareWorld, PlantWorld, SimWorld, world_for
 from robots.catalogue import get_robot
 from robots.kinematics import Kinematics
@@ -272,7 +273,8 @@ def test_the_shadow_disc_is_visible_and_can_be_switched_off():
 
 # ---------------------------------------------------------------------- the catalogue frames
 # sha256 of frames the catalogue policies were trained on, taken with the target, shadow and marker drawn
-# by the sim scene itself; the task layer's bodies must give the same bytes.
+# by the sim scene itself; the task layer's bodies must give the same bytes. A scaled arm's are those of its
+# training scene (train --link-scale: the camera framed from the scaled arm's reach).
 PINNED = {
     ("puma560", 1.0, "home_obs"): "694ec81e5489fdec775e5d3a0e1c88667bc52c25c4b87e6db1ec2733d4ceafd4",
     ("puma560", 1.0, "moved_320"): "c7fce50297d8bc6c502f232f3f1c92a862a78759adaaf5ec273291ba96b20f08",
@@ -287,10 +289,14 @@ def _sha(image: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(image).tobytes()).hexdigest()
 
 
+def _training_arm(robot: str, scale: float):
+    """The arm of a training run with `--link-scale scale` (its scene frames the camera from its reach)."""
+    return robot_description(TrainConfig(robot=robot, link_scale=scale))
+
+
 @pytest.mark.parametrize(("robot", "scale"), sorted({(r, s) for r, s, _ in PINNED}))
 def test_catalogue_frames_are_those_the_policies_were_trained_on(robot, scale):
-    desc = get_robot(robot)
-    env = ReachEnv(arm=open_arm(desc, ArmSpec(backend="sim", motion="direct", link_scale=scale)))
+    env = ReachEnv(arm=open_arm(_training_arm(robot, scale), ArmSpec(backend="sim", motion="direct")))
     try:
         env.reset(seed=5)
         obs, _ = env.reset(seed=1, options={"target_m": info_home(env) + OFFSET_M})
@@ -310,6 +316,25 @@ def info_home(env: ReachEnv) -> np.ndarray:
     position = env.world.true_ee_position()
     assert position is not None
     return position
+
+
+@pytest.mark.parametrize("spec", [ArmSpec(backend="sim", link_scale=1.2), ArmSpec(backend="can", mock=True,
+                                                                                 link_scale=1.2)],
+                         ids=["sim", "mock-can"])
+def test_a_link_scaled_deploy_plant_keeps_the_nominal_arms_camera(spec):
+    """A real camera stays where it is when the arm differs from its model: the plant's links are scaled, its
+    camera is the nominal arm's (a training scene of the same arm frames it from the longer reach)."""
+    nominal = SimScene(PUMA)
+    opened = open_arm(PUMA, spec)
+    trained = SimScene(_training_arm("puma560", spec.link_scale))
+    try:
+        assert opened.plant is not None and opened.plant.description.link_scale == (1.2,) * PUMA.n_joints
+        assert opened.plant.camera == nominal.camera
+        assert trained.camera.eye_m != nominal.camera.eye_m
+    finally:
+        opened.close()
+        nominal.close()
+        trained.close()
 
 
 def test_mock_plant_recording_is_the_trained_frame():

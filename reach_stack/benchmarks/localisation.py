@@ -23,12 +23,13 @@ import numpy as np
 from tqdm import tqdm
 
 from calibration.sim_capture import TINY_RENDERER_SPHERE_SILHOUETTE, camera_name, sim_camera_truth
+from hal.open_arm import plant_description
 from hal.sim.scene import CameraConfig, SceneConfig, SimScene
 from reach_stack.camera_target import LOCALISATION_SIZE_PX, CameraCalibration, load_camera_calibration, target_localiser
 from reach_stack.scene_objects import DEFAULT_RIG, RIGS, TargetBodies, rig_looks
 from reach_stack.targets import TargetConfig, random_target
 from robots.catalogue import get_robot, list_robots
-from robots.description import RobotDescription, scaled
+from robots.description import RobotDescription
 
 GOAL_MEDIAN_CM, GOAL_P90_CM = 1.0, 2.0
 
@@ -91,9 +92,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the benchmark for each robot and print the figures."""
     results = []
     for name in args.robots:
-        desc = get_robot(name)
-        if args.link_scale != 1.0:
-            desc = scaled(desc, args.link_scale)
+        desc = plant_description(get_robot(name), args.link_scale)
         calibration = (truth_calibration(desc) if args.calibration is None
                        else load_camera_calibration(args.calibration, desc, _camera(desc)))
         results.append(bench_localisation(desc, calibration, args.rig, args.n, args.seed, progress=not args.json))
@@ -120,7 +119,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help=f"robots to measure (default: all of {', '.join(list_robots())})")
     p.add_argument("--rig", default=DEFAULT_RIG, choices=sorted(RIGS), help=f"target looks (default {DEFAULT_RIG})")
     p.add_argument("--link-scale", type=float, default=1.0,
-                   help="the plant's link-length factor (its camera is framed from its reach; default 1)")
+                   help="the plant's link-length factor (its camera stays the nominal arm's; default 1)")
     p.add_argument("--calibration", default=None, metavar="DIR",
                    help="calibration folder (intrinsics.json, extrinsics.json) for the robot's camera; one folder, "
                         "so with one robot (default: the simulated camera's truth)")

@@ -34,13 +34,12 @@ from robots.workspace import ee_positions, flange_poses, sample_joint_configurat
 
 
 def _sim_scene(args: argparse.Namespace):
+    """The robot's simulated camera at --width x --height: the camera of its mock and sim plants, whatever their
+    link scale (hal.open_arm.plant_description), so one calibration serves them all."""
     from calibration.sim_capture import calibration_scene_config
     from hal.sim.scene import SimScene
 
-    desc = resolve_robot(args.robot)
-    if args.link_scale != 1.0:
-        desc = scaled(desc, args.link_scale)
-    return SimScene(desc, calibration_scene_config(args.width, args.height))
+    return SimScene(resolve_robot(args.robot), calibration_scene_config(args.width, args.height))
 
 
 def _rejected(rejected) -> list[dict[str, str]]:
@@ -132,9 +131,6 @@ def _extrinsics(args: argparse.Namespace) -> dict[str, Any]:
             names = [f"sim pose {i}" for i in range(len(q))]
             camera = camera_name(scene)
             _, truth = sim_camera_truth(scene)
-            # the marker's positions from the simulated arm's own links (a mock arm with --link-scale); a real
-            # arm's come from its model: calibrate its kinematics to make that the true arm
-            desc = scene.description
         finally:
             scene.close()
     else:
@@ -237,9 +233,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="catalogue robot name or a user robot config .toml/.json (default: puma560)")
     parser.add_argument("--camera", help="camera identity written to the file (default: folder name / sim:ROBOT)")
     parser.add_argument("--seed", type=nonneg_int, default=0, help="seed of the sim data")
-    parser.add_argument("--link-scale", type=positive_float, default=1.0,
-                        help="camera/extrinsics --sim: the simulated arm's link-length factor, as deploy --mock "
-                             "--link-scale S gives it (its camera is framed from its reach: another camera)")
     parser.add_argument("--width", type=positive_int, default=640, help="sim image width [px]")
     parser.add_argument("--height", type=positive_int, default=480, help="sim image height [px]")
     parser.add_argument("--board", default="7x5", help="chessboard inner corners COLSxROWS (default 7x5)")

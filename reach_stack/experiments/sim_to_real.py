@@ -5,9 +5,11 @@ Stage 1 trains the nominal policy per robot and seed (fixed target, fine action 
 sensitivity study's precise variant `log-distance/fine` trains: the log-distance reward, success only within
 PRECISE_MARGIN_M of the fine set's floor, training that stops at its first greedy success. Stage 2,
 per level: deploy it on the scaled mock arm (`reach_stack.deploy`, backend "can", mock motors on a
-virtual bus, pybullet plant with the scaled links), fine-tune it from its weights on the scaled sim
-arm with the target where the nominal arm's was (same recipe, that level's floor, a short budget),
-deploy the fine-tuned policy. The report counts deployed episodes that end within REACHED_CM.
+virtual bus, pybullet plant with the scaled links seen by the nominal arm's camera:
+`hal.open_arm.plant_description`), fine-tune it from its weights on the scaled sim arm with the target where
+the nominal arm's was (same recipe, that level's floor, a short budget; a training scene, whose camera is
+framed from the scaled arm's reach), deploy the fine-tuned policy. The report counts deployed episodes that
+end within REACHED_CM.
 """
 
 from __future__ import annotations
@@ -55,6 +57,9 @@ NOMINAL_STAMP = "nominal.sha256"  # in a transfer job's folder: the nominal weig
 FAULT_RETRIES = 2  # reruns of a deployed episode that a fault ended (then the job fails)
 FINETUNE_EPSILON_START = 0.2  # the fine-tune starts from a policy that reaches: explore a little, not from 1.0
 REACHED_CM = 100 * TrainConfig().success_threshold_m  # a deployed episode ending this close counts as reached
+PLANT_CAMERA = "nominal"
+"""Where the mock plant's camera is, a transfer job's parameter: the nominal arm's camera. Results whose
+parameters lack it were deployed with the camera framed from the scaled arm's reach, and are not current."""
 RECIPE_NOTE = (f"Both policies train like the sensitivity study's `{PRECISE_REWARD}/{ACTION_SET}` variant: the "
                f"{PRECISE_REWARD} reward, "
                f"success only within {1000 * PRECISE_MARGIN_M:g} mm of the fine set's floor on that arm, training "
@@ -200,7 +205,7 @@ def stages(options: SweepOptions) -> list[list[Job]]:
             second += [Job(f"{robot_label(robot)}/x{level:.2f}/s{seed}", transfer_job,
                            {"robot": robot, "level": level, "seed": seed, "nominal_job": name,
                             "episodes": plan["episodes"], "budget": plan["finetune"].to_dict(),
-                            **precise_recipe(robot, level, ACTION_SET)},
+                            "plant_camera": PLANT_CAMERA, **precise_recipe(robot, level, ACTION_SET)},
                            check=transfer_current, stored_params=stored_params)
                        for level in levels]
     return [first, second]
