@@ -223,8 +223,10 @@ def test_a_spec_checks_a_batch_of_pixels_and_joints():
 
 @pytest.fixture(scope="module")
 def joint_run(tmp_path_factory, tiny_training):
+    """A tiny joint-input run trained to a 5 m success threshold: with the oracle's ends, each of its deployed
+    episodes succeeds after one step (the untrained policy would otherwise walk the mock arm to the step limit)."""
     out = tmp_path_factory.mktemp("joint") / "run"
-    result, _ = tiny_training.train(out, joint_input=True)
+    result, _ = tiny_training.train(out, joint_input=True, success_threshold_m=5.0)
     return out, result
 
 
@@ -248,9 +250,10 @@ def test_eval_and_mock_can_deploy_feed_a_joint_input_policy_its_joints(joint_run
     evaluated = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert evaluated["episodes"] == 1
     assert main(["deploy", "--policy", str(out), "--backend", "can", "--mock", "--episodes", "1", "--record", "0",
-                 "--json", "--out", str(tmp_path / "deploy")]) == 0
+                 "--oracle-stop", "--json", "--out", str(tmp_path / "deploy")]) == 0
     deployed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert deployed["episodes"] == 1 and not deployed["faulted"]
+    assert deployed["stops"]["oracle"] == 1  # the policy acted on its joints and the arm moved: then the oracle
 
 
 def test_joint_angles_keep_float32_precision_under_bf16_autocast():
