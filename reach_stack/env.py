@@ -343,7 +343,8 @@ class ReachEnv(gym.Env):
         return target
 
     def _observation(self, pixels: np.ndarray) -> Observation:
-        """The observation of the env's spec for the frame stack `pixels` (with the joints read at this step where it reads them)."""
+        """The observation of the env's spec for the frame stack `pixels` (and, where the spec reads them, the
+        joints read at this step)."""
         return Observation(pixels, self.observed_joints() if self.observation_spec.joints else None)
 
     def _frame(self) -> np.ndarray:
