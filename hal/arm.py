@@ -26,7 +26,7 @@ import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TypeVar
+from typing import Protocol, TypeVar
 
 import numpy as np
 
@@ -125,6 +125,55 @@ class ClampInfo:
             f"command clamped ({'; '.join(parts)}): requested {np.round(self.requested_rad, 4).tolist()} rad, "
             f"applied {np.round(self.applied_rad, 4).tolist()} rad"
         )
+
+
+class ArmFront(Protocol):
+    """What the application uses of an arm, wherever its control loop runs: `Arm` (a backend in this
+    process) and `hal.process_arm.ProcessArm` (a control process of its own) both are one. Units and
+    errors as in `Arm`."""
+
+    description: RobotDescription
+    config: ArmConfig
+    camera: Camera | None
+
+    @property
+    def status(self) -> ArmStatus: ...
+
+    @property
+    def fault_reason(self) -> str | None: ...
+
+    @property
+    def n_joints(self) -> int: ...
+
+    @property
+    def goal_rad(self) -> np.ndarray: ...
+
+    @property
+    def is_moving(self) -> bool: ...
+
+    def connect(self) -> ArmFront: ...
+
+    def enable(self) -> None: ...
+
+    def disable(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def read_state(self) -> ArmState: ...
+
+    def send_joint_delta(self, delta: np.ndarray) -> np.ndarray: ...
+
+    def send_joint_positions(self, positions: np.ndarray) -> np.ndarray: ...
+
+    def settle(self, timeout_s: float = 5.0) -> ArmState: ...
+
+    def stop(self, reason: str = "stop() called") -> None: ...
+
+    def reset_fault(self) -> None: ...
+
+    def __enter__(self) -> ArmFront: ...
+
+    def __exit__(self, *exc: object) -> None: ...
 
 
 class EnabledWhileInside:

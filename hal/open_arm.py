@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hal.arm import MOTION_MODES, Arm, ArmConfig
+from hal.arm import MOTION_MODES, Arm, ArmConfig, ArmFront
 from hal.camera import Camera
 from hal.can.arm import CanArmConfig, CanArmStats, validate_fd
 from hal.can.cia402.arm import Cia402ArmConfig, Cia402ArmStats
@@ -142,7 +142,7 @@ class OpenedArm:
     a ProcessArm where the spec asked for the control loop in a process of its own.
     """
 
-    arm: Arm | ProcessArm
+    arm: ArmFront
     plant: SimScene | None = None
     plant_pose: Callable[[], np.ndarray] | None = None
     teleport: Callable[[np.ndarray], None] | None = None

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hal.arm import Arm
+from hal.arm import ArmFront
 from policies.command import ArmView
 from policies.errors import ConfigError
 from robots.description import RobotDescription
@@ -142,7 +142,7 @@ class IKFallback:
         distance = self.distance_m(arm.read_state().positions_rad, target)
         return FallbackCommand(delta, done, bool(plan.success), plan.residual_m, distance)
 
-    def step(self, arm: Arm, target_m: Sequence[float] | np.ndarray) -> FallbackStep:
+    def step(self, arm: ArmFront, target_m: Sequence[float] | np.ndarray) -> FallbackStep:
         """One tick towards `target_m` [m]: (re)plan if needed, send one capped joint delta, settle.
 
         Raises ConfigError for a model that does not match the arm, robots TargetError for a bad
@@ -160,7 +160,7 @@ class IKFallback:
         success = bool(done and plan.success and distance <= self.config.success_tolerance_m)
         return FallbackStep(np.asarray(applied), done, success, plan.residual_m, distance)
 
-    def reach(self, arm: Arm, target_m: Sequence[float] | np.ndarray, max_ticks: int = 200) -> FallbackStep:
+    def reach(self, arm: ArmFront, target_m: Sequence[float] | np.ndarray, max_ticks: int = 200) -> FallbackStep:
         """Tick until the goal is reached (or `max_ticks`); returns the last step (see `success`)."""
         last = self.step(arm, target_m)
         for _ in range(max_ticks - 1):

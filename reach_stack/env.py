@@ -1,4 +1,4 @@
-"""`ReachEnv`: the reaching task as a gymnasium environment over any `hal.Arm`.
+"""`ReachEnv`: the reaching task as a gymnasium environment over any arm (`hal.arm.ArmFront`).
 
 Observation: 4 stacked 84x84 grayscale uint8 frames from the arm's camera (the
 `policies.observation` pipeline, the same for sim and hardware frames), and with `joint_input` the arm's
@@ -59,7 +59,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from hal.arm import Arm
+from hal.arm import ArmFront
 from hal.open_arm import ArmSpec, OpenedArm, open_arm
 from hal.types import ArmStatus
 from policies.command import Command
@@ -140,7 +140,7 @@ class ReachEnv(gym.Env):
 
     def __init__(
         self,
-        arm: OpenedArm | Arm | None = None,
+        arm: OpenedArm | ArmFront | None = None,
         robot: str | RobotDescription = "puma560",
         config: ReachConfig | None = None,
         world: World | None = None,

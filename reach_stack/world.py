@@ -24,7 +24,7 @@ from typing import Protocol
 
 import numpy as np
 
-from hal.arm import Arm
+from hal.arm import ArmFront
 from hal.camera import Camera
 from hal.open_arm import OpenedArm
 from hal.sim.scene import SimScene
@@ -73,7 +73,7 @@ class World(Protocol):
     def record(self, width_px: int, height_px: int) -> np.ndarray | None: ...
 
 
-def _move_and_settle(arm: Arm, q_rad: np.ndarray) -> None:
+def _move_and_settle(arm: ArmFront, q_rad: np.ndarray) -> None:
     arm.send_joint_positions(q_rad)
     arm.settle(timeout_s=SETTLE_HOME_S)
 
@@ -84,7 +84,7 @@ class SimWorld:
     (target, its shadow or stand, tool marker) are added to the scene here: build one world per scene.
     """
 
-    def __init__(self, scene: SimScene, arm: Arm, teleport: Callable[[np.ndarray], None] | None = None,
+    def __init__(self, scene: SimScene, arm: ArmFront, teleport: Callable[[np.ndarray], None] | None = None,
                  looks: TargetLooks | None = None) -> None:
         self.scene = scene
         self.bodies = TargetBodies(scene, looks)
@@ -136,7 +136,7 @@ class PlantWorld(SimWorld):
     `joint_positions()` [rad] before every read; resets teleport where the backend can (`teleport`), else move
     the arm home (a CAN arm)."""
 
-    def __init__(self, plant: SimScene, arm: Arm, joint_positions: Callable[[], np.ndarray],
+    def __init__(self, plant: SimScene, arm: ArmFront, joint_positions: Callable[[], np.ndarray],
                  teleport: Callable[[np.ndarray], None] | None = None, looks: TargetLooks | None = None) -> None:
         super().__init__(plant, arm, teleport, looks)
         self._joint_positions = joint_positions
@@ -163,7 +163,7 @@ class HardwareWorld:
     is never read for them.
     """
 
-    def __init__(self, arm: Arm, recorder: Camera | None = None, truth: GroundTruth | None = None) -> None:
+    def __init__(self, arm: ArmFront, recorder: Camera | None = None, truth: GroundTruth | None = None) -> None:
         self._arm = arm
         self._kinematics = Kinematics(arm.description)
         self._recorder = recorder
