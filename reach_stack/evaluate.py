@@ -53,6 +53,14 @@ class EvalResult:
         """Fraction of successful episodes (module docstring: at the policy's stop, where it stops)."""
         return float(np.mean(self.successes)) if self.successes.size else 0.0
 
+    @classmethod
+    def of_episodes(cls, runs: list[Episode], stream: SeedStream | None = None, recorded: int = 0) -> EvalResult:
+        """The result of the episodes `runs` (from `stream`'s seeds), with the frames of the first `recorded`."""
+        return cls(np.asarray([e.final_distance_m for e in runs]), np.asarray([e.success for e in runs], bool),
+                   np.asarray([e.steps for e in runs]), np.asarray([e.total_reward for e in runs]),
+                   [e.frames for e in runs[:recorded]], [e.ended_by for e in runs],
+                   np.asarray([e.first_passage for e in runs], bool), np.asarray([e.seconds for e in runs]), stream)
+
     def stops(self) -> dict[str, int]:
         """How many episodes ended by each cause (`stop_counts`)."""
         return stop_counts(self.ended_by)
@@ -100,11 +108,7 @@ def evaluate(
     for ep in range(episodes):
         frame = partial(_frame, size_px=record_size_px, episode=ep) if ep < record_episodes else None
         runs.append(rollout(env, policy, stream.seed(ep), frame=frame))
-    return EvalResult(np.asarray([e.final_distance_m for e in runs]), np.asarray([e.success for e in runs], bool),
-                      np.asarray([e.steps for e in runs]), np.asarray([e.total_reward for e in runs]),
-                      [e.frames for e in runs[:record_episodes]], [e.ended_by for e in runs],
-                      np.asarray([e.first_passage for e in runs], bool), np.asarray([e.seconds for e in runs]),
-                      stream)
+    return EvalResult.of_episodes(runs, stream, record_episodes)
 
 
 def _frame(env: ReachEnv, info: dict, size_px: int, episode: int) -> np.ndarray | None:

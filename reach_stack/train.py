@@ -1,7 +1,9 @@
 """Training a pixel DQN in simulation: the loop, evaluation cadence, checkpoints and resume.
 
-Read top to bottom: `TrainConfig` (what a run is), `Trainer.run()` (act -> step ->
-observe -> log -> evaluate -> checkpoint). Checkpoints and the training state are
+Read top to bottom: `TrainConfig` (what a run is), `Trainer.run_training()` (act -> step ->
+store and update -> log an epoch -> evaluate -> checkpoint), whose parts live in `reach_stack.training`: the
+evaluation (`training.evaluation`), the threshold curriculum (`training.curriculum`), the best-checkpoint bar
+(`training.best`) and the run clock (`training.clock`). Checkpoints and the training state are
 written atomically every `checkpoint_every_steps`, so a run killed with SIGKILL resumes
 from the last one; Ctrl-C and SIGTERM save before exiting. A resumed run starts a fresh episode.
 """
@@ -37,17 +39,20 @@ from policies.checkpoint import (
 )
 from policies.errors import NonFiniteError, PolicyError
 from policies.observation import Observation
-from policies.policy import Policy, QNetworkPolicy
+from policies.policy import QNetworkPolicy
 from policies.presets import AgentConfig, get_preset, resolve_preset_name, stored_preset_name
 from reach_stack.actions import make_action_set, with_stop
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.errors import ReachError
-from reach_stack.evaluate import EvalResult, evaluate
+from reach_stack.evaluate import EvalResult
 from reach_stack.plots import plot_reward_curve
-from reach_stack.policy_files import revisit_guarded
 from reach_stack.randomisation import get_randomisation, preset_randomisation, randomisation_record
 from reach_stack.runs import LEGACY_REPLAY, CsvLog, RunFolder, replay_name
 from reach_stack.seeds import MAX_RUN_SEED, Purpose, SeedStream
+from reach_stack.training.best import BestBar
+from reach_stack.training.clock import RunClock
+from reach_stack.training.curriculum import CURRICULUM_FACTOR, CURRICULUM_PROMOTE, ThresholdCurriculum, next_threshold_m
+from reach_stack.training.evaluation import evaluate_during_training, greedy_and_guarded
 from robots.description import RobotDescription, scaled
 from robots.user_robot import resolve_robot
 
@@ -61,11 +66,10 @@ EVAL_FIELDS = ["step", "wall_s", "train_wall_s", "success_rate", "first_passage_
                "guarded_success_rate", "guarded_final_distance_cm_mean"]
 """eval.csv columns. With `ema_decay` the policy evaluated is the weight average; the online network is
 evaluated on the same episodes too (the online_ columns; empty without ema_decay). The guarded_ columns:
-the same policy behind the revisit guard (policies/revisit.py), as `reach-stack eval` and `deploy` run it."""
+the same policy behind the revisit guard (policies/revisit.py), as `reach-stack eval` and `deploy` run it
+(`reach_stack.training.evaluation`: from the same rollouts wherever the guard revised nothing)."""
 GOAL_POLICIES = ("greedy", "guarded")
 """Which evaluation `stop_at_success` judges: the plain greedy policy, or the same behind the revisit guard."""
-CURRICULUM_PROMOTE = 0.8  # an epoch with this training success rate tightens the threshold ...
-CURRICULUM_FACTOR = 0.8  # ... by this factor, down to TrainConfig.success_threshold_final_m
 AUX_DIM = 3
 REPLAY_KEY = "replay_file"  # training-state metadata: the replay file saved with it (None: none)
 AUX_SCALE_M = 0.1  # auxiliary targets in decimetres: offsets of up to ~1 m stay O(1) for the MSE
@@ -158,10 +162,7 @@ class TrainConfig:
     def next_threshold_m(self, current_m: float, epoch_success_rate: float) -> float:
         """The success threshold [m] after an epoch: tightened by CURRICULUM_FACTOR (not below the final
         one) when the epoch's training success rate reached CURRICULUM_PROMOTE, else unchanged."""
-        final = self.success_threshold_final_m
-        if final is None or not epoch_success_rate >= CURRICULUM_PROMOTE:  # NaN: no episode ended
-            return current_m
-        return max(final, current_m * CURRICULUM_FACTOR)
+        return next_threshold_m(current_m, self.success_threshold_final_m, epoch_success_rate)
 
     @property
     def resolved_action_set(self) -> str:
@@ -290,9 +291,9 @@ class Trainer:
                               stop_action=self.env.action_set.stop_index)
         self.metrics = CsvLog(self.run.path / "metrics.csv", EPOCH_FIELDS)
         self.evals = CsvLog(self.run.path / "eval.csv", EVAL_FIELDS)
-        self.best_success = -1.0
-        self._best_kept_above_m = math.inf  # best.pt is not replaced while the threshold is above this [m]
-        self.threshold_m = config.success_threshold_m  # the curriculum's current success threshold
+        self.best = BestBar()
+        self.curriculum = ThresholdCurriculum(config.success_threshold_m, config.success_threshold_final_m)
+        self._train_seeds = config.stream(Purpose.TRAIN)
         self.wall_offset_s = 0.0
         self.train_wall_offset_s = 0.0
         self._state_replay: str | None = None  # the replay file the training state on disk names
@@ -307,6 +308,16 @@ class Trainer:
         self._tb = _tensorboard_writer(self.run.path)
 
     # ------------------------------------------------------------------ state
+    @property
+    def threshold_m(self) -> float:
+        """The curriculum's current success threshold [m]."""
+        return self.curriculum.threshold_m
+
+    @property
+    def best_success(self) -> float:
+        """The success rate best.pt was saved with (-1: none at the current threshold yet)."""
+        return self.best.success
+
     def runtime_record(self) -> dict[str, Any]:
         """How this start of the run computes (config.json's "runtime"): the update variant chosen for
         this CPU and why. It changes results only by float rounding; a resume on another CPU chooses anew."""
@@ -344,8 +355,8 @@ class Trainer:
         if replay is None:  # the buffer refills from empty before updates resume
             self.agent.forget_owed_updates()
         self._set_threshold(float(meta.extra.get("success_threshold_m", self.config.success_threshold_m)))
-        newer_bar, self._best_kept_above_m = self._newer_best()
-        self.best_success = max(float(meta.extra.get("best_success", -1.0)), newer_bar)
+        newer_bar, kept_above_m = self._newer_best()
+        self.best = BestBar(max(float(meta.extra.get("best_success", -1.0)), newer_bar), kept_above_m)
         self.wall_offset_s = float(meta.extra.get("wall_s", 0.0))
         self.train_wall_offset_s = float(meta.extra.get("train_wall_s", 0.0))
         self.metrics.truncate_after(self.agent.env_steps)
@@ -417,18 +428,15 @@ class Trainer:
 
     # ------------------------------------------------------------------ loop
     def run_training(self) -> TrainResult:
-        """Train until `steps` env steps (or the success goal); returns what was achieved."""
+        """Train until `steps` env steps (or the success goal); returns what was achieved.
+
+        Every env step: act, step the env, store the transition and update when one is due (`_step`). Every
+        `epoch_steps`: log the epoch (the curriculum may tighten the threshold). Every `eval_every_steps` and
+        at the last step: evaluate (stopping at the goal). Every `checkpoint_every_steps`: save.
+        """
         cfg, agent = self.config, self.agent
-        # wall times of the run before this resume (save() updates the attributes as it goes)
-        wall_before_s, train_wall_before_s = self.wall_offset_s, self.train_wall_offset_s
-        start = time.perf_counter()
-        eval_time = 0.0
-        train_seeds = cfg.stream(Purpose.TRAIN)
-        obs, info = self._reset(train_seeds.seed(agent.episodes))
-        with_aux = agent.aux_dim > 0
-        aux = aux_target(info) if with_aux else None
-        stop_value = self.env.stop_reward if agent.stop_action is not None else None
-        stop = None if stop_value is None else stop_value(info)
+        clock = RunClock(self.wall_offset_s, self.train_wall_offset_s)  # save() updates the offsets as it goes
+        frame = self._start_episode()
         epoch = _EpochStats()
         last_eval: dict[str, Any] = self._goal_met_when_saved()
         reached_at: int | None = agent.env_steps if last_eval else None
@@ -439,52 +447,19 @@ class Trainer:
                    dynamic_ncols=True, desc=f"train {self.description.name}/{cfg.targets}")
         try:
             while reached_at is None and agent.env_steps < cfg.steps:
-                action = agent.act(obs, agent.env_steps)
-                gym_next, reward, terminated, truncated, info = self.env.step(action)
-                next_obs = Observation.from_gym(gym_next)
-                aux_next = aux_target(info) if with_aux else None
-                stop_next = None if stop_value is None else stop_value(info)
-                stats = agent.observe(obs, action, reward, next_obs, terminated, truncated,
-                                      aux_obs=aux, aux_next=aux_next, stop_obs=stop, stop_next=stop_next)
-                epoch.add(reward, stats)
-                obs, aux, stop = next_obs, aux_next, stop_next
-                if terminated or truncated:
-                    epoch.end_episode(info)
-                    obs, info = self._reset(train_seeds.seed(agent.episodes))
-                    aux = aux_target(info) if with_aux else None
-                    stop = None if stop_value is None else stop_value(info)
+                frame = self._step(frame, epoch)
                 bar.update(1)
                 step = agent.env_steps
-                wall = wall_before_s + time.perf_counter() - start
                 if step % cfg.epoch_steps == 0:
-                    row = epoch.row(step, cfg.epoch_steps, agent.epsilon(step), agent.updates, wall)
-                    self.metrics.append(row)
-                    tightened = self.threshold_m
-                    if len(epoch.rewards) == cfg.epoch_steps:  # a partial epoch (the first after resuming
-                        # mid-epoch) has too few episodes to judge the curriculum on
-                        tightened = cfg.next_threshold_m(self.threshold_m, row["success_rate"])
-                    if tightened < self.threshold_m:
-                        self._set_threshold(tightened)
-                        self.best_success = -1.0  # "best" is judged at the tightest threshold reached
-                        bar.write(f"step {step}: success threshold tightened to {100 * tightened:.2f} cm")
-                    self._tb_scalars(row, step)
-                    bar.set_postfix(reward=f"{row['avg_episode_return']:.2f}",
-                                    success=f"{row['success_rate']:.0%}", eps=f"{row['epsilon']:.2f}")
+                    self._log_epoch(epoch, clock, bar)
                     epoch = _EpochStats()
                 if step % cfg.eval_every_steps == 0 or step == cfg.steps:
-                    t0 = time.perf_counter()
-                    last_eval = self._evaluate(step, wall, train_wall_before_s + wall - wall_before_s - eval_time)
-                    eval_time += time.perf_counter() - t0
-                    bar.write(f"step {step}: eval success {last_eval['success_rate']:.0%}, final distance "
-                              f"{last_eval['final_distance_cm_mean']:.1f} cm (median "
-                              f"{last_eval['final_distance_cm_median']:.1f}); behind the revisit guard "
-                              f"{last_eval['guarded_success_rate']:.0%}")
+                    last_eval = self._evaluate(clock, bar)
                     if self._meets_goal(last_eval):
                         reached_at = step
                         break
                 if step % cfg.checkpoint_every_steps == 0:
-                    elapsed = time.perf_counter() - start
-                    self.save(wall_before_s + elapsed, train_wall_before_s + elapsed - eval_time)
+                    self.save(clock.wall_s(), clock.train_wall_s())
         except KeyboardInterrupt:
             interrupted = True
             bar.write("interrupted: saving the run so that --resume continues it ...")
@@ -496,8 +471,73 @@ class Trainer:
         finally:
             bar.close()
             restore_sigterm()
-        elapsed = time.perf_counter() - start
-        wall, train_wall = wall_before_s + elapsed, train_wall_before_s + elapsed - eval_time
+        return self._finish(clock, last_eval, reached_at, interrupted)
+
+    def _start_episode(self) -> _Frame:
+        """Reset the training env for the next episode of the TRAIN stream: its first frame."""
+        obs, info = self.env.reset(seed=self._train_seeds.seed(self.agent.episodes))
+        return self._frame(obs, info)
+
+    def _frame(self, gym_obs: Any, info: dict[str, Any]) -> _Frame:
+        """What the agent stores of one env state: the typed observation, the auxiliary target (None without
+        the auxiliary loss) and the stop action's reward there (None without a stop action)."""
+        return _Frame(Observation.from_gym(gym_obs), aux_target(info) if self.agent.aux_dim > 0 else None,
+                      None if self.agent.stop_action is None else self.env.stop_reward(info))
+
+    def _step(self, now: _Frame, epoch: _EpochStats) -> _Frame:
+        """One env step from `now`: act (epsilon-greedy), step, store the transition (the agent updates when
+        one is due). Returns the next frame: a new episode's first after an episode's end."""
+        action = self.agent.act(now.obs, self.agent.env_steps)
+        gym_next, reward, terminated, truncated, info = self.env.step(action)
+        after = self._frame(gym_next, info)
+        stats = self.agent.observe(now.obs, action, reward, after.obs, terminated, truncated, aux_obs=now.aux,
+                                   aux_next=after.aux, stop_obs=now.stop, stop_next=after.stop)
+        epoch.add(reward, stats)
+        if terminated or truncated:
+            epoch.end_episode(info)
+            return self._start_episode()
+        return after
+
+    def _log_epoch(self, epoch: _EpochStats, clock: RunClock, bar: tqdm) -> None:
+        """Write the epoch's metrics.csv row; tighten the threshold when the curriculum says so."""
+        cfg, step = self.config, self.agent.env_steps
+        row = epoch.row(step, cfg.epoch_steps, self.agent.epsilon(step), self.agent.updates, clock.wall_s(),
+                        clock.epoch_steps_per_s(len(epoch.rewards)))
+        self.metrics.append(row)
+        tightened = self.curriculum.after_epoch(row["success_rate"], full_epoch=len(epoch.rewards) == cfg.epoch_steps)
+        if tightened is not None:
+            self._set_threshold(tightened)
+            self.best.tightened()
+            bar.write(f"step {step}: success threshold tightened to {100 * tightened:.2f} cm")
+        self._tb_scalars(row, step)
+        bar.set_postfix(reward=f"{row['avg_episode_return']:.2f}", success=f"{row['success_rate']:.0%}",
+                        eps=f"{row['epsilon']:.2f}")
+
+    def _evaluate(self, clock: RunClock, bar: tqdm) -> dict[str, Any]:
+        """One evaluation on the TRAIN_EVAL stream (`training.evaluation.evaluate_during_training`): its
+        eval.csv row, best.pt when it clears the bar; returns its summary (what the goal is judged on)."""
+        step, wall_s, train_wall_s = self.agent.env_steps, clock.wall_s(), clock.train_wall_s()
+        online = self.agent.policy(self.agent.online) if self.agent.ema is not None else None
+        with clock.evaluating():
+            figures = evaluate_during_training(self.policy(), online, self.eval_env, self.config.eval_episodes,
+                                               self.config.stream(Purpose.TRAIN_EVAL), self.threshold_m)
+            summary = figures.summary
+            self.evals.append({"step": step, "wall_s": round(wall_s, 2), "train_wall_s": round(train_wall_s, 2),
+                               **summary, **figures.online})
+            if self._beats_best(summary[self._goal_key]):
+                self.best.success = summary[self._goal_key]
+                save_checkpoint(self.run.best_checkpoint, self.agent.policy_net.state_dict(), self._metadata())
+        bar.write(f"step {step}: eval success {summary['success_rate']:.0%}, final distance "
+                  f"{summary['final_distance_cm_mean']:.1f} cm (median {summary['final_distance_cm_median']:.1f}); "
+                  f"behind the revisit guard {summary['guarded_success_rate']:.0%} ({figures.rollouts} episodes run)")
+        return summary
+
+    def _finish(self, clock: RunClock, last_eval: dict[str, Any], reached_at: int | None,
+                interrupted: bool) -> TrainResult:
+        """After the loop: save, plot the reward curve, the held-out report (not after an interruption), and
+        eval_summary.json."""
+        cfg, agent = self.config, self.agent
+        wall, train_wall = clock.wall_s(), clock.train_wall_s()
         self.save(wall, train_wall)
         plot_reward_curve(self.metrics.rows(), self.evals.rows(), self.run.path / "reward_curve.png",
                           title=f"{self.description.name} / {cfg.arch} / {cfg.preset} / {cfg.targets} targets")
@@ -515,10 +555,9 @@ class Trainer:
     def _meets_goal(self, summary: Mapping[str, Any]) -> bool:
         """Whether an evaluation's success rate (of `goal_policy`) meets `stop_at_success` (a curriculum
         stops at its end only)."""
-        goal, final = self.config.stop_at_success, self.config.success_threshold_final_m
-        at_final = final is None or self.threshold_m <= final
+        goal = self.config.stop_at_success
         success = summary.get(self._goal_key)
-        return goal is not None and at_final and success is not None and success >= goal
+        return goal is not None and self.curriculum.at_final and success is not None and success >= goal
 
     @property
     def _goal_key(self) -> str:
@@ -542,45 +581,9 @@ class Trainer:
         summary["episodes"] = self.config.eval_episodes
         return summary if self._meets_goal(summary) else {}
 
-    def _reset(self, seed: int) -> tuple[Observation, dict[str, Any]]:
-        """Start a training episode from `seed`: its first observation (typed) and info."""
-        obs, info = self.env.reset(seed=seed)
-        return Observation.from_gym(obs), info
-
-    def _evaluate(self, step: int, wall_s: float, train_wall_s: float) -> dict[str, Any]:
-        result = evaluate(self.policy(), self.eval_env, self.config.eval_episodes,
-                          seed=self.config.stream(Purpose.TRAIN_EVAL))
-        summary = {**result.summary(), "success_threshold_cm": round(100 * self.threshold_m, 3),
-                   **self._guarded_eval()}
-        self.evals.append({"step": step, "wall_s": round(wall_s, 2), "train_wall_s": round(train_wall_s, 2),
-                           **summary, **self._online_eval()})
-        success = summary[self._goal_key]
-        if self._beats_best(success):
-            self.best_success = success
-            save_checkpoint(self.run.best_checkpoint, self.agent.policy_net.state_dict(), self._metadata())
-        return summary
-
     def _beats_best(self, success: float) -> bool:
-        """Whether an evaluation with this success rate replaces best.pt (see `_newer_best`)."""
-        return success > self.best_success and self.threshold_m <= self._best_kept_above_m
-
-    def _guarded_eval(self) -> dict[str, float]:
-        """The policy behind the revisit guard (what `reach-stack eval` runs by default)."""
-        guard = revisit_guarded(self.policy(), self.eval_env)
-        return self._on_the_eval_episodes(guard, "guarded")
-
-    def _online_eval(self) -> dict[str, float]:
-        """With a weight-averaged policy, the online network (how much the average buys); {} without one."""
-        if self.agent.ema is None:
-            return {}
-        return self._on_the_eval_episodes(self.agent.policy(self.agent.online), "online")
-
-    def _on_the_eval_episodes(self, policy: Policy, prefix: str) -> dict[str, float]:
-        """`policy` on the evaluation's episodes: `{prefix}_success_rate` and `{prefix}_final_distance_cm_mean`."""
-        summary = evaluate(policy, self.eval_env, self.config.eval_episodes,
-                           seed=self.config.stream(Purpose.TRAIN_EVAL)).summary()
-        return {f"{prefix}_success_rate": summary["success_rate"],
-                f"{prefix}_final_distance_cm_mean": summary["final_distance_cm_mean"]}
+        """Whether an evaluation with this success rate replaces best.pt (`training.best.BestBar`)."""
+        return self.best.beats(success, self.threshold_m)
 
     def _heldout_eval(self) -> dict[str, Any]:
         """The run's report: the final policy, greedy and behind the revisit guard, on `heldout_episodes`
@@ -589,15 +592,14 @@ class Trainer:
         if episodes == 0:
             return {}
         t0 = time.perf_counter()
-        stream = self.config.stream(Purpose.HELDOUT)
-        greedy = evaluate(self.policy(), self.eval_env, episodes, seed=stream).summary()
-        guarded = evaluate(revisit_guarded(self.policy(), self.eval_env), self.eval_env, episodes, seed=stream)
-        return {"greedy": greedy, "guarded": guarded.summary(), "eval_wall_s": round(time.perf_counter() - t0, 2),
+        both = greedy_and_guarded(self.policy(), self.eval_env, episodes, self.config.stream(Purpose.HELDOUT))
+        return {"greedy": both.greedy.summary(), "guarded": both.guarded.summary(),
+                "eval_wall_s": round(time.perf_counter() - t0, 2),
                 "success_threshold_cm": round(100 * self.threshold_m, 3)}
 
     def _set_threshold(self, threshold_m: float) -> None:
-        """Use `threshold_m` [m] as the success threshold of both envs (the curriculum's current one)."""
-        self.threshold_m = threshold_m
+        """Use `threshold_m` [m] as the success threshold of the curriculum and both envs."""
+        self.curriculum.threshold_m = threshold_m
         for env in (self.env, self.eval_env):
             env.set_success_threshold(threshold_m)
 
@@ -620,6 +622,15 @@ class Trainer:
         self._hal_log.setLevel(self._hal_log_level)
 
 
+@dataclass(frozen=True)
+class _Frame:
+    """What the agent stores of one env state (`Trainer._frame`)."""
+
+    obs: Observation
+    aux: np.ndarray | None
+    stop: float | None
+
+
 class _EpochStats:
     """Accumulates one epoch of training episodes."""
 
@@ -632,7 +643,6 @@ class _EpochStats:
         self.aux_losses: list[float] = []
         self.q_means: list[float] = []
         self._episode_return = 0.0
-        self._t0 = time.perf_counter()
 
     def add(self, reward: float, stats: list[dict[str, float]]) -> None:
         self.rewards.append(reward)
@@ -649,8 +659,9 @@ class _EpochStats:
         self.successes.append(bool(info["success"]))
         self.finals.append(float(info["distance_m"]))
 
-    def row(self, step: int, epoch_steps: int, epsilon: float, updates: int, wall_s: float) -> dict[str, Any]:
-        elapsed = time.perf_counter() - self._t0
+    def row(self, step: int, epoch_steps: int, epsilon: float, updates: int, wall_s: float,
+            steps_per_s: float) -> dict[str, Any]:
+        """The epoch's metrics.csv row (`steps_per_s`: the run clock's, `RunClock.epoch_steps_per_s`)."""
         return {
             "step": step, "epoch": step // epoch_steps, "episodes": len(self.returns),
             "avg_reward_per_step": float(np.mean(self.rewards)) if self.rewards else float("nan"),
@@ -661,7 +672,7 @@ class _EpochStats:
             "q_mean": float(np.mean(self.q_means)) if self.q_means else float("nan"),
             "aux_loss": float(np.mean(self.aux_losses)) if self.aux_losses else float("nan"),
             "updates": updates, "wall_s": round(wall_s, 2),
-            "steps_per_s": round(len(self.rewards) / elapsed, 1) if elapsed > 0 else float("nan"),
+            "steps_per_s": steps_per_s,
         }
 
 
@@ -705,4 +716,5 @@ def _tensorboard_writer(run_dir: Path):
     return SummaryWriter(str(run_dir / "tensorboard"))
 
 
-__all__ = ["TrainConfig", "Trainer", "TrainResult", "make_env", "EvalResult"]
+__all__ = ["CURRICULUM_FACTOR", "CURRICULUM_PROMOTE", "TrainConfig", "Trainer", "TrainResult", "make_env",
+           "EvalResult"]
