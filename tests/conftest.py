@@ -31,10 +31,12 @@ TINY_AGENT = {"learning_starts": 50, "batch_size": 8, "replay_capacity": 2000, "
 
 
 def tiny_train_config(**changes):
-    """A TrainConfig of 300 fixed-target steps: epochs of 50, evals every 150, checkpoints every 100."""
+    """A TrainConfig of 300 fixed-target steps: epochs of 50, evals (of one episode) every 150, checkpoints
+    every 100. The fixed target's episodes all start at home, so a second evaluation episode would repeat the
+    first."""
     from reach_stack.train import TrainConfig
 
-    base = {"targets": "fixed", "steps": 300, "epoch_steps": 50, "eval_every_steps": 150, "eval_episodes": 2,
+    base = {"targets": "fixed", "steps": 300, "epoch_steps": 50, "eval_every_steps": 150, "eval_episodes": 1,
             "checkpoint_every_steps": 100, "heldout_episodes": 0}
     return TrainConfig(**{**base, **changes})
 

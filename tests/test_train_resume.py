@@ -400,13 +400,13 @@ def test_a_resume_applies_new_torch_threads_and_names_the_agent_settings_it_igno
     out = tmp_path / "run"
     tiny_training.train(out, steps=100)
     with caplog.at_level(logging.WARNING, logger="reach_stack.train"):
-        trainer = Trainer(tiny_training.config(steps=200), out, resume=True, progress=False,
+        trainer = Trainer(tiny_training.config(steps=150), out, resume=True, progress=False,
                           agent_overrides={"num_threads": 2, "lr": 1e-3})
     try:
         assert trainer.agent_config.num_threads == 2  # does not change what is learned: applied
         assert trainer.agent_config.lr == 2.5e-4  # would: the stored one is kept ...
         assert "ignoring {'lr': 0.001}" in caplog.text and "'lr': 0.00025" in caplog.text  # ... and said so
-        assert trainer.run_training().env_steps == 200
+        assert trainer.run_training().env_steps == 150
     finally:
         trainer.close()
 
