@@ -400,15 +400,21 @@ def test_a_resume_applies_new_torch_threads_and_names_the_agent_settings_it_igno
     out = tmp_path / "run"
     tiny_training.train(out, steps=100)
     with caplog.at_level(logging.WARNING, logger="reach_stack.train"):
+        # every runtime field given, so this start times no trial of update variants for 2 threads
         trainer = Trainer(tiny_training.config(steps=150), out, resume=True, progress=False,
-                          agent_overrides={"num_threads": 2, "lr": 1e-3})
+                          agent_overrides={"num_threads": 2, "channels_last": False, "bf16_autocast": False,
+                                           "lr": 1e-3})
     try:
-        assert trainer.agent_config.num_threads == 2  # does not change what is learned: applied
+        # does not change what is learned: applied, to the agent's settings and to torch (other tests train
+        # resumed runs; 2 torch threads train slowly on a loaded 2-core machine)
+        assert trainer.agent_config.num_threads == 2 and torch.get_num_threads() == 2
+        assert trainer.agent_config.channels_last is False and trainer.agent.tuning.source == "given"
         assert trainer.agent_config.lr == 2.5e-4  # would: the stored one is kept ...
         assert "ignoring {'lr': 0.001}" in caplog.text and "'lr': 0.00025" in caplog.text  # ... and said so
-        assert trainer.run_training().env_steps == 150
+        assert trainer.agent.env_steps == 100  # the resumed state
     finally:
         trainer.close()
+        torch.set_num_threads(1)  # as the tiny runs train
 
 
 def test_a_run_records_the_version_its_preset_alias_named(tiny_training, tmp_path):
