@@ -68,11 +68,12 @@ def _deploy_argv(out, backend: str, *extra: str, target: tuple[str, ...] = ("fix
 
 @pytest.fixture(scope="module")
 def sim_and_can(tmp_path_factory):
-    """The same 3 fixed-target episodes deployed through the sim backend and through CAN to the mock arm."""
+    """The same 3 fixed-target episodes deployed through the sim backend (in this process: it runs no threads)
+    and through CAN to the mock arm (in a fresh process, `_cli_json`)."""
     out = tmp_path_factory.mktemp("deploy")
     results = {}
-    for backend in ("sim", "can"):
-        code, summary = _cli_json(_deploy_argv(out / backend, backend, "--episodes", "3"))
+    for backend, cli in (("sim", _cli_json_in_process), ("can", _cli_json)):
+        code, summary = cli(_deploy_argv(out / backend, backend, "--episodes", "3"))
         assert code == 0, summary
         results[backend] = summary
     return results
