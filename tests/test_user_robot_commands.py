@@ -105,7 +105,10 @@ def test_a_user_arm_renders_trains_resumes_evaluates_and_deploys_to_the_mock_can
     assert ((r > 200) & (g > 200) & (b < 100)).sum() > 50  # the yellow target
 
     run = tmp_path / "run"
-    assert main(["train", "--robot", arm_config.name, "--steps", "60", "--out", str(run), *TINY]) == 0
+    # trained to a 5 m threshold: its mock CAN deployment below (oracle ends) ends at its first step, where the
+    # untrained policy would walk the mock arm to the step limit
+    assert main(["train", "--robot", arm_config.name, "--steps", "60", "--out", str(run), *TINY,
+                 "--success-threshold-cm", "500"]) == 0
     assert _json_line(capsys.readouterr().out)["env_steps"] == 60
     stored = json.loads((run / "config.json").read_text())
     assert stored["train"]["robot"] == str(arm_config.resolve())  # absolute: the run resumes from anywhere
@@ -123,9 +126,10 @@ def test_a_user_arm_renders_trains_resumes_evaluates_and_deploys_to_the_mock_can
 
     assert main(["deploy", "--policy", str(run), "--robot", str(arm_config), "--backend", "can", "--mock",
                  "--target", "fixed", "--episodes", "1", "--record", "0", "--out", str(tmp_path / "deploy"),
-                 "--feedback-timeout", "5", "--json"]) == 0  # a generous watchdog: the test machine is shared
+                 "--oracle-stop", "--feedback-timeout", "5", "--json"]) == 0  # a generous watchdog: shared machine
     deployed = _json_line(capsys.readouterr().out)
     assert deployed["backend"] == "can+mock" and deployed["episodes"] == 1 and not deployed["faulted"]
+    assert deployed["stops"]["step_limit"] == 0
     assert deployed["final_distance_cm_mean"] is not None and Path(deployed["can_log"]).stat().st_size > 0
 
     # the policy of this arm is refused for another one, saying which robot it is for
