@@ -68,11 +68,18 @@ def test_steps_to_reach_counts_large_steps_and_overshoot(k, expected):
 
 @pytest.fixture(scope="module")
 def quick_sweep(tmp_path_factory):
+    """The quick sweep of puma560 at x1.1, its DRL jobs at 150 env steps instead of --quick's 300 (two epochs and
+    one evaluation each: the pipeline end to end), kept for the tests of this module (which rerun it)."""
+    import reach_stack.experiments.sensitivity as sensitivity
+    from reach_stack.experiments.budgets import quick_budget
+
     out = tmp_path_factory.mktemp("exp") / "sensitivity-quick"
-    t0 = time.perf_counter()
-    code = main(["experiment", "sensitivity", "--quick", "--robot", "puma560", "--levels", "1.1", "--out", str(out),
-                 "--json"])
-    return out, code, time.perf_counter() - t0
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(sensitivity, "QUICK_BUDGET", quick_budget(150))
+        t0 = time.perf_counter()
+        code = main(["experiment", "sensitivity", "--quick", "--robot", "puma560", "--levels", "1.1", "--out",
+                     str(out), "--json"])
+        yield out, code, time.perf_counter() - t0
 
 
 def test_quick_sensitivity_for_one_robot_and_level_runs_every_job(quick_sweep):
