@@ -346,6 +346,12 @@ class CameraTargetWorld:
                 f"{KINEMATICS_FILE} from `reach-stack calibrate kinematics`); nothing was moved")
         return CalibrationCheck(residual, None)
 
+    def score_against(self, truth_m: np.ndarray | None) -> None:
+        """The last episode's true target [m] from outside a world that does not draw it (a stand-in arm's
+        simulator truth, read after the episode: `deploy --score-truth`), for its localisation error."""
+        if self.episodes and not self.drawn:
+            self.episodes[-1].truth_m = None if truth_m is None else np.asarray(truth_m, dtype=float).reshape(3).copy()
+
     # ------------------------------------------------------------------ the World protocol
     def place_target(self, target_m: np.ndarray) -> None:
         """Place the target where `inner` draws it (a simulated plant; a real arm's is where the user put it) and
@@ -481,8 +487,11 @@ def open_camera_target(opened: OpenedArm, world: World, spec: CameraTargetSpec, 
 
 def target_summary(world: CameraTargetWorld) -> dict[str, object]:
     """The deploy JSON's account of the camera's target: the check, per-episode records and, where the world
-    draws the target, the localisation error's median and p90 over the episodes with an estimate [cm]."""
+    draws the target or a stand-in's truth scores it, the localisation error's median and p90 over the episodes
+    with an estimate [cm]."""
     errors = [e.error_m for e in world.episodes if e.error_m is not None]
+    against = ("the simulator's target (truth)" if world.drawn
+               else "the stand-in's target (--score-truth)" if errors else None)
     check = world.calibration_check
     return {
         "calibration": str(world.calibration.folder),
@@ -493,5 +502,5 @@ def target_summary(world: CameraTargetWorld) -> dict[str, object]:
         "lost_episodes": sum(e.count(TargetStatus.LOST) > 0 for e in world.episodes),
         "error_cm_median": round(100 * float(np.median(errors)), 3) if errors else None,
         "error_cm_p90": round(100 * float(np.percentile(errors, 90)), 3) if errors else None,
-        "error_against": "the simulator's target (truth)" if world.drawn else None,
+        "error_against": against,
     }

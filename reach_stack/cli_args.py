@@ -69,6 +69,18 @@ def unit_float(text: str) -> float:
     return value
 
 
+def image_size(text: str) -> tuple[int, int]:
+    """An image size WIDTHxHEIGHT in pixels, e.g. 640x480, as (width, height), both 1..8192."""
+    parts = text.lower().split("x")
+    try:
+        width, height = (int(v) for v in parts) if len(parts) == 2 else (0, 0)
+    except ValueError:
+        width, height = 0, 0
+    if not (1 <= width <= 8192 and 1 <= height <= 8192):
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT in pixels (each 1..8192), e.g. 640x480, got {text!r}")
+    return width, height
+
+
 PRECISIONS = {"auto": None, "fp32": False, "bf16": True}
 MEMORY_FORMATS = {"auto": None, "nchw": False, "channels_last": True}
 

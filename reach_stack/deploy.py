@@ -51,16 +51,18 @@ log = logging.getLogger(__name__)
 
 def stand_in_truth(spec: ArmSpec, run: DeployRun) -> StandInTruth | None:
     """The reader of the stand-in's truth `run.score_truth` names (None without one), checked before anything
-    connects: the arm is opened as a real one and the run's target is the stand-in's. Raises ReachError."""
+    connects: the arm is opened as a real one, the stand-in has a target placed, and a target the run is given
+    is the stand-in's (with `run.camera_target` the camera finds it, and none need be given). Raises
+    ReachError."""
     if run.score_truth is None:
         return None
     if not spec.is_real:
         raise ReachError("--score-truth reads a stand-in arm's truth (reach-stack mock-arm --serve-truth) and scores "
                          "a CAN arm opened as a real one (--backend can without --mock); sim and --mock score by their "
                          "own simulator: drop --score-truth")
-    if run.target_m is None:
+    if run.target_m is None and run.camera_target is None:
         raise ReachError("--score-truth scores episodes at the stand-in's target: give deploy the same --target X Y Z "
-                         "as `mock-arm --target`")
+                         "as `mock-arm --target`, or let the camera find it (--calibration DIR)")
     truth = StandInTruth(run.score_truth)
     truth.check_target(run.target_m)
     return truth
@@ -374,6 +376,8 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: 
                 if truth is not None:
                     score = score_by_truth(world, episode, env.config.success_threshold_m)
                     scores.extend([score] if score is not None else [])
+                    if camera is not None and not episode.faulted:
+                        camera.score_against(truth.read().target_m)
                 if episode.ended_by == STOP and run.hold_after_stop_s > 0:
                     drifts.append(hold_drift_m(env, run.hold_after_stop_s))
                 if episode_done is not None:

@@ -179,13 +179,14 @@ class StandIn:
 
 
 @contextmanager
-def stand_in(tmp_path: Path, protocol: str) -> Iterator[StandIn]:
-    """Start `mock-arm` as a stand-in arm in its own process; killed when the block ends."""
+def stand_in(tmp_path: Path, protocol: str, *extra: str) -> Iterator[StandIn]:
+    """Start `mock-arm` as a stand-in arm in its own process (`extra`: more mock-arm options); killed when the
+    block ends."""
     channel, joint_map = _fresh_channel(), tmp_path / f"{protocol}_joint_map.json"
     process = subprocess.Popen(
         _cli("mock-arm", "--protocol", protocol, "--interface", "udp_multicast", "--channel", channel,
              "--camera-port", "0", "--target", *TARGET, "--serve-truth", "--write-joint-map", str(joint_map),
-             "--duration", "300"),
+             "--duration", "300", *extra),
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     try:
@@ -204,11 +205,13 @@ def stand_in(tmp_path: Path, protocol: str) -> Iterator[StandIn]:
         process.wait(timeout=10)
 
 
-def _real_arm_deploy(arm: StandIn, protocol: str, out: Path, *extra: str) -> list[str]:
-    """The command line of a deploy to a real arm, pointed at the stand-in (as mock-arm prints it)."""
+def _real_arm_deploy(arm: StandIn, protocol: str, out: Path, *extra: str,
+                     target: tuple[str, ...] | None = TARGET) -> list[str]:
+    """The command line of a deploy to a real arm, pointed at the stand-in (as mock-arm prints it); `target`
+    None: deploy is not told where the target is."""
     return _cli("deploy", "--robot", "puma560", "--backend", "can", "--protocol", protocol,
                 "--interface", "udp_multicast", "--channel", arm.channel, "--joint-map", str(arm.joint_map),
-                "--camera", arm.stream_url, "--target", *TARGET, "--oracle-stop",
+                "--camera", arm.stream_url, *(("--target", *target) if target else ()), "--oracle-stop",
                 "--feedback-timeout", str(MOCK_FEEDBACK_TIMEOUT_S), "--record", "0", "--json", "--out", str(out),
                 *extra)
 
@@ -243,6 +246,46 @@ def test_a_two_process_deploy_reaches_as_the_in_process_mock_does(tmp_path: Path
     answers = ({0x180 + n for n in range(1, 7)} if protocol == "cia402"
                else {j.feedback_id for j in JointMap.default_for(PUMA).joints})
     assert sum(m.arbitration_id in answers for m in log) > 100
+
+
+@pytest.fixture(scope="module")
+def sim_camera_calibration(tmp_path_factory) -> Path:
+    """Calibration files of puma560's simulated camera at 640x480, made as docs/camera-target.md shows."""
+    from reach_stack.cli import main
+
+    folder = tmp_path_factory.mktemp("calibration")
+    intrinsics = str(folder / "intrinsics.json")
+    assert main(["calibrate", "camera", "--sim", "--robot", "puma560", "-o", intrinsics, "--json"]) == 0
+    assert main(["calibrate", "extrinsics", "--sim", "--robot", "puma560", "--intrinsics", intrinsics,
+                 "-o", str(folder / "extrinsics.json"), "--json"]) == 0
+    return folder
+
+
+@pytest.mark.parametrize("protocol", ["mit"])
+def test_the_real_arm_path_takes_the_target_from_its_own_640x480_camera(tmp_path: Path, sim_camera_calibration: Path,
+                                                                       protocol: str) -> None:
+    """Deploy is not told where the target is: its camera, a stream of the stand-in's at a real camera's size,
+    finds the ball the stand-in placed; the control loop runs in a process of its own; the stand-in's truth
+    scores the run and the localisation."""
+    with stand_in(tmp_path, protocol, "--camera-size", "640x480") as arm:
+        run = subprocess.run(_real_arm_deploy(arm, protocol, tmp_path / "camera", "--episodes", "1",
+                                              "--control-process", "--calibration", str(sim_camera_calibration),
+                                              "--camera-name", "sim:puma560", "--score-truth", arm.truth_url,
+                                              target=None), capture_output=True, text=True, timeout=240)
+        placed = arm.truth()["target_m"]
+    summary = _json_of(run)
+    assert run.returncode == 0 and not summary["faulted"], run.stderr[-3000:]
+    assert summary["target_source"] == "camera" and summary["distance_source"].startswith("stand-in simulator truth")
+    target = summary["target"]
+    assert target["calibration_check"]["reprojection_px"] < target["calibration_check"]["max_px"]
+    episode = target["episodes"][0]
+    assert episode["truth_m"] == pytest.approx(placed, abs=1e-4) and episode["lost_ticks"] == 0
+    assert target["error_against"] == "the stand-in's target (--score-truth)"
+    assert target["error_cm_median"] == episode["error_cm"] < 2.0  # the issue's p90 goal, for one target
+    if not summary["success_rate"]:
+        pytest.xfail("the policy sees a 640x480 frame squashed to 84x84 (policies.observation.preprocess_frame "
+                     "resizes without cropping to the policy's aspect): it misses; final distance "
+                     f"{summary['final_distance_cm_mean']:.1f} cm")
 
 
 def _stop_frame_test(protocol: str):

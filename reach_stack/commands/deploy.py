@@ -138,12 +138,18 @@ def _cm(value: float | None) -> str:
 
 
 def _camera_target(args: argparse.Namespace):
-    """The camera-target spec of --calibration (None without it)."""
+    """The camera-target spec of --calibration (None without it). Raises ReachError for --camera-name where it
+    does not apply."""
+    from reach_stack.errors import ReachError
+
+    if args.camera_name is not None and (args.calibration is None or args.backend != "can" or args.mock):
+        raise ReachError("--camera-name is the identity a real arm's calibration files give its --camera (with "
+                         "--calibration, --backend can without --mock); a simulated camera names itself: drop it")
     if args.calibration is None:
         return None
     from reach_stack.camera_target import CameraTargetSpec
 
-    return CameraTargetSpec(Path(args.calibration), args.camera, args.max_reprojection_px)
+    return CameraTargetSpec(Path(args.calibration), args.camera_name or args.camera, args.max_reprojection_px)
 
 
 def _print_target(target: dict) -> None:
@@ -152,8 +158,8 @@ def _print_target(target: dict) -> None:
                if check["reprojection_px"] is not None else check["note"])
     line = f"  target from the camera ({target['calibration']}: {checked}); lost in {target['lost_episodes']} episodes"
     if target["error_cm_median"] is not None:
-        line += (f"; localisation error against the simulator's target: median {target['error_cm_median']:.2f} cm, "
-                 f"p90 {target['error_cm_p90']:.2f} cm")
+        line += (f"; localisation error against {target['error_against']}: median {target['error_cm_median']:.2f} "
+                 f"cm, p90 {target['error_cm_p90']:.2f} cm")
     print(line)
     for i, episode in enumerate(target["episodes"]):
         if episode["lost_reason"] is not None:
@@ -235,11 +241,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--score-truth", default=None, metavar="URL",
                         help="score the episodes by a stand-in arm's simulator truth (mock-arm --serve-truth "
                              "prints its URL), read after each episode, never during one; a real arm has none. "
-                             "Needs --target X Y Z, the stand-in's")
+                             "Needs --target X Y Z, the stand-in's, or --calibration DIR (the camera finds it; the "
+                             "JSON's target error is then against the stand-in's)")
     parser.add_argument("--calibration", default=None, metavar="DIR",
                         help="the target from the camera: DIR holds intrinsics.json and extrinsics.json (reach-stack "
                              "calibrate camera|extrinsics, for this robot and camera; kinematics.json is used when "
                              "there); the arm holds while the target is lost (docs/camera-target.md)")
+    parser.add_argument("--camera-name", default=None, metavar="NAME",
+                        help="with --calibration on a real arm: the camera's identity in the calibration files "
+                             "(default: the --camera source as given); a mock-arm stand-in's camera is the "
+                             "simulated one, sim:ROBOT (reach-stack calibrate camera|extrinsics --sim)")
     parser.add_argument("--max-reprojection-px", type=positive_float, default=12.0, metavar="PX",
                         help="with --calibration: refuse to move when the tool marker lies farther than PX from "
                              "where the calibration projects it (a camera that moved; default 12, at 640x480)")

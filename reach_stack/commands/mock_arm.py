@@ -12,10 +12,12 @@ import contextlib
 import time
 from typing import TYPE_CHECKING
 
-from reach_stack.cli_args import finite_float, nonneg_int, positive_float
+from reach_stack.cli_args import finite_float, image_size, nonneg_int, positive_float
 from reach_stack.scene_objects import DEFAULT_RIG, RIGS
 
 if TYPE_CHECKING:
+    from collections.abc import Iterator
+
     import numpy as np
 
     from hal.camera_stream import MjpegServer
@@ -30,10 +32,9 @@ def run(args: argparse.Namespace) -> int:
 
     from hal.can.joint_map import JointMap
     from hal.can.mock import MockArm
-    from hal.open_arm import check_fd_settings
+    from hal.open_arm import check_fd_settings, plant_description
     from hal.sim.scene import SimScene
     from reach_stack.errors import ReachError
-    from robots.description import scaled
     from robots.user_robot import resolve_robot
 
     model = resolve_robot(args.robot)
@@ -55,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     joint_map = maps.load(args.joint_map) if args.joint_map else maps.default_for(model)
     if args.write_joint_map:
         print(f"wrote the joint map (calibration file) to {joint_map.save(args.write_joint_map)}")
-    plant = SimScene(model if args.link_scale == 1.0 else scaled(model, args.link_scale))
+    plant = SimScene(plant_description(model, args.link_scale))  # the nominal arm's camera
     channel = _channel(args.interface, args.channel)
     mock = make(model, joint_map, plant=plant, interface=args.interface, channel=channel, **fd)
     if args.interface == "virtual":
@@ -69,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     end = time.monotonic() + args.duration if args.duration else None
     with mock, _served_camera(args, mock, plant, target) as server:
         if server is not None:
-            _print_deploy_hint(args, mock.channel, server, target)
+            _print_deploy_hint(args, mock.channel, server, target, model.name)
         print("Ctrl-C stops", flush=True)
         try:
             while end is None or time.monotonic() < end:
@@ -92,24 +93,27 @@ def _channel(interface: str, channel: str | None) -> str | None:
     return f"[{group}]:{port}" if ":" in group else f"{group}:{port}"
 
 
+@contextlib.contextmanager
 def _served_camera(args: argparse.Namespace, mock: PlantMock, plant: SimScene, target: np.ndarray | None
-                   ) -> contextlib.AbstractContextManager[MjpegServer | None]:
-    """The MJPEG server of the plant's camera (with /truth where asked), or a context of None without
+                   ) -> Iterator[MjpegServer | None]:
+    """The MJPEG server of the plant's camera (with /truth where asked) while the block runs, or None without
     --camera-port."""
     if args.camera_port is None:
-        return contextlib.nullcontext()
+        yield None
+        return
     from hal.camera_stream import MjpegServer
     from reach_stack.scene_objects import rig_looks
     from reach_stack.stand_in import TRUTH_PATH, StandInScene
 
-    scene = StandInScene(plant, mock.joint_positions, rig_looks(args.rig), target)
-    routes = {TRUTH_PATH: lambda: scene.truth().to_json()} if args.serve_truth else {}
-    return MjpegServer(scene.render, host=args.camera_host, port=args.camera_port, fps=args.camera_fps,
-                       json_routes=routes)
+    with StandInScene(plant, mock.joint_positions, rig_looks(args.rig), target, args.camera_size) as scene:
+        routes = {TRUTH_PATH: lambda: scene.truth().to_json()} if args.serve_truth else {}
+        with MjpegServer(scene.render, host=args.camera_host, port=args.camera_port, fps=args.camera_fps,
+                         json_routes=routes) as server:
+            yield server
 
 
 def _print_deploy_hint(args: argparse.Namespace, channel: str | None, server: MjpegServer,
-                       target: np.ndarray | None) -> None:
+                       target: np.ndarray | None, robot_name: str) -> None:
     from reach_stack.stand_in import TRUTH_PATH
 
     print(f"camera stream: {server.url}")
@@ -119,9 +123,14 @@ def _print_deploy_hint(args: argparse.Namespace, channel: str | None, server: Mj
     joint_map = args.write_joint_map or args.joint_map or "FILE (write it with --write-joint-map FILE)"
     where = f" --target {' '.join(f'{v:g}' for v in target)}" if target is not None else " --target X Y Z"
     truth = f" --score-truth {truth_url}" if args.serve_truth else ""
-    print(f"deploy to it: reach-stack deploy --robot {args.robot} --backend can --protocol {args.protocol} "
-          f"--interface {args.interface} --channel {channel} --joint-map {joint_map} --camera {server.url}"
-          f"{where} --oracle-stop --feedback-timeout 0.5{truth}")
+    command = (f"reach-stack deploy --robot {args.robot} --backend can --protocol {args.protocol} --interface "
+               f"{args.interface} --channel {channel} --joint-map {joint_map} --camera {server.url}")
+    print(f"deploy to it: {command}{where} --oracle-stop --feedback-timeout 0.5{truth}")
+    if args.camera_size is not None:
+        print(f"or let its camera find the target (calibration files of sim:{robot_name} at "
+              f"{args.camera_size[0]}x{args.camera_size[1]}: `reach-stack calibrate camera|extrinsics --sim`, "
+              f"docs/camera-target.md): {command} --calibration DIR --camera-name sim:{robot_name} --oracle-stop "
+              f"--feedback-timeout 0.5{truth}")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -134,7 +143,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--robot", default="puma560",
                         help="catalogue robot name or a user robot config .toml/.json (default puma560)")
     parser.add_argument("--link-scale", type=positive_float, default=1.0,
-                        help="the simulated arm's link-length factor (the 'real' arm that differs from the model)")
+                        help="the simulated arm's link-length factor (the 'real' arm that differs from the model; "
+                             "its camera stays where the model's is)")
     parser.add_argument("--protocol", default="mit",
                         help="mit (MIT actuator motors, default) or cia402 (CiA 402 servo drives over CANopen)")
     parser.add_argument("--interface", default="virtual",
@@ -155,6 +165,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="address the camera stream listens on (default 127.0.0.1: this host only)")
     parser.add_argument("--camera-fps", type=positive_float, default=30.0,
                         help="frames per second of the camera stream (default 30)")
+    parser.add_argument("--camera-size", type=image_size, default=None, metavar="WxH",
+                        help="size of the streamed frames, e.g. 640x480 as a real camera gives them (the same "
+                             "camera and vertical field of view; calibrate it at that size for deploy "
+                             "--calibration); default: the policy camera's 84x84")
     parser.add_argument("--target", nargs=3, type=finite_float, default=None, metavar=("X", "Y", "Z"),
                         help="draw the target ball here [m] in the served camera's scene (give deploy the same "
                              "--target); needs --camera-port")
