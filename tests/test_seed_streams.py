@@ -52,7 +52,7 @@ def test_training_overlap_finds_the_run_stream_and_legacy_seed_plus_episode_seed
 def test_a_run_trains_and_evaluates_on_its_own_streams_and_reports_a_held_out_evaluation(tiny_training, tmp_path):
     from policies.checkpoint import load_checkpoint
 
-    result, _ = tiny_training.train(tmp_path / "run", heldout_episodes=2, seed=5)
+    result, _ = tiny_training.train(tmp_path / "run", steps=150, heldout_episodes=2, seed=5)
     meta = load_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt").metadata
     assert meta.extra["seed_stream"] == "train:5" and meta.extra["episodes"] >= 1
     summary = json.loads((tmp_path / "run" / "eval_summary.json").read_text())
