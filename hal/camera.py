@@ -23,6 +23,22 @@ from hal.types import Frame
 Clock = Callable[[], float]
 
 
+def centre_crop(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """The largest centred part of `image` (H x W [x C]) with the aspect ratio width:height; `image` itself
+    when it has that ratio already. Resizing a frame of another ratio without this squashes it: a 4:3
+    camera's frame would show a policy trained on a square view a wider, distorted one."""
+    h, w = image.shape[:2]
+    if h * width == w * height:
+        return image
+    if w * height > h * width:  # too wide: keep the full height
+        keep = max(1, round(h * width / height))
+        left = (w - keep) // 2
+        return image[:, left:left + keep]
+    keep = max(1, round(w * height / width))
+    top = (h - keep) // 2
+    return image[top:top + keep]
+
+
 class Camera(ABC):
     """A source of RGB frames. Open with `open()` or `with camera:`; `close()` is idempotent.
 
@@ -130,9 +146,10 @@ def _is_file_like(source: str) -> bool:
 class OpenCVCamera(Camera):
     """A `cv2.VideoCapture` on a device index, a video file or a URL.
 
-    width/height [px]: requested frame size (asked of the device; frames of another size are
-    resized). timeout_s: how long `read()` waits for a new frame. A video file is replayed at
-    its own frame rate, like a live camera; its end raises CameraTimeoutError ("end of stream").
+    width/height [px]: requested frame size (asked of the device; frames of another size are cropped to
+    its aspect ratio at their centre, then resized). timeout_s: how long `read()` waits for a new frame.
+    A video file is replayed at its own frame rate, like a live camera; its end raises CameraTimeoutError
+    ("end of stream").
     """
 
     def __init__(
@@ -228,7 +245,8 @@ class OpenCVCamera(Camera):
                     return
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
                 if self.width is not None and rgb.shape[:2] != (self.height, self.width):
-                    rgb = cv2.resize(rgb, (self.width, self.height), interpolation=cv2.INTER_AREA)
+                    rgb = cv2.resize(centre_crop(rgb, self.width, self.height), (self.width, self.height),
+                                     interpolation=cv2.INTER_AREA)
                 with self._cond:
                     self._latest = Frame(image=rgb, timestamp_s=self._clock())
                     self._latest_id += 1

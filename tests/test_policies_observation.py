@@ -82,3 +82,26 @@ def test_check_observation_batch_adds_batch_axis_and_refuses_wrong_shape() -> No
         check_observation_batch(np.zeros((3, 84, 84), np.uint8))
     with pytest.raises(ObservationError):
         check_observation_batch(np.zeros((4, 84, 84), np.float32))
+
+
+def test_a_4_3_frame_is_cropped_to_its_centre_square_not_squashed() -> None:
+    """A real camera's 640x480 frame: the policy gets the centre 480x480 (the square view it was trained on)."""
+    rng = np.random.default_rng(0)
+    square = rng.integers(0, 256, size=(480, 480, 3), dtype=np.uint8)
+    wide = np.zeros((480, 640, 3), dtype=np.uint8)
+    wide[:, 80:560] = square
+    wide[:, :80] = 255  # the margins a squash would fold in
+    wide[:, 560:] = 255
+    np.testing.assert_array_equal(preprocess_frame(wide), preprocess_frame(square))
+    tall = np.full((640, 480, 3), 255, dtype=np.uint8)
+    tall[80:560] = square
+    np.testing.assert_array_equal(preprocess_frame(tall), preprocess_frame(square))
+
+
+def test_centre_crop_keeps_a_frame_of_the_right_ratio_and_centres_the_rest() -> None:
+    from hal.camera import centre_crop
+
+    frame = np.arange(6 * 8).reshape(6, 8)
+    assert centre_crop(frame, 4, 3) is frame
+    np.testing.assert_array_equal(centre_crop(frame, 1, 1), frame[:, 1:7])
+    np.testing.assert_array_equal(centre_crop(frame, 2, 1), frame[1:5])

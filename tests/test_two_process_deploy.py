@@ -282,10 +282,10 @@ def test_the_real_arm_path_takes_the_target_from_its_own_640x480_camera(tmp_path
     assert episode["truth_m"] == pytest.approx(placed, abs=1e-4) and episode["lost_ticks"] == 0
     assert target["error_against"] == "the stand-in's target (--score-truth)"
     assert target["error_cm_median"] == episode["error_cm"] < 2.0  # the p90 goal, for one target
-    if not summary["success_rate"]:
-        pytest.xfail("the policy sees a 640x480 frame squashed to 84x84 (policies.observation.preprocess_frame "
-                     "resizes without cropping to the policy's aspect): it misses; final distance "
-                     f"{summary['final_distance_cm_mean']:.1f} cm")
+    # the episode ends on the model's distance to the camera's estimate (--oracle-stop on a real arm), so the
+    # tool ends within the threshold of the estimate: of the true target, within the threshold plus the
+    # localisation error (a policy shown a squashed 640x480 frame ends 4.7-13 cm away)
+    assert summary["final_distance_cm_mean"] <= 2.0 + episode["error_cm"] + 0.3, summary
 
 
 def _stop_frame_test(protocol: str):
