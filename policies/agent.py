@@ -22,10 +22,11 @@ sides of the TD target.
 A NaN/inf loss, Q-value or gradient norm raises NonFiniteError *before* the optimizer step, so
 the weights stay those of the last good update.
 
-Speed: the update's precision, memory format and torch threads are chosen for the CPU the agent runs
-on where the config leaves them None (`self.tuning`, policies.update_variant: bfloat16 only where it is
-native, the rest by a timed trial); fused Adam saves a few ms per update on DRL1's 1.3M fc weights;
-acting runs in float32 under torch.inference_mode whatever the update's precision.
+Speed: the update's precision, memory format and torch threads (`runtime=`, a
+`policies.runtime.RuntimeConfig` beside the AgentConfig) are chosen for the CPU the agent runs on where it
+leaves them None (`self.tuning`, policies.update_variant: bfloat16 only where it is native, the rest by a
+timed trial); fused Adam saves a few ms per update on DRL1's 1.3M fc weights; acting runs
+in float32 under torch.inference_mode whatever the update's precision.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ from policies.observation import OBSERVATION_SPEC, Observation, ObservationBatch
 from policies.policy import QNetworkPolicy, network_q_values
 from policies.presets import AgentConfig
 from policies.replay import Batch, ReplayBuffer
+from policies.runtime import AUTO_RUNTIME, RuntimeConfig, split_agent_fields
 from policies.update_variant import UpdateTuning, VariantRequest, choose_update_tuning
 
 
@@ -82,9 +84,9 @@ class DQNAgent:
     policy's declared arrival), or None. Its Q-value is then trained on every sampled state toward the
     reward a stop there would earn (passed to `observe` as stop_obs/stop_next), not only where it was taken,
     and exploration never draws it at random: a random stop would cut episodes short.
-    tuning: how updates run (precision, memory format, threads, the subnormal sweep); default: chosen for
-    this CPU from the config's fields (None fields chosen, others kept). Calls torch.set_num_threads with
-    the chosen thread count (a process-wide setting).
+    runtime: how updates compute (threads, precision, memory format); its None fields are chosen for this CPU.
+    tuning: how updates run (the variant and the subnormal sweep), when already chosen; default: chosen for
+    this CPU from `runtime`. Calls torch.set_num_threads with the chosen thread count (a process-wide setting).
     sweep_subnormals: zero the subnormal entries of the optimizer state every few updates (None: where the
     CPU's subnormal arithmetic is measured slow; policies.numerics, policies.cpu).
     Raises ConfigError when aux_weight > 0 but aux_dim is 0.
@@ -92,7 +94,7 @@ class DQNAgent:
 
     def __init__(self, config: AgentConfig, n_actions: int, *, seed: int = 0, num_envs: int = 1,
                  aux_dim: int = 0, observation: ObservationSpec = OBSERVATION_SPEC,
-                 sweep_subnormals: bool | None = None,
+                 sweep_subnormals: bool | None = None, runtime: RuntimeConfig = AUTO_RUNTIME,
                  tuning: UpdateTuning | None = None, stop_action: int | None = None) -> None:
         if stop_action is not None and not 0 <= stop_action < n_actions:
             raise ConfigError(f"stop_action must be an action index in 0..{n_actions - 1}, got {stop_action}")
@@ -110,8 +112,8 @@ class DQNAgent:
         self.observation_spec = observation
         self.tuning = tuning or choose_update_tuning(VariantRequest(
             network=config.network, n_actions=n_actions, observation=observation, batch_size=config.batch_size,
-            aux_dim=self.aux_dim, bf16=config.bf16_autocast, channels_last=config.channels_last,
-            threads=config.num_threads, sweep_subnormals=sweep_subnormals))
+            aux_dim=self.aux_dim, bf16=runtime.bf16, channels_last=runtime.channels_last,
+            threads=runtime.threads, sweep_subnormals=sweep_subnormals))
         self.sweep_subnormals = self.tuning.sweep_subnormals
         self._bf16 = self.tuning.variant.bf16
         torch.set_num_threads(self.tuning.variant.threads)
@@ -387,7 +389,7 @@ class DQNAgent:
             raise PolicyError(f"training state is for {state['n_actions']} actions, this agent has {self.n_actions}; "
                               "resume with the run's saved config")
         stored, current = _with_defaults(state["config"]), self.config.to_dict()
-        differ = sorted(k for k in current if k not in RUNTIME_FIELDS and stored.get(k) != current[k])
+        differ = sorted(k for k in current if stored.get(k) != current[k])
         if differ:
             raise PolicyError(
                 "training state is for another agent setup: "
@@ -446,16 +448,13 @@ def _stored_observation(state: Mapping[str, Any]) -> ObservationSpec:
     return ObservationSpec(joints=int(state.get("joint_dim", 0)) or None)
 
 
-# AgentConfig fields that change what is learned only by float rounding: a resumed run may set them anew
-RUNTIME_FIELDS = frozenset({"num_threads", "channels_last", "bf16_autocast"})
-
-
 def _with_defaults(config: dict[str, Any]) -> dict[str, Any]:
-    """A stored AgentConfig dict with fields added since it was saved filled in (older runs resume).
+    """A stored AgentConfig dict with fields added since it was saved filled in and runtime fields it may
+    hold left out (`policies.runtime.split_agent_fields`: a resume computes as its own runtime says).
 
     Raises PolicyError for a field this version does not know.
     """
     try:
-        return AgentConfig(**config).to_dict()
-    except TypeError as exc:
+        return AgentConfig(**split_agent_fields(config)[0]).to_dict()
+    except (TypeError, ConfigError) as exc:
         raise PolicyError(f"training state holds an agent config this version cannot read ({exc})") from exc

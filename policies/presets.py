@@ -31,10 +31,9 @@ A run folder written before names were versioned stores a bare `fast` or `paper`
 
 Override single fields with `dataclasses.replace(get_preset("fast"), lr=1e-4)`.
 
-How updates run (`num_threads`, `channels_last`, `bf16_autocast`) is not part of a preset: None, the
-default, lets the agent choose for the CPU it runs on (policies.update_variant: bfloat16 only where it is
-native, the rest by a timed trial, cached per machine). They change results only by float rounding, so
-they are runtime fields (`policies.agent.RUNTIME_FIELDS`): a resumed run may set them anew.
+How updates compute (torch threads, precision, memory format) is not part of a preset nor of AgentConfig:
+it changes results only by float rounding, and sits in `policies.runtime.RuntimeConfig`, passed to the agent
+beside its AgentConfig.
 """
 
 from __future__ import annotations
@@ -77,10 +76,6 @@ class AgentConfig:
     epsilon_start: float = 1.0  # exploration probability at env step 0
     epsilon_end: float = 0.05  # exploration probability after the decay
     epsilon_decay_steps: int = 10_000  # env steps of the linear decay (0: always epsilon_end)
-    num_threads: int | None = None  # torch.set_num_threads at agent creation (None: chosen for this CPU)
-    channels_last: bool | None = None  # NHWC memory format for convolutions (None: chosen for this CPU)
-    bf16_autocast: bool | None = None  # updates: bfloat16 autocast of conv trunk + hidden fc, head fp32
-    # (None: where the CPU has native bfloat16 and a trial finds it faster; policies.update_variant)
     augment_shift_px: int = 0  # DrQ-style random shift of sampled observations by up to this many pixels
     aux_weight: float = 0.0  # weight of the auxiliary MSE on the features (0: off); target: tool-to-target offset
     ema_decay: float = 0.0  # the policy is a Polyak average of the online weights: decay per update after a
@@ -109,11 +104,6 @@ class AgentConfig:
         _check(0.0 <= self.ema_decay < 1.0, "ema_decay", self.ema_decay, "in [0, 1)")
         _check(0.0 <= self.stop_upweight <= 1000.0, "stop_upweight", self.stop_upweight, "in [0, 1000]")
         _check(self.epsilon_decay_steps >= 0, "epsilon_decay_steps", self.epsilon_decay_steps, ">= 0")
-        _check(self.num_threads is None or (type(self.num_threads) is int and self.num_threads >= 1),
-               "num_threads", self.num_threads, "an integer >= 1, or None (chosen for this CPU)")
-        for name in ("channels_last", "bf16_autocast"):
-            _check(getattr(self, name) is None or isinstance(getattr(self, name), bool), name, getattr(self, name),
-                   "true, false or None (chosen for this CPU)")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-python form (for run folders and checkpoint metadata)."""

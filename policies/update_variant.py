@@ -226,13 +226,14 @@ def _precisions(requested: bool | None, cpu: CpuInfo, reasons: list[str]) -> lis
         return [True, False]
     if requested and not bf16_runs():
         log.warning("bfloat16 autocast was asked for, but this torch build cannot run it on the CPU: using "
-                    "float32 instead (set bf16_autocast to auto or false to silence this)")
+                    "float32 instead (set RuntimeConfig.precision to None or fp32, --precision auto or fp32, to "
+                    "silence this)")
         reasons.append("float32: bfloat16 autocast asked for, but this torch cannot run it on the CPU")
         return [False]
     if requested and cpu.native_bf16 is False:
         log.warning("bfloat16 autocast as configured, on a CPU without native bfloat16 (%s): updates run several "
-                    "times slower than in float32 (leave bf16_autocast unset, or pass --precision auto, to let the "
-                    "CPU choose)", cpu.bf16_detail)
+                    "times slower than in float32 (leave RuntimeConfig.precision unset, or pass --precision auto, "
+                    "to let the CPU choose)", cpu.bf16_detail)
         reasons.append(f"bfloat16 as configured ({cpu.bf16_detail})")
     return [requested]
 

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import argparse
 import math
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from policies.runtime import RuntimeConfig
 
 
 def _int_at_least(text: str, minimum: int, what: str) -> int:
@@ -81,8 +85,8 @@ def image_size(text: str) -> tuple[int, int]:
     return width, height
 
 
-PRECISIONS = {"auto": None, "fp32": False, "bf16": True}
-MEMORY_FORMATS = {"auto": None, "nchw": False, "channels_last": True}
+PRECISIONS = {"auto": None, "fp32": "fp32", "bf16": "bf16"}
+MEMORY_FORMATS = {"auto": None, "nchw": "nchw", "channels_last": "channels_last"}
 
 
 def add_update_variant_options(parser: argparse.ArgumentParser) -> None:
@@ -95,19 +99,18 @@ def add_update_variant_options(parser: argparse.ArgumentParser) -> None:
                              "cached), nchw or channels_last")
 
 
-def update_variant_overrides(args: argparse.Namespace) -> dict[str, bool | None]:
-    """The AgentConfig overrides that --precision and --memory-format ask for ({} when neither is given)."""
-    out: dict[str, bool | None] = {}
-    if args.precision is not None:
-        out["bf16_autocast"] = PRECISIONS[args.precision]
-    if args.memory_format is not None:
-        out["channels_last"] = MEMORY_FORMATS[args.memory_format]
-    return out
+def runtime_config(args: argparse.Namespace) -> RuntimeConfig:
+    """The `policies.runtime.RuntimeConfig` that --threads, --precision and --memory-format ask for (a flag
+    not given, or auto: chosen for this CPU)."""
+    from policies.runtime import RuntimeConfig
+
+    return RuntimeConfig(threads=args.threads,
+                         precision=PRECISIONS[args.precision] if args.precision is not None else None,
+                         memory_format=MEMORY_FORMATS[args.memory_format] if args.memory_format is not None else None)
 
 
-def parse_agent_overrides(items: list[str], threads: int | None = None) -> dict[str, object]:
-    """`KEY=VALUE` pairs for AgentConfig fields, converted to each field's type, with `threads` (a
-    --threads flag) as num_threads when given.
+def parse_agent_overrides(items: list[str]) -> dict[str, object]:
+    """`KEY=VALUE` pairs for AgentConfig fields, converted to each field's type.
 
     Raises ReachError naming the valid fields for an unknown key or a malformed value.
     """
@@ -123,8 +126,6 @@ def parse_agent_overrides(items: list[str], threads: int | None = None) -> dict[
         if not sep or key not in fields:
             raise ReachError(f"--set takes KEY=VALUE with KEY one of: {', '.join(sorted(fields))}; got {item!r}")
         out[key] = _field_value(key, str(fields[key].type), text)
-    if threads is not None:
-        out["num_threads"] = threads
     return out
 
 

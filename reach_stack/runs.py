@@ -23,7 +23,7 @@ import os
 import re
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -116,10 +116,12 @@ class RunFolder:
         atomic_write_text(self.config_path,
                           json.dumps(config, indent=2, sort_keys=True, default=str, allow_nan=False))
 
-    def read_config(self, sections: Mapping[str, type] | None = None) -> dict[str, Any]:
+    def read_config(self, sections: Mapping[str, type] | None = None,
+                    upgrade: Callable[[dict[str, Any]], dict[str, Any]] | None = None) -> dict[str, Any]:
         """The stored config.json, checked: strict JSON (no NaN/Infinity), an object, and each of `sections`
         (name -> dataclass, e.g. {"train": TrainConfig}) an object that builds that dataclass with values of
-        its fields' types. Reads only.
+        its fields' types, after `upgrade` (e.g. `reach_stack.train.stored_run_config`) has mapped an older
+        layout to this version's. Reads only.
 
         Raises ReachError naming the file and what is wrong in it.
         """
@@ -132,6 +134,11 @@ class RunFolder:
             raise _bad_config(path, f"it is not JSON ({exc})" if path.stat().st_size else "it is empty") from None
         if not isinstance(config, dict):
             raise _bad_config(path, f"it holds a JSON {type(config).__name__}, not an object")
+        if upgrade is not None:
+            try:
+                config = upgrade(config)
+            except (ValueError, PolicyError) as exc:
+                raise _bad_config(path, str(exc)) from None
         for name, cls in (sections or {}).items():
             problem = _section_problem(config.get(name), cls)
             if problem is not None:

@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from hal.open_arm import ArmSpec, open_arm
 from hal.sim.scene import check_camera_sees_home
-from policies.agent import RUNTIME_FIELDS, DQNAgent
+from policies.agent import DQNAgent
 from policies.checkpoint import (
     CheckpointMetadata,
     load_checkpoint,
@@ -41,6 +41,7 @@ from policies.errors import NonFiniteError, PolicyError
 from policies.observation import Observation
 from policies.policy import QNetworkPolicy
 from policies.presets import AgentConfig, get_preset, resolve_preset_name, stored_preset_name
+from policies.runtime import RuntimeConfig, split_agent_fields
 from reach_stack.actions import make_action_set, with_stop
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.errors import ReachError
@@ -76,6 +77,9 @@ AUX_SCALE_M = 0.1  # auxiliary targets in decimetres: offsets of up to ~1 m stay
 
 
 RUNTIME_KEY = "runtime"
+"""config.json's section of how the run computes: "requested" (the run's `RuntimeConfig`, None fields chosen per
+CPU; a resume keeps it but for the fields it is given), "chosen" (what this CPU got) and "updates" (the update
+variant's record: why it was chosen, the trial's timings)."""
 CONTINUOUS_TARGETS = ("random", "random-outside-region", "region")  # target modes 'auto' gives the fine set
 
 
@@ -226,15 +230,35 @@ def stored_train_config(train: Mapping[str, Any], agent: Mapping[str, Any], **ch
 
 
 def resume_agent_config(stored: Mapping[str, Any], overrides: Mapping[str, Any] | None = None) -> AgentConfig:
-    """A resumed run's agent settings: the stored ones, with `overrides` of runtime fields (torch threads)
-    applied and the others ignored with a logging WARNING naming them (they would change what is learned)."""
+    """A resumed run's agent settings: the stored ones; `overrides` that differ from them are ignored with a
+    logging WARNING naming them (they would change what is learned; how it computes is the RuntimeConfig's)."""
     overrides = dict(overrides or {})
-    runtime = {k: v for k, v in overrides.items() if k in RUNTIME_FIELDS}
-    ignored = {k: v for k, v in overrides.items() if k not in RUNTIME_FIELDS and stored.get(k) != v}
+    ignored = {k: v for k, v in overrides.items() if stored.get(k) != v}
     if ignored:
         log.warning("--resume keeps the run's agent settings; ignoring %s (stored: %s)", ignored,
                     {k: stored.get(k) for k in ignored})
-    return dataclasses.replace(AgentConfig(**stored), **runtime)
+    return AgentConfig(**stored)
+
+
+def stored_run_config(config: Mapping[str, Any]) -> dict[str, Any]:
+    """A stored config.json with the runtime fields an older one keeps in its "agent" section
+    (`policies.runtime.split_agent_fields`) moved to its "runtime" section's "requested".
+
+    Raises ConfigError for a runtime field of a bad value.
+    """
+    if not isinstance(config.get("agent"), Mapping):
+        return dict(config)
+    agent, legacy = split_agent_fields(config["agent"])
+    runtime = dict(config[RUNTIME_KEY]) if isinstance(config.get(RUNTIME_KEY), Mapping) else {}
+    runtime.setdefault("requested", legacy.to_dict())
+    return {**config, "agent": agent, RUNTIME_KEY: runtime}
+
+
+def stored_runtime(config: Mapping[str, Any]) -> RuntimeConfig:
+    """The RuntimeConfig a `stored_run_config` requested (all None: chosen per CPU). Raises ConfigError."""
+    section = config.get(RUNTIME_KEY)
+    requested = section.get("requested") if isinstance(section, Mapping) else None
+    return RuntimeConfig.from_dict(requested) if isinstance(requested, Mapping) else RuntimeConfig()
 
 
 def make_env(config: TrainConfig, description: RobotDescription | None = None) -> ReachEnv:
@@ -261,26 +285,33 @@ class TrainResult:
 class Trainer:
     """Trains one DQN agent in one sim env and keeps its run folder up to date.
 
+    `agent_overrides`: AgentConfig fields over the preset's (a resume keeps the stored ones).
+    `runtime`: how updates compute (None fields chosen for this CPU); a resume keeps the stored run's
+    but for the fields `runtime` sets.
     `progress`: a live progress bar on stderr when it is a terminal (never in a log file).
     """
 
     def __init__(self, config: TrainConfig, out: str | Path, resume: bool = False,
-                 agent_overrides: dict[str, Any] | None = None, progress: bool = True) -> None:
+                 agent_overrides: dict[str, Any] | None = None, runtime: RuntimeConfig | None = None,
+                 progress: bool = True) -> None:
         # exploration pushes against the joint limits all the time: clamps are expected here; close() restores
         self._hal_log = logging.getLogger("hal.arm")
         self._hal_log_level = self._hal_log.level
         self._hal_log.setLevel(logging.ERROR)
+        runtime = runtime or RuntimeConfig()
         if not resume:  # a bad setting is refused before the run folder exists
             agent_config = resolve_agent_config(config, agent_overrides)
             robot_description(config)
         self.run = RunFolder.create(out, resume)
         if resume:
-            stored = self.run.read_config({"train": TrainConfig, "agent": AgentConfig})  # refused before any write
+            # refused before any write
+            stored = self.run.read_config({"train": TrainConfig, "agent": AgentConfig}, upgrade=stored_run_config)
             stored_config = stored_train_config(stored["train"], stored["agent"])
             _warn_ignored_on_resume(config, asdict(stored_config))
             config = dataclasses.replace(stored_config, steps=config.steps)
             agent_config = resume_agent_config(stored["agent"], agent_overrides)
-        self.config, self.agent_config, self.progress = config, agent_config, progress
+            runtime = stored_runtime(stored).updated(runtime)
+        self.config, self.agent_config, self.runtime, self.progress = config, agent_config, runtime, progress
         self.description = robot_description(config)
         self.env = make_env(config, self.description)
         self.eval_env = make_env(config, self.description)
@@ -288,7 +319,7 @@ class Trainer:
         self.agent = DQNAgent(agent_config, int(self.env.action_space.n), seed=config.seed,
                               aux_dim=AUX_DIM if agent_config.aux_weight > 0 else 0,
                               observation=self.env.observation_spec,
-                              stop_action=self.env.action_set.stop_index)
+                              stop_action=self.env.action_set.stop_index, runtime=runtime)
         self.metrics = CsvLog(self.run.path / "metrics.csv", EPOCH_FIELDS)
         self.evals = CsvLog(self.run.path / "eval.csv", EVAL_FIELDS)
         self.best = BestBar()
@@ -300,7 +331,7 @@ class Trainer:
         if resume:
             self._restore()
             self._store_new_total(stored)
-            self.run.write_config({**self.run.read_config(), RUNTIME_KEY: self.runtime_record()})
+            self.run.write_config({**stored_run_config(self.run.read_config()), RUNTIME_KEY: self.runtime_record()})
         else:
             self.run.write_config({"train": asdict(config), "agent": agent_config.to_dict(),
                                    "env": asdict(self.env.config),
@@ -319,9 +350,12 @@ class Trainer:
         return self.best.success
 
     def runtime_record(self) -> dict[str, Any]:
-        """How this start of the run computes (config.json's "runtime"): the update variant chosen for
-        this CPU and why. It changes results only by float rounding; a resume on another CPU chooses anew."""
-        return {"updates": self.agent.tuning.to_dict()}
+        """How this start of the run computes (config.json's "runtime", RUNTIME_KEY): the RuntimeConfig asked
+        for, what was chosen for this CPU and why. It changes results only by float rounding; a resume on
+        another CPU chooses anew."""
+        variant = self.agent.tuning.variant
+        chosen = RuntimeConfig.of(threads=variant.threads, bf16=variant.bf16, channels_last=variant.channels_last)
+        return {"requested": self.runtime.to_dict(), "chosen": chosen.to_dict(), "updates": self.agent.tuning.to_dict()}
 
     def _metadata(self) -> CheckpointMetadata:
         return CheckpointMetadata(

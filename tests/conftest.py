@@ -25,9 +25,10 @@ def puma560() -> RobotDescription:
 # -- tiny training runs (tests/test_train_*.py, test_eval_deploy_cli.py, test_hil_deploy.py) -------------
 # A test that needs a policy that reaches uses a shipped file (reach_stack.policy_files.pretrained_path).
 
-TINY_AGENT = {"learning_starts": 50, "batch_size": 8, "replay_capacity": 2000, "epsilon_decay_steps": 200,
-              "num_threads": 1}
+TINY_AGENT = {"learning_starts": 50, "batch_size": 8, "replay_capacity": 2000, "epsilon_decay_steps": 200}
 """AgentConfig overrides that make a run of a few hundred steps learn (and update) at all."""
+TINY_THREADS = 1
+"""The torch threads of a tiny run (its `policies.runtime.RuntimeConfig`; the rest is chosen for this CPU)."""
 
 
 def tiny_train_config(**changes):
@@ -47,11 +48,13 @@ def train_tiny(out, **changes):
 
     import torch
 
+    from policies.runtime import RuntimeConfig
     from reach_stack.train import Trainer
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    trainer = Trainer(tiny_train_config(**changes), out, agent_overrides=TINY_AGENT, progress=False)
+    trainer = Trainer(tiny_train_config(**changes), out, agent_overrides=TINY_AGENT,
+                      runtime=RuntimeConfig(threads=TINY_THREADS), progress=False)
     try:
         result = trainer.run_training()
     finally:
@@ -64,12 +67,21 @@ class TinyTraining:
 
     agent = TINY_AGENT
     config = staticmethod(tiny_train_config)
+
+    @property
+    def runtime(self):
+        """The RuntimeConfig of a tiny run."""
+        from policies.runtime import RuntimeConfig
+
+        return RuntimeConfig(threads=TINY_THREADS)
+
     train = staticmethod(train_tiny)
 
 
 @pytest.fixture(scope="session")
 def tiny_training() -> TinyTraining:
-    """`tiny_training.config(**changes)`, `.train(out, **changes)`, `.agent` (AgentConfig overrides)."""
+    """`tiny_training.config(**changes)`, `.train(out, **changes)`, `.agent` (AgentConfig overrides),
+    `.runtime` (its RuntimeConfig)."""
     return TinyTraining()
 
 

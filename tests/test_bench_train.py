@@ -27,7 +27,7 @@ def test_a_bench_run_with_out_keeps_the_run_folder_with_the_options_given(tmp_pa
     (run,) = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["runs"]
     config = json.loads((tmp_path / "fixed-puma560-s0" / "config.json").read_text())
     assert run["run_dir"] == str(tmp_path / "fixed-puma560-s0")
-    assert config["train"]["joint_input"] is True and config["agent"]["num_threads"] == 1
+    assert config["train"]["joint_input"] is True and config["runtime"]["requested"]["threads"] == 1
 
 
 @pytest.mark.parametrize("flag", [["--steps", "0"], ["--seeds", "-1"], ["--threads", "0"]])

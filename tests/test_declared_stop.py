@@ -14,11 +14,15 @@ from policies.observation import Observation, ObservationBatch
 from policies.policy import FunctionPolicy
 from policies.presets import get_preset
 from policies.replay import ReplayBuffer
+from policies.runtime import RuntimeConfig
 from reach_stack.actions import list_action_sets, make_action_set, with_stop
 from reach_stack.env import ReachEnv
 from reach_stack.errors import ReachError, UnknownNameError
 from reach_stack.rollout import REACHED, STEP_LIMIT, STOP, rollout
 from reach_stack.train import TrainConfig
+
+RUNTIME = RuntimeConfig(threads=1, precision="fp32", memory_format="nchw")
+"""How the agents of these tests compute."""
 
 
 def _env(**config) -> ReachEnv:
@@ -118,9 +122,8 @@ def _agent(**changes) -> DQNAgent:
     import dataclasses
 
     config = dataclasses.replace(get_preset("fast"), aux_weight=0.0, ema_decay=0.0, learning_starts=8, batch_size=8,
-                                 replay_capacity=400, num_threads=1, channels_last=False, bf16_autocast=False,
-                                 **changes)
-    return DQNAgent(config, 7, seed=0, stop_action=6)
+                                 replay_capacity=400, **changes)
+    return DQNAgent(config, 7, seed=0, stop_action=6, runtime=RUNTIME)
 
 
 def test_exploration_never_draws_the_stop_at_random():
@@ -164,7 +167,7 @@ def test_a_replay_with_stop_values_keeps_them_through_its_state_and_refuses_a_mi
 
 def test_an_agent_refuses_a_stop_index_outside_its_actions():
     with pytest.raises(ConfigError, match="stop_action"):
-        DQNAgent(get_preset("paper"), 6, stop_action=6)
+        DQNAgent(get_preset("paper"), 6, stop_action=6, runtime=RUNTIME)
 
 
 def test_after_a_stop_the_mock_can_arm_holds_within_a_millimetre_over_one_second():

@@ -29,7 +29,7 @@ BUDGET = quick_budget(150)
 def trained(tmp_path):
     """A finished quick training job folder and the config it was trained from."""
     config = BUDGET.train_config(robot="puma560", targets="fixed", seed=0)
-    train_and_measure(config, BUDGET.agent, tmp_path)
+    train_and_measure(config, BUDGET.agent, BUDGET.runtime, tmp_path)
     return config, tmp_path
 
 
@@ -72,7 +72,7 @@ def test_a_run_made_with_other_settings_is_trained_again_not_resumed(trained, mo
     config, run_dir = trained
     v1 = presets.get_preset(EXPERIMENT_PRESET)
     monkeypatch.setitem(presets._PRESETS, EXPERIMENT_PRESET, dataclasses.replace(v1, gamma=0.5))
-    train_and_measure(config, BUDGET.agent, run_dir)
+    train_and_measure(config, BUDGET.agent, BUDGET.runtime, run_dir)
     assert RunFolder(run_dir / TRAIN_DIR).read_config()["agent"]["gamma"] == 0.5
     assert is_current(config, BUDGET.agent, run_dir)
 
@@ -194,9 +194,11 @@ def test_a_finetune_stopped_before_its_first_checkpoint_starts_again_from_its_in
     from reach_stack.train import Trainer
 
     config = BUDGET.train_config(robot="puma560", targets="fixed", seed=0)
-    Trainer(config, tmp_path / TRAIN_DIR, agent_overrides=dict(BUDGET.agent), progress=False).close()  # no state yet
+    Trainer(config, tmp_path / TRAIN_DIR, agent_overrides=dict(BUDGET.agent), runtime=BUDGET.runtime,
+            progress=False).close()  # no state yet
     init = {k: torch.full_like(v, 0.5) for k, v in
-            Trainer(config, tmp_path / "donor", agent_overrides=dict(BUDGET.agent), progress=False)
+            Trainer(config, tmp_path / "donor", agent_overrides=dict(BUDGET.agent), runtime=BUDGET.runtime,
+                    progress=False)
             .agent.online.state_dict().items()}
     started_with = {}
 
@@ -206,5 +208,5 @@ def test_a_finetune_stopped_before_its_first_checkpoint_starts_again_from_its_in
 
     monkeypatch.setattr(Trainer, "run_training", record_and_stop)
     with pytest.raises(KeyboardInterrupt):
-        train_and_measure(config, BUDGET.agent, tmp_path, init_weights=init)
+        train_and_measure(config, BUDGET.agent, BUDGET.runtime, tmp_path, init_weights=init)
     assert all(torch.equal(started_with[k], init[k]) for k in init)

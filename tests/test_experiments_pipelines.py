@@ -147,7 +147,7 @@ def test_an_interrupted_training_job_is_not_recorded_as_finished_and_resumes(tmp
 
     monkeypatch.setattr(train_module.ReachEnv, "step", step_then_ctrl_c)
     with pytest.raises(JobInterruptedError, match="resumes"):
-        train_and_measure(config, budget.agent, tmp_path)
+        train_and_measure(config, budget.agent, budget.runtime, tmp_path)
     from policies.agent import DQNAgent
     from policies.checkpoint import load_training_state
     from policies.presets import AgentConfig
@@ -159,7 +159,7 @@ def test_an_interrupted_training_job_is_not_recorded_as_finished_and_resumes(tmp
     saved = load_training_state(run.training_state, agent)
     assert 100 <= saved.env_steps < 300  # Ctrl-C saved the run part-way
     monkeypatch.setattr(train_module.ReachEnv, "step", real_step)
-    result = train_and_measure(config, budget.agent, tmp_path)  # the rerun continues the saved run
+    result = train_and_measure(config, budget.agent, budget.runtime, tmp_path)  # the rerun continues the saved run
     assert result["env_steps"] == 300
 
 

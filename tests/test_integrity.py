@@ -33,6 +33,7 @@ from policies.checkpoint import (
 from policies.errors import CheckpointError
 from policies.networks import get_network
 from policies.presets import AgentConfig
+from policies.runtime import RuntimeConfig
 from reach_stack.cli import main
 from reach_stack.errors import ReachError
 from reach_stack.policy_files import pretrained_path
@@ -43,12 +44,15 @@ from robots.kinematics import Kinematics
 from robots.urdf import write_urdf
 from robots.user_robot import load_user_robot
 
+RUNTIME = RuntimeConfig(threads=1, precision="fp32")
+"""How the agents of these tests compute."""
+
 torch.set_num_threads(1)
 
 SHIPPED = ["puma560", "rv6sl"]
 META = CheckpointMetadata(robot="puma560", action_set="fine", n_actions=12, network="drl1", preset="fast",
                           env_steps=5000, extra={"seed": 0, "success_threshold_m": 0.02, "targets": "random"})
-TINY = AgentConfig(replay_capacity=300, learning_starts=16, batch_size=8, num_threads=1, bf16_autocast=False)
+TINY = AgentConfig(replay_capacity=300, learning_starts=16, batch_size=8)
 THRESHOLD = b"G" + struct.pack(">d", 0.02)  # a pickled float: BINFLOAT opcode, 8 bytes big-endian
 FINE = b"X\x04\x00\x00\x00fine"  # a pickled str: BINUNICODE opcode, 4-byte length, bytes
 
@@ -103,14 +107,14 @@ def test_a_bit_flip_in_the_shipped_action_set_name_is_refused_as_altered(tmp_pat
 
 
 def test_a_bit_flip_in_training_state_metadata_is_refused_as_altered(tmp_path: Path) -> None:
-    agent = DQNAgent(TINY, 12, seed=0)
+    agent = DQNAgent(TINY, 12, seed=0, runtime=RUNTIME)
     path = save_training_state(tmp_path / "training.pt", agent, META)
     assert read_training_metadata(path) == META
     _flip(path, THRESHOLD, offset=2, bit=3)
     with pytest.raises(CheckpointError, match=r"training\.pt was altered"):
         read_training_metadata(path)
     with pytest.raises(CheckpointError, match=r"training\.pt was altered"):
-        load_training_state(path, DQNAgent(TINY, 12, seed=0))
+        load_training_state(path, DQNAgent(TINY, 12, seed=0, runtime=RUNTIME))
 
 
 def test_a_version_1_file_is_read_with_a_warning_and_upgrades_with_bit_identical_weights(tmp_path: Path,
@@ -192,7 +196,7 @@ def test_metadata_out_of_range_is_never_written(tmp_path: Path) -> None:
         save_checkpoint(path, get_network("drl1", 12).state_dict(), bad)
     assert path.read_bytes() == before
     with pytest.raises(CheckpointError, match="n_actions"):
-        save_training_state(tmp_path / "training.pt", DQNAgent(TINY, 12, seed=0),
+        save_training_state(tmp_path / "training.pt", DQNAgent(TINY, 12, seed=0, runtime=RUNTIME),
                             dataclasses.replace(META, n_actions=0))
     assert not (tmp_path / "training.pt").exists()
 

@@ -22,9 +22,13 @@ from policies.observation import (
 )
 from policies.presets import get_preset
 from policies.replay import ReplayBuffer
+from policies.runtime import RuntimeConfig
 from reach_stack.cli import main
 from reach_stack.env import ReachEnv
 from reach_stack.policy_files import checkpoint_policy, pretrained_path
+
+RUNTIME = RuntimeConfig(threads=1)
+"""How the agents of these tests compute."""
 
 JOINTS = 3
 SPEC = ObservationSpec(joints=JOINTS)
@@ -183,8 +187,8 @@ def test_a_pixel_network_has_table1_shapes_and_refuses_joints():
 
 def test_an_agent_with_joint_input_acts_and_learns_from_typed_observations():
     config = dataclasses.replace(get_preset("fast"), learning_starts=20, batch_size=8, replay_capacity=500,
-                                 num_threads=1, aux_weight=0.0)
-    agent = DQNAgent(config, 6, seed=0, observation=SPEC)
+                                 aux_weight=0.0)
+    agent = DQNAgent(config, 6, seed=0, observation=SPEC, runtime=RUNTIME)
     assert agent.replay.spec == SPEC and agent.online.spec == SPEC
     fill(agent.replay, episodes=2, length=30)
     stats = agent.update()
@@ -198,16 +202,15 @@ def test_an_agent_with_joint_input_acts_and_learns_from_typed_observations():
 
 
 def test_a_training_state_of_another_joint_input_is_refused():
-    config = dataclasses.replace(get_preset("fast"), learning_starts=20, replay_capacity=500, num_threads=1,
-                                 aux_weight=0.0)
-    state = DQNAgent(config, 6, seed=0, observation=SPEC).training_state()
+    config = dataclasses.replace(get_preset("fast"), learning_starts=20, replay_capacity=500, aux_weight=0.0)
+    state = DQNAgent(config, 6, seed=0, observation=SPEC, runtime=RUNTIME).training_state()
     assert ObservationSpec.from_dict(state["observation"]) == SPEC
     with pytest.raises(PolicyError, match="training state observes .*joints=3"):
-        DQNAgent(config, 6, seed=0).load_training_state(state)
+        DQNAgent(config, 6, seed=0, runtime=RUNTIME).load_training_state(state)
     counted = {k: v for k, v in state.items() if k != "observation"}  # a state that counts its joints instead
     with pytest.raises(PolicyError, match="training state observes .*joints=3"):
-        DQNAgent(config, 6, seed=0).load_training_state({**counted, "joint_dim": JOINTS})
-    resumed = DQNAgent(config, 6, seed=1, observation=SPEC)
+        DQNAgent(config, 6, seed=0, runtime=RUNTIME).load_training_state({**counted, "joint_dim": JOINTS})
+    resumed = DQNAgent(config, 6, seed=1, observation=SPEC, runtime=RUNTIME)
     resumed.load_training_state({**counted, "joint_dim": JOINTS})
     assert all(torch.equal(v, state["online"][k]) for k, v in resumed.online.state_dict().items())
 
@@ -280,8 +283,8 @@ class RecordingNetwork(torch.nn.Module):
 
 def test_the_td_target_reads_the_next_observations_joints():
     config = dataclasses.replace(get_preset("fast"), learning_starts=20, batch_size=8, replay_capacity=500,
-                                 num_threads=1, aux_weight=0.0, augment_shift_px=0)
-    agent = DQNAgent(config, 6, seed=0, observation=SPEC)
+                                 aux_weight=0.0, augment_shift_px=0)
+    agent = DQNAgent(config, 6, seed=0, observation=SPEC, runtime=RUNTIME)
     fill(agent.replay, episodes=2, length=30)
     batch = agent.replay.sample(8)
     agent.target = RecordingNetwork(agent.target)

@@ -11,11 +11,15 @@ from policies.agent import DQNAgent, linear_epsilon
 from policies.errors import NonFiniteError
 from policies.observation import Observation, ObservationBatch
 from policies.presets import AgentConfig
+from policies.runtime import RuntimeConfig
+
+RUNTIME = RuntimeConfig(threads=1, precision="fp32")
+"""How the agents of these tests compute."""
 
 torch.set_num_threads(1)
 
 TINY = AgentConfig(replay_capacity=400, learning_starts=8, batch_size=8, train_freq=1, n_step=1,
-                   target_update_interval=10, num_threads=1, bf16_autocast=False, lr=1e-3)
+                   target_update_interval=10, lr=1e-3)
 
 
 def random_obs(rng: np.random.Generator) -> np.ndarray:
@@ -77,7 +81,7 @@ def test_linear_epsilon_schedule() -> None:
 
 def test_agent_learns_toy_task_with_negative_q_values() -> None:
     config = dataclasses.replace(TINY, epsilon_start=1.0, epsilon_end=0.1, epsilon_decay_steps=100, gamma=0.9)
-    agent = DQNAgent(config, 2, seed=0)
+    agent = DQNAgent(config, 2, seed=0, runtime=RUNTIME)
     run(agent, SideEnv(1), 250)
     q = agent.q_values(ObservationBatch(np.stack([SideEnv.render(0), SideEnv.render(1)])))
     assert list(q.argmax(axis=1)) == [0, 1]
@@ -88,7 +92,7 @@ def test_agent_learns_toy_task_with_negative_q_values() -> None:
 @pytest.mark.parametrize("double", [True, False])
 def test_update_loss_is_huber_on_the_dqn_target(double: bool) -> None:
     agent = DQNAgent(dataclasses.replace(TINY, double_dqn=double, n_step=2, gamma=0.8, huber_delta=0.5), 4,
-                     seed=2)
+                     seed=2, runtime=RUNTIME)
     fill(agent, 60)
     with torch.no_grad():  # make target and online differ so Double DQN matters
         for p in agent.target.parameters():
@@ -112,7 +116,7 @@ def _equal(a: torch.nn.Module, b: torch.nn.Module) -> bool:
 
 
 def test_hard_target_sync_every_k_updates() -> None:
-    agent = DQNAgent(dataclasses.replace(TINY, target_update_interval=3), 3, seed=0)
+    agent = DQNAgent(dataclasses.replace(TINY, target_update_interval=3), 3, seed=0, runtime=RUNTIME)
     fill(agent, 40)
     assert _equal(agent.online, agent.target)
     agent.update()
@@ -123,7 +127,7 @@ def test_hard_target_sync_every_k_updates() -> None:
 
 
 def test_polyak_target_update() -> None:
-    agent = DQNAgent(dataclasses.replace(TINY, tau=0.25), 3, seed=0)
+    agent = DQNAgent(dataclasses.replace(TINY, tau=0.25), 3, seed=0, runtime=RUNTIME)
     fill(agent, 40)
     before = {k: v.clone() for k, v in agent.target.state_dict().items()}
     agent.update()
@@ -134,7 +138,7 @@ def test_polyak_target_update() -> None:
 
 def test_step_cadence_train_freq_gradient_steps_learning_starts() -> None:
     config = dataclasses.replace(TINY, learning_starts=10, batch_size=4, train_freq=4, gradient_steps=2)
-    agent = DQNAgent(config, 3, seed=0)
+    agent = DQNAgent(config, 3, seed=0, runtime=RUNTIME)
     rng = np.random.default_rng(0)
     obs, update_steps = random_obs(rng), []
     for step in range(1, 31):
@@ -149,7 +153,7 @@ def test_step_cadence_train_freq_gradient_steps_learning_starts() -> None:
 
 def test_episode_cadence_defers_updates_to_episode_end() -> None:
     config = dataclasses.replace(TINY, learning_starts=8, batch_size=4, train_freq=4, update_mode="episode")
-    agent = DQNAgent(config, 3, seed=0)
+    agent = DQNAgent(config, 3, seed=0, runtime=RUNTIME)
     rng = np.random.default_rng(0)
     returned = []
     for _ in range(3):  # 3 episodes of 10 steps
@@ -164,7 +168,7 @@ def test_episode_cadence_defers_updates_to_episode_end() -> None:
 
 
 def test_exploration_is_uniform_at_epsilon_one_and_greedy_is_argmax() -> None:
-    agent = DQNAgent(dataclasses.replace(TINY, epsilon_start=1.0, epsilon_end=1.0), 6, seed=4)
+    agent = DQNAgent(dataclasses.replace(TINY, epsilon_start=1.0, epsilon_end=1.0), 6, seed=4, runtime=RUNTIME)
     obs = Observation(random_obs(np.random.default_rng(1)))
     counts = np.bincount([agent.act(obs, 0) for _ in range(1200)], minlength=6) / 1200
     assert counts.min() > 0.12 and counts.max() < 0.21
@@ -175,15 +179,15 @@ def test_exploration_is_uniform_at_epsilon_one_and_greedy_is_argmax() -> None:
 
 
 def test_same_seed_same_actions_and_init() -> None:
-    a, b = DQNAgent(TINY, 6, seed=9), DQNAgent(TINY, 6, seed=9)
+    a, b = DQNAgent(TINY, 6, seed=9, runtime=RUNTIME), DQNAgent(TINY, 6, seed=9, runtime=RUNTIME)
     assert _equal(a.online, b.online)
     obs = Observation(random_obs(np.random.default_rng(0)))
     assert [a.act(obs, 0) for _ in range(50)] == [b.act(obs, 0) for _ in range(50)]
-    assert not _equal(a.online, DQNAgent(TINY, 6, seed=10).online)
+    assert not _equal(a.online, DQNAgent(TINY, 6, seed=10, runtime=RUNTIME).online)
 
 
 def test_nan_reward_raises_before_the_weights_change() -> None:
-    agent = DQNAgent(dataclasses.replace(TINY, batch_size=64), 3, seed=0)
+    agent = DQNAgent(dataclasses.replace(TINY, batch_size=64), 3, seed=0, runtime=RUNTIME)
     fill(agent, 40)
     agent.replay._slot["reward"][0, :40] = np.nan
     before = {k: v.clone() for k, v in agent.online.state_dict().items()}
@@ -194,22 +198,27 @@ def test_nan_reward_raises_before_the_weights_change() -> None:
 
 
 def test_nan_weights_raise_when_acting() -> None:
-    agent = DQNAgent(TINY, 3, seed=0)
+    agent = DQNAgent(TINY, 3, seed=0, runtime=RUNTIME)
     with torch.no_grad():
         agent.online.out.bias.fill_(float("nan"))
     with pytest.raises(NonFiniteError, match="checkpoint"):
         agent.act(Observation(random_obs(np.random.default_rng(0))), 10**6, greedy=True)
 
 
-def test_config_sets_torch_threads() -> None:
-    DQNAgent(dataclasses.replace(TINY, num_threads=1), 2)
-    assert torch.get_num_threads() == 1
+def test_runtime_sets_torch_threads() -> None:
+    try:
+        DQNAgent(TINY, 2, runtime=dataclasses.replace(RUNTIME, threads=2))
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(1)
 
 
 def test_bf16_autocast_gradients_agree_with_float32() -> None:
     grads = []
     for bf16 in (False, True):
-        agent = DQNAgent(dataclasses.replace(TINY, bf16_autocast=bf16, batch_size=16), 6, seed=5)
+        runtime = dataclasses.replace(RUNTIME, precision="bf16" if bf16 else "fp32")
+        agent = DQNAgent(dataclasses.replace(TINY, batch_size=16), 6, seed=5, runtime=runtime)
+        assert agent.tuning.variant.bf16 is bf16
         fill(agent, 60)
         loss, _, _ = agent._loss(agent.replay.sample(16))
         loss.backward()
@@ -220,7 +229,7 @@ def test_bf16_autocast_gradients_agree_with_float32() -> None:
 
 def test_observe_batch_counts_each_env_and_keeps_streams_apart() -> None:
     config = dataclasses.replace(TINY, learning_starts=8, batch_size=4, train_freq=2)
-    agent = DQNAgent(config, 3, seed=0, num_envs=2)
+    agent = DQNAgent(config, 3, seed=0, num_envs=2, runtime=RUNTIME)
     rng = np.random.default_rng(0)
     obs = np.stack([random_obs(rng), random_obs(rng)])
     updates = 0
@@ -236,7 +245,7 @@ def test_observe_batch_counts_each_env_and_keeps_streams_apart() -> None:
 
 
 def test_the_weight_averaged_policy_follows_the_online_weights_by_its_warmed_up_decay():
-    agent = DQNAgent(dataclasses.replace(TINY, ema_decay=0.3), 3, seed=0)
+    agent = DQNAgent(dataclasses.replace(TINY, ema_decay=0.3), 3, seed=0, runtime=RUNTIME)
     fill(agent, 40)
     expected = {k: v.clone() for k, v in agent.ema.state_dict().items()}
     for update in range(1, 5):
@@ -252,7 +261,7 @@ def test_the_weight_averaged_policy_follows_the_online_weights_by_its_warmed_up_
 
 
 def test_without_a_decay_the_policy_is_the_online_network_and_the_decay_must_be_below_one():
-    agent = DQNAgent(TINY, 3, seed=0)
+    agent = DQNAgent(TINY, 3, seed=0, runtime=RUNTIME)
     assert agent.ema is None and agent.policy_net is agent.online
     from policies.errors import ConfigError
 

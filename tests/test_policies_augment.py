@@ -12,7 +12,11 @@ from hal.loopback import LoopbackArm
 from policies.agent import DQNAgent, random_shift
 from policies.observation import FrameStack, Observation
 from policies.presets import get_preset
+from policies.runtime import RuntimeConfig
 from robots.catalogue import get_robot
+
+RUNTIME = RuntimeConfig(threads=1, precision="fp32")
+"""How the agents of these tests compute."""
 
 
 def test_random_shift_equals_replicate_pad_and_crop():
@@ -37,9 +41,9 @@ def test_random_shift_moves_content_and_keeps_frames_of_one_observation_aligned(
 
 
 def _filled_agent(shift: int) -> DQNAgent:
-    config = dataclasses.replace(get_preset("fast"), learning_starts=40, batch_size=8, num_threads=1,
-                                 augment_shift_px=shift, bf16_autocast=False, aux_weight=0.0)
-    agent = DQNAgent(config, 6, seed=1)
+    config = dataclasses.replace(get_preset("fast"), learning_starts=40, batch_size=8, augment_shift_px=shift,
+                                 aux_weight=0.0)
+    agent = DQNAgent(config, 6, seed=1, runtime=RUNTIME)
     rng = np.random.default_rng(0)
     stack = FrameStack()
     obs = stack.reset(rng.integers(0, 256, (84, 84, 3), dtype=np.uint8))

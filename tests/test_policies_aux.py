@@ -10,7 +10,11 @@ from policies.errors import ConfigError, ReplayError
 from policies.observation import FrameStack, Observation
 from policies.presets import get_preset
 from policies.replay import ReplayBuffer
+from policies.runtime import RuntimeConfig
 from reach_stack.train import AUX_SCALE_M, aux_target
+
+RUNTIME = RuntimeConfig(threads=1, precision="fp32")
+"""How the agents of these tests compute."""
 
 
 def frame_for(i: int) -> np.ndarray:
@@ -80,19 +84,19 @@ def test_replay_state_round_trip_keeps_the_aux_vectors() -> None:
 def small_config(**overrides):
     """The fast preset, small, without the auxiliary loss unless `overrides` turn it on."""
     return dataclasses.replace(get_preset("fast"), learning_starts=32, batch_size=16, replay_capacity=2000,
-                               num_threads=1, bf16_autocast=False, augment_shift_px=0,
+                               augment_shift_px=0,
                                **{"aux_weight": 0.0, **overrides})
 
 
 def test_aux_weight_without_an_aux_vector_is_refused() -> None:
     with pytest.raises(ConfigError, match="aux_dim"):
-        DQNAgent(small_config(aux_weight=1.0), 6)
+        DQNAgent(small_config(aux_weight=1.0), 6, runtime=RUNTIME)
     with pytest.raises(ConfigError, match="aux_weight"):
         small_config(aux_weight=-0.5)
 
 
 def test_the_aux_head_learns_its_target_and_stays_out_of_the_policy_weights() -> None:
-    agent = DQNAgent(small_config(aux_weight=1.0, lr=1e-3), 6, seed=0, aux_dim=3)
+    agent = DQNAgent(small_config(aux_weight=1.0, lr=1e-3), 6, seed=0, aux_dim=3, runtime=RUNTIME)
     # the aux vector is a function of the frame: the head can learn it, so its loss must fall
     stack, fid = FrameStack(), 1
     rng = np.random.default_rng(0)
@@ -112,7 +116,7 @@ def test_the_aux_head_learns_its_target_and_stays_out_of_the_policy_weights() ->
     assert last < 0.3 * first
     assert not any(key.startswith("aux") for key in agent.online.state_dict())
     state = agent.training_state()
-    other = DQNAgent(small_config(aux_weight=1.0, lr=1e-3), 6, seed=5, aux_dim=3)
+    other = DQNAgent(small_config(aux_weight=1.0, lr=1e-3), 6, seed=5, aux_dim=3, runtime=RUNTIME)
     other.load_training_state(state)
     for a, b in zip(agent.aux_head.parameters(), other.aux_head.parameters(), strict=True):
         assert np.array_equal(a.detach().numpy(), b.detach().numpy())
@@ -130,7 +134,8 @@ def test_a_run_with_the_aux_loss_stores_offsets_resumes_and_ships_pixel_only_wei
 
     out = tmp_path / "run"
     agent = {**tiny_training.agent, "aux_weight": 1.0}
-    trainer = Trainer(tiny_training.config(steps=150), out, agent_overrides=agent, progress=False)
+    trainer = Trainer(tiny_training.config(steps=150), out, agent_overrides=agent,
+                      runtime=tiny_training.runtime, progress=False)
     try:
         trainer.run_training()
         replay = trainer.agent.replay
@@ -151,17 +156,17 @@ def test_a_run_with_the_aux_loss_stores_offsets_resumes_and_ships_pixel_only_wei
 
 
 def test_a_training_state_saved_before_a_new_config_field_still_resumes() -> None:
-    agent = DQNAgent(small_config(), 6, seed=0)
+    agent = DQNAgent(small_config(), 6, seed=0, runtime=RUNTIME)
     state = agent.training_state()
     del state["config"]["aux_weight"]  # as written by a version without the field
-    DQNAgent(small_config(), 6, seed=1).load_training_state(state)
+    DQNAgent(small_config(), 6, seed=1, runtime=RUNTIME).load_training_state(state)
 
 
 def test_a_replay_without_aux_vectors_is_refused_for_an_aux_agent() -> None:
     from policies.errors import PolicyError
 
-    plain = DQNAgent(small_config(), 6, seed=0)
-    agent = DQNAgent(small_config(aux_weight=1.0), 6, seed=0, aux_dim=3)
+    plain = DQNAgent(small_config(), 6, seed=0, runtime=RUNTIME)
+    agent = DQNAgent(small_config(aux_weight=1.0), 6, seed=0, aux_dim=3, runtime=RUNTIME)
     state = agent.training_state()
     agent.replay = plain.replay  # what resuming with an old replay file would do
     with pytest.raises(PolicyError, match="aux vectors"):

@@ -24,13 +24,17 @@ from policies.errors import CheckpointError, PolicyError
 from policies.networks import get_network
 from policies.observation import Observation
 from policies.presets import AgentConfig
+from policies.runtime import RuntimeConfig
+
+RUNTIME = RuntimeConfig(threads=1, precision="fp32")
+"""How the agents of these tests compute."""
 
 torch.set_num_threads(1)
 
 META = CheckpointMetadata(robot="puma560", action_set="paper", n_actions=6, network="drl1", preset="fast",
                           link_scale=1.05, env_steps=1234, extra={"seed": 3, "curve": [1.0, 2.0]})
 TINY = AgentConfig(replay_capacity=300, learning_starts=16, batch_size=8, train_freq=2, n_step=2,
-                   target_update_interval=5, num_threads=1, bf16_autocast=False, lr=1e-3,
+                   target_update_interval=5, lr=1e-3,
                    epsilon_decay_steps=50)
 
 
@@ -211,12 +215,12 @@ def play(agent: DQNAgent, env: ChainEnv, obs: np.ndarray, steps: int) -> tuple[l
 @pytest.mark.parametrize("ema_decay", [0.0, 0.95])
 def test_resumed_agent_continues_identically(tmp_path: Path, ema_decay: float) -> None:
     config = dataclasses.replace(TINY, ema_decay=ema_decay)
-    reference = DQNAgent(config, 2, seed=11)
+    reference = DQNAgent(config, 2, seed=11, runtime=RUNTIME)
     env = ChainEnv(5)
     first, obs = play(reference, env, env.reset(), 60)
     rest, _ = play(reference, env, obs, 60)
 
-    interrupted = DQNAgent(config, 2, seed=11)
+    interrupted = DQNAgent(config, 2, seed=11, runtime=RUNTIME)
     env = ChainEnv(5)
     first_again, obs = play(interrupted, env, env.reset(), 60)
     assert first_again == first
@@ -225,7 +229,7 @@ def test_resumed_agent_continues_identically(tmp_path: Path, ema_decay: float) -
     save_replay(tmp_path / "replay.npz", interrupted.replay)
     del interrupted
 
-    resumed = DQNAgent(config, 2, seed=999)  # the seed is overwritten by the saved RNG states
+    resumed = DQNAgent(config, 2, seed=999, runtime=RUNTIME)  # the seed is overwritten by the saved RNG states
     resumed.replay = load_replay(tmp_path / "replay.npz")
     assert load_training_state(tmp_path / "state.pt", resumed, expect={"robot": "puma560"}) == META
     rest_again, _ = play(resumed, env, obs, 60)
@@ -238,9 +242,9 @@ def test_resumed_agent_continues_identically(tmp_path: Path, ema_decay: float) -
 
 
 def test_training_state_for_another_config_is_refused(tmp_path: Path) -> None:
-    agent = DQNAgent(TINY, 2, seed=0)
+    agent = DQNAgent(TINY, 2, seed=0, runtime=RUNTIME)
     save_training_state(tmp_path / "state.pt", agent, META)
-    other = DQNAgent(dataclasses.replace(TINY, lr=5e-4), 2, seed=0)
+    other = DQNAgent(dataclasses.replace(TINY, lr=5e-4), 2, seed=0, runtime=RUNTIME)
     with pytest.raises(PolicyError, match="another agent setup"):
         load_training_state(tmp_path / "state.pt", other)
     with pytest.raises(CheckpointError, match="not a reach-stack-policy file .found 'reach-stack-training-state'"):
@@ -251,7 +255,7 @@ def test_training_state_for_another_config_is_refused(tmp_path: Path) -> None:
 
 
 def test_damaged_replay_file_is_refused(tmp_path: Path) -> None:
-    agent = DQNAgent(TINY, 2, seed=0)
+    agent = DQNAgent(TINY, 2, seed=0, runtime=RUNTIME)
     env = ChainEnv(0)
     play(agent, env, env.reset(), 30)
     path = save_replay(tmp_path / "replay.npz", agent.replay)

@@ -9,6 +9,10 @@ from policies.agent import DQNAgent
 from policies.numerics import SWEEP_EVERY_UPDATES, count_subnormals, optimizer_moments, zero_subnormals_
 from policies.observation import Observation
 from policies.presets import get_preset
+from policies.runtime import RuntimeConfig
+
+RUNTIME = RuntimeConfig(threads=1)
+"""How the agents of these tests compute."""
 
 SUBNORMAL = float(np.float32(1e-39))
 
@@ -24,9 +28,9 @@ def test_zero_subnormals_clears_only_values_below_the_smallest_normal():
 
 
 def _updated_agent(sweep: bool) -> DQNAgent:
-    config = dataclasses.replace(get_preset("fast"), aux_weight=0.0, num_threads=1, batch_size=4,
+    config = dataclasses.replace(get_preset("fast"), aux_weight=0.0, batch_size=4,
                                  learning_starts=8, replay_capacity=100)
-    agent = DQNAgent(config, 6, sweep_subnormals=sweep)
+    agent = DQNAgent(config, 6, sweep_subnormals=sweep, runtime=RUNTIME)
     rng = np.random.default_rng(0)
     obs = Observation(np.repeat(rng.integers(0, 256, (1, 84, 84), dtype=np.uint8), 4, axis=0))  # a first stack
     for _ in range(12):

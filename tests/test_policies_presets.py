@@ -48,7 +48,7 @@ def test_overrides_via_replace_are_validated() -> None:
 @pytest.mark.parametrize(("field", "value", "match"), [
     ("network", "resnet", "drl1, drl2"), ("n_step", 0, "n_step"), ("batch_size", 0, "batch_size"),
     ("update_mode", "sometimes", "update_mode"), ("tau", 1.5, "tau"), ("epsilon_end", -0.1, "epsilon_end"),
-    ("learning_starts", 200_000, "replay_capacity"), ("num_threads", 0, "num_threads"),
+    ("learning_starts", 200_000, "replay_capacity"),
 ])
 def test_bad_values_name_the_field(field: str, value: object, match: str) -> None:
     with pytest.raises(ConfigError, match=match):

@@ -50,7 +50,7 @@ def test_a_run_tightens_its_threshold_and_a_resume_continues_from_the_stored_one
     changes = {"success_threshold_m": 2.0, "success_threshold_final_m": 0.5, "eval_every_steps": 50}
     out = tmp_path / "run"
     trainer = Trainer(tiny_training.config(steps=150, **changes), out, agent_overrides=tiny_training.agent,
-                      progress=False)
+                      runtime=tiny_training.runtime, progress=False)
     try:
         trainer.run_training()
         stopped_at = trainer.threshold_m
@@ -82,7 +82,7 @@ def test_stop_at_success_waits_for_the_curriculums_final_threshold(tiny_training
     changes = {"success_threshold_m": 2.0, "success_threshold_final_m": 0.5, "eval_every_steps": 50,
                "stop_at_success": 1.0}
     trainer = Trainer(tiny_training.config(steps=200, **changes), tmp_path / "run",
-                      agent_overrides=tiny_training.agent, progress=False)
+                      agent_overrides=tiny_training.agent, runtime=tiny_training.runtime, progress=False)
     try:
         result = trainer.run_training()
     finally:
@@ -96,7 +96,7 @@ def test_the_partial_first_epoch_after_a_mid_epoch_resume_does_not_tighten_the_t
     changes = {"success_threshold_m": 2.0, "success_threshold_final_m": 0.5, "eval_every_steps": 50}
     out = tmp_path / "run"
     trainer = Trainer(tiny_training.config(steps=300, **changes), out, agent_overrides=tiny_training.agent,
-                      progress=False)
+                      runtime=tiny_training.runtime, progress=False)
     real_step, calls = trainer.env.step, [0]
 
     def interrupt_at_126(action):

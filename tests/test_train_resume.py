@@ -16,6 +16,7 @@ import torch
 
 from policies.checkpoint import load_checkpoint, load_replay
 from policies.errors import NonFiniteError
+from policies.runtime import RuntimeConfig
 from reach_stack.cli import main
 from reach_stack.errors import ReachError
 from reach_stack.train import Trainer
@@ -60,7 +61,8 @@ def _resume(out: Path, tiny_training, steps: int = 300):
 
 def test_ctrl_c_saves_the_run_and_resume_finishes_it(tiny_training, tmp_path):
     out = tmp_path / "run"
-    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)
+    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent,
+                      runtime=tiny_training.runtime, progress=False)
     _fail_env_step_at(trainer, 131, KeyboardInterrupt())
     try:
         result = trainer.run_training()
@@ -117,7 +119,8 @@ def test_a_run_saved_before_replay_files_were_named_resumes_with_its_replay(tiny
 
 def _interrupted_run(tiny_training, out: Path) -> Trainer:
     """A run stopped by Ctrl-C at step 130 (saved there), its trainer closed and returned."""
-    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)
+    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent,
+                      runtime=tiny_training.runtime, progress=False)
     _fail_env_step_at(trainer, 131, KeyboardInterrupt())
     try:
         trainer.run_training()
@@ -160,7 +163,8 @@ def test_a_failed_state_write_leaves_the_last_state_and_its_replay_and_no_other(
     import reach_stack.train as train_module
 
     out = tmp_path / "run"
-    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)
+    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent,
+                      runtime=tiny_training.runtime, progress=False)
     real_save, calls = train_module.save_training_state, [0]
 
     def save_or_fail(*args, **kwargs):
@@ -182,6 +186,7 @@ def test_a_failed_state_write_leaves_the_last_state_and_its_replay_and_no_other(
 def test_a_run_saved_without_its_replay_resumes_refilling_the_buffer_before_it_updates(tiny_training, tmp_path):
     out = tmp_path / "run"
     trainer = Trainer(tiny_training.config(save_replay=False), out, agent_overrides=tiny_training.agent,
+                      runtime=tiny_training.runtime,
                       progress=False)
     real_update, calls = trainer.agent.update, [0]
 
@@ -243,7 +248,8 @@ def test_a_run_that_has_not_met_its_goal_keeps_training_when_resumed(tiny_traini
 
 def test_a_killed_run_resumes_from_its_last_checkpoint_dropping_later_rows(tiny_training, tmp_path):
     out = tmp_path / "run"
-    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)
+    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent,
+                      runtime=tiny_training.runtime, progress=False)
     _fail_env_step_at(trainer, 171, _Killed())
     with pytest.raises(_Killed):
         trainer.run_training()
@@ -303,7 +309,8 @@ def test_a_resume_may_choose_another_update_variant_and_train_says_which_once(tm
                  "--memory-format", "nchw", "--no-progress", "--json"]) == 0
     assert capsys.readouterr().err.count("updates: NCHW float32") == 1
     config = json.loads((out / "config.json").read_text())
-    assert config["agent"]["bf16_autocast"] is None  # the run's own setting; this start's choice is "runtime"
+    # the run's threads kept, the fields this start gives taken
+    assert config["runtime"]["requested"] == {"threads": 1, "precision": "fp32", "memory_format": "nchw"}
     assert config["runtime"]["updates"]["variant"] == "nchw-fp32" and config["runtime"]["updates"]["source"] == "given"
 
 
@@ -320,7 +327,8 @@ def test_a_cli_resume_with_steps_extends_the_run_and_without_keeps_its_total(tmp
 
 def test_nan_loss_stops_training_naming_the_last_good_checkpoint(tiny_training, tmp_path):
     out = tmp_path / "run"
-    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent, progress=False)
+    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent,
+                      runtime=tiny_training.runtime, progress=False)
     real_update = trainer.agent.update
 
     def update_until_nan():
@@ -343,6 +351,7 @@ def test_nan_loss_stops_training_naming_the_last_good_checkpoint(tiny_training, 
 
 def test_nan_before_any_checkpoint_says_none_was_saved(tiny_training, tmp_path):
     trainer = Trainer(tiny_training.config(), tmp_path / "run", agent_overrides=tiny_training.agent,
+                      runtime=tiny_training.runtime,
                       progress=False)
 
     def nan_update():
@@ -402,13 +411,13 @@ def test_a_resume_applies_new_torch_threads_and_names_the_agent_settings_it_igno
     with caplog.at_level(logging.WARNING, logger="reach_stack.train"):
         # every runtime field given, so this start times no trial of update variants for 2 threads
         trainer = Trainer(tiny_training.config(steps=150), out, resume=True, progress=False,
-                          agent_overrides={"num_threads": 2, "channels_last": False, "bf16_autocast": False,
-                                           "lr": 1e-3})
+                          agent_overrides={"lr": 1e-3},
+                          runtime=RuntimeConfig(threads=2, precision="fp32", memory_format="nchw"))
     try:
-        # does not change what is learned: applied, to the agent's settings and to torch (other tests train
+        # does not change what is learned: applied, to the run's runtime and to torch (other tests train
         # resumed runs; 2 torch threads train slowly on a loaded 2-core machine)
-        assert trainer.agent_config.num_threads == 2 and torch.get_num_threads() == 2
-        assert trainer.agent_config.channels_last is False and trainer.agent.tuning.source == "given"
+        assert trainer.runtime.threads == 2 and torch.get_num_threads() == 2
+        assert trainer.runtime.memory_format == "nchw" and trainer.agent.tuning.source == "given"
         assert trainer.agent_config.lr == 2.5e-4  # would: the stored one is kept ...
         assert "ignoring {'lr': 0.001}" in caplog.text and "'lr': 0.00025" in caplog.text  # ... and said so
         assert trainer.agent.env_steps == 100  # the resumed state
@@ -476,7 +485,8 @@ def test_a_bad_agent_setting_is_refused_before_the_run_folder_is_made(tiny_train
 
     out = tmp_path / "run"
     with pytest.raises(ConfigError, match="lr"):
-        Trainer(tiny_training.config(), out, agent_overrides={**tiny_training.agent, "lr": 0.0}, progress=False)
+        Trainer(tiny_training.config(), out, agent_overrides={**tiny_training.agent, "lr": 0.0},
+                runtime=tiny_training.runtime, progress=False)
     assert not out.exists()
     with pytest.raises(ReachError, match="--arch"):
         Trainer(tiny_training.config(), out, agent_overrides={"network": "drl2"}, progress=False)
@@ -487,7 +497,7 @@ def test_a_bad_agent_setting_is_refused_before_the_run_folder_is_made(tiny_train
 def test_a_crash_before_the_first_save_leaves_no_old_rows_after_the_resume(tiny_training, tmp_path):
     out = tmp_path / "run"
     config = tiny_training.config(checkpoint_every_steps=1000, eval_every_steps=50)
-    trainer = Trainer(config, out, agent_overrides=tiny_training.agent, progress=False)
+    trainer = Trainer(config, out, agent_overrides=tiny_training.agent, runtime=tiny_training.runtime, progress=False)
     _fail_env_step_at(trainer, 121, _Killed())
     with pytest.raises(_Killed):
         trainer.run_training()

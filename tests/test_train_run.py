@@ -37,9 +37,12 @@ def test_config_json_records_the_update_variant_chosen_for_this_cpu_and_why(tiny
 
     run_dir, _, _ = tiny_run
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["agent"]["bf16_autocast"] is None and config["agent"]["channels_last"] is None  # left to the CPU
+    assert {"num_threads", "bf16_autocast", "channels_last"} & set(config["agent"]) == set()  # not hyper-parameters
+    assert config["runtime"]["requested"] == {"threads": 1, "precision": None, "memory_format": None}  # left to the CPU
     chosen = config["runtime"]["updates"]
-    assert chosen["threads"] == 1  # the tiny runs' num_threads
+    assert chosen["threads"] == 1  # the tiny runs' threads
+    assert config["runtime"]["chosen"] == {"threads": 1, "precision": "bf16" if chosen["bf16"] else "fp32",
+                                           "memory_format": "channels_last" if chosen["channels_last"] else "nchw"}
     assert chosen["variant"] in ("cl-fp32", "nchw-fp32", "cl-bf16", "nchw-bf16") and chosen["reasons"]
     assert chosen["cpu"]["model"] == probe_cpu().model and chosen["cpu"]["capability"] == probe_cpu().capability
     if probe_cpu().native_bf16 is False:
@@ -113,7 +116,8 @@ def test_another_seed_gives_another_run(tiny_run, tiny_training, tmp_path):
     from reach_stack.train import Trainer
 
     trainer = Trainer(tiny_training.config(seed=1, steps=100, eval_every_steps=100),
-                      tmp_path / "seed1", agent_overrides=tiny_training.agent, progress=False)
+                      tmp_path / "seed1", agent_overrides=tiny_training.agent, runtime=tiny_training.runtime,
+                      progress=False)
     try:
         trainer.run_training()
     finally:
@@ -129,6 +133,7 @@ def test_a_weight_averaged_policy_is_saved_and_evaluated_beside_the_online_netwo
 
     out = tmp_path / "ema"
     trainer = Trainer(tiny_training.config(), out, agent_overrides={**tiny_training.agent, "ema_decay": 0.9},
+                      runtime=tiny_training.runtime,
                       progress=False)
     real_save, best_saves = train_module.save_checkpoint, []
 
@@ -164,7 +169,8 @@ def test_the_success_goal_is_judged_on_the_chosen_policys_evaluation(tiny_traini
     from reach_stack.train import Trainer
 
     config = tiny_training.config(stop_at_success=0.9, goal_policy=goal_policy)
-    trainer = Trainer(config, tmp_path / "run", agent_overrides=tiny_training.agent, progress=False)
+    trainer = Trainer(config, tmp_path / "run", agent_overrides=tiny_training.agent,
+                      runtime=tiny_training.runtime, progress=False)
     try:
         assert trainer._meets_goal({"success_rate": 0.5, "guarded_success_rate": 0.95}) is met
         assert trainer._meets_goal({"success_rate": 0.95, "guarded_success_rate": 0.5}) is not met

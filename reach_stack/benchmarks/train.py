@@ -26,7 +26,7 @@ from reach_stack.cli_args import (
     nonneg_int,
     parse_agent_overrides,
     positive_int,
-    update_variant_overrides,
+    runtime_config,
 )
 
 TASKS = {
@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
 
     task = TASKS[args.task]
     robot = robot_spec(args.robot)
-    overrides = {**parse_agent_overrides(args.set, args.threads), **update_variant_overrides(args)}
+    overrides = parse_agent_overrides(args.set)
     results = []
     for seed in args.seeds:
         with _run_folder(args.out, f"{args.task}-{resolve_robot(robot).name}-s{seed}") as out:
@@ -54,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
                                  success_bonus=args.success_bonus, joint_input=args.joint_input,
                                  terminate_on_success=args.oracle_stop, rig=args.rig,
                                  heldout_episodes=args.heldout_episodes)
-            trainer = Trainer(config, out, agent_overrides=overrides, progress=not args.json)
+            trainer = Trainer(config, out, agent_overrides=overrides, runtime=runtime_config(args),
+                              progress=not args.json)
             tuning = trainer.agent.tuning
             if not args.json:
                 print(tuning.describe(), flush=True)

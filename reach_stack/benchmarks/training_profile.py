@@ -21,7 +21,7 @@ from reach_stack.cli_args import (
     add_update_variant_options,
     parse_agent_overrides,
     positive_int,
-    update_variant_overrides,
+    runtime_config,
 )
 
 # stage -> (end of the defining file's path, function names); the summed cumulative time of those functions.
@@ -55,12 +55,13 @@ def run(args: argparse.Namespace) -> int:
     from reach_stack.train import TrainConfig, Trainer
     from robots.user_robot import robot_spec
 
-    overrides = {**parse_agent_overrides(args.set, args.threads), **update_variant_overrides(args)}
+    overrides = parse_agent_overrides(args.set)
     config = TrainConfig(robot=robot_spec(args.robot), targets=args.targets, steps=args.steps, seed=args.seed,
                          eval_every_steps=args.steps, eval_episodes=1, checkpoint_every_steps=args.steps,
                          save_replay=False, heldout_episodes=0)  # the profile is of training
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(config, Path(tmp) / "run", agent_overrides=overrides, progress=False)
+        trainer = Trainer(config, Path(tmp) / "run", agent_overrides=overrides, runtime=runtime_config(args),
+                          progress=False)
         profiler = cProfile.Profile()
         t0 = time.perf_counter()
         try:

@@ -34,22 +34,24 @@ from policies.networks import list_networks
 from policies.numerics import count_subnormals, optimizer_moments, zero_subnormals_
 from policies.observation import OBSERVATION_SPEC, Observation
 from policies.presets import AgentConfig, get_preset
+from policies.runtime import RuntimeConfig
 from reach_stack.actions import make_action_set
 from reach_stack.errors import ReachError
 from reach_stack.runs import LEGACY_REPLAY, RunFolder
-from reach_stack.train import AUX_DIM, REPLAY_KEY
+from reach_stack.train import AUX_DIM, REPLAY_KEY, stored_run_config, stored_runtime
 
 EPISODE_STEPS = 75
 WARMUP_CALLS = 5
 FILL_STEPS = 600
 N_ACTIONS = 6
-VARIANTS: dict[str, dict[str, bool | None]] = {
-    "auto": {"channels_last": None, "bf16_autocast": None},
-    "nchw-fp32": {"channels_last": False, "bf16_autocast": False},
-    "nchw-bf16": {"channels_last": False, "bf16_autocast": True},
-    "cl-fp32": {"channels_last": True, "bf16_autocast": False},
-    "cl-bf16": {"channels_last": True, "bf16_autocast": True},
+VARIANTS: dict[str, RuntimeConfig] = {
+    "auto": RuntimeConfig(),
+    "nchw-fp32": RuntimeConfig(memory_format="nchw", precision="fp32"),
+    "nchw-bf16": RuntimeConfig(memory_format="nchw", precision="bf16"),
+    "cl-fp32": RuntimeConfig(memory_format="channels_last", precision="fp32"),
+    "cl-bf16": RuntimeConfig(memory_format="channels_last", precision="bf16"),
 }
+"""The runtime settings of each variant (threads apart)."""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -84,14 +86,14 @@ def _median_ms(call: Callable[[], object], iters: int) -> float:
     return statistics.median(times) * 1e3
 
 
-def _filled_agent(arch: str, batch: int, threads: int | None, options: dict[str, bool | None], seed: int,
+def _filled_agent(arch: str, batch: int, threads: int | None, variant: RuntimeConfig, seed: int,
                   sweep_subnormals: bool | None = None) -> DQNAgent:
     """An agent whose replay holds FILL_STEPS random transitions (75-step episodes)."""
-    config = dataclasses.replace(get_preset("fast"), network=arch, batch_size=batch, num_threads=threads,
-                                 replay_capacity=FILL_STEPS + 2 * EPISODE_STEPS, learning_starts=batch,
-                                 **options)
+    config = dataclasses.replace(get_preset("fast"), network=arch, batch_size=batch,
+                                 replay_capacity=FILL_STEPS + 2 * EPISODE_STEPS, learning_starts=batch)
     aux_dim = AUX_DIM if config.aux_weight > 0 else 0  # the preset's auxiliary head costs its share too
-    agent = DQNAgent(config, N_ACTIONS, seed=seed, aux_dim=aux_dim, sweep_subnormals=sweep_subnormals)
+    agent = DQNAgent(config, N_ACTIONS, seed=seed, aux_dim=aux_dim, sweep_subnormals=sweep_subnormals,
+                     runtime=dataclasses.replace(variant, threads=threads))
     rng = np.random.default_rng(seed)
     frames = rng.integers(0, 256, size=(FILL_STEPS + 1, *OBSERVATION_SPEC.frame_shape), dtype=np.uint8)
     obs = np.repeat(frames[:1], OBSERVATION_SPEC.frames, axis=0)
@@ -193,9 +195,11 @@ def run_state_agent(run_dir: Path, threads: int | None, sweep_subnormals: bool |
     replay_name = meta.extra.get(REPLAY_KEY, LEGACY_REPLAY)
     if replay_name is None or not folder.replay_file(replay_name).is_file():
         raise ReachError(f"{run_dir} was saved without its replay: there is nothing to sample updates from")
-    config = dataclasses.replace(AgentConfig(**folder.read_config()["agent"]), num_threads=threads)
+    stored = folder.read_config({"agent": AgentConfig}, upgrade=stored_run_config)
+    config = AgentConfig(**stored["agent"])
     agent = DQNAgent(config, meta.n_actions, aux_dim=AUX_DIM if config.aux_weight > 0 else 0,
                      observation=meta.observation, sweep_subnormals=sweep_subnormals,
+                     runtime=dataclasses.replace(stored_runtime(stored), threads=threads),
                      stop_action=make_action_set(meta.action_set).stop_index)
     agent.replay = load_replay(folder.replay_file(replay_name))  # before the state: it restores the sampler
     load_training_state(folder.training_state, agent)

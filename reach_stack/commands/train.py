@@ -14,7 +14,7 @@ from reach_stack.cli_args import (
     parse_agent_overrides,
     positive_float,
     positive_int,
-    update_variant_overrides,
+    runtime_config,
 )
 from reach_stack.scene_objects import DEFAULT_RIG, RIGS
 
@@ -41,8 +41,9 @@ def run(args: argparse.Namespace) -> int:
                          success_threshold_final_m=None if args.threshold_curriculum_cm is None
                          else args.threshold_curriculum_cm / 100)
     _validate_names(config)
-    overrides = {**parse_agent_overrides(args.set, args.threads), **update_variant_overrides(args)}
-    trainer = Trainer(config, out, resume=args.resume, progress=not args.no_progress, agent_overrides=overrides)
+    overrides = parse_agent_overrides(args.set)
+    trainer = Trainer(config, out, resume=args.resume, progress=not args.no_progress, agent_overrides=overrides,
+                      runtime=runtime_config(args))
     print(trainer.agent.tuning.describe(), file=sys.stderr if args.json else sys.stdout, flush=True)
     try:
         result = trainer.run_training()

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from policies.runtime import RuntimeConfig
 from reach_stack.experiments import tables
 from reach_stack.experiments.budgets import TrainBudget, quick_budget
 from reach_stack.experiments.training import run_is_current, train_and_measure
@@ -24,13 +25,13 @@ def budget_for(quick: bool) -> TrainBudget:
     return QUICK_BUDGET if quick else FULL_BUDGET
 
 
-def curve_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
+def curve_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any], RuntimeConfig]:
     """A curve job's training run (robot, arch, seed, and targets when given: otherwise the default task;
-    the default preset): config, agent overrides."""
+    the default preset): config, agent overrides, runtime."""
     budget = TrainBudget.from_dict(params["budget"])
     targets = {"targets": params["targets"]} if "targets" in params else {}
     config = budget.train_config(robot=params["robot"], arch=params["arch"], seed=params["seed"], **targets)
-    return config, budget.agent_overrides
+    return config, budget.agent_overrides, budget.runtime
 
 
 def curve_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:

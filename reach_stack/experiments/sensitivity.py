@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from calibration.kinematic import KinematicConfig, calibrated_description, identify_link_scales
+from policies.runtime import RuntimeConfig
 from reach_stack.actions import ActionSet, make_action_set
 from reach_stack.experiments import tables
 from reach_stack.experiments.arms import load_arm, robot_label
@@ -190,14 +191,14 @@ def kinematics_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) ->
             "calibration": dataclasses.asdict(settings), **lattice_numbers(true_arm, target, settings)}
 
 
-def drl_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
-    """A DRL job's training run: a fixed-target policy on the scaled arm (config, agent overrides).
+def drl_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any], RuntimeConfig]:
+    """A DRL job's training run: a fixed-target policy on the scaled arm (config, agent overrides, runtime).
     A precise job's params also carry its success threshold [m] and stop-at-success fraction."""
     budget = TrainBudget.from_dict(params["budget"])
     extra = {key: params[key] for key in ("success_threshold_m", "stop_at_success") if key in params}
     config = budget.train_config(robot=params["robot"], targets=NOMINAL_FIXED, action_set=params["action_set"],
                                  reward=params["reward"], seed=params["seed"], link_scale=params["level"], **extra)
-    return config, budget.agent_overrides
+    return config, budget.agent_overrides, budget.runtime
 
 
 @functools.cache  # a sweep asks once per seed and level; building a lattice takes a moment

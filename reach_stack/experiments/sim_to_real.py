@@ -25,6 +25,7 @@ import numpy as np
 from hal.errors import HalError
 from hal.open_arm import ArmSpec
 from policies.checkpoint import CheckpointMetadata, checksum, load_checkpoint
+from policies.runtime import RuntimeConfig
 from reach_stack.deploy import deploy_env, open_backend, run_episode
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.experiments import tables
@@ -70,12 +71,13 @@ RECIPE_NOTE = (f"Both policies train like the sensitivity study's `{PRECISE_REWA
                f"episodes end at the threshold the policy was trained to, or after {ReachConfig().max_steps} steps.")
 
 
-def nominal_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
-    """The nominal-model policy's training run (fixed target, fine action set): config, agent overrides."""
+def nominal_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any], RuntimeConfig]:
+    """The nominal-model policy's training run (fixed target, fine action set): config, agent overrides,
+    runtime."""
     budget = TrainBudget.from_dict(params["budget"])
     config = budget.train_config(robot=params["robot"], targets="fixed", action_set=ACTION_SET, seed=params["seed"],
                                  **_recipe(params))
-    return config, budget.agent_overrides
+    return config, budget.agent_overrides, budget.runtime
 
 
 def nominal_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
@@ -83,12 +85,12 @@ def nominal_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> di
     return train_and_measure(*nominal_run(params), run_dir)
 
 
-def finetune_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any]]:
+def finetune_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, Any], RuntimeConfig]:
     """A transfer job's fine-tune on the scaled sim arm, target where the nominal arm's was."""
     budget = TrainBudget.from_dict(params["budget"])
     config = budget.train_config(robot=params["robot"], targets=NOMINAL_FIXED, action_set=ACTION_SET,
                                  seed=params["seed"], link_scale=params["level"], **_recipe(params))
-    return config, {**budget.agent_overrides, "epsilon_start": FINETUNE_EPSILON_START}
+    return config, {**budget.agent_overrides, "epsilon_start": FINETUNE_EPSILON_START}, budget.runtime
 
 
 def _recipe(params: Mapping[str, Any]) -> dict[str, Any]:

@@ -5,9 +5,8 @@ A run's *definition* is its resolved settings (train, agent and env config, defa
 filled in). A job's parameters name a budget's preset version and overrides, not the defaults, so a
 changed default (or a preset's values differing from what the run stored) would otherwise resume or skip
 runs of other settings: `is_current` compares the run folder's stored definition with the one the job
-would train now. The agent's runtime fields (threads, precision, memory
-format: `policies.agent.RUNTIME_FIELDS`) are not part of it: they change results only by float rounding
-and are chosen per CPU.
+would train now. How the run computes (threads, precision, memory format: its `policies.runtime.RuntimeConfig`)
+is not part of it: that changes results only by float rounding and is chosen per CPU.
 """
 
 from __future__ import annotations
@@ -22,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from policies.agent import RUNTIME_FIELDS
 from policies.policy import Policy
 from policies.presets import AgentConfig
+from policies.runtime import RuntimeConfig, split_agent_fields
 from reach_stack.env import ReachConfig, ReachEnv
 from reach_stack.experiments.errors import JobInterruptedError
 from reach_stack.experiments.grid import as_json
@@ -41,26 +40,23 @@ ROLLOUT_SEED = 7_000_001  # the greedy rollout's episode seed (fixed targets do 
 
 def run_definition(config: TrainConfig, agent_overrides: Mapping[str, Any]) -> dict[str, Any]:
     """The resolved settings a run of `config` with `agent_overrides` trains with (plain JSON types)."""
-    return as_json({"train": asdict(config), "agent": _learning_fields(resolve_agent_config(config, agent_overrides)),
+    return as_json({"train": asdict(config), "agent": resolve_agent_config(config, agent_overrides).to_dict(),
                     "env": asdict(reach_config(config))})
-
-
-def _learning_fields(agent: AgentConfig) -> dict[str, Any]:
-    """The agent settings that decide what is learned (all but the runtime fields)."""
-    return {k: v for k, v in agent.to_dict().items() if k not in RUNTIME_FIELDS}
 
 
 def stored_definition(train_dir: Path) -> dict[str, Any] | None:
     """The definition a run folder was created with, fields added since then filled with their defaults
     and a bare preset name stored before names were versioned read as the version its stored agent
-    settings match (`train.stored_train_config`); None when the folder has no readable config.json (or
+    settings match (`train.stored_train_config`), runtime fields an older agent section holds left out
+    (`policies.runtime.split_agent_fields`); None when the folder has no readable config.json (or
     one this version cannot read)."""
     try:
         stored = json.loads((Path(train_dir) / "config.json").read_text())
         env = dict(stored["env"])
         env["target"] = TargetConfig(**env["target"])
-        return as_json({"train": asdict(stored_train_config(stored["train"], stored["agent"])),
-                        "agent": _learning_fields(AgentConfig(**stored["agent"])), "env": asdict(ReachConfig(**env))})
+        agent, _ = split_agent_fields(stored["agent"])
+        return as_json({"train": asdict(stored_train_config(stored["train"], agent)),
+                        "agent": AgentConfig(**agent).to_dict(), "env": asdict(ReachConfig(**env))})
     except (OSError, ValueError, KeyError, TypeError):
         return None
 
@@ -70,14 +66,15 @@ def is_current(config: TrainConfig, agent_overrides: Mapping[str, Any], run_dir:
     return stored_definition(Path(run_dir) / TRAIN_DIR) == run_definition(config, agent_overrides)
 
 
-RunFn = Callable[[Mapping[str, Any]], tuple[TrainConfig, Mapping[str, Any]]]
-"""Job parameters -> (the TrainConfig, the agent overrides) of the job's training run."""
+RunFn = Callable[[Mapping[str, Any]], tuple[TrainConfig, Mapping[str, Any], RuntimeConfig]]
+"""Job parameters -> (the TrainConfig, the agent overrides, the runtime config) of the job's training run."""
 
 
 def run_is_current(run: RunFn, params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> bool:
     """A job check (`grid.CheckFn`, as `functools.partial(run_is_current, run)`): whether the job's
     training run was made with the settings `run(params)` gives now."""
-    return is_current(*run(params), run_dir)
+    config, agent_overrides, _ = run(params)
+    return is_current(config, agent_overrides, run_dir)
 
 
 def greedy_rollout(env: ReachEnv, policy: Policy, seed: int = ROLLOUT_SEED) -> dict[str, Any]:
@@ -104,9 +101,10 @@ def _float(text: Any) -> float | None:
     return value if np.isfinite(value) else None
 
 
-def train_and_measure(config: TrainConfig, agent_overrides: Mapping[str, Any], run_dir: Path,
-                      init_weights: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """Train `config` in `run_dir/train` (resumed when a run is already there) and measure it.
+def train_and_measure(config: TrainConfig, agent_overrides: Mapping[str, Any], runtime: RuntimeConfig,
+                      run_dir: Path, init_weights: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Train `config` with `agent_overrides`, computing as `runtime` says, in `run_dir/train` (resumed when a
+    run is already there) and measure it.
 
     A run folder made with other settings (`is_current`) is cleared and trained again.
     `init_weights` (a state dict) starts a fresh run from those weights (a fine-tune). Returns the
@@ -123,7 +121,8 @@ def train_and_measure(config: TrainConfig, agent_overrides: Mapping[str, Any], r
         resume = False  # stopped before its first checkpoint: nothing to resume (and a fine-tune keeps init_weights)
     if not resume and train_dir.exists():
         shutil.rmtree(train_dir)
-    trainer = Trainer(config, train_dir, resume=resume, agent_overrides=dict(agent_overrides), progress=False)
+    trainer = Trainer(config, train_dir, resume=resume, agent_overrides=dict(agent_overrides),
+                      runtime=runtime, progress=False)
     try:
         if init_weights is not None and not resume:
             trainer.agent.load_weights(init_weights)
