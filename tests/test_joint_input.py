@@ -256,7 +256,10 @@ def test_eval_and_mock_can_deploy_feed_a_joint_input_policy_its_joints(joint_run
                  "--oracle-stop", "--json", "--out", str(tmp_path / "deploy")]) == 0
     deployed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert deployed["episodes"] == 1 and not deployed["faulted"]
-    assert deployed["stops"]["oracle"] == 1  # the policy acted on its joints and the arm moved: then the oracle
+    # the policy acted on its joints (a policy not fed them raises): its first step ended the episode, by its own
+    # stop or by the oracle (every pose is within the 5 m threshold)
+    assert deployed["stops"]["policy"] + deployed["stops"]["oracle"] == 1 and deployed["steps_to_stop_mean"] == 1, (
+        json.dumps(deployed)[:1500])
 
 
 def test_joint_angles_keep_float32_precision_under_bf16_autocast():
