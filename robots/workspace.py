@@ -29,6 +29,7 @@ def _frame_origins(desc: RobotDescription, q_rad: np.ndarray, frame: int) -> np.
     return dh_fk_batch(desc, q_rad)[:, frame, :3, 3]
 
 
+@functools.lru_cache(maxsize=32)  # a deterministic search of ~0.25 s that every env, plant and trainer asks
 def max_horizontal_reach_m(desc: RobotDescription, frame: int = WRIST_CENTRE_FRAME) -> float:
     """Largest distance [m] of DH frame `frame`'s origin from the J1 axis (z0), within the limits.
 
