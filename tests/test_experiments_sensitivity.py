@@ -213,7 +213,7 @@ def test_a_precise_job_succeeds_only_within_a_millimetre_of_its_action_sets_floo
     floor = floor_m("puma560", 1.05, action_set)
     assert floor_range_m[0] < floor < floor_range_m[1]  # neither lattice holds this target exactly
     assert precise.params["success_threshold_m"] == pytest.approx(floor + 0.001, abs=1e-6)
-    config, _ = drl_run(precise.params)
+    config, _, _ = drl_run(precise.params)
     assert (config.reward, config.action_set, config.stop_at_success) == ("log-distance", action_set, 1.0)
     assert config.success_threshold_m == precise.params["success_threshold_m"] and config.steps == PRECISE_BUDGET.steps
     others = [drl_run(job.params)[0] for job in jobs if "drl-" in job.name and "log-distance" not in job.name]
