@@ -88,8 +88,10 @@ def command_frame(arm: CanArm, joint: int, position_motor_rad: float) -> can.Mes
 def test_forged_plausible_feedback_walking_a_joint_out_never_moves_the_measured_pose_unnoticed() -> None:
     """Feedback frames, one a period, that claim joint 1 walks from home to 3.0 rad (limit 2.79) at 1 rad/s
     (slower than the arm may move), while the motor stays put. Either the receive path keeps the genuine
-    reading (the real motor's frames interleave), or the measured pose follows the forger and the motion
-    monitor faults within two periods of it leaving the following window: never a walk out unnoticed."""
+    reading (the real motor's frames interleave; once the claim is far from it, three forged frames in a row
+    with no genuine one between them fault the arm as implausible), or the measured pose follows the forger
+    and the motion monitor faults within two periods of it leaving the following window: never a walk out
+    unnoticed."""
     with rig() as (arm, mock, attacker):
         window = arm.config.monitor.following_window_rad
         step = 0.004
@@ -103,8 +105,11 @@ def test_forged_plausible_feedback_walking_a_joint_out_never_moves_the_measured_
             if arm.status is ArmStatus.ACTIVE:
                 worst = max(worst, abs(float(arm.read_state().positions_rad[0]) - start))
         if arm.status is ArmStatus.FAULT:
-            assert "motion monitor" in arm.fault_reason and "joint 'joint1'" in arm.fault_reason
-            assert claim < PUMA.upper[0] - 1.0  # far from the limit when the fault came
+            assert "joint 'joint1'" in arm.fault_reason, arm.fault_reason
+            if "motion monitor" in arm.fault_reason:  # the measured pose followed the forger
+                assert claim < PUMA.upper[0] - 1.0  # far from the limit when the fault came
+            else:  # the genuine frames kept the reading, and the forged ones faulted as implausible
+                assert "forged" in arm.fault_reason, arm.fault_reason
         # two periods of forged frames at most, plus the scheduling slack, beyond the window
         assert worst <= window + step * FAULT_WITHIN_S / PERIOD_S, f"measured drifted {worst:.3f} rad unnoticed"
         assert abs(mock.motors[0].position_rad - start) < 1e-3  # the motor never moved
