@@ -176,17 +176,20 @@ class ArmFront(Protocol):
     def __exit__(self, *exc: object) -> None: ...
 
 
-class EnabledWhileInside:
+class EnabledWhileInside(ABC):
     """`with arm:` connects and enables the arm, and closes it on the way out (also when enabling raises)."""
 
+    @abstractmethod
     def connect(self) -> EnabledWhileInside:
-        raise NotImplementedError
+        """Connect (no-op when connected)."""
 
+    @abstractmethod
     def enable(self) -> None:
-        raise NotImplementedError
+        """Enable the drives."""
 
+    @abstractmethod
     def close(self) -> None:
-        raise NotImplementedError
+        """Close (idempotent)."""
 
     def __enter__(self: _A) -> _A:
         self.connect()
@@ -204,7 +207,7 @@ class EnabledWhileInside:
 _A = TypeVar("_A", bound=EnabledWhileInside)
 
 
-class Arm(EnabledWhileInside, ABC):
+class Arm(EnabledWhileInside):
     """A robot arm behind one interface; see the module doc and `hal/arm_spec` notes.
 
     Lifecycle: DISCONNECTED -(connect)-> INACTIVE -(enable)-> ACTIVE -(disable)-> INACTIVE;

@@ -18,8 +18,8 @@ import numpy as np
 
 from hal.arm import MOTION_MODES, Arm, ArmConfig, ArmFront
 from hal.camera import Camera
-from hal.can.arm import CanArmConfig, CanArmStats, validate_fd
-from hal.can.cia402.arm import Cia402ArmConfig, Cia402ArmStats
+from hal.can.arm import CanArmConfig, validate_fd
+from hal.can.cia402.arm import Cia402ArmConfig
 from hal.can.counters import Counters
 from hal.errors import ArmSpecError
 from hal.process_arm import ProcessArm
@@ -120,6 +120,9 @@ class ArmSpec:
                 "control_process runs a real CAN arm's control loop in a process of its own; a mock arm's motors "
                 "share this process's bus: run `reach-stack mock-arm --interface udp_multicast` in another "
                 "process and deploy to it as to a real arm (docs/can.md), or drop control_process")
+        if self.realtime_priority is not None and self.protocol == "cia402" and not self.control_process:
+            raise ArmSpecError("a CiA 402 arm takes realtime_priority for its control process: add control_process "
+                               "(--control-process), or drop realtime_priority")
         if self.realtime_priority is not None and not (self.backend == "can" and 1 <= self.realtime_priority <= 99):
             raise ArmSpecError(f"realtime_priority is a SCHED_FIFO priority 1..99 for a CAN arm's control loop, got "
                                f"{self.realtime_priority} (backend {self.backend!r})")
@@ -147,7 +150,7 @@ class OpenedArm:
     plant_pose: Callable[[], np.ndarray] | None = None
     teleport: Callable[[np.ndarray], None] | None = None
     can_config: CanArmConfig | Cia402ArmConfig | None = None
-    read_can_stats: Callable[[], CanArmStats | Cia402ArmStats | Counters | None] | None = None
+    read_can_stats: Callable[[], Counters | None] | None = None
 
     def close(self) -> None:
         """Close the arm (and a plant made for it)."""
@@ -239,9 +242,6 @@ def _open_real_cia402(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
     if spec.control_process:
         return _open_in_process(model, spec, functools.partial(Cia402Arm, model, _arm_config(spec), config), camera,
                                 config)
-    if spec.realtime_priority is not None:
-        raise ArmSpecError("a CiA 402 arm takes realtime_priority for its control process: add control_process "
-                           "(--control-process), or drop realtime_priority")
     arm = Cia402Arm(model, _arm_config(spec), config, camera=camera)
     _connect(arm)
     return OpenedArm(arm, can_config=arm.can_config, read_can_stats=lambda: arm.stats)

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
-import os
 import pickle
 import threading
 import time
@@ -46,6 +45,7 @@ from hal.camera import Camera
 from hal.can.bus_driver import BusDriver
 from hal.can.counters import Counters
 from hal.errors import ArmFaultError, HalError, NotConnectedError, SettleTimeoutError
+from hal.realtime import request_fifo
 from hal.types import ArmState, ArmStatus
 from robots.description import RobotDescription
 
@@ -98,8 +98,11 @@ class _StateBlock:
         v[_SEQ] += 1.0  # even: consistent
 
     def read(self) -> np.ndarray:
-        """A consistent copy of the block (retries while the child is writing)."""
+        """A consistent copy of the block (retries while the child is writing). Raises NotConnectedError once
+        the block is closed (a close() in another thread)."""
         while True:
+            if self.values.size == 0:
+                raise NotConnectedError("the arm's control process was closed: call connect()")
             before = self.values[_SEQ]
             if before % 2 == 0:
                 copy = self.values.copy()
@@ -151,21 +154,12 @@ class _Publisher:
 
     def publish(self) -> None:
         arm = self.arm
-        try:
-            state: ArmState | None = arm.read_state()
-        except NotConnectedError:  # closed meanwhile: the status says so, the last state stays
-            state = None
-        with self._lock:
+        with self._lock:  # read and written under one lock: a later snapshot is never overwritten by an older one
+            try:
+                state: ArmState | None = arm.read_state()
+            except NotConnectedError:  # closed meanwhile: the status says so, the last state stays
+                state = None
             self.block.write(arm.status, arm.is_moving, state, arm.goal_rad)
-
-
-def _set_process_realtime(priority: int) -> str:
-    """SCHED_FIFO for the calling thread, which the threads it starts inherit; what the OS answered."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (AttributeError, OSError) as exc:
-        return f"refused: {exc}"
-    return f"SCHED_FIFO {priority}"
 
 
 def _child_main(conn: Connection, shm_name: str, n_joints: int, build: Callable[[], Arm],
@@ -174,15 +168,17 @@ def _child_main(conn: Connection, shm_name: str, n_joints: int, build: Callable[
     or until the parent goes away (then stop, brake, close)."""
     import gc
 
-    realtime = _set_process_realtime(realtime_priority) if realtime_priority is not None else "normal"
-    shm = SharedMemory(name=shm_name)
-    block = _StateBlock(shm, n_joints)
+    block: _StateBlock | None = None
     try:
+        # before any other thread starts: the arm's threads inherit it
+        realtime = request_fifo(realtime_priority) if realtime_priority is not None else "normal"
+        block = _StateBlock(SharedMemory(name=shm_name), n_joints)
         arm = build()
         arm.connect()
     except BaseException as exc:
         conn.send(("err", _portable(exc)))
-        block.close()
+        if block is not None:
+            block.close()
         return
     publisher = _Publisher(arm, block)
     arm.observe_periods(publisher.publish)
@@ -197,21 +193,27 @@ def _child_main(conn: Connection, shm_name: str, n_joints: int, build: Callable[
             except (EOFError, OSError):
                 break  # the parent is gone
             if method == "close":
-                arm.close()
                 closed = True
+                try:
+                    arm.close()
+                    reply: tuple[str, Any] = ("ok", None)
+                except BaseException as exc:
+                    reply = ("err", _portable(exc))
                 publisher.publish()
-                conn.send(("ok", None))
+                conn.send(reply)
                 break
             try:
-                reply: tuple[str, Any] = ("ok", _CALLS[method](arm, *args))
+                reply = ("ok", _CALLS[method](arm, *args))
             except BaseException as exc:
                 reply = ("err", _portable(exc))
             publisher.publish()
             conn.send(reply)
     finally:
-        if not closed:
-            _orphaned(arm)
-        block.close()
+        try:
+            if not closed:
+                _orphaned(arm)
+        finally:
+            block.close()
 
 
 def _orphaned(arm: Arm) -> None:
@@ -266,11 +268,15 @@ class ProcessArm(EnabledWhileInside):
     @property
     def status(self) -> ArmStatus:
         """The child arm's status; FAULT once the child is gone; DISCONNECTED before connect / after close."""
-        if self._block is None:
+        block = self._block  # once: a close() in another thread may clear it
+        if block is None:
             return ArmStatus.DISCONNECTED
         if self._child_lost() is not None:
             return ArmStatus.FAULT
-        return _STATUSES[int(self._block.read()[_STATUS])]
+        try:
+            return _STATUSES[int(block.read()[_STATUS])]
+        except NotConnectedError:
+            return ArmStatus.DISCONNECTED
 
     @property
     def fault_reason(self) -> str | None:
@@ -319,17 +325,24 @@ class ProcessArm(EnabledWhileInside):
             parent_end, child_end = ctx.Pipe()
             process = ctx.Process(target=_child_main, name=f"arm-{self.description.name}", daemon=True,
                                   args=(child_end, shm.name, self.n_joints, self._build, self._realtime_priority))
-            process.start()
-            child_end.close()
             try:
+                process.start()  # pickles the build: an unpicklable one raises here
+                child_end.close()
                 if not parent_end.poll(START_TIMEOUT_S):
                     raise HalError(f"the control process of arm '{self.description.name}' did not come up within "
                                    f"{START_TIMEOUT_S} s; check the bus (interface, channel) and try again")
-                kind, value = parent_end.recv()
+                try:
+                    kind, value = parent_end.recv()
+                except EOFError:
+                    process.join(timeout=5.0)
+                    raise HalError(f"the control process of arm '{self.description.name}' ended while starting "
+                                   f"(exit code {process.exitcode}); its output says why") from None
                 if kind == "err":
                     raise value
             except BaseException:
-                _end(process)
+                child_end.close()
+                if process.pid is not None:
+                    _end(process)
                 parent_end.close()
                 block.close()
                 shm.unlink()
@@ -421,12 +434,13 @@ class ProcessArm(EnabledWhileInside):
 
     # ------------------------------------------------------------------ internals
     def _values(self) -> np.ndarray:
-        if self._block is None:
+        block = self._block  # once: a close() in another thread may clear it (then read() raises)
+        if block is None:
             raise NotConnectedError(f"arm '{self.description.name}' is not connected: call connect()")
         lost = self._child_lost()
         if lost is not None:
             raise ArmFaultError(lost)
-        return self._block.read()
+        return block.read()
 
     def _child_lost(self) -> str | None:
         """Why the child is gone (None while it lives)."""

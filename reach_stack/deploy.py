@@ -320,10 +320,9 @@ def _driver_of(supervisor: Supervisor | None) -> Callable[[], str] | None:
     """Who commands the supervisor's current tick, for the status line (None without a supervisor)."""
     if supervisor is None:
         return None
-    chosen = supervisor
 
     def driver() -> str:
-        return chosen.driver.value
+        return supervisor.driver.value
 
     return driver
 

@@ -56,7 +56,7 @@ def test_bench_can_refuses_a_bad_priority(capsys) -> None:
 def test_a_refused_realtime_priority_is_reported_and_the_loop_runs(monkeypatch, caplog) -> None:
     import logging
 
-    import hal.can.arm as can_arm
+    import hal.realtime as realtime
     from hal.arm import ArmConfig
     from hal.can.arm import CanArmConfig
     from hal.can.mock import MockCanArm
@@ -65,7 +65,7 @@ def test_a_refused_realtime_priority_is_reported_and_the_loop_runs(monkeypatch, 
     def refuse(*args):
         raise PermissionError(1, "Operation not permitted")
 
-    monkeypatch.setattr(can_arm.os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(realtime.os, "sched_setscheduler", refuse)
     arm = MockCanArm(get_robot("puma560"), ArmConfig(control_rate_hz=250.0),
                      CanArmConfig(feedback_timeout_s=0.5, realtime_priority=10))
     with caplog.at_level(logging.WARNING, logger="hal.can.arm"), arm:

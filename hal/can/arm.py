@@ -53,7 +53,6 @@ import collections
 import contextlib
 import logging
 import math
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -73,6 +72,7 @@ from hal.can.errors import CanBusError, CanConfigError, CanError, FrameError, Mo
 from hal.can.joint_map import JointMap
 from hal.can.scan import check_modes
 from hal.monitor import Tracking
+from hal.realtime import request_fifo
 from hal.types import ArmState, ArmStatus
 from robots.description import RobotDescription
 
@@ -788,15 +788,13 @@ _STOP_ACTIONS: dict[str, Callable[[CanArm], None]] = {
 
 
 def _set_realtime(priority: int, name: str) -> str:
-    """SCHED_FIFO for the calling thread (Linux: pid 0 is the calling thread); logs a WARNING where the OS
-    refuses. Returns "SCHED_FIFO <priority>" or "refused: <reason>"."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (AttributeError, OSError) as exc:
-        log.warning("thread %s: real-time priority %d refused (%s); running with normal scheduling "
-                    "(grant CAP_SYS_NICE or an rtprio limit to use it)", name, priority, exc)
-        return f"refused: {exc}"
-    return f"SCHED_FIFO {priority}"
+    """`hal.realtime.request_fifo` for the calling thread; logs a WARNING where the OS refuses. Returns what
+    the thread got ("SCHED_FIFO <priority>" or "refused: <reason>")."""
+    got = request_fifo(priority)
+    if got.startswith("refused"):
+        log.warning("thread %s: real-time priority %d %s; running with normal scheduling "
+                    "(grant CAP_SYS_NICE or an rtprio limit to use it)", name, priority, got)
+    return got
 
 
 def _validate_config(cfg: CanArmConfig) -> None:

@@ -44,6 +44,7 @@ from hal.can.counters import Counters
 from hal.can.mock import FrameFuzzer, MockArm, MockCanArm
 from hal.can.udp import INTERFACE as UDP
 from hal.process_arm import ProcessArm
+from hal.realtime import request_fifo
 from policies.cpu import cpu_model
 from reach_stack.cli_args import nonneg_int
 from reach_stack.errors import ReachError
@@ -113,15 +114,6 @@ def _cpu_times() -> tuple[float, float] | None:
     return sum(values) - idle, sum(values)
 
 
-def _set_fifo(native_id: int, priority: int) -> str:
-    """SCHED_FIFO for one thread of this process (its native id; 0: the caller); what it got."""
-    try:
-        os.sched_setscheduler(native_id, os.SCHED_FIFO, os.sched_param(priority))
-    except (AttributeError, OSError) as exc:
-        return f"refused: {exc}"
-    return f"SCHED_FIFO {priority}"
-
-
 @contextlib.contextmanager
 def _realtime_process(motor_thread: int | None, priority: int | None) -> Iterator[dict[str, str]]:
     """The benchmark's main thread and the mock motors' thread at SCHED_FIFO `priority` for the body (the
@@ -130,9 +122,9 @@ def _realtime_process(motor_thread: int | None, priority: int | None) -> Iterato
     if priority is None:
         yield {}
         return
-    got = {"main": _set_fifo(0, priority)}
+    got = {"main": request_fifo(priority, 0)}
     if motor_thread is not None:
-        got["mock-motor-bus"] = _set_fifo(motor_thread, priority)
+        got["mock-motor-bus"] = request_fifo(priority, motor_thread)
     try:
         yield got
     finally:

@@ -125,12 +125,14 @@ def _print_deploy_hint(args: argparse.Namespace, channel: str | None, server: Mj
     truth = f" --score-truth {truth_url}" if args.serve_truth else ""
     command = (f"reach-stack deploy --robot {args.robot} --backend can --protocol {args.protocol} --interface "
                f"{args.interface} --channel {channel} --joint-map {joint_map} --camera {server.url}")
-    print(f"deploy to it: {command}{where} --oracle-stop --feedback-timeout 0.5{truth}")
+    print(f"deploy to it: {command}{where} --feedback-timeout 0.5{truth} --policy POLICY (a policy that declares "
+          "its own stop; add --oracle-stop for one without, e.g. the shipped files: the model's distance then ends "
+          "the episodes)")
     if args.camera_size is not None:
         print(f"or let its camera find the target (calibration files of sim:{robot_name} at "
               f"{args.camera_size[0]}x{args.camera_size[1]}: `reach-stack calibrate camera|extrinsics --sim`, "
-              f"docs/camera-target.md): {command} --calibration DIR --camera-name sim:{robot_name} --oracle-stop "
-              f"--feedback-timeout 0.5{truth}")
+              f"docs/camera-target.md): {command} --calibration DIR --camera-name sim:{robot_name} "
+              f"--feedback-timeout 0.5{truth} --policy POLICY")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
