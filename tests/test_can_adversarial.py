@@ -221,7 +221,7 @@ def test_a_flood_of_foreign_commands_faults_at_the_first_and_the_arm_stays_in_it
 
 
 # ------------------------------------------------------------------------------------ failing bus
-def test_stop_on_a_failing_bus_returns_within_one_period_and_one_send_timeout(
+def test_stop_on_a_failing_bus_typically_returns_within_a_period_never_waiting_for_retries(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """Every send waits its whole timeout for buffer space, then fails (a full transmit queue)."""
     latencies, effective = [], 0

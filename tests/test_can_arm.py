@@ -153,7 +153,7 @@ def _is_feedback(msg: can.Message) -> bool:
     return msg.arbitration_id >= 0x11
 
 
-def test_feedback_loss_sends_stop_frames_within_one_period_after_the_timeout() -> None:
+def test_feedback_loss_sends_stop_frames_typically_within_half_a_period_of_the_timeout() -> None:
     timeout_s = 0.03
     lateness = []
     with rig(listen=True, feedback_timeout_s=timeout_s) as (arm, mock, listener):
