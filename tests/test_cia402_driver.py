@@ -107,6 +107,27 @@ def test_the_drives_follow_the_streamed_setpoints_at_each_sync(arm):
     assert abs(arm.mock.drive(1).target - counts[0]) <= 1  # the last setpoint, in drive counts
 
 
+def test_each_period_sends_one_rpdo_per_drive_then_one_sync(arm):
+    """A period's frames on the bus: RPDO 1 (controlword, target) once per drive, then the SYNC; a second
+    RPDO per drive would double the bus load and carry the previous period's target."""
+    arm.connect()
+    arm.enable()
+    sniffer = can.Bus(interface="virtual", channel=arm.mock.channel)
+    try:
+        arm.send_joint_delta(np.radians([1.0, -1.0, 1.0, 1.0, -1.0, 1.0]))
+        ids = []
+        while len(ids) < 600 and (msg := sniffer.recv(0.5)) is not None:
+            ids.append(msg.arbitration_id)
+    finally:
+        sniffer.shutdown()
+    rpdo1 = {0x200 + jm.node_id for jm in arm.joint_map.joints}
+    syncs = [i for i, cob in enumerate(ids) if cob == 0x80]
+    assert len(syncs) > 20, f"too few SYNCs seen: {len(syncs)}"
+    for a, b in zip(syncs, syncs[1:]):
+        between = sorted(cob for cob in ids[a + 1:b] if cob in rpdo1)
+        assert between == sorted(rpdo1), f"RPDOs between two SYNCs: {[hex(c) for c in between]}"
+
+
 def test_a_joint_commanded_beyond_its_limit_is_clamped_by_the_front(arm):
     arm.connect()
     arm.enable()
