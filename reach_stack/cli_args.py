@@ -41,6 +41,14 @@ def nonneg_int(text: str) -> int:
     return _int_at_least(text, 0, "an integer >= 0")
 
 
+def rt_priority(text: str) -> int:
+    """A SCHED_FIFO priority, 1..99."""
+    value = _int_at_least(text, 1, "a SCHED_FIFO priority 1..99")
+    if value > 99:
+        raise argparse.ArgumentTypeError(f"must be a SCHED_FIFO priority 1..99, got {value}")
+    return value
+
+
 def positive_float(text: str) -> float:
     """A finite float > 0 (lengths, scales, timeouts)."""
     value = finite_float(text)

@@ -198,3 +198,31 @@ def test_mock_arm_starts_at_home_and_renders_through_its_plant() -> None:
             frame = camera.read()
         assert frame.image.shape == (8, 8, 3)
         np.testing.assert_allclose(plant.q, puma.home, atol=1e-12)
+
+
+def test_mock_arm_runs_its_motors_thread_real_time_and_leaves_the_rest_at_normal_priority(capsys) -> None:
+    """`mock-arm --rt-priority P`: the motors' thread at SCHED_FIFO P where the OS permits (else the refusal is
+    printed); the command's own thread is back at normal scheduling after starting them."""
+    import os
+    import threading
+
+    from reach_stack.cli import main
+
+    seen: dict[str, int] = {}
+    real_start = threading.Thread.start
+
+    def start(thread: threading.Thread) -> None:
+        real_start(thread)
+        if thread.name == "mock-motor-bus" and thread.native_id is not None:
+            seen["motors"] = os.sched_getscheduler(thread.native_id)
+
+    threading.Thread.start = start
+    try:
+        assert main(["mock-arm", "--rt-priority", "10", "--duration", "0.6"]) == 0
+    finally:
+        threading.Thread.start = real_start
+    out = capsys.readouterr().out
+    assert "mock motors' threads: SCHED_FIFO 10" in out or "mock motors' threads: refused" in out
+    if "SCHED_FIFO 10" in out:
+        assert seen["motors"] == os.SCHED_FIFO
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER

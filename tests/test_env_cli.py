@@ -72,6 +72,8 @@ def test_bench_env_prints_json_with_both_throughputs(capsys):
     (["train", "--stop-at-success", "7"], "--stop-at-success: must be in (0, 1]"),
     (["calibrate", "camera", "--sim", "--width", "-5"], "--width: must be a positive integer"),
     (["mock-arm", "--duration", "-1"], "--duration: must be > 0"),
+    (["mock-arm", "--rt-priority", "0"], "--rt-priority: must be a SCHED_FIFO priority 1..99"),
+    (["mock-arm", "--rt-priority", "100"], "--rt-priority: must be a SCHED_FIFO priority 1..99"),
 ])
 def test_invalid_flag_values_are_refused_with_what_is_valid(argv, fragment, capsys):
     with pytest.raises(SystemExit) as exit_info:

@@ -12,7 +12,7 @@ import contextlib
 import time
 from typing import TYPE_CHECKING
 
-from reach_stack.cli_args import finite_float, image_size, nonneg_int, positive_float
+from reach_stack.cli_args import finite_float, image_size, nonneg_int, positive_float, rt_priority
 from reach_stack.scene_objects import DEFAULT_RIG, RIGS
 
 if TYPE_CHECKING:
@@ -68,6 +68,8 @@ def run(args: argparse.Namespace) -> int:
           f"{' (CAN FD)' if args.fd else ''}, {label} {ids}")
     target = None if args.target is None else np.array(args.target)
     end = time.monotonic() + args.duration if args.duration else None
+    with _motors_realtime(args.rt_priority):  # the motors' threads start inside and keep it; the camera does not
+        mock.start()
     with mock, _served_camera(args, mock, plant, target) as server:
         if server is not None:
             _print_deploy_hint(args, mock.channel, server, target, model.name)
@@ -81,6 +83,27 @@ def run(args: argparse.Namespace) -> int:
             pass
     print("\nmock arm stopped")
     return 0
+
+
+@contextlib.contextmanager
+def _motors_realtime(priority: int | None) -> Iterator[None]:
+    """This thread at SCHED_FIFO `priority` for the block (None: unchanged), so that the threads started inside
+    inherit it, then back to normal scheduling. A real arm's drives answer on time whatever its host runs; on a
+    busy machine the stand-in's motors keep that only above the other work (docs/can.md). Prints a refusal."""
+    if priority is None:
+        yield
+        return
+    import os
+
+    from hal.realtime import request_fifo
+
+    got = request_fifo(priority)
+    print(f"mock motors' threads: {got}")
+    try:
+        yield
+    finally:
+        with contextlib.suppress(AttributeError, OSError):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 def _channel(interface: str, channel: str | None) -> str | None:
@@ -180,5 +203,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--serve-truth", action="store_true",
                         help="also serve the simulator's truth (tool, target, distance) as JSON at /truth, for "
                              "deploy --score-truth URL (scoring only; a real arm has none)")
+    parser.add_argument("--rt-priority", type=rt_priority, default=None, metavar="P",
+                        help="SCHED_FIFO priority 1..99 for the mock motors' threads (not its camera), as a real "
+                             "arm's drives answer on time on a busy machine; needs CAP_SYS_NICE or root (a refusal "
+                             "is printed and the motors run at normal priority)")
     parser.add_argument("--duration", type=positive_float, default=None, help="seconds to run (default: until Ctrl-C)")
     parser.set_defaults(func=run)
