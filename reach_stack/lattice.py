@@ -82,7 +82,7 @@ def solve(
     """Backward induction over `horizon` steps; `success_threshold_m` set = episodes end on success."""
     d = np.linalg.norm(lattice.positions_m - np.asarray(target_m), axis=1)
     nxt = lattice.next_state
-    r = np.vectorize(lambda a, b: reward(a, b, reward_scale_m))(d[:, None], d[nxt])
+    r = np.asarray(reward(d[:, None], d[nxt], reward_scale_m))  # every transition at once (elementwise)
     terminal = np.zeros_like(d, dtype=bool) if success_threshold_m is None else d < success_threshold_m
     r = r + success_bonus * terminal[nxt]
     values = np.zeros((horizon + 1, d.size))

@@ -20,27 +20,35 @@ import numpy as np
 
 from reach_stack.errors import unknown
 
-RewardFn = Callable[[float, float, float], float]
-"""(previous distance [m], new distance [m], scale [m]) -> reward."""
+Distance = float | np.ndarray
+
+RewardFn = Callable[[Distance, Distance, float], Distance]
+"""(previous distance [m], new distance [m], scale [m]) -> reward: a float for float distances, elementwise
+for arrays of them (`reach_stack.lattice.solve` rewards every transition of a lattice in one call)."""
 
 
-def sign_reward(d_prev_m: float, d_m: float, scale_m: float) -> float:
+def _reward(value: np.ndarray | np.floating) -> Distance:
+    """A reward computed with numpy: a float for one transition, a float array for arrays of them."""
+    return float(value) if np.ndim(value) == 0 else np.asarray(value, dtype=np.float64)
+
+
+def sign_reward(d_prev_m: Distance, d_m: Distance, scale_m: float) -> Distance:
     """The paper's +1/-1 reward on the sign of the distance change."""
-    return float(np.sign(d_prev_m - d_m))
+    return _reward(np.sign(d_prev_m - d_m))
 
 
-def distance_change_reward(d_prev_m: float, d_m: float, scale_m: float) -> float:
+def distance_change_reward(d_prev_m: Distance, d_m: Distance, scale_m: float) -> Distance:
     """Distance gained in units of `scale_m`, clipped to [-1, 1]."""
-    return float(np.clip((d_prev_m - d_m) / scale_m, -1.0, 1.0))
+    return _reward(np.clip((d_prev_m - d_m) / scale_m, -1.0, 1.0))
 
 
 LOG_FLOOR_M = 0.002
 """Added to both distances of the log reward [m]: keeps it finite at the target."""
 
 
-def log_distance_reward(d_prev_m: float, d_m: float, scale_m: float) -> float:
+def log_distance_reward(d_prev_m: Distance, d_m: Distance, scale_m: float) -> Distance:
     """Log-ratio of the distances (each plus LOG_FLOOR_M), clipped to [-1, 1]; `scale_m` is ignored."""
-    return float(np.clip(np.log((d_prev_m + LOG_FLOOR_M) / (d_m + LOG_FLOOR_M)), -1.0, 1.0))
+    return _reward(np.clip(np.log((d_prev_m + LOG_FLOOR_M) / (d_m + LOG_FLOOR_M)), -1.0, 1.0))
 
 
 REWARDS: dict[str, RewardFn] = {"paper": sign_reward, "distance": distance_change_reward,

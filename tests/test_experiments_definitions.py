@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import pickle
+import shutil
 from pathlib import Path
 
 import pytest
@@ -10,7 +11,7 @@ import pytest
 from policies import presets
 from reach_stack.experiments import get_experiment, list_experiments
 from reach_stack.experiments.budgets import EXPERIMENT_PRESET, quick_budget, stored_params
-from reach_stack.experiments.curves import CURVE_CHECK, curve_job
+from reach_stack.experiments.curves import CURVE_CHECK, curve_job, curve_run
 from reach_stack.experiments.grid import Job, SweepOptions, as_json, is_finished, job_dir, write_result
 from reach_stack.experiments.sensitivity import kinematics_job
 from reach_stack.experiments.training import (
@@ -23,13 +24,27 @@ from reach_stack.experiments.training import (
 from reach_stack.runs import RunFolder
 
 BUDGET = quick_budget(150)
+CURVE_PARAMS = {"robot": "puma560", "arch": "drl1", "seed": 0, "targets": "fixed", "budget": BUDGET.to_dict()}
+
+
+@pytest.fixture(scope="module")
+def trained_once(tmp_path_factory):
+    """(results folder, a finished quick curve job in it): trained once for this module's tests, which change
+    their own copies (`trained`, `finished_curve_job`)."""
+    root = tmp_path_factory.mktemp("curve-job")
+    job = Job("puma560/fixed-target/drl1/s0", curve_job, CURVE_PARAMS, check=CURVE_CHECK, stored_params=stored_params)
+    run_dir = job_dir(root, job)
+    write_result(run_dir, job, curve_job(CURVE_PARAMS, run_dir, root / "jobs"), wall_s=1.0)
+    return root, job
 
 
 @pytest.fixture()
-def trained(tmp_path):
-    """A finished quick training job folder and the config it was trained from."""
+def trained(trained_once, tmp_path):
+    """A finished quick training job folder (a copy of `trained_once`'s) and the config it was trained from."""
+    root, job = trained_once
     config = BUDGET.train_config(robot="puma560", targets="fixed", seed=0)
-    train_and_measure(config, BUDGET.agent, BUDGET.runtime, tmp_path)
+    assert curve_run(job.params) == (config, BUDGET.agent_overrides, BUDGET.runtime)  # what the job trained
+    shutil.copytree(job_dir(root, job) / TRAIN_DIR, tmp_path / TRAIN_DIR)
     return config, tmp_path
 
 
@@ -128,12 +143,12 @@ def _old_budget(budget: dict) -> dict:
 
 
 @pytest.fixture()
-def finished_curve_job(tmp_path):
-    """(results folder, a finished quick curve job) whose result and run folder are stored as before versioning."""
-    params = {"robot": "puma560", "arch": "drl1", "seed": 0, "targets": "fixed", "budget": BUDGET.to_dict()}
-    job = Job("puma560/fixed-target/drl1/s0", curve_job, params, check=CURVE_CHECK, stored_params=stored_params)
+def finished_curve_job(trained_once, tmp_path):
+    """(results folder, a finished quick curve job: a copy of `trained_once`'s) whose result and run folder are
+    stored as before versioning."""
+    root, job = trained_once
+    shutil.copytree(root, tmp_path, dirs_exist_ok=True)
     run_dir = job_dir(tmp_path, job)
-    write_result(run_dir, job, curve_job(params, run_dir, tmp_path / "jobs"), wall_s=1.0)
     assert is_finished(tmp_path, job)
     result = json.loads((run_dir / "result.json").read_text())
     result["params"]["budget"] = _old_budget(result["params"]["budget"])

@@ -1,10 +1,15 @@
 """The other experiments' --quick pipelines end to end: networks, robots, sim-to-real, and their report."""
 
+import dataclasses
 import json
 
 import pytest
 
 from reach_stack.cli import main
+from reach_stack.experiments.budgets import quick_budget
+
+SMALL_BUDGET = quick_budget(150)
+"""Two epochs and one evaluation: the budget of the jobs whose tests check the pipeline, not the budget."""
 
 
 def _run(name, out, *extra):
@@ -13,10 +18,21 @@ def _run(name, out, *extra):
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
+    """The quick networks sweep and the quick robots sweep of rv6sl, kept for the tests of this module (which
+    report and copy them). Their fixed-target networks jobs and robots jobs train SMALL_BUDGET, for as long as
+    the module's tests run (a report reads a result against the job the experiment defines); the random-target
+    networks jobs keep the shipped quick budget: the networks test checks it."""
+    import reach_stack.experiments.networks as networks
+    import reach_stack.experiments.robots as robots
+    from reach_stack.experiments.curves import budget_for
+
     out = tmp_path_factory.mktemp("pipelines")
-    assert _run("networks", out) == 0
-    assert _run("robots", out, "--robot", "rv6sl") == 0
-    return out
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setitem(networks.TASKS, "fixed", dataclasses.replace(networks.TASKS["fixed"], quick=SMALL_BUDGET))
+        patch.setattr(robots, "budget_for", lambda quick: SMALL_BUDGET if quick else budget_for(quick))
+        assert _run("networks", out) == 0
+        assert _run("robots", out, "--robot", "rv6sl") == 0
+        yield out
 
 
 def test_networks_runs_both_networks_on_random_and_fixed_targets_and_keeps_their_reward_curves(results):
@@ -80,13 +96,46 @@ def test_a_report_of_quick_and_full_folders_says_which_sections_are_quick(result
     assert "PART QUICK MODE" in report and "(quick)" in report and "(full budget)" in report
 
 
+def test_a_report_leaves_out_results_made_with_other_settings_and_says_so(results, tmp_path):
+    import shutil
+
+    folder = tmp_path / "runs" / "networks"
+    shutil.copytree(results / "networks", folder)
+    config_path = next(folder.glob("jobs/puma560/drl2/**/train/config.json"))
+    config = json.loads(config_path.read_text())
+    config["agent"]["gamma"] = 0.5  # as if trained under another preset
+    config_path.write_text(json.dumps(config))
+    assert main(["report", "--results", str(tmp_path / "runs"), "--out", str(tmp_path / "docs")]) == 0
+    report = (tmp_path / "docs" / "report.md").read_text()
+    assert "1 older results are left out" in report and "puma560/drl2/s0" in report
+    raw = json.loads((tmp_path / "docs" / "results" / "networks.json").read_text())
+    assert sorted(job["job"] for job in raw["jobs"]) == [
+        "puma560/drl1/s0", "puma560/fixed-target/drl1/s0", "puma560/fixed-target/drl2/s0"]
+
+
 def test_report_without_results_says_how_to_make_them(tmp_path, capsys):
     assert main(["report", "--results", str(tmp_path / "none"), "--out", str(tmp_path / "docs")]) == 1
     assert "reach-stack experiment NAME" in capsys.readouterr().err
 
 
+DEPLOY_STEPS = 10
+"""The step limit of the sim-to-real test's deployed episodes: each step moves the mock CAN arm in real time."""
+
+
 @pytest.mark.slow
 def test_sim_to_real_deploys_nominal_and_finetuned_policies_on_a_scaled_mock_can_arm(tmp_path, capsys, monkeypatch):
+    import reach_stack.experiments.sim_to_real as sim_to_real
+
+    # the pipeline, not the policies, is under test: a smaller nominal budget, shorter deployed episodes
+    monkeypatch.setitem(sim_to_real.QUICK, "nominal", SMALL_BUDGET)
+    deploy_env = sim_to_real.deploy_env
+
+    def deploy_env_of_few_steps(*args, **kwargs):
+        env = deploy_env(*args, **kwargs)
+        env.config = dataclasses.replace(env.config, max_steps=DEPLOY_STEPS)
+        return env
+
+    monkeypatch.setattr(sim_to_real, "deploy_env", deploy_env_of_few_steps)
     assert _run("sim-to-real", tmp_path, "--robot", "puma560") == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["jobs"]["done"] == 2  # the nominal run, then one level's transfer
@@ -111,8 +160,6 @@ def test_sim_to_real_deploys_nominal_and_finetuned_policies_on_a_scaled_mock_can
     save_checkpoint(nominal, {k: v + 0.01 for k, v in old.weights.items()}, old.metadata)
     import torch
 
-    import reach_stack.experiments.sim_to_real as sim_to_real
-
     deployed = []  # the mock-arm deployment was measured above; the rerun records what it deploys instead
 
     def deploy_recorded(checkpoint_path, *args, **kwargs):
@@ -129,12 +176,11 @@ def test_sim_to_real_deploys_nominal_and_finetuned_policies_on_a_scaled_mock_can
 
 def test_an_interrupted_training_job_is_not_recorded_as_finished_and_resumes(tmp_path, monkeypatch):
     import reach_stack.train as train_module
-    from reach_stack.experiments.budgets import quick_budget
     from reach_stack.experiments.errors import JobInterruptedError
     from reach_stack.experiments.training import train_and_measure
     from reach_stack.runs import RunFolder
 
-    budget = quick_budget(300)
+    budget = quick_budget(150)
     config = budget.train_config(robot="puma560", targets="fixed", seed=0)
     real_step = train_module.ReachEnv.step
     calls = {"n": 0}
@@ -155,29 +201,12 @@ def test_an_interrupted_training_job_is_not_recorded_as_finished_and_resumes(tmp
 
     run = RunFolder(tmp_path / "train")
     agent_config = AgentConfig(**run.read_config()["agent"])
-    agent = DQNAgent(agent_config, 6, aux_dim=AUX_DIM if agent_config.aux_weight else 0)
+    agent = DQNAgent(agent_config, 6, aux_dim=AUX_DIM if agent_config.aux_weight else 0, runtime=budget.runtime)
     saved = load_training_state(run.training_state, agent)
-    assert 100 <= saved.env_steps < 300  # Ctrl-C saved the run part-way
+    assert 100 <= saved.env_steps < budget.steps  # Ctrl-C saved the run part-way
     monkeypatch.setattr(train_module.ReachEnv, "step", real_step)
     result = train_and_measure(config, budget.agent, budget.runtime, tmp_path)  # the rerun continues the saved run
-    assert result["env_steps"] == 300
-
-
-def test_a_report_leaves_out_results_made_with_other_settings_and_says_so(results, tmp_path):
-    import shutil
-
-    folder = tmp_path / "runs" / "networks"
-    shutil.copytree(results / "networks", folder)
-    config_path = next(folder.glob("jobs/puma560/drl2/**/train/config.json"))
-    config = json.loads(config_path.read_text())
-    config["agent"]["gamma"] = 0.5  # as if trained under another preset
-    config_path.write_text(json.dumps(config))
-    assert main(["report", "--results", str(tmp_path / "runs"), "--out", str(tmp_path / "docs")]) == 0
-    report = (tmp_path / "docs" / "report.md").read_text()
-    assert "1 older results are left out" in report and "puma560/drl2/s0" in report
-    raw = json.loads((tmp_path / "docs" / "results" / "networks.json").read_text())
-    assert sorted(job["job"] for job in raw["jobs"]) == [
-        "puma560/drl1/s0", "puma560/fixed-target/drl1/s0", "puma560/fixed-target/drl2/s0"]
+    assert result["env_steps"] == budget.steps
 
 
 def test_the_sim_to_real_table_counts_episodes_within_2_cm_and_the_fine_tune_steps_used(tmp_path):
