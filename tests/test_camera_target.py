@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
-import subprocess
-import sys
 from dataclasses import replace
 
 import cv2
@@ -34,6 +34,7 @@ from reach_stack.camera_target import (
     open_camera_target,
     target_detector,
 )
+from reach_stack.cli import main
 from reach_stack.deploy import open_backend
 from reach_stack.errors import ReachError
 from reach_stack.scene_objects import TargetBodies, rig_looks
@@ -274,16 +275,23 @@ def test_the_gate_hands_the_decider_the_estimate_and_holds_while_the_target_is_l
 
 # ---------------------------------------------------------------------------------------- deploy, end to end
 def _deploy(argv: list[str]) -> tuple[int, dict, str]:
-    """`reach-stack deploy ARGV` in a fresh process; the mock's feedback watchdog at 2 s (a held arm's ticks render
-    back to back, and on a loaded machine its motor threads may wait longer than the default 0.5 s)."""
-    proc = subprocess.run([sys.executable, "-m", "reach_stack.cli", "deploy", "--feedback-timeout", "2", *argv],
-                          capture_output=True, text=True, timeout=300)
-    lines = proc.stdout.strip().splitlines()
-    return proc.returncode, json.loads(lines[-1]) if lines else {}, proc.stderr
+    """`reach-stack deploy ARGV` in this process: its exit code, last JSON line and stderr. The mock's feedback
+    watchdog at 2 s (a held arm's ticks render back to back, and on a loaded machine its motor threads may wait
+    longer than the default 0.5 s)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(["deploy", "--feedback-timeout", "2", *argv])
+    lines = out.getvalue().strip().splitlines()
+    return code, json.loads(lines[-1]) if lines else {}, err.getvalue()
 
 
 def test_deploy_on_the_mock_rig_reaches_the_camera_estimate_and_reports_its_error(cal_dir, tmp_path):
-    target = _visible_targets(1, seed=1618, far_from_tool_m=0.15)[0]
+    # a target the camera sees from home, 17.6 cm from the tool, on the 5-degree lattice (+10, +10, +5 deg on the
+    # policy joints): the shipped policy reaches its estimate in 5 steps of real control periods on the mock arm
+    q = PUMA.home.copy()
+    q[list(PUMA.policy_joints)] += np.radians([10.0, 10.0, 5.0])
+    target = ee_positions(PUMA, q[None])[0]
+    assert np.linalg.norm(target - Kinematics(PUMA).fk_position(PUMA.home)) > 0.15
     code, summary, err = _deploy(["--backend", "can", "--mock", "--calibration", str(cal_dir), "--oracle-stop",
                                   "--fallback", "ik", "--target", *[f"{v:.4f}" for v in target], "--episodes", "1",
                                   "--record", "0", "--out", str(tmp_path), "--json"])

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import can
+import numpy as np
 import pytest
 
 import reach_stack.deploy as deploy_module
@@ -13,8 +14,16 @@ from hal.errors import ArmSpecError
 from hal.open_arm import ArmSpec, open_arm
 from reach_stack.cli import main
 from robots.catalogue import get_robot
+from robots.workspace import ee_positions
 
 PUMA = get_robot("puma560")
+
+
+def _home_plus(offsets_deg: tuple[float, ...]) -> list[str]:
+    """`--target X Y Z` of the tool at home with the policy joints moved by `offsets_deg`."""
+    q = PUMA.home.copy()
+    q[list(PUMA.policy_joints)] += np.radians(offsets_deg)
+    return [str(float(v)) for v in ee_positions(PUMA, q[None])[0]]
 
 
 @pytest.fixture
@@ -61,9 +70,11 @@ def test_bad_fd_settings_are_refused(kwargs, says: str) -> None:
 
 
 def test_deploy_reaches_through_the_mock_arm_on_an_fd_bus(tmp_path, capsys) -> None:
+    # a target on the 5-degree lattice 14 cm from the tool, which the shipped policy reaches in 4 steps: the
+    # episode runs in the mock motors' real control periods
     rc = main(["deploy", "--backend", "can", "--mock", "--fd", "--bitrate", "1000000", "--data-bitrate", "5000000",
-               "--policy", "pretrained", "--oracle-stop", "--target", "fixed", "--episodes", "1", "--record", "0",
-               "--hold-after-stop", "0.05", "--json", "--out", str(tmp_path)])
+               "--policy", "pretrained", "--oracle-stop", "--target", *_home_plus((10.0, 5.0, 5.0)), "--episodes",
+               "1", "--record", "0", "--hold-after-stop", "0.05", "--json", "--out", str(tmp_path)])
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rc == 0 and summary["backend"] == "can+mock" and not summary["faulted"]
     assert summary["episodes"] == 1

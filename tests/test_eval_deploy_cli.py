@@ -15,9 +15,11 @@ from reach_stack.policy_files import PRETRAINED_DIR
 from robots.catalogue import list_robots
 
 
-def _eval(policy, out, *extra):
-    return main(["eval", "--policy", str(policy), "--robot", "puma560", "--targets", "fixed", "--episodes", "2",
-                 "--json", "--out", str(out), *extra])
+def _eval(policy, out, *extra, episodes: int = 2):
+    """`reach-stack eval` of `policy` on the fixed target. Its greedy episodes all start at home, so each repeats
+    the first: `episodes=1` where a test reads no count or rate of them."""
+    return main(["eval", "--policy", str(policy), "--robot", "puma560", "--targets", "fixed", "--episodes",
+                 str(episodes), "--json", "--out", str(out), *extra])
 
 
 def _video_frames(path) -> int:
@@ -45,9 +47,9 @@ def test_eval_prints_json_figures_and_writes_a_video_and_filmstrip(tiny_run, tmp
 
 def test_eval_of_a_checkpoint_file_matches_eval_of_its_run_folder(tiny_run, tmp_path, capsys):
     run_dir, _, _ = tiny_run
-    assert _eval(run_dir, tmp_path / "a", "--record", "0") == 0
+    assert _eval(run_dir, tmp_path / "a", "--record", "0", episodes=1) == 0
     from_dir = json.loads(capsys.readouterr().out)
-    assert _eval(run_dir / "checkpoints" / "best.pt", tmp_path / "b", "--record", "0") == 0
+    assert _eval(run_dir / "checkpoints" / "best.pt", tmp_path / "b", "--record", "0", episodes=1) == 0
     from_file = json.loads(capsys.readouterr().out)
     assert {k: v for k, v in from_dir.items() if k != "policy"} == {k: v for k, v in from_file.items()
                                                                       if k != "policy"}
@@ -186,7 +188,7 @@ def test_eval_reports_the_success_threshold_the_policy_was_trained_to(tiny_run, 
     ckpt = load_checkpoint(run_dir / "checkpoints" / "best.pt")
     precise = save_checkpoint(tmp_path / "precise.pt", ckpt.weights, dataclasses.replace(
         ckpt.metadata, extra={**ckpt.metadata.extra, "success_threshold_m": 0.0055}))
-    assert _eval(precise, tmp_path, "--record", "0") == 0
+    assert _eval(precise, tmp_path, "--record", "0", episodes=1) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["success_threshold_cm"] == 0.55 and summary["distance_source"].startswith("simulator ground truth")
     assert main(["eval", "--policy", str(precise), "--targets", "fixed", "--episodes", "1", "--record", "0",

@@ -1,7 +1,9 @@
 """Hardware-in-the-loop: a trained policy through `CanArm` to the mock arm on a virtual bus, vs the sim backend.
 
 The policy is the shipped puma560 file (`--policy pretrained`): on the fixed target it reaches in 13 steps,
-greedy, with the simulator oracle ending the episode (it has no stop action: `--oracle-stop`).
+greedy, with the simulator oracle ending the episode (it has no stop action: `--oracle-stop`). The sim-vs-CAN
+comparison deploys it to QUICK_TARGET, which it reaches in 4 steps: a deploy on the mock CAN arm runs in
+real control periods, about 90 of them for each 5-degree step.
 """
 
 from __future__ import annotations
@@ -29,12 +31,26 @@ from reach_stack.cli import main
 from reach_stack.deploy import deploy_env, open_backend, run_episode
 from reach_stack.policy_files import checkpoint_policy, pretrained_path
 from robots.catalogue import get_robot
+from robots.workspace import ee_positions
 
 pytestmark = pytest.mark.slow
 
 PUMA = get_robot("puma560")
 PUMA_POLICY = pretrained_path("puma560")  # the shipped file: it reaches the fixed target (module docstring)
 SUCCESS_TOLERANCE = 0.05  # the issue's "within 5 points" of the sim backend
+
+
+def _home_plus(offsets_deg: tuple[float, ...]) -> np.ndarray:
+    """The tool position [m] of the arm at home with its policy joints moved by `offsets_deg`."""
+    q = PUMA.home.copy()
+    q[list(PUMA.policy_joints)] += np.radians(offsets_deg)
+    return ee_positions(PUMA, q[None])[0]
+
+
+QUICK_TARGET = tuple(str(float(v)) for v in _home_plus((10.0, 5.0, 5.0)))
+"""A target 14 cm from the tool at home, on the 5-degree lattice: the shipped policy reaches it exactly in 4
+coarse steps, in sim and on the mock CAN arm alike (14.2, 12.1, 7.1, 5.6, 0.0 cm: no step but the last ends
+near the 2 cm threshold)."""
 
 
 def _cli_json(argv: list[str]) -> tuple[int, dict]:
@@ -68,12 +84,13 @@ def _deploy_argv(out, backend: str, *extra: str, target: tuple[str, ...] = ("fix
 
 @pytest.fixture(scope="module")
 def sim_and_can(tmp_path_factory):
-    """The same 3 fixed-target episodes deployed through the sim backend (in this process: it runs no threads)
-    and through CAN to the mock arm (in a fresh process, `_cli_json`)."""
+    """The same 3 episodes at QUICK_TARGET deployed through the sim backend (in this process: it runs no threads)
+    and through CAN to the mock arm (in a fresh process, `_cli_json`); none recorded (no test reads a video)."""
     out = tmp_path_factory.mktemp("deploy")
     results = {}
     for backend, cli in (("sim", _cli_json_in_process), ("can", _cli_json)):
-        code, summary = cli(_deploy_argv(out / backend, backend, "--episodes", "3"))
+        code, summary = cli(_deploy_argv(out / backend, backend, "--episodes", "3", "--record", "0",
+                                         target=QUICK_TARGET))
         assert code == 0, summary
         results[backend] = summary
     return results
