@@ -328,6 +328,7 @@ class Trainer:
         self.wall_offset_s = 0.0
         self.train_wall_offset_s = 0.0
         self._state_replay: str | None = None  # the replay file the training state on disk names
+        self._saved_at: int | None = None  # the env step this trainer last saved at (None: not yet)
         if resume:
             self._restore()
             self._store_new_total(stored)
@@ -456,6 +457,7 @@ class Trainer:
             raise
         self._state_replay = named[REPLAY_KEY]
         save_checkpoint(self.run.latest_checkpoint, self.agent.policy_net.state_dict(), meta)
+        self._saved_at = self.agent.env_steps
         for stale in self.run.replay_files():
             if stale != replay:
                 stale.unlink(missing_ok=True)
@@ -568,11 +570,13 @@ class Trainer:
 
     def _finish(self, clock: RunClock, last_eval: dict[str, Any], reached_at: int | None,
                 interrupted: bool) -> TrainResult:
-        """After the loop: save, plot the reward curve, the held-out report (not after an interruption), and
-        eval_summary.json."""
+        """After the loop: save (unless the loop's checkpoint at this step already saved this state: the last
+        step of a run whose total is a multiple of checkpoint_every_steps), plot the reward curve, the held-out
+        report (not after an interruption), and eval_summary.json."""
         cfg, agent = self.config, self.agent
         wall, train_wall = clock.wall_s(), clock.train_wall_s()
-        self.save(wall, train_wall)
+        if self._saved_at != agent.env_steps:  # a second save would rewrite the same replay, state and policy
+            self.save(wall, train_wall)
         plot_reward_curve(self.metrics.rows(), self.evals.rows(), self.run.path / "reward_curve.png",
                           title=f"{self.description.name} / {cfg.arch} / {cfg.preset} / {cfg.targets} targets")
         heldout = self._heldout_eval() if not interrupted else {}

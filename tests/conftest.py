@@ -87,7 +87,8 @@ def tiny_training() -> TinyTraining:
 
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
-    """(run folder, TrainResult, measured wall [s]) of one tiny puma560 fixed-target run (seed 0)."""
+    """(run folder, TrainResult, measured wall [s]) of one tiny puma560 fixed-target run (seed 0), shared by the
+    session: a test that resumes or alters the run works on a copy of its folder (shutil.copytree)."""
     out = tmp_path_factory.mktemp("tiny") / "run"
     result, wall_s = train_tiny(out)
     return out, result, wall_s

@@ -6,7 +6,7 @@ from reach_stack.cli import main
 
 
 def test_the_profile_splits_a_training_run_into_nested_stages(capsys) -> None:
-    argv = ["bench", "profile", "--steps", "200", "--threads", "1", "--json",
+    argv = ["bench", "profile", "--steps", "100", "--threads", "1", "--json",
             "--set", "learning_starts=50", "--set", "batch_size=8"]
     assert main(argv) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

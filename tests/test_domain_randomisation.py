@@ -303,8 +303,8 @@ def test_a_short_training_run_with_the_robust_preset_records_its_randomisation(t
     from reach_stack.cli import main
 
     out = tmp_path / "run"
-    code = main(["train", "--preset", "robust", "--steps", "200", "--heldout-episodes", "0", "--eval-every", "200",
-                 "--eval-episodes", "1", "--checkpoint-every", "200", "--joint-input", "--threads", "1",
+    code = main(["train", "--preset", "robust", "--steps", "100", "--heldout-episodes", "0", "--eval-every", "100",
+                 "--eval-episodes", "1", "--checkpoint-every", "100", "--joint-input", "--threads", "1",
                  "--set", "learning_starts=50", "--set", "batch_size=8", "--no-progress", "--out", str(out)])
     assert code == 0
     config = json.loads((out / "config.json").read_text())

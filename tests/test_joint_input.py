@@ -226,16 +226,17 @@ def test_a_spec_checks_a_batch_of_pixels_and_joints():
 
 @pytest.fixture(scope="module")
 def joint_run(tmp_path_factory, tiny_training):
-    """A tiny joint-input run trained to a 5 m success threshold: with the oracle's ends, each of its deployed
-    episodes succeeds after one step (the untrained policy would otherwise walk the mock arm to the step limit)."""
+    """A tiny joint-input run of 150 steps trained to a 5 m success threshold: with the oracle's ends, each of its
+    deployed episodes succeeds after one step (the untrained policy would otherwise walk the mock arm to the step
+    limit)."""
     out = tmp_path_factory.mktemp("joint") / "run"
-    result, _ = tiny_training.train(out, joint_input=True, success_threshold_m=5.0)
+    result, _ = tiny_training.train(out, steps=150, joint_input=True, success_threshold_m=5.0)
     return out, result
 
 
 def test_a_joint_input_run_records_it_in_its_policy_files(joint_run):
     out, result = joint_run
-    assert result.env_steps == 300
+    assert result.env_steps == 150
     checkpoint = load_checkpoint(out / "checkpoints" / "latest.pt")
     assert checkpoint.metadata.observation == SPEC
     assert json.loads((out / "config.json").read_text())["metadata"]["observation"] == SPEC.to_dict()

@@ -1,6 +1,7 @@
 """`reach-stack bench updates` runs and reports its figures (a smoke test, not a timing test)."""
 
 import json
+import shutil
 
 import torch
 
@@ -30,11 +31,11 @@ def test_bench_updates_reports_positive_timings_as_json(capsys) -> None:
     assert gap["gap_pct"] == round(100 * (records[0]["update_ms"] / gap["fastest_ms"] - 1), 1)
 
 
-def test_bench_updates_of_a_saved_run_state_leaves_the_folder_as_it_was(tiny_training, tmp_path, capsys) -> None:
+def test_bench_updates_of_a_saved_run_state_leaves_the_folder_as_it_was(tiny_run, tmp_path, capsys) -> None:
     out = tmp_path / "run"
-    tiny_training.train(out)
+    shutil.copytree(tiny_run[0], out)  # a finished default tiny run (300 steps)
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
-    capsys.readouterr()  # the training's own lines
+    capsys.readouterr()  # anything printed before the bench
     threads = torch.get_num_threads()
     try:
         code = main(["bench", "updates", "--run", str(out), "--threads", "1", "--iters", "2", "--json"])

@@ -4,6 +4,7 @@ bf16_autocast, channels_last) inside the agent's config still load, resume and s
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import torch
@@ -29,16 +30,16 @@ def _as_older_folder(run_dir) -> None:
     path.write_text(json.dumps(config))
 
 
-def test_an_older_run_folder_resumes_with_the_runtime_its_agent_section_held(tiny_training, tmp_path):
+def test_an_older_run_folder_resumes_with_the_runtime_its_agent_section_held(tiny_run, tiny_training, tmp_path):
     out = tmp_path / "run"
-    tiny_training.train(out, steps=100)
+    shutil.copytree(tiny_run[0], out)  # a finished default tiny run (300 steps), rewritten as an older one
     definition = stored_definition(out)
     _as_older_folder(out)
     assert stored_definition(out) == definition  # the runtime settings never were part of what is learned
-    trainer = Trainer(tiny_training.config(steps=150), out, resume=True, progress=False)
+    trainer = Trainer(tiny_training.config(steps=350), out, resume=True, progress=False)
     try:
         assert trainer.runtime == RuntimeConfig(threads=1, precision="fp32", memory_format="nchw")
-        assert trainer.agent.tuning.source == "given" and trainer.agent.env_steps == 100
+        assert trainer.agent.tuning.source == "given" and trainer.agent.env_steps == 300
         trainer.run_training()
     finally:
         trainer.close()

@@ -46,8 +46,9 @@ def _thresholds(path) -> list[float]:
 
 
 def test_a_run_tightens_its_threshold_and_a_resume_continues_from_the_stored_one(tiny_training, tmp_path):
-    # a 2 m threshold: every episode succeeds at once, so every epoch tightens it (x0.8) towards 0.5 m
-    changes = {"success_threshold_m": 2.0, "success_threshold_final_m": 0.5, "eval_every_steps": 50}
+    # a 2 m threshold: every episode succeeds at once, so every epoch tightens it (x0.8) towards 0.5 m; evaluated
+    # at 100 and 150 (the stop), then at 200 and 300
+    changes = {"success_threshold_m": 2.0, "success_threshold_final_m": 0.5, "eval_every_steps": 100}
     out = tmp_path / "run"
     trainer = Trainer(tiny_training.config(steps=150, **changes), out, agent_overrides=tiny_training.agent,
                       runtime=tiny_training.runtime, progress=False)
@@ -78,8 +79,8 @@ def test_the_cli_refuses_a_curriculum_that_ends_above_its_start(tmp_path, capsys
 
 
 def test_stop_at_success_waits_for_the_curriculums_final_threshold(tiny_training, tmp_path) -> None:
-    # every evaluation succeeds at these loose thresholds, but the final 0.5 m is 7 tightenings away
-    changes = {"success_threshold_m": 2.0, "success_threshold_final_m": 0.5, "eval_every_steps": 50,
+    # every evaluation (at 100 and 200) succeeds at these loose thresholds, but the final 0.5 m is 7 tightenings away
+    changes = {"success_threshold_m": 2.0, "success_threshold_final_m": 0.5, "eval_every_steps": 100,
                "stop_at_success": 1.0}
     trainer = Trainer(tiny_training.config(steps=200, **changes), tmp_path / "run",
                       agent_overrides=tiny_training.agent, runtime=tiny_training.runtime, progress=False)
@@ -95,7 +96,7 @@ def test_the_partial_first_epoch_after_a_mid_epoch_resume_does_not_tighten_the_t
     # every episode succeeds within 2 m, so each full epoch (50 steps) tightens the threshold x0.8
     changes = {"success_threshold_m": 2.0, "success_threshold_final_m": 0.5, "eval_every_steps": 50}
     out = tmp_path / "run"
-    trainer = Trainer(tiny_training.config(steps=300, **changes), out, agent_overrides=tiny_training.agent,
+    trainer = Trainer(tiny_training.config(steps=200, **changes), out, agent_overrides=tiny_training.agent,
                       runtime=tiny_training.runtime, progress=False)
     real_step, calls = trainer.env.step, [0]
 
@@ -111,7 +112,7 @@ def test_the_partial_first_epoch_after_a_mid_epoch_resume_does_not_tighten_the_t
         stopped_at = trainer.threshold_m
     finally:
         trainer.close()
-    resumed = Trainer(tiny_training.config(steps=300, **changes), out, resume=True, progress=False)
+    resumed = Trainer(tiny_training.config(steps=200, **changes), out, resume=True, progress=False)
     try:
         resumed.run_training()
     finally:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -59,8 +60,11 @@ def _resume(out: Path, tiny_training, steps: int = 300):
         trainer.close()
 
 
-def test_ctrl_c_saves_the_run_and_resume_finishes_it(tiny_training, tmp_path):
-    out = tmp_path / "run"
+@pytest.fixture(scope="module")
+def interrupted_run(tmp_path_factory, tiny_training):
+    """(run folder, its closed Trainer, its TrainResult) of a tiny run stopped by Ctrl-C at step 130 (saved
+    there). A test resumes or alters a copy of the folder (`_interrupted_run`), never the folder itself."""
+    out = tmp_path_factory.mktemp("interrupted") / "run"
     trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent,
                       runtime=tiny_training.runtime, progress=False)
     _fail_env_step_at(trainer, 131, KeyboardInterrupt())
@@ -68,6 +72,26 @@ def test_ctrl_c_saves_the_run_and_resume_finishes_it(tiny_training, tmp_path):
         result = trainer.run_training()
     finally:
         trainer.close()
+    return out, trainer, result
+
+
+def _copy_run(source: Path, out: Path) -> Path:
+    """A copy at `out` of the run folder `source` (a shared fixture's, which no test alters)."""
+    shutil.copytree(source, out)
+    return out
+
+
+def _interrupted_run(interrupted_run, out: Path) -> Trainer:
+    """A copy at `out` of the run stopped by Ctrl-C at step 130 (saved there); returns its closed trainer."""
+    source, trainer, _ = interrupted_run
+    _copy_run(source, out)
+    return trainer
+
+
+def test_ctrl_c_saves_the_run_and_resume_finishes_it(interrupted_run, tiny_training, tmp_path):
+    out = tmp_path / "run"
+    _interrupted_run(interrupted_run, out)
+    result = interrupted_run[2]
     assert result.interrupted and result.env_steps == 130
     assert _stored_env_steps(out / "state" / "training.pt") == 130  # saved at the interrupt, not at step 100
     assert load_checkpoint(out / "checkpoints" / "latest.pt").metadata.env_steps == 130
@@ -83,50 +107,38 @@ def test_ctrl_c_saves_the_run_and_resume_finishes_it(tiny_training, tmp_path):
 
 
 def test_a_kill_after_the_replay_write_but_before_the_state_write_resumes_from_a_matching_pair(
-        tiny_training, tmp_path):
+        interrupted_run, tiny_training, tmp_path):
     out = tmp_path / "run"
-    _interrupted_run(tiny_training, out)
+    _interrupted_run(interrupted_run, out)
     # the next save got as far as its replay file when the process was killed (bytes that no load accepts)
     (out / "state" / "replay-260.npz").write_bytes(b"a newer replay than the training state")
 
-    resumed = Trainer(tiny_training.config(steps=300), out, resume=True, progress=False)
+    resumed = Trainer(tiny_training.config(steps=150), out, resume=True, progress=False)
     try:
         assert resumed.agent.env_steps == 130 and len(resumed.agent.replay) == 130  # the pair saved together
-        assert resumed.run_training().env_steps == 300
+        assert resumed.run_training().env_steps == 150  # updating from the loaded buffer
     finally:
         resumed.close()
-    assert [p.name for p in (out / "state").glob("replay*.npz")] == ["replay-300.npz"]
+    assert [p.name for p in (out / "state").glob("replay*.npz")] == ["replay-150.npz"]  # its save removed the rest
 
 
-def test_a_run_saved_before_replay_files_were_named_resumes_with_its_replay(tiny_training, tmp_path):
+def test_a_run_saved_before_replay_files_were_named_resumes_with_its_replay(interrupted_run, tiny_training, tmp_path):
     from reach_stack.train import REPLAY_KEY
 
     out = tmp_path / "run"
-    trainer = _interrupted_run(tiny_training, out)
+    trainer = _interrupted_run(interrupted_run, out)
     # rewrite the run as an older reach-stack saved it: state/replay.npz, a state that names no file
     (out / "state" / "replay-130.npz").rename(out / "state" / "replay.npz")
     assert REPLAY_KEY not in trainer._metadata().extra
     _restate(trainer, out)
 
-    resumed = Trainer(tiny_training.config(steps=300), out, resume=True, progress=False)
+    resumed = Trainer(tiny_training.config(steps=150), out, resume=True, progress=False)
     try:
         assert len(resumed.agent.replay) == 130
-        assert resumed.run_training().env_steps == 300
+        assert resumed.run_training().env_steps == 150  # updating from the loaded buffer
     finally:
         resumed.close()
-    assert [p.name for p in (out / "state").glob("replay*.npz")] == ["replay-300.npz"]
-
-
-def _interrupted_run(tiny_training, out: Path) -> Trainer:
-    """A run stopped by Ctrl-C at step 130 (saved there), its trainer closed and returned."""
-    trainer = Trainer(tiny_training.config(), out, agent_overrides=tiny_training.agent,
-                      runtime=tiny_training.runtime, progress=False)
-    _fail_env_step_at(trainer, 131, KeyboardInterrupt())
-    try:
-        trainer.run_training()
-    finally:
-        trainer.close()
-    return trainer
+    assert [p.name for p in (out / "state").glob("replay*.npz")] == ["replay-150.npz"]  # replay.npz removed too
 
 
 def _restate(trainer: Trainer, out: Path, **extra) -> None:
@@ -138,9 +150,10 @@ def _restate(trainer: Trainer, out: Path, **extra) -> None:
                         type(meta)(**{**meta.to_dict(), "extra": {**meta.extra, **extra}}))
 
 
-def test_a_state_whose_replay_file_is_gone_resumes_with_an_empty_buffer_and_says_so(tiny_training, tmp_path, caplog):
+def test_a_state_whose_replay_file_is_gone_resumes_with_an_empty_buffer_and_says_so(interrupted_run, tiny_training,
+                                                                                    tmp_path, caplog):
     out = tmp_path / "run"
-    _interrupted_run(tiny_training, out)
+    _interrupted_run(interrupted_run, out)
     (out / "state" / "replay-130.npz").unlink()
     resumed = Trainer(tiny_training.config(steps=300), out, resume=True, progress=False)
     try:
@@ -151,9 +164,10 @@ def test_a_state_whose_replay_file_is_gone_resumes_with_an_empty_buffer_and_says
         resumed.close()
 
 
-def test_a_state_naming_a_replay_outside_its_folder_is_refused_with_what_to_do(tiny_training, tmp_path):
+def test_a_state_naming_a_replay_outside_its_folder_is_refused_with_what_to_do(interrupted_run, tiny_training,
+                                                                              tmp_path):
     out = tmp_path / "run"
-    trainer = _interrupted_run(tiny_training, out)
+    trainer = _interrupted_run(interrupted_run, out)
     _restate(trainer, out, replay_file="../../elsewhere.npz")
     with pytest.raises(ReachError, match="not a replay file name.*delete the state folder"):
         Trainer(tiny_training.config(steps=300), out, resume=True, progress=False)
@@ -237,13 +251,13 @@ def test_a_run_that_has_not_met_its_goal_keeps_training_when_resumed(tiny_traini
     result, _ = tiny_training.train(out, steps=150, **goal)
     assert result.reached_goal_at_step is None and result.env_steps == 150
 
-    trainer = Trainer(tiny_training.config(steps=300, **goal), out, resume=True, progress=False)
+    trainer = Trainer(tiny_training.config(steps=200, **goal), out, resume=True, progress=False)
     try:
         again = trainer.run_training()
     finally:
         trainer.close()
-    assert again.reached_goal_at_step is None and again.env_steps == 300
-    assert _steps(out / "eval.csv") == [150, 300]
+    assert again.reached_goal_at_step is None and again.env_steps == 200
+    assert _steps(out / "eval.csv") == [150, 200]
 
 
 def test_a_killed_run_resumes_from_its_last_checkpoint_dropping_later_rows(tiny_training, tmp_path):
@@ -257,10 +271,10 @@ def test_a_killed_run_resumes_from_its_last_checkpoint_dropping_later_rows(tiny_
     assert _stored_env_steps(out / "state" / "training.pt") == 100
     assert _steps(out / "metrics.csv") == [50, 100, 150]  # the row at 150 is past the checkpoint
 
-    resumed, done = _resume(out, tiny_training)
-    assert done.env_steps == 300
-    assert _steps(out / "metrics.csv") == [50, 100, 150, 200, 250, 300]  # 150 once: the stale row was dropped
-    assert _steps(out / "eval.csv") == [150, 300]
+    resumed, done = _resume(out, tiny_training, steps=200)
+    assert done.env_steps == 200
+    assert _steps(out / "metrics.csv") == [50, 100, 150, 200]  # 150 once: the stale row was dropped
+    assert _steps(out / "eval.csv") == [150, 200]
 
 
 def _train_argv(out: Path, steps: int, *extra: str) -> list[str]:
@@ -316,13 +330,13 @@ def test_a_resume_may_choose_another_update_variant_and_train_says_which_once(tm
 
 def test_a_cli_resume_with_steps_extends_the_run_and_without_keeps_its_total(tmp_path, capsys):
     out = tmp_path / "run"
-    assert main(_train_argv(out, 200)) == 0
+    assert main(_train_argv(out, 100)) == 0
     assert main(["train", "--out", str(out), "--resume", "--no-progress", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["env_steps"] == 200  # done: nothing to add
-    assert main(["train", "--out", str(out), "--resume", "--steps", "400", "--no-progress", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["env_steps"] == 400
-    assert _steps(out / "eval.csv") == [200, 400]
-    assert json.loads((out / "config.json").read_text())["train"]["steps"] == 400  # the next resume keeps it
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["env_steps"] == 100  # done: nothing to add
+    assert main(["train", "--out", str(out), "--resume", "--steps", "200", "--no-progress", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["env_steps"] == 200
+    assert _steps(out / "eval.csv") == [100, 200]  # at the first run's last step, then every 200
+    assert json.loads((out / "config.json").read_text())["train"]["steps"] == 200  # the next resume keeps it
 
 
 def test_nan_loss_stops_training_naming_the_last_good_checkpoint(tiny_training, tmp_path):
@@ -402,15 +416,14 @@ def test_unknown_names_are_refused_listing_the_valid_ones(tmp_path, capsys, opti
     assert not out.exists()  # refused before the run folder was made
 
 
-def test_a_resume_applies_new_torch_threads_and_names_the_agent_settings_it_ignores(tiny_training, tmp_path,
+def test_a_resume_applies_new_torch_threads_and_names_the_agent_settings_it_ignores(tiny_run, tiny_training, tmp_path,
                                                                                  caplog):
     import logging
 
-    out = tmp_path / "run"
-    tiny_training.train(out, steps=100)
+    out = _copy_run(tiny_run[0], tmp_path / "run")  # a finished default tiny run: 300 steps
     with caplog.at_level(logging.WARNING, logger="reach_stack.train"):
         # every runtime field given, so this start times no trial of update variants for 2 threads
-        trainer = Trainer(tiny_training.config(steps=150), out, resume=True, progress=False,
+        trainer = Trainer(tiny_training.config(steps=350), out, resume=True, progress=False,
                           agent_overrides={"lr": 1e-3},
                           runtime=RuntimeConfig(threads=2, precision="fp32", memory_format="nchw"))
     try:
@@ -420,7 +433,7 @@ def test_a_resume_applies_new_torch_threads_and_names_the_agent_settings_it_igno
         assert trainer.runtime.memory_format == "nchw" and trainer.agent.tuning.source == "given"
         assert trainer.agent_config.lr == 2.5e-4  # would: the stored one is kept ...
         assert "ignoring {'lr': 0.001}" in caplog.text and "'lr': 0.00025" in caplog.text  # ... and said so
-        assert trainer.agent.env_steps == 100  # the resumed state
+        assert trainer.agent.env_steps == 300  # the resumed state
     finally:
         trainer.close()
         torch.set_num_threads(1)  # as the tiny runs train
@@ -430,7 +443,7 @@ def test_a_run_records_the_version_its_preset_alias_named(tiny_training, tmp_pat
     from policies.presets import resolve_preset_name
 
     out = tmp_path / "run"
-    tiny_training.train(out, steps=100, preset="fast")
+    tiny_training.train(out, steps=50, preset="fast")
     stored = json.loads((out / "config.json").read_text())
     assert stored["train"]["preset"] == resolve_preset_name("fast") == "fast-v2"
     assert load_checkpoint(out / "checkpoints" / "latest.pt").metadata.preset == "fast-v2"
@@ -449,31 +462,32 @@ def test_a_resumed_run_stored_with_a_bare_fast_keeps_the_version_its_settings_ma
         del stored["agent"]["ema_decay"]  # not a field then: the run had none
     stored["agent"].update(agent)
     path.write_text(json.dumps(stored))
-    trainer = Trainer(tiny_training.config(steps=200, preset="fast"), out, resume=True, progress=False)
+    trainer = Trainer(tiny_training.config(steps=150, preset="fast"), out, resume=True, progress=False)
     try:
         assert trainer.config.preset == version
         assert (trainer.agent_config.aux_weight, trainer.agent_config.ema_decay) == (
             agent["aux_weight"], agent.get("ema_decay", 0.0))
-        assert trainer.run_training().env_steps == 200
+        assert trainer.run_training().env_steps == 150
     finally:
         trainer.close()
     assert load_checkpoint(out / "checkpoints" / "latest.pt").metadata.preset == version
     assert json.loads(path.read_text())["train"]["preset"] == "fast"  # the stored record is not rewritten
 
 
-def test_a_training_state_of_another_setup_names_the_fields_that_differ(tiny_training, tmp_path):
+def test_a_training_state_of_another_setup_names_the_fields_that_differ(tiny_run, tiny_training, tmp_path):
     import dataclasses
 
     from policies.agent import DQNAgent
     from policies.checkpoint import load_training_state
     from policies.errors import PolicyError
 
-    out = tmp_path / "run"
-    tiny_training.train(out, steps=100)
-    trainer = Trainer(tiny_training.config(steps=100), out, resume=True, progress=False)
+    out = _copy_run(tiny_run[0], tmp_path / "run")  # a finished default tiny run: 300 steps
+    trainer = Trainer(tiny_training.config(steps=300), out, resume=True, progress=False)
     try:
+        # every runtime field given: this agent times no trial of update variants for its batch size
         other = DQNAgent(dataclasses.replace(trainer.agent_config, gamma=0.5, batch_size=16), trainer.agent.n_actions,
-                         aux_dim=trainer.agent.aux_dim)
+                         aux_dim=trainer.agent.aux_dim,
+                         runtime=RuntimeConfig(threads=1, precision="fp32", memory_format="nchw"))
         with pytest.raises(PolicyError, match=r"batch_size saved 8, here 16, gamma saved 0.9, here 0.5"):
             load_training_state(out / "state" / "training.pt", other)
     finally:
@@ -496,29 +510,29 @@ def test_a_bad_agent_setting_is_refused_before_the_run_folder_is_made(tiny_train
 
 def test_a_crash_before_the_first_save_leaves_no_old_rows_after_the_resume(tiny_training, tmp_path):
     out = tmp_path / "run"
-    config = tiny_training.config(checkpoint_every_steps=1000, eval_every_steps=50)
+    config = tiny_training.config(checkpoint_every_steps=1000, eval_every_steps=100)
     trainer = Trainer(config, out, agent_overrides=tiny_training.agent, runtime=tiny_training.runtime, progress=False)
     _fail_env_step_at(trainer, 121, _Killed())
     with pytest.raises(_Killed):
         trainer.run_training()
     trainer.close()
-    assert _steps(out / "eval.csv") == [50, 100] and not (out / "state" / "training.pt").exists()
-    resumed = Trainer(tiny_training.config(steps=150, checkpoint_every_steps=1000, eval_every_steps=50), out,
+    assert _steps(out / "eval.csv") == [100] and not (out / "state" / "training.pt").exists()
+    assert _steps(out / "metrics.csv") == [50, 100]
+    resumed = Trainer(tiny_training.config(steps=150, checkpoint_every_steps=1000, eval_every_steps=100), out,
                       resume=True, progress=False)
     try:
         resumed.run_training()
     finally:
         resumed.close()
-    assert _steps(out / "eval.csv") == [50, 100, 150]  # from step 0 again, not 50, 100, 50, 100, 150
-    assert _steps(out / "metrics.csv") == [50, 100, 150]
+    assert _steps(out / "eval.csv") == [100, 150]  # from step 0 again, not 100, 100, 150
+    assert _steps(out / "metrics.csv") == [50, 100, 150]  # not 50, 100, 50, 100, 150
 
 
-def test_a_resume_to_fewer_steps_than_done_is_refused_and_keeps_the_stored_total(tiny_training, tmp_path):
-    out = tmp_path / "run"
-    tiny_training.train(out, steps=200)
-    with pytest.raises(ReachError, match="has 200 env steps already: --steps must be at least 200"):
+def test_a_resume_to_fewer_steps_than_done_is_refused_and_keeps_the_stored_total(tiny_run, tiny_training, tmp_path):
+    out = _copy_run(tiny_run[0], tmp_path / "run")  # a finished default tiny run: 300 steps
+    with pytest.raises(ReachError, match="has 300 env steps already: --steps must be at least 300"):
         Trainer(tiny_training.config(steps=100), out, resume=True, progress=False)
-    assert json.loads((out / "config.json").read_text())["train"]["steps"] == 200
+    assert json.loads((out / "config.json").read_text())["train"]["steps"] == 300
 
 
 def _best_with(out: Path, env_steps: int, best_success: float, **extra) -> None:
@@ -532,9 +546,8 @@ def _best_with(out: Path, env_steps: int, best_success: float, **extra) -> None:
         best.metadata, env_steps=env_steps, extra={**best.metadata.extra, "best_success": best_success, **extra}))
 
 
-def test_a_best_policy_saved_after_the_resumed_state_stays_the_bar(tiny_training, tmp_path):
-    out = tmp_path / "run"
-    tiny_training.train(out)
+def test_a_best_policy_saved_after_the_resumed_state_stays_the_bar(tiny_run, tiny_training, tmp_path):
+    out = _copy_run(tiny_run[0], tmp_path / "run")  # a finished default tiny run
     state_steps = _stored_env_steps(out / "state" / "training.pt")
     _best_with(out, state_steps + 50, 1.5)  # an evaluation between the last save and a SIGKILL
     trainer = Trainer(tiny_training.config(steps=state_steps + 150), out, resume=True, progress=False)
@@ -547,9 +560,8 @@ def test_a_best_policy_saved_after_the_resumed_state_stays_the_bar(tiny_training
     assert load_checkpoint(out / "checkpoints" / "best.pt").metadata.env_steps == state_steps + 50
 
 
-def test_a_best_policy_older_than_the_resumed_state_does_not_set_the_bar(tiny_training, tmp_path):
-    out = tmp_path / "run"
-    tiny_training.train(out)
+def test_a_best_policy_older_than_the_resumed_state_does_not_set_the_bar(tiny_run, tiny_training, tmp_path):
+    out = _copy_run(tiny_run[0], tmp_path / "run")  # a finished default tiny run
     state = torch.load(out / "state" / "training.pt", map_location="cpu", weights_only=True)["metadata"]
     _best_with(out, state["env_steps"] - 50, 1.5)
     trainer = Trainer(tiny_training.config(steps=state["env_steps"] + 150), out, resume=True, progress=False)
@@ -559,9 +571,8 @@ def test_a_best_policy_older_than_the_resumed_state_does_not_set_the_bar(tiny_tr
         trainer.close()
 
 
-def test_a_newer_best_policy_judged_at_a_tighter_threshold_is_kept_at_the_looser_one(tiny_training, tmp_path):
-    out = tmp_path / "run"
-    tiny_training.train(out)
+def test_a_newer_best_policy_judged_at_a_tighter_threshold_is_kept_at_the_looser_one(tiny_run, tiny_training, tmp_path):
+    out = _copy_run(tiny_run[0], tmp_path / "run")  # a finished default tiny run
     state_steps = _stored_env_steps(out / "state" / "training.pt")
     _best_with(out, state_steps + 50, 0.0, success_threshold_m=0.01)  # judged at 1 cm; the state is at 2 cm
     trainer = Trainer(tiny_training.config(steps=state_steps + 150), out, resume=True, progress=False)

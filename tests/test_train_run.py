@@ -135,12 +135,14 @@ def test_a_weight_averaged_policy_is_saved_and_evaluated_beside_the_online_netwo
     trainer = Trainer(tiny_training.config(), out, agent_overrides={**tiny_training.agent, "ema_decay": 0.9},
                       runtime=tiny_training.runtime,
                       progress=False)
-    real_save, best_saves = train_module.save_checkpoint, []
+    real_save, best_saves, latest_saves = train_module.save_checkpoint, [], []
 
     def save_and_check(path, weights, metadata):
         if path == trainer.run.best_checkpoint:  # best.pt holds the average too, not the online net
             policy = trainer.agent.policy_net.state_dict()
             best_saves.append(all(torch.equal(weights[k], policy[k]) for k in policy))
+        if path == trainer.run.latest_checkpoint:
+            latest_saves.append(metadata.env_steps)
         return real_save(path, weights, metadata)
 
     train_module.save_checkpoint = save_and_check
@@ -152,6 +154,7 @@ def test_a_weight_averaged_policy_is_saved_and_evaluated_beside_the_online_netwo
         train_module.save_checkpoint = real_save
         trainer.close()
     assert best_saves and all(best_saves)
+    assert latest_saves == [100, 200, 300]  # the checkpoint at the last step is the final save: written once
     saved = load_checkpoint(out / "checkpoints" / "latest.pt").weights
     assert all(torch.equal(saved[k], policy[k]) for k in policy)
     assert not torch.equal(saved["trunk.0.weight"], online["trunk.0.weight"])
