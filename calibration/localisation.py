@@ -25,8 +25,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
 
 from calibration.errors import CalibrationError, LocalisationError
 from calibration.extrinsics import CameraExtrinsics
@@ -360,6 +358,11 @@ class TargetTracker:
 
     def reset(self) -> None:
         """Forget the track (status WAITING)."""
+        # imported here: filterpy imports scipy.stats (about a second of CPU), which the importers of this module
+        # that never track (the stand-in arm and its camera's process, through calibration.sim_capture) skip
+        from filterpy.common import Q_discrete_white_noise
+        from filterpy.kalman import KalmanFilter
+
         cfg = self.config
         kf = KalmanFilter(dim_x=6, dim_z=3)
         f1 = np.array([[1.0, cfg.dt_s], [0.0, 1.0]])

@@ -30,22 +30,31 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     return tuple(families)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The top-level parser with every discovered sub-command."""
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The top-level parser with every discovered sub-command; with `command` (the first word of a command
+    line), that command's alone where the module of its name (dashes as underscores) registers it.
+
+    Registering a command imports its module and what that imports (bench's benchmarks import torch, scipy
+    and matplotlib), so a command line builds only its own command's parser: `reach-stack mock-arm` starts
+    without them. A word that names no command gets every command (help, or argparse's choice error)."""
     parser = argparse.ArgumentParser(
         prog="reach-stack",
         description="Learn to reach from pixels in simulation; deploy to a simulated or CAN arm.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for info in sorted(pkgutil.iter_modules(commands_pkg.__path__), key=lambda m: m.name):
-        module = importlib.import_module(f"{commands_pkg.__name__}.{info.name}")
-        module.register(sub)
+    names = sorted(info.name for info in pkgutil.iter_modules(commands_pkg.__path__))
+    own = command.replace("-", "_") if command is not None else None
+    for name in [own] if own in names else names:
+        importlib.import_module(f"{commands_pkg.__name__}.{name}").register(sub)
+    if own in names and command not in sub.choices:  # its module registers other names: every command
+        return build_parser()
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `reach-stack` console script; returns the exit code."""
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()

@@ -100,8 +100,11 @@ class StandInScene:
         self.target_m = None if target_m is None else np.asarray(target_m, dtype=float).reshape(3).copy()
         context = multiprocessing.get_context("spawn")
         self._conn, child = context.Pipe()
+        # the plant's camera with its pose as the plant resolved it: the render process's scene takes it as given
+        # and does not frame the arm from its reach anew (scipy's optimiser: about a second of its start-up)
+        config = replace(plant.config, camera=plant.camera)
         self._process = context.Process(target=_render_loop, name="stand-in-camera", daemon=True,
-                                        args=(child, plant.description, plant.config, physical_looks(looks),
+                                        args=(child, plant.description, config, physical_looks(looks),
                                               self.target_m, size_px))
         self._process.start()
         child.close()

@@ -223,15 +223,21 @@ def _json_of(proc: subprocess.CompletedProcess) -> dict:
 
 
 @pytest.mark.parametrize("protocol", ["mit", "cia402"])
-def test_a_two_process_deploy_reaches_as_the_in_process_mock_does(tmp_path: Path, protocol: str) -> None:
+def test_a_two_process_deploy_reaches_as_the_in_process_mock_does(tmp_path: Path, capsys, protocol: str) -> None:
+    from reach_stack.cli import main
+
     with stand_in(tmp_path, protocol) as arm:
         two = subprocess.run(_real_arm_deploy(arm, protocol, tmp_path / "two", "--episodes", "1",
                                               "--score-truth", arm.truth_url),
                              capture_output=True, text=True, timeout=240)
         final_truth = arm.truth()
-    one = subprocess.run(_cli("deploy", "--robot", "puma560", "--backend", "can", "--mock", "--protocol", protocol,
-                              "--target", *TARGET, "--oracle-stop", "--episodes", "1", "--record", "0", "--json",
-                              "--out", str(tmp_path / "one")), capture_output=True, text=True, timeout=240)
+    # the in-process mock (motors and controller in one process) runs in this test's process: the comparison
+    # needs its result, not a process of its own
+    argv = ["deploy", "--robot", "puma560", "--backend", "can", "--mock", "--protocol", protocol, "--target", *TARGET,
+            "--oracle-stop", "--episodes", "1", "--record", "0", "--json", "--out", str(tmp_path / "one")]
+    code = main(argv)
+    printed = capsys.readouterr()
+    one = subprocess.CompletedProcess(argv, code, printed.out, printed.err)
     two_summary, one_summary = _json_of(two), _json_of(one)
     assert two.returncode == 0 and one.returncode == 0, (two.stderr[-3000:], one.stderr[-3000:])
     assert not two_summary["faulted"] and two_summary["episodes"] == 1
