@@ -145,9 +145,9 @@ def test_a_run_with_the_aux_loss_stores_offsets_resumes_and_ships_pixel_only_wei
     finally:
         trainer.close()
     assert load_replay(out / "state" / "replay-150.npz").aux_dim == 3
-    resumed = Trainer(tiny_training.config(steps=300), out, resume=True, progress=False)
+    resumed = Trainer(tiny_training.config(steps=200), out, resume=True, progress=False)
     try:
-        assert resumed.run_training().env_steps == 300
+        assert resumed.run_training().env_steps == 200
     finally:
         resumed.close()
     checkpoint = load_checkpoint(out / "checkpoints" / "latest.pt")

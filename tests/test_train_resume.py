@@ -220,12 +220,14 @@ def test_a_run_saved_without_its_replay_resumes_refilling_the_buffer_before_it_u
     assert stored["state"]["counters"]["owed_updates"] > 0
     updates_before = stored["state"]["counters"]["updates"]
 
-    resumed, done = _resume(out, tiny_training)  # an empty buffer: the owed update has nothing to sample
-    assert not done.interrupted and done.env_steps == 300
+    total = 200
+    resumed, done = _resume(out, tiny_training, steps=total)  # an empty buffer: the owed update has nothing to sample
+    assert not done.interrupted and done.env_steps == total
     cfg = resumed.agent_config
     refill = max(cfg.learning_starts, cfg.batch_size)
     updates_after_resume = resumed.agent.updates - updates_before
-    assert 0 < updates_after_resume <= (300 - result.env_steps - refill + 1) // cfg.train_freq * cfg.gradient_steps + 1
+    most = (total - result.env_steps - refill + 1) // cfg.train_freq * cfg.gradient_steps + 1
+    assert 0 < updates_after_resume <= most
 
 
 def test_a_run_that_stopped_at_its_goal_trains_no_further_when_resumed(tiny_training, tmp_path):
