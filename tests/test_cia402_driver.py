@@ -123,7 +123,7 @@ def test_each_period_sends_one_rpdo_per_drive_then_one_sync(arm):
     rpdo1 = {0x200 + jm.node_id for jm in arm.joint_map.joints}
     syncs = [i for i, cob in enumerate(ids) if cob == 0x80]
     assert len(syncs) > 20, f"too few SYNCs seen: {len(syncs)}"
-    for a, b in zip(syncs, syncs[1:]):
+    for a, b in zip(syncs[:-1], syncs[1:], strict=True):
         between = sorted(cob for cob in ids[a + 1:b] if cob in rpdo1)
         assert between == sorted(rpdo1), f"RPDOs between two SYNCs: {[hex(c) for c in between]}"
 
