@@ -200,9 +200,9 @@ def test_mock_arm_starts_at_home_and_renders_through_its_plant() -> None:
         np.testing.assert_allclose(plant.q, puma.home, atol=1e-12)
 
 
-def test_mock_arm_runs_its_motors_thread_real_time_and_leaves_the_rest_at_normal_priority(capsys) -> None:
+def test_mock_arm_runs_its_motors_thread_real_time_and_its_own_thread_as_it_was(capsys) -> None:
     """`mock-arm --rt-priority P`: the motors' thread at SCHED_FIFO P where the OS permits (else the refusal is
-    printed); the command's own thread is back at normal scheduling after starting them."""
+    printed); the command's own thread, which starts the camera after, is back at the scheduling it had."""
     import os
     import threading
 
@@ -217,12 +217,15 @@ def test_mock_arm_runs_its_motors_thread_real_time_and_leaves_the_rest_at_normal
             seen["motors"] = os.sched_getscheduler(thread.native_id)
 
     threading.Thread.start = start
+    os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))  # not the default: restored, not reset
     try:
         assert main(["mock-arm", "--rt-priority", "10", "--duration", "0.6"]) == 0
+        after = os.sched_getscheduler(0)
     finally:
         threading.Thread.start = real_start
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     out = capsys.readouterr().out
     assert "mock motors' threads: SCHED_FIFO 10" in out or "mock motors' threads: refused" in out
     if "SCHED_FIFO 10" in out:
         assert seen["motors"] == os.SCHED_FIFO
-    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    assert after == os.SCHED_BATCH

@@ -88,8 +88,9 @@ def run(args: argparse.Namespace) -> int:
 @contextlib.contextmanager
 def _motors_realtime(priority: int | None) -> Iterator[None]:
     """This thread at SCHED_FIFO `priority` for the block (None: unchanged), so that the threads started inside
-    inherit it, then back to normal scheduling. A real arm's drives answer on time whatever its host runs; on a
-    busy machine the stand-in's motors keep that only above the other work (docs/can.md). Prints a refusal."""
+    inherit it, then back to the scheduling it had. A real arm's drives answer on time whatever its host runs; on
+    a busy machine the stand-in's motors keep that only above the other work (docs/can.md). Prints what the OS
+    granted (the priority, or why it refused)."""
     if priority is None:
         yield
         return
@@ -97,13 +98,17 @@ def _motors_realtime(priority: int | None) -> Iterator[None]:
 
     from hal.realtime import request_fifo
 
-    got = request_fifo(priority)
-    print(f"mock motors' threads: {got}")
+    try:
+        before = (os.sched_getscheduler(0), os.sched_getparam(0))
+    except (AttributeError, OSError):
+        before = None
+    print(f"mock motors' threads: {request_fifo(priority)}")
     try:
         yield
     finally:
-        with contextlib.suppress(AttributeError, OSError):
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        if before is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, before[0], before[1])
 
 
 def _channel(interface: str, channel: str | None) -> str | None:
