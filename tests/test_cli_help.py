@@ -32,3 +32,19 @@ def test_every_command_has_help(command, capsys):
         main([*command, "--help"])
     assert exit_info.value.code == 0
     assert f"usage: reach-stack {' '.join(command)}" in capsys.readouterr().out
+
+
+def _choices(parser: argparse.ArgumentParser) -> set[str]:
+    return {name for action in parser._actions if isinstance(action, argparse._SubParsersAction)
+            for name in action.choices}
+
+
+def test_a_command_line_builds_its_own_command_and_anything_else_builds_every_command(capsys):
+    every = _choices(build_parser())
+    assert _choices(build_parser("mock-arm")) == {"mock-arm"}
+    assert _choices(build_parser("--help")) == every and _choices(build_parser("mock_arm")) == every
+    with pytest.raises(SystemExit) as exit_info:
+        main(["no-such-command"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "invalid choice: 'no-such-command'" in err and "mock-arm" in err and "deploy" in err
