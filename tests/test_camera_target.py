@@ -38,7 +38,7 @@ from reach_stack.cli import main
 from reach_stack.deploy import open_backend
 from reach_stack.errors import ReachError
 from reach_stack.scene_objects import TargetBodies, rig_looks
-from reach_stack.targets import TargetConfig, random_target
+from reach_stack.targets import TargetConfig, fixed_target, random_target
 from reach_stack.world import Distance, EePosition
 from robots.catalogue import get_robot
 from robots.description import scaled
@@ -288,9 +288,7 @@ def _deploy(argv: list[str]) -> tuple[int, dict, str]:
 def test_deploy_on_the_mock_rig_reaches_the_camera_estimate_and_reports_its_error(cal_dir, tmp_path):
     # a target the camera sees from home, 17.6 cm from the tool, on the 5-degree lattice (+10, +10, +5 deg on the
     # policy joints): the shipped policy reaches its estimate in 5 steps of real control periods on the mock arm
-    q = PUMA.home.copy()
-    q[list(PUMA.policy_joints)] += np.radians([10.0, 10.0, 5.0])
-    target = ee_positions(PUMA, q[None])[0]
+    target = fixed_target(PUMA, TargetConfig(fixed_offset_deg=(10.0, 10.0, 5.0)), None)
     assert np.linalg.norm(target - Kinematics(PUMA).fk_position(PUMA.home)) > 0.15
     code, summary, err = _deploy(["--backend", "can", "--mock", "--calibration", str(cal_dir), "--oracle-stop",
                                   "--fallback", "ik", "--target", *[f"{v:.4f}" for v in target], "--episodes", "1",

@@ -21,17 +21,15 @@ from hal.can.cia402.mock import (
 )
 from hal.sim.scene import CameraConfig, SceneConfig, SimScene
 from reach_stack.cli import main
+from reach_stack.targets import TargetConfig, fixed_target
 from robots.catalogue import get_robot
-from robots.workspace import ee_positions
 
 PUMA = get_robot("puma560")
 
 
 def _home_plus(offsets_deg: tuple[float, ...]) -> list[str]:
-    """`--target X Y Z` of the tool at home with the policy joints moved by `offsets_deg`."""
-    q = PUMA.home.copy()
-    q[list(PUMA.policy_joints)] += np.radians(offsets_deg)
-    return [str(float(v)) for v in ee_positions(PUMA, q[None])[0]]
+    """`--target X Y Z` of the tool at home with the policy joints moved by `offsets_deg` (a fixed target)."""
+    return [str(float(v)) for v in fixed_target(PUMA, TargetConfig(fixed_offset_deg=offsets_deg), None)]
 
 
 @pytest.fixture

@@ -30,8 +30,8 @@ from policies.checkpoint import load_checkpoint
 from reach_stack.cli import main
 from reach_stack.deploy import deploy_env, open_backend, run_episode
 from reach_stack.policy_files import checkpoint_policy, pretrained_path
+from reach_stack.targets import TargetConfig, fixed_target
 from robots.catalogue import get_robot
-from robots.workspace import ee_positions
 
 pytestmark = pytest.mark.slow
 
@@ -40,14 +40,7 @@ PUMA_POLICY = pretrained_path("puma560")  # the shipped file: it reaches the fix
 SUCCESS_TOLERANCE = 0.05  # the issue's "within 5 points" of the sim backend
 
 
-def _home_plus(offsets_deg: tuple[float, ...]) -> np.ndarray:
-    """The tool position [m] of the arm at home with its policy joints moved by `offsets_deg`."""
-    q = PUMA.home.copy()
-    q[list(PUMA.policy_joints)] += np.radians(offsets_deg)
-    return ee_positions(PUMA, q[None])[0]
-
-
-QUICK_TARGET = tuple(str(float(v)) for v in _home_plus((10.0, 5.0, 5.0)))
+QUICK_TARGET = tuple(str(float(v)) for v in fixed_target(PUMA, TargetConfig(fixed_offset_deg=(10.0, 5.0, 5.0)), None))
 """A target 14 cm from the tool at home, on the 5-degree lattice: the shipped policy reaches it exactly in 4
 coarse steps, in sim and on the mock CAN arm alike (14.2, 12.1, 7.1, 5.6, 0.0 cm: no step but the last ends
 near the 2 cm threshold)."""
