@@ -220,11 +220,12 @@ def _open_mock_can(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
 
 
 def _open_mock_cia402(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
-    from hal.can.cia402.mock import MockCia402CanArm
+    from hal.can.cia402.mock import MOCK_SDO_TIMEOUT_S, MockCia402CanArm
 
     timeout = spec.feedback_timeout_s or MOCK_FEEDBACK_TIMEOUT_S
     config = Cia402ArmConfig(interface=spec.interface or "virtual", channel=spec.channel, bitrate=spec.bitrate,
-                             joint_map=spec.joint_map, feedback_timeout_s=timeout, heartbeat_timeout_s=timeout)
+                             joint_map=spec.joint_map, feedback_timeout_s=timeout, heartbeat_timeout_s=timeout,
+                             sdo_timeout_s=MOCK_SDO_TIMEOUT_S)
     return _open_with_plant(model, spec, lambda plant: MockCia402CanArm(model, _arm_config(spec), config, plant=plant,
                                                                         owns_plant=True))
 

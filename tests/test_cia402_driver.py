@@ -18,8 +18,8 @@ from hal.can.cia402.arm import CW_DISABLE_VOLTAGE, Cia402Arm, Cia402ArmConfig, s
 from hal.can.cia402.drive import SHIPPED_EDS, DriveDictionary, load_drive_dictionary
 from hal.can.cia402.errors import DriveFaultError, DriveStateError, EdsError, SdoAbortError
 from hal.can.cia402.joint_map import Cia402JointMap
-from hal.can.cia402.mock import MockCia402Arm, MockCia402CanArm
-from hal.can.errors import CalibrationFileError, MotorNotAnsweringError
+from hal.can.cia402.mock import MOCK_SDO_TIMEOUT_S, MockCia402Arm, MockCia402CanArm
+from hal.can.errors import CalibrationFileError, CanConfigError, MotorNotAnsweringError
 from hal.errors import ArmSpecError
 from hal.open_arm import ArmSpec, open_arm
 from hal.types import ArmStatus
@@ -30,7 +30,8 @@ LOOSE = 0.5  # feedback / heartbeat timeouts where a test is not about them [s]
 
 
 def _config(**overrides) -> Cia402ArmConfig:
-    values = {"feedback_timeout_s": LOOSE, "heartbeat_timeout_s": LOOSE, **overrides}
+    values = {"feedback_timeout_s": LOOSE, "heartbeat_timeout_s": LOOSE, "sdo_timeout_s": MOCK_SDO_TIMEOUT_S,
+              **overrides}
     return Cia402ArmConfig(**values)
 
 
@@ -236,6 +237,35 @@ def test_a_node_that_does_not_answer_fails_the_connect_naming_it():
         assert arm.status is ArmStatus.DISCONNECTED
     finally:
         arm.close()
+
+
+def test_a_lost_sdo_request_is_sent_again_and_the_connect_goes_on():
+    arm = MockCia402CanArm(PUMA, cia402_config=_config(sdo_timeout_s=0.2))
+    arm.mock.drive(3).sdo_requests_to_drop = 1
+    try:
+        arm.connect()
+        assert arm.status is ArmStatus.INACTIVE
+        assert arm.mock.drive(3).sdo_requests_to_drop == 0
+    finally:
+        arm.close()
+
+
+def test_with_one_sdo_attempt_a_lost_request_fails_the_connect_naming_node_and_attempts():
+    arm = MockCia402CanArm(PUMA, cia402_config=_config(sdo_timeout_s=0.2, sdo_attempts=1))
+    arm.mock.drive(3).sdo_requests_to_drop = 1
+    try:
+        with pytest.raises(MotorNotAnsweringError, match=r"node 3 \(joint 'joint3'\) did not answer the SDO upload of "
+                                                         r"0x1000:00 \(Device type\) in 1 request\(s\) of 0.2 s each"):
+            arm.connect()
+        assert arm.status is ArmStatus.DISCONNECTED
+    finally:
+        arm.close()
+
+
+@pytest.mark.parametrize("attempts", [0, -1, 1.5, True])
+def test_sdo_attempts_must_be_a_whole_number_of_at_least_one(attempts):
+    with pytest.raises(CanConfigError, match="sdo_attempts must be a whole number of at least 1"):
+        Cia402ArmConfig(sdo_attempts=attempts)
 
 
 def test_a_node_that_never_leaves_pre_operational_fails_the_connect():

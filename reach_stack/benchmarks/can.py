@@ -39,7 +39,7 @@ import numpy as np
 from hal.arm import Arm, ArmConfig
 from hal.can.arm import CanArm, CanArmConfig, CanArmStats
 from hal.can.cia402.arm import Cia402Arm, Cia402ArmConfig, Cia402ArmStats
-from hal.can.cia402.mock import MockCia402Arm, MockCia402CanArm
+from hal.can.cia402.mock import MOCK_SDO_TIMEOUT_S, MockCia402Arm, MockCia402CanArm
 from hal.can.counters import Counters
 from hal.can.mock import FrameFuzzer, MockArm, MockCanArm
 from hal.can.udp import INTERFACE as UDP
@@ -173,7 +173,8 @@ def _in_process_rig(description: RobotDescription, protocol: str, rate_hz: float
         arm: CanArm | Cia402Arm = MockCanArm(description, config, CanArmConfig(feedback_timeout_s=0.5,
                                                                                 realtime_priority=priority), seed=seed)
     else:
-        arm = MockCia402CanArm(description, config, Cia402ArmConfig(feedback_timeout_s=0.5, heartbeat_timeout_s=0.5))
+        arm = MockCia402CanArm(description, config, Cia402ArmConfig(feedback_timeout_s=0.5, heartbeat_timeout_s=0.5,
+                                                                          sdo_timeout_s=MOCK_SDO_TIMEOUT_S))
     with arm:
         refused = {"arm's threads": "not set: a CiA 402 arm takes a real-time priority in a control process "
                                     "of its own (--control-process)"} if priority is not None else {}
@@ -229,7 +230,8 @@ def _control_process_rig(description: RobotDescription, protocol: str, rate_hz: 
             CanArm, description, config, CanArmConfig(interface=UDP, channel=channel, feedback_timeout_s=0.5))
     else:
         build = functools.partial(Cia402Arm, description, config, Cia402ArmConfig(
-            interface=UDP, channel=channel, feedback_timeout_s=0.5, heartbeat_timeout_s=0.5))
+            interface=UDP, channel=channel, feedback_timeout_s=0.5, heartbeat_timeout_s=0.5,
+            sdo_timeout_s=MOCK_SDO_TIMEOUT_S))
     with _motors_process(description, protocol, channel, seed):
         arm = ProcessArm(description, config, build, realtime_priority=priority)
         with arm:

@@ -14,7 +14,7 @@ from hal.arm import Arm, ArmConfig, BackendFactory
 from hal.camera import SimCamera
 from hal.can.arm import CanArmConfig
 from hal.can.cia402.arm import Cia402ArmConfig
-from hal.can.cia402.mock import MockCia402CanArm
+from hal.can.cia402.mock import MOCK_SDO_TIMEOUT_S, MockCia402CanArm
 from hal.can.mock import MockCanArm
 from hal.loopback import LoopbackArm
 from hal.sim.arm import SimArm
@@ -52,7 +52,7 @@ def _cia402_mock(description: RobotDescription, config: ArmConfig) -> Arm:
     """CiA 402 drives (canopen LocalNodes) on a virtual bus behind the same pybullet plant and camera."""
     plant = SimScene(description, SceneConfig(camera=CameraConfig(width_px=84, height_px=84)))
     cia402_config = Cia402ArmConfig(feedback_timeout_s=CONTRACT_FEEDBACK_TIMEOUT_S,
-                                    heartbeat_timeout_s=CONTRACT_FEEDBACK_TIMEOUT_S)
+                                    heartbeat_timeout_s=CONTRACT_FEEDBACK_TIMEOUT_S, sdo_timeout_s=MOCK_SDO_TIMEOUT_S)
     return MockCia402CanArm(description, config, cia402_config=cia402_config, plant=plant)
 
 

@@ -84,7 +84,9 @@ class Cia402ArmConfig:
     heartbeat_period_s: written to each drive's producer heartbeat time 0x1017 [s].
     heartbeat_timeout_s: heartbeat consumer time: a drive silent this long faults and stops the arm [s].
     feedback_timeout_s: a drive whose TPDOs stop this long faults the arm [s].
-    sdo_timeout_s: one SDO response [s]. connect_timeout_s: NMT state changes and first feedback [s].
+    sdo_timeout_s: one SDO response [s]. sdo_attempts: requests per SDO transfer before a drive counts as not
+        answering (canopen's MAX_RETRIES: a frame lost on the bus is sent again).
+    connect_timeout_s: NMT state changes and first feedback [s].
     enable_timeout_s: the CiA 402 state machine's walk to operation enabled [s].
     stop_mode: "disable" (controlword disable voltage: power stage off), "quick_stop" (the drive's quick
         stop) or "hold" (stay in operation enabled, the target held at the pose where the stop found it).
@@ -100,6 +102,7 @@ class Cia402ArmConfig:
     heartbeat_timeout_s: float = 0.1
     feedback_timeout_s: float = 0.1
     sdo_timeout_s: float = 0.3
+    sdo_attempts: int = 2
     connect_timeout_s: float = 1.0
     enable_timeout_s: float = 0.5
     stop_mode: str = "disable"
@@ -113,6 +116,8 @@ class Cia402ArmConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise CanConfigError(f"{name} must be a positive number of seconds, got {value!r}")
+        if isinstance(self.sdo_attempts, bool) or not isinstance(self.sdo_attempts, int) or self.sdo_attempts < 1:
+            raise CanConfigError(f"sdo_attempts must be a whole number of at least 1, got {self.sdo_attempts!r}")
         if not 0.001 <= self.heartbeat_period_s <= 65.535:
             raise CanConfigError(f"heartbeat_period_s must be in 0.001..65.535 s (0x1017 is in ms), got "
                                  f"{self.heartbeat_period_s}")
@@ -274,6 +279,7 @@ class Cia402Arm(BusDriver, Arm):
         node = BaseNode402(node_id, self.dictionary.object_dictionary(node_id))
         network.add_node(node)
         node.sdo.RESPONSE_TIMEOUT = self.can_config.sdo_timeout_s
+        node.sdo.MAX_RETRIES = self.can_config.sdo_attempts  # canopen counts the first request
         node.emcy.add_callback(functools.partial(self._on_emcy, joint))
         network.subscribe(0x700 + node_id, functools.partial(self._on_heartbeat, joint))
         return node
@@ -356,9 +362,9 @@ class Cia402Arm(BusDriver, Arm):
         except SdoCommunicationError as exc:
             cfg = self.can_config
             raise MotorNotAnsweringError(
-                f"node {jm.node_id} (joint '{jm.joint}') did not answer the SDO {action} of {where} within "
-                f"{cfg.sdo_timeout_s} s on {cfg.interface}:{cfg.channel} ({exc}); check power, wiring, bitrate and "
-                "the node id in the joint map") from None
+                f"node {jm.node_id} (joint '{jm.joint}') did not answer the SDO {action} of {where} in "
+                f"{cfg.sdo_attempts} request(s) of {cfg.sdo_timeout_s} s each on {cfg.interface}:{cfg.channel} "
+                f"({exc}); check power, wiring, bitrate and the node id in the joint map") from None
 
     def _wait_operational(self, timeout_s: float) -> None:
         """Wait until every drive's heartbeat reports NMT OPERATIONAL; raise naming the ones that do not."""

@@ -50,6 +50,10 @@ STATE_BITS = {
 FOLLOWING_ERROR_CODE = 0x8611
 OVER_TEMPERATURE_CODE = 0x4310  # CiA 301 / 402: excess temperature drive
 _NMT_OPERATIONAL = 5
+MOCK_SDO_TIMEOUT_S = 1.0
+"""The simulated drives answer SDO from a Python thread that shares the CPU (and the GIL, in process) with the
+arm, the plant and the renderer; on a loaded machine that thread can wait longer than a real drive's 0.3 s, so an
+arm of mock drives waits this long for each SDO response [s]."""
 
 
 def _command(controlword: int) -> str:
@@ -113,6 +117,7 @@ class MockCia402Drive:
         self.fault_persists = False
         self.silent = False
         self.stuck_pre_operational = False
+        self.sdo_requests_to_drop = 0  # fault injection: this many SDO requests are lost before the server
         self.syncs = 0
         self._pending: dict[int, int] = {}
         self._following_since: float | None = None
@@ -128,6 +133,9 @@ class MockCia402Drive:
         self._supported_modes = int(od[0x6502].default) if 0x6502 in od else 1 << (CSP_MODE - 1)
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
+        # canopen subscribes node.sdo.on_request when the node joins a network: requests pass _on_sdo_request first
+        self._serve_sdo = self.node.sdo.on_request
+        self.node.sdo.on_request = self._on_sdo_request
 
     @property
     def node_id(self) -> int:
@@ -187,6 +195,13 @@ class MockCia402Drive:
                   0x6077: 0, 0x6061: self.mode, 0x603F: self.error_code, 0x1001: 0x01 if self.error_code else 0,
                   0x6060: self.mode, 0x607A: int(round(self.target))}
         return values.get(index)
+
+    def _on_sdo_request(self, can_id: int, data: bytes, timestamp: float) -> None:
+        with self._lock:
+            if self.sdo_requests_to_drop > 0:
+                self.sdo_requests_to_drop -= 1
+                return
+        self._serve_sdo(can_id, data, timestamp)
 
     def _on_read(self, index: int, subindex: int, od) -> int | None:
         with self._lock:
@@ -425,7 +440,7 @@ class MockCia402CanArm(MockOwner, Cia402Arm):
                  cia402_config: Cia402ArmConfig | None = None, plant: Plant | None = None,
                  drive_config: MockDriveConfig | None = None, owns_plant: bool = False,
                  absent: Iterable[int] = ()) -> None:
-        cfg = cia402_config or Cia402ArmConfig()
+        cfg = cia402_config or Cia402ArmConfig(sdo_timeout_s=MOCK_SDO_TIMEOUT_S)
         jmap = cfg.joint_map if isinstance(cfg.joint_map, Cia402JointMap) else (
             Cia402JointMap.load(cfg.joint_map) if cfg.joint_map is not None else
             Cia402JointMap.default_for(description))
