@@ -228,6 +228,20 @@ def test_an_eds_of_another_profile_is_refused(tmp_path):
         load_drive_dictionary(path)
 
 
+def test_object_dictionaries_are_per_node_independent_and_follow_an_edited_eds(tmp_path):
+    path = _eds_variant(tmp_path, "drive.eds", lambda t: t)
+    dictionary = load_drive_dictionary(path)
+    one, again, two = (dictionary.object_dictionary(n) for n in (1, 1, 2))
+    assert one[0x1014].default == 0x81 and two[0x1014].default == 0x82  # $NODEID+0x80 per node
+    one[0x1017].default = 123
+    assert again[0x1017].default == 0 and dictionary.object_dictionary(1)[0x1017].default == 0  # copies
+    path.write_text(path.read_text().replace("[1017]\nParameterName=Producer heartbeat time\nObjectType=0x7\n"
+                                             "DataType=0x0006\nAccessType=rw\nDefaultValue=0",
+                                             "[1017]\nParameterName=Producer heartbeat time\nObjectType=0x7\n"
+                                             "DataType=0x0006\nAccessType=rw\nDefaultValue=250"))
+    assert dictionary.object_dictionary(1)[0x1017].default == 250  # the file on disk, not a stale parse
+
+
 def test_a_node_that_does_not_answer_fails_the_connect_naming_it():
     arm = MockCia402CanArm(PUMA, cia402_config=_config(sdo_timeout_s=0.1), absent={4})
     try:

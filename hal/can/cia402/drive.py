@@ -13,7 +13,9 @@ fresh `canopen.ObjectDictionary` for one node (its $NODEID defaults resolved).
 
 from __future__ import annotations
 
+import functools
 import math
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -95,8 +97,20 @@ class DriveDictionary:
     has_torque: bool
 
     def object_dictionary(self, node_id: int) -> canopen.ObjectDictionary:
-        """A fresh object dictionary for node `node_id` (one per node: defaults may hold $NODEID)."""
-        return canopen.import_od(str(self.path), node_id)
+        """A fresh object dictionary for node `node_id` (one per node: defaults may hold $NODEID).
+
+        The file is parsed once per node id and version on disk (13 ms a parse; unpickling the parsed
+        dictionary takes 1 ms), so an arm of six drives and its mock drives do not parse it twelve times per
+        connect."""
+        stat = self.path.stat()
+        return pickle.loads(_parsed_od(str(self.path.resolve()), stat.st_mtime_ns, stat.st_size, node_id))
+
+
+@functools.lru_cache(maxsize=64)
+def _parsed_od(path: str, mtime_ns: int, size: int, node_id: int) -> bytes:
+    """The EDS at `path` parsed for `node_id`, pickled by this process (a fresh copy per unpickling); mtime
+    and size key the cache to the file's contents."""
+    return pickle.dumps(canopen.import_od(path, node_id))
 
 
 def _default(od: canopen.ObjectDictionary, index: int, subindex: int | None = None) -> int | None:
