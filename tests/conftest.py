@@ -22,6 +22,19 @@ def puma560() -> RobotDescription:
     return get_robot("puma560")
 
 
+@pytest.fixture(scope="session")
+def quick_target() -> tuple[str, str, str]:
+    """`--target X Y Z` for puma560 that the shipped policy reaches in 4 coarse steps, in sim and on the mock CAN
+    arms alike: the tool at home with the policy joints moved by (10, 5, 5) deg, 14 cm away, on the 5-degree
+    lattice (14.2, 12.1, 7.1, 5.6, 0.0 cm: no step but the last ends near the 2 cm threshold). A mock CAN
+    episode runs in real control periods (about 90 for each 5-degree step): deploys that check no behaviour
+    of the policy's own fixed target go here."""
+    from reach_stack.targets import TargetConfig, fixed_target
+
+    target = fixed_target(get_robot("puma560"), TargetConfig(fixed_offset_deg=(10.0, 5.0, 5.0)), None)
+    return tuple(str(float(v)) for v in target)
+
+
 # -- tiny training runs (tests/test_train_*.py, test_eval_deploy_cli.py, test_hil_deploy.py) -------------
 # A test that needs a policy that reaches uses a shipped file (reach_stack.policy_files.pretrained_path).
 

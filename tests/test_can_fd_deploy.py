@@ -12,15 +12,9 @@ import reach_stack.deploy as deploy_module
 from hal.errors import ArmSpecError
 from hal.open_arm import ArmSpec, open_arm
 from reach_stack.cli import main
-from reach_stack.targets import TargetConfig, fixed_target
 from robots.catalogue import get_robot
 
 PUMA = get_robot("puma560")
-
-
-def _home_plus(offsets_deg: tuple[float, ...]) -> list[str]:
-    """`--target X Y Z` of the tool at home with the policy joints moved by `offsets_deg` (a fixed target)."""
-    return [str(float(v)) for v in fixed_target(PUMA, TargetConfig(fixed_offset_deg=offsets_deg), None)]
 
 
 @pytest.fixture
@@ -66,11 +60,9 @@ def test_bad_fd_settings_are_refused(kwargs, says: str) -> None:
         ArmSpec(**kwargs)
 
 
-def test_deploy_reaches_through_the_mock_arm_on_an_fd_bus(tmp_path, capsys) -> None:
-    # a target on the 5-degree lattice 14 cm from the tool, which the shipped policy reaches in 4 steps: the
-    # episode runs in the mock motors' real control periods
+def test_deploy_reaches_through_the_mock_arm_on_an_fd_bus(tmp_path, capsys, quick_target) -> None:
     rc = main(["deploy", "--backend", "can", "--mock", "--fd", "--bitrate", "1000000", "--data-bitrate", "5000000",
-               "--policy", "pretrained", "--oracle-stop", "--target", *_home_plus((10.0, 5.0, 5.0)), "--episodes",
+               "--policy", "pretrained", "--oracle-stop", "--target", *quick_target, "--episodes",
                "1", "--record", "0", "--hold-after-stop", "0.05", "--json", "--out", str(tmp_path)])
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rc == 0 and summary["backend"] == "can+mock" and not summary["faulted"]

@@ -21,15 +21,9 @@ from hal.can.cia402.mock import (
 )
 from hal.sim.scene import CameraConfig, SceneConfig, SimScene
 from reach_stack.cli import main
-from reach_stack.targets import TargetConfig, fixed_target
 from robots.catalogue import get_robot
 
 PUMA = get_robot("puma560")
-
-
-def _home_plus(offsets_deg: tuple[float, ...]) -> list[str]:
-    """`--target X Y Z` of the tool at home with the policy joints moved by `offsets_deg` (a fixed target)."""
-    return [str(float(v)) for v in fixed_target(PUMA, TargetConfig(fixed_offset_deg=offsets_deg), None)]
 
 
 @pytest.fixture
@@ -133,14 +127,12 @@ def test_the_mock_renders_its_plant_at_the_drives_positions():
     assert load_drive_dictionary().units.counts_per_rad == pytest.approx(131072 / (2 * np.pi))
 
 
-def test_deploy_drives_the_shipped_policy_through_cia402_mock_drives(tmp_path):
-    # a target on the 5-degree lattice 14 cm from the tool, which the shipped policy reaches in 4 steps: the
-    # episode runs in the drives' real control periods
+def test_deploy_drives_the_shipped_policy_through_cia402_mock_drives(tmp_path, quick_target):
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         code = main(["deploy", "--policy", "pretrained", "--robot", "puma560", "--backend", "can", "--mock",
                      "--protocol", "cia402", "--oracle-stop", "--episodes", "1", "--record", "0",
-                     "--target", *_home_plus((10.0, 5.0, 5.0)), "--json", "--out", str(tmp_path)])
+                     "--target", *quick_target, "--json", "--out", str(tmp_path)])
     summary = json.loads(out.getvalue().strip().splitlines()[-1])
     assert code == 0 and not summary["faulted"] and summary["episodes"] == 1, (summary, err.getvalue()[-2000:])
     assert summary["backend"] == "can+mock" and summary["distance_source"] == "simulator ground truth"

@@ -2,8 +2,8 @@
 
 The policy is the shipped puma560 file (`--policy pretrained`): on the fixed target it reaches in 13 steps,
 greedy, with the simulator oracle ending the episode (it has no stop action: `--oracle-stop`). The sim-vs-CAN
-comparison deploys it to QUICK_TARGET, which it reaches in 4 steps: a deploy on the mock CAN arm runs in
-real control periods, about 90 of them for each 5-degree step.
+comparison deploys it to the `quick_target` (tests/conftest.py), which it reaches in 4 steps: a deploy on the
+mock CAN arm runs in real control periods, about 90 of them for each 5-degree step.
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ from policies.checkpoint import load_checkpoint
 from reach_stack.cli import main
 from reach_stack.deploy import deploy_env, open_backend, run_episode
 from reach_stack.policy_files import checkpoint_policy, pretrained_path
-from reach_stack.targets import TargetConfig, fixed_target
 from robots.catalogue import get_robot
 
 pytestmark = pytest.mark.slow
@@ -39,11 +38,6 @@ PUMA = get_robot("puma560")
 PUMA_POLICY = pretrained_path("puma560")  # the shipped file: it reaches the fixed target (module docstring)
 SUCCESS_TOLERANCE = 0.05  # the issue's "within 5 points" of the sim backend
 
-
-QUICK_TARGET = tuple(str(float(v)) for v in fixed_target(PUMA, TargetConfig(fixed_offset_deg=(10.0, 5.0, 5.0)), None))
-"""A target 14 cm from the tool at home, on the 5-degree lattice: the shipped policy reaches it exactly in 4
-coarse steps, in sim and on the mock CAN arm alike (14.2, 12.1, 7.1, 5.6, 0.0 cm: no step but the last ends
-near the 2 cm threshold)."""
 
 
 def _cli_json(argv: list[str]) -> tuple[int, dict]:
@@ -76,14 +70,14 @@ def _deploy_argv(out, backend: str, *extra: str, target: tuple[str, ...] = ("fix
 
 
 @pytest.fixture(scope="module")
-def sim_and_can(tmp_path_factory):
-    """The same 3 episodes at QUICK_TARGET deployed through the sim backend (in this process: it runs no threads)
+def sim_and_can(tmp_path_factory, quick_target):
+    """The same 3 episodes at the quick target deployed through the sim backend (in this process: it runs no threads)
     and through CAN to the mock arm (in a fresh process, `_cli_json`); none recorded (no test reads a video)."""
     out = tmp_path_factory.mktemp("deploy")
     results = {}
     for backend, cli in (("sim", _cli_json_in_process), ("can", _cli_json)):
         code, summary = cli(_deploy_argv(out / backend, backend, "--episodes", "3", "--record", "0",
-                                         target=QUICK_TARGET))
+                                         target=quick_target))
         assert code == 0, summary
         results[backend] = summary
     return results

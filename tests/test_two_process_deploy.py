@@ -179,13 +179,13 @@ class StandIn:
 
 
 @contextmanager
-def stand_in(tmp_path: Path, protocol: str, *extra: str) -> Iterator[StandIn]:
-    """Start `mock-arm` as a stand-in arm in its own process (`extra`: more mock-arm options); killed when the
-    block ends."""
+def stand_in(tmp_path: Path, protocol: str, *extra: str, target: tuple[str, ...] = TARGET) -> Iterator[StandIn]:
+    """Start `mock-arm` as a stand-in arm in its own process, its target ball at `target` (`extra`: more
+    mock-arm options); killed when the block ends."""
     channel, joint_map = _fresh_channel(), tmp_path / f"{protocol}_joint_map.json"
     process = subprocess.Popen(
         _cli("mock-arm", "--protocol", protocol, "--interface", "udp_multicast", "--channel", channel,
-             "--camera-port", "0", "--target", *TARGET, "--serve-truth", "--write-joint-map", str(joint_map),
+             "--camera-port", "0", "--target", *target, "--serve-truth", "--write-joint-map", str(joint_map),
              "--duration", "300", *extra),
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
@@ -223,18 +223,20 @@ def _json_of(proc: subprocess.CompletedProcess) -> dict:
 
 
 @pytest.mark.parametrize("protocol", ["mit", "cia402"])
-def test_a_two_process_deploy_reaches_as_the_in_process_mock_does(tmp_path: Path, capsys, protocol: str) -> None:
+def test_a_two_process_deploy_reaches_as_the_in_process_mock_does(tmp_path: Path, capsys, protocol: str,
+                                                                  quick_target: tuple[str, ...]) -> None:
     from reach_stack.cli import main
 
-    with stand_in(tmp_path, protocol) as arm:
+    with stand_in(tmp_path, protocol, target=quick_target) as arm:
         two = subprocess.run(_real_arm_deploy(arm, protocol, tmp_path / "two", "--episodes", "1",
-                                              "--score-truth", arm.truth_url),
+                                              "--score-truth", arm.truth_url, target=quick_target),
                              capture_output=True, text=True, timeout=240)
         final_truth = arm.truth()
     # the in-process mock (motors and controller in one process) runs in this test's process: the comparison
     # needs its result, not a process of its own
-    argv = ["deploy", "--robot", "puma560", "--backend", "can", "--mock", "--protocol", protocol, "--target", *TARGET,
-            "--oracle-stop", "--episodes", "1", "--record", "0", "--json", "--out", str(tmp_path / "one")]
+    argv = ["deploy", "--robot", "puma560", "--backend", "can", "--mock", "--protocol", protocol,
+            "--target", *quick_target, "--oracle-stop", "--episodes", "1", "--record", "0", "--json",
+            "--out", str(tmp_path / "one")]
     code = main(argv)
     printed = capsys.readouterr()
     one = subprocess.CompletedProcess(argv, code, printed.out, printed.err)
