@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import time
 
 import can
 import canopen
@@ -101,6 +102,16 @@ def test_a_following_error_past_the_window_faults_the_drive(bench, wait_until):
     network.sync.transmit()
     assert wait_until(lambda: any(e.code == FOLLOWING_ERROR_CODE for e in node.emcy.log))
     assert mock.drive(1).state == "FAULT"
+
+
+def test_wait_for_syncs_returns_once_the_drives_took_every_sync_sent(bench):
+    mock, network, _ = bench
+    for _ in range(3):
+        network.sync.transmit()
+    assert mock.wait_for_syncs(3, timeout_s=2.0)
+    started = time.monotonic()
+    assert not mock.wait_for_syncs(4, timeout_s=0.1)  # a fourth was never sent
+    assert time.monotonic() - started >= 0.1
 
 
 def test_heartbeat_boot_up_and_nmt_state_are_produced(bench, wait_until):

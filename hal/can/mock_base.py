@@ -94,6 +94,9 @@ class MockOwner:
     mock: _OwnedMock
     _owns_plant: bool  # True: close() closes the plant too (it was made for this arm)
 
+    def _before_mock_close(self) -> None:
+        """Runs after the arm's connection closed, before the mock closes (nothing by default)."""
+
     def _driver_connect(self) -> None:
         self.mock.start()
         try:
@@ -106,6 +109,7 @@ class MockOwner:
         try:
             super()._driver_close()  # type: ignore[misc]
         finally:
+            self._before_mock_close()
             self.mock.close()
             plant = self.mock.plant
             if self._owns_plant and plant is not None and hasattr(plant, "close"):

@@ -393,6 +393,8 @@ class MockCia402Arm(PlantMock):
                        for j, p in zip(self.joint_map.joints, home, strict=True) if j.node_id not in skip}
         self.network: canopen.Network | None = None
         self._camera: SimCamera | None = None
+        self._syncs_heard = 0  # since start(), counted after every drive took the SYNC
+        self._heard = threading.Condition()
 
     def drive(self, node_id: int) -> MockCia402Drive:
         """The drive with `node_id`. Raises KeyError naming the ids there are."""
@@ -409,7 +411,21 @@ class MockCia402Arm(PlantMock):
             self.network = network
             for drive in self.drives.values():
                 drive.attach(network)
+            with self._heard:
+                self._syncs_heard = 0
+            network.subscribe(0x80, self._count_sync)  # after the drives': canopen calls subscribers in order
         return self
+
+    def _count_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
+        with self._heard:
+            self._syncs_heard += 1
+            self._heard.notify_all()
+
+    def wait_for_syncs(self, count: int, timeout_s: float) -> bool:
+        """Wait up to `timeout_s` [s] until the drives have taken `count` SYNCs since `start()`: every frame
+        sent before the last of them is applied (a drive applies its RPDOs at the SYNC). False on timeout."""
+        with self._heard:
+            return self._heard.wait_for(lambda: self._syncs_heard >= count, timeout_s)
 
     def close(self) -> None:
         """Stop the drives and release the bus (idempotent)."""
@@ -451,3 +467,13 @@ class MockCia402CanArm(MockOwner, Cia402Arm):
         cfg = replace(cfg, interface=interface, channel=self.mock.channel, joint_map=jmap)
         self._owns_plant = owns_plant
         super().__init__(description, config, cfg, camera=self.mock.camera)
+        self._syncs_at_connect = 0
+
+    def _driver_connect(self) -> None:
+        self._syncs_at_connect = self.stats.syncs_sent
+        super()._driver_connect()
+
+    def _before_mock_close(self) -> None:
+        """The drives take the stop cycle in flight before they leave the bus, as drives on a wire would: on a
+        loaded machine their notifier thread can trail the arm by more than the close takes."""
+        self.mock.wait_for_syncs(self.stats.syncs_sent - self._syncs_at_connect, MOCK_SDO_TIMEOUT_S)
