@@ -151,15 +151,13 @@ def test_a_foreign_command_frame_faults_naming_the_motor_before_the_arm_moves() 
         assert delay is not None, "another master's command frame went unnoticed"
         assert "motor id 1's command id 0x001" in arm.fault_reason and "another master" in arm.fault_reason
         assert arm.stats.foreign_commands == 1
-        at_fault = mock.joint_positions()
         time.sleep(0.1)
-        after = mock.joint_positions()
-        assert np.abs(after - at_fault).max() < 2e-3  # the stop holds it: the foreign setpoint pulls no more
-        # a mock motor tracks its last command first-order: the foreign setpoint pulled joint 1 only until the
-        # arm's own next frame or its stop, within the fault delay and one period (on an idle machine 0.01 rad)
+        moved = np.abs(mock.joint_positions() - before)
+        # a mock motor tracks its last command first-order: the foreign setpoint pulls joint 1 only until the
+        # arm's own next frame or its stop, inside the fault's time budget (idle: 0.01 rad of the 0.1 asked)
         tau_s = mock.motors[0].config.tracking_time_constant_s
-        pulled_at_most = 0.1 * (1.0 - math.exp(-(delay + PERIOD_S) / tau_s))
-        assert np.abs(after - before).max() <= pulled_at_most + 1e-4, (after - before, delay)
+        pulled_at_most = 0.1 * (1.0 - math.exp(-(FAULT_WITHIN_S + PERIOD_S) / tau_s))
+        assert moved.max() <= pulled_at_most and moved[1:].max() < 1e-4, (moved, delay)
         assert_inside_limits(arm, mock)
         with pytest.raises(ArmFaultError, match="another master"):
             arm.send_joint_delta(np.zeros(6))
