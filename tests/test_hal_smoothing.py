@@ -65,28 +65,27 @@ events = st.lists(
 
 
 class Recorder:
-    """Checks each streamed setpoint against the limits and its predecessor."""
+    """Checks each streamed setpoint against the limits and its predecessor (the bounds computed once: a
+    property test streams ~10^5 setpoints)."""
 
     def __init__(self, lim: Limits, start: np.ndarray, v0: np.ndarray, a0: np.ndarray) -> None:
         self.lim = lim
         self.prev = (start.copy(), v0.copy(), a0.copy())
         self.continuity_violations = 0
+        self._vcap, self._acap, self._jcap = (x * (1 + RTOL) + ATOL for x in (lim.vmax, lim.amax, lim.jmax))
 
     def check(self, sp) -> None:
         lim, (p0, v0, a0) = self.lim, self.prev
-        assert np.all(sp.position >= lim.lower) and np.all(sp.position <= lim.upper), sp.position
-        assert np.all(np.abs(sp.velocity) <= lim.vmax * (1 + RTOL) + ATOL), sp.velocity
-        assert np.all(np.abs(sp.acceleration) <= lim.amax * (1 + RTOL) + ATOL), sp.acceleration
+        p, v, a = sp.position, sp.velocity, sp.acceleration
+        assert (p >= lim.lower).all() and (p <= lim.upper).all(), p
+        assert (np.abs(v) <= self._vcap).all(), v
+        assert (np.abs(a) <= self._acap).all(), a
         dt = lim.dt_s
         # Continuity: finite differences within v, a and j limits (a clamp at a limit breaks it).
-        steps = (
-            np.abs(sp.position - p0) / dt <= lim.vmax * (1 + RTOL) + ATOL,
-            np.abs(sp.velocity - v0) / dt <= lim.amax * (1 + RTOL) + ATOL,
-            np.abs(sp.acceleration - a0) / dt <= lim.jmax * (1 + RTOL) + ATOL,
-        )
-        if not all(np.all(ok) for ok in steps):
+        if not ((np.abs(p - p0) / dt <= self._vcap).all() and (np.abs(v - v0) / dt <= self._acap).all()
+                and (np.abs(a - a0) / dt <= self._jcap).all()):
             self.continuity_violations += 1
-        self.prev = (sp.position, sp.velocity, sp.acceleration)
+        self.prev = (p, v, a)
 
 
 def _run_until_done(sm: JointSmoother, rec: Recorder) -> None:
