@@ -271,11 +271,11 @@ def sim_camera_calibration(tmp_path_factory) -> Path:
 
 @pytest.mark.parametrize("protocol", ["mit"])
 def test_the_real_arm_path_takes_the_target_from_its_own_640x480_camera(tmp_path: Path, sim_camera_calibration: Path,
-                                                                       protocol: str) -> None:
+                                                                       protocol: str, quick_target) -> None:
     """Deploy is not told where the target is: its camera, a stream of the stand-in's at a real camera's size,
     finds the ball the stand-in placed; the control loop runs in a process of its own; the stand-in's truth
     scores the run and the localisation."""
-    with stand_in(tmp_path, protocol, "--camera-size", "640x480") as arm:
+    with stand_in(tmp_path, protocol, "--camera-size", "640x480", target=quick_target) as arm:
         run = subprocess.run(_real_arm_deploy(arm, protocol, tmp_path / "camera", "--episodes", "1",
                                               "--control-process", "--calibration", str(sim_camera_calibration),
                                               "--camera-name", "sim:puma560", "--score-truth", arm.truth_url,
