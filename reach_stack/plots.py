@@ -24,7 +24,8 @@ def _floats(rows: Sequence[dict[str, str]], key: str) -> list[float]:
 def plot_reward_curve(metrics: Sequence[dict[str, str]], evals: Sequence[dict[str, str]], path: Path,
                       title: str = "") -> Path:
     """Average reward per 500-step epoch (the paper's Fig. 1) with training and evaluation success."""
-    fig, (ax_r, ax_s) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    # layout "tight" is laid out in savefig's one draw (fig.tight_layout() would draw the figure once more)
+    fig, (ax_r, ax_s) = plt.subplots(2, 1, figsize=(7, 6), sharex=True, layout="tight")
     epochs = _floats(metrics, "epoch")
     ax_r.plot(epochs, _floats(metrics, "avg_episode_return"), label="average episode return")
     ax_r.set_ylabel("average reward per episode")
@@ -42,7 +43,6 @@ def plot_reward_curve(metrics: Sequence[dict[str, str]], evals: Sequence[dict[st
     ax_s.grid(alpha=0.3)
     ax_s.legend(loc="lower right")
     fig.suptitle(title)
-    fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -60,7 +60,7 @@ def figure_block(path: Path, caption: str, command: str) -> str:
 
 def _save(fig: Any, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
+    fig.set_layout_engine("tight")  # laid out in savefig's draw: fig.tight_layout() would draw it once more
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
