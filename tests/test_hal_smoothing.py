@@ -65,32 +65,47 @@ events = st.lists(
 
 
 class Recorder:
-    """Checks each streamed setpoint against the limits and its predecessor (the bounds computed once: a
-    property test streams ~10^5 setpoints)."""
+    """Records the streamed setpoints, then checks them all at once against the limits and each against its
+    predecessor (a property test streams ~10^5 setpoints: checked one by one, the checks cost more than the
+    smoother)."""
 
     def __init__(self, lim: Limits, start: np.ndarray, v0: np.ndarray, a0: np.ndarray) -> None:
         self.lim = lim
-        self.prev = (start.copy(), v0.copy(), a0.copy())
-        self.continuity_violations = 0
-        self._vcap, self._acap, self._jcap = (x * (1 + RTOL) + ATOL for x in (lim.vmax, lim.amax, lim.jmax))
+        self._rows = [(start.copy(), v0.copy(), a0.copy())]
 
     def check(self, sp) -> None:
-        lim, (p0, v0, a0) = self.lim, self.prev
-        p, v, a = sp.position, sp.velocity, sp.acceleration
-        assert (p >= lim.lower).all() and (p <= lim.upper).all(), p
-        assert (np.abs(v) <= self._vcap).all(), v
-        assert (np.abs(a) <= self._acap).all(), a
+        self._rows.append((sp.position, sp.velocity, sp.acceleration))
+
+    def _stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        p, v, a = (np.array(column) for column in zip(*self._rows, strict=True))
+        return p, v, a
+
+    def assert_inside_limits(self) -> None:
+        """Every streamed position inside the joint limits, |v| and |a| within theirs (the first bad one shown)."""
+        lim, (p, v, a) = self.lim, self._stacked()
+        caps = ((p >= lim.lower) & (p <= lim.upper), np.abs(v) <= lim.vmax * (1 + RTOL) + ATOL,
+                np.abs(a) <= lim.amax * (1 + RTOL) + ATOL)
+        for name, values, ok in zip(("position", "velocity", "acceleration"), (p, v, a), caps, strict=True):
+            bad = np.flatnonzero(~ok[1:].all(axis=1))  # row 0 is the start, not a streamed setpoint
+            assert bad.size == 0, f"setpoint {bad[0] + 1}: {name} {values[bad[0] + 1]} outside its limits"
+
+    @property
+    def continuity_violations(self) -> int:
+        """Setpoints whose finite differences to the one before exceed the v, a or j limits (a clamp at a
+        limit breaks it)."""
+        lim, (p, v, a) = self.lim, self._stacked()
         dt = lim.dt_s
-        # Continuity: finite differences within v, a and j limits (a clamp at a limit breaks it).
-        if not ((np.abs(p - p0) / dt <= self._vcap).all() and (np.abs(v - v0) / dt <= self._acap).all()
-                and (np.abs(a - a0) / dt <= self._jcap).all()):
-            self.continuity_violations += 1
-        self.prev = (p, v, a)
+        ok = ((np.abs(np.diff(p, axis=0)) / dt <= lim.vmax * (1 + RTOL) + ATOL)
+              & (np.abs(np.diff(v, axis=0)) / dt <= lim.amax * (1 + RTOL) + ATOL)
+              & (np.abs(np.diff(a, axis=0)) / dt <= lim.jmax * (1 + RTOL) + ATOL))
+        return int((~ok.all(axis=1)).sum())
 
 
 def _run_until_done(sm: JointSmoother, rec: Recorder) -> None:
+    """Step until the smoother rests; every setpoint streamed into `rec` is then checked against the limits."""
     for _ in range(MAX_STEPS):
         if sm.done:
+            rec.assert_inside_limits()
             return
         rec.check(sm.step())
     pytest.fail(f"smoother did not come to rest within {MAX_STEPS} periods")
@@ -151,7 +166,7 @@ def test_a_moving_measured_start_never_leaves_the_limits(lim, start_frac, v_frac
     np.testing.assert_array_equal(s0.position, start)
     assert np.all(np.abs(s0.acceleration) <= np.abs(a0))
     rec = Recorder(lim, s0.position, s0.velocity, s0.acceleration)
-    _run_until_done(sm, rec)  # positions, |v| and |a| are checked on every step
+    _run_until_done(sm, rec)  # every setpoint's position, |v| and |a| are checked
     if sm.limit_hits == 0:
         assert rec.continuity_violations == 0
 
