@@ -95,6 +95,7 @@ class _Bench:
         """Each episode starts as an operator would restart after an attack: the drives re-homed (a foreign
         SET_ZERO re-zeroes a mock drive's position) and the arm on a new connection."""
         arm, mock, d = self.arm, self.arm.mock, self.description
+        self._drain()
         arm.close()
         home_motor, _ = arm.joint_map.to_motor(d.home, np.zeros(d.n_joints))
         for motor, position in zip(mock.motors, home_motor, strict=True):
@@ -110,6 +111,15 @@ class _Bench:
         goal = d.home + self.rng.uniform(-0.3, 0.3, d.n_joints)
         arm.send_joint_positions(np.clip(goal, d.lower + 0.3, d.upper - 0.3))
         arm.settle(timeout_s=5.0)
+
+    def _drain(self) -> None:
+        """Empty the attacker's and the listener's receive queues. A virtual bus queues every frame on the
+        channel for each bus until it is read (about 3000 a second here): left unread, 200 episodes held
+        5 * 10^5 frames, and Python's full garbage collections over them paused every thread for up to 0.8 s,
+        which the arm's feedback watchdog rightly took for dead drives."""
+        for bus in (self.attacker, self.listener):
+            while bus.recv(timeout=0) is not None:
+                pass
 
     def _check_limits(self) -> None:
         d, arm = self.description, self.arm
