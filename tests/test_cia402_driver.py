@@ -242,11 +242,19 @@ def test_object_dictionaries_are_per_node_independent_and_follow_an_edited_eds(t
     assert dictionary.object_dictionary(1)[0x1017].default == 250  # the file on disk, not a stale parse
 
 
-def test_a_node_that_does_not_answer_fails_the_connect_naming_it():
-    arm = MockCia402CanArm(PUMA, cia402_config=_config(sdo_timeout_s=0.1), absent={4})
+@pytest.mark.parametrize(("overrides", "absent", "dropped", "says"), [
+    ({"sdo_timeout_s": 0.1}, {4}, None, r"node 4 \(joint 'joint4'\) did not answer the SDO upload of 0x1000:00 "
+                                        r"\(Device type\) in 2 request\(s\) of 0.1 s each.*node id in the joint map"),
+    ({"sdo_timeout_s": 0.2, "sdo_attempts": 1}, set(), 3,  # one lost request, and no second attempt
+     r"node 3 \(joint 'joint3'\) did not answer the SDO upload of 0x1000:00 \(Device type\) in 1 request\(s\) "
+     r"of 0.2 s each"),
+])
+def test_a_node_that_does_not_answer_fails_the_connect_naming_it(overrides, absent, dropped, says):
+    arm = MockCia402CanArm(PUMA, cia402_config=_config(**overrides), absent=absent)
+    if dropped is not None:
+        arm.mock.drive(dropped).sdo_requests_to_drop = 1
     try:
-        with pytest.raises(MotorNotAnsweringError, match=r"node 4 \(joint 'joint4'\) did not answer the SDO upload of "
-                                                         r"0x1000:00 \(Device type\).*node id in the joint map"):
+        with pytest.raises(MotorNotAnsweringError, match=says):
             arm.connect()
         assert arm.status is ArmStatus.DISCONNECTED
     finally:
@@ -260,18 +268,6 @@ def test_a_lost_sdo_request_is_sent_again_and_the_connect_goes_on():
         arm.connect()
         assert arm.status is ArmStatus.INACTIVE
         assert arm.mock.drive(3).sdo_requests_to_drop == 0
-    finally:
-        arm.close()
-
-
-def test_with_one_sdo_attempt_a_lost_request_fails_the_connect_naming_node_and_attempts():
-    arm = MockCia402CanArm(PUMA, cia402_config=_config(sdo_timeout_s=0.2, sdo_attempts=1))
-    arm.mock.drive(3).sdo_requests_to_drop = 1
-    try:
-        with pytest.raises(MotorNotAnsweringError, match=r"node 3 \(joint 'joint3'\) did not answer the SDO upload of "
-                                                         r"0x1000:00 \(Device type\) in 1 request\(s\) of 0.2 s each"):
-            arm.connect()
-        assert arm.status is ArmStatus.DISCONNECTED
     finally:
         arm.close()
 
