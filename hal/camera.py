@@ -1,8 +1,10 @@
 """Cameras: one `Camera` interface, a simulated camera and an OpenCV camera.
 
 `Camera.read(max_age_s)` returns a `Frame` (H x W x 3 uint8 RGB + capture timestamp) and
-refuses a frame older than `max_age_s` (StaleFrameError). `OpenCVCamera` reads in a
-background thread, because `cv2.VideoCapture.read()` can block: `read()` returns the newest
+refuses a frame older than `max_age_s` (StaleFrameError). `Camera.read_window(window)` returns one frame and,
+from the same capture, the part of its view that an `ImageWindow` names (a zoomed view): a real camera crops
+its frame; a simulated one may render the window directly, which gives the same picture at less cost.
+`OpenCVCamera` reads in a background thread, because `cv2.VideoCapture.read()` can block: `read()` returns the newest
 frame not returned before, waiting up to `timeout_s` for one (CameraTimeoutError).
 """
 
@@ -14,6 +16,7 @@ import threading
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -37,6 +40,46 @@ def centre_crop(image: np.ndarray, width: int, height: int) -> np.ndarray:
     keep = max(1, round(w * height / width))
     top = (h - keep) // 2
     return image[top:top + keep]
+
+
+@dataclass(frozen=True)
+class ImageWindow:
+    """A square part of a camera's view: the view is the centre square of its frame (`centre_crop`), with
+    normalised coordinates x (right) and y (up) in [-1, 1], as OpenGL's device coordinates. The window is
+    centred at (`centre_x`, `centre_y`) and spans `half` of the view's half-width each way, so 1 / `half` is
+    its magnification. It always lies inside the view: a centre nearer the edge than `half` is moved in
+    (`clamped`), so a cropped and a rendered window show the same part.
+
+    Raises CameraError for a `half` outside (0, 1] or a centre that is not finite.
+    """
+
+    centre_x: float
+    centre_y: float
+    half: float
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.half <= 1.0:
+            raise CameraError(f"an image window's half size is a fraction of the view in (0, 1], got {self.half}")
+        if not (np.isfinite(self.centre_x) and np.isfinite(self.centre_y)):
+            raise CameraError(f"an image window's centre must be finite, got ({self.centre_x}, {self.centre_y})")
+
+    def clamped(self) -> ImageWindow:
+        """This window moved inside the view (its centre within 1 - half of the middle on each axis)."""
+        limit = 1.0 - self.half
+        return ImageWindow(float(np.clip(self.centre_x, -limit, limit)), float(np.clip(self.centre_y, -limit, limit)),
+                           self.half)
+
+    def crop(self, image: np.ndarray) -> np.ndarray:
+        """The window's pixels of a frame `image` (H x W [x C]): of its centre square, the clamped window's
+        square of about `half` x the square's side (at least one pixel)."""
+        square = centre_crop(image, 1, 1)
+        side = square.shape[0]
+        window = self.clamped()
+        size = max(1, round(window.half * side))
+        left = round((window.centre_x + 1.0) / 2.0 * side - size / 2.0)
+        top = round((1.0 - window.centre_y) / 2.0 * side - size / 2.0)
+        left, top = min(max(left, 0), side - size), min(max(top, 0), side - size)
+        return square[top:top + size, left:left + size]
 
 
 class Camera(ABC):
@@ -87,6 +130,18 @@ class Camera(ABC):
                 )
         return frame
 
+    def read_window(self, window: ImageWindow, max_age_s: float | None = None) -> tuple[Frame, np.ndarray]:
+        """The next frame (as `read`) and, from the same capture, `window`'s part of its view (RGB uint8).
+
+        Raises as `read`.
+        """
+        frame = self.read(max_age_s)
+        return frame, self._window_image(frame, window)
+
+    def _window_image(self, frame: Frame, window: ImageWindow) -> np.ndarray:
+        """`window`'s part of `frame` (a crop; a simulated camera may render it instead)."""
+        return window.crop(frame.image)
+
     def __enter__(self) -> Camera:
         return self.open()
 
@@ -109,7 +164,9 @@ class Camera(ABC):
 class SimCamera(Camera):
     """Frames from a render callable (e.g. pybullet's TinyRenderer), stamped with `clock()`.
 
-    `render()` must return an H x W x 3 uint8 RGB array.
+    `render()` must return an H x W x 3 uint8 RGB array. `render_window(window)`, where given, renders an
+    `ImageWindow` of the same view directly at the frame's size (a narrower frustum: more detail than a crop
+    of a small render); without it a window is cropped from the frame.
     """
 
     def __init__(
@@ -118,9 +175,16 @@ class SimCamera(Camera):
         clock: Clock = time.monotonic,
         max_age_s: float | None = None,
         name: str = "sim",
+        render_window: Callable[[ImageWindow], np.ndarray] | None = None,
     ) -> None:
         super().__init__(name=name, max_age_s=max_age_s, clock=clock)
         self._render = render
+        self._render_window = render_window
+
+    def _window_image(self, frame: Frame, window: ImageWindow) -> np.ndarray:
+        if self._render_window is None:
+            return super()._window_image(frame, window)
+        return np.asarray(self._render_window(window.clamped()))
 
     def _open_device(self) -> None:
         pass

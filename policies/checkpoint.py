@@ -32,7 +32,7 @@ import re
 import shutil
 import zipfile
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import IO, Any
 
@@ -186,18 +186,22 @@ def _is_sources(value: Any) -> bool:
         and SHA256_HEX.fullmatch(item["checksum"]) is not None for item in value)
 
 
+MAX_ZOOM = 16.0
+"""The largest magnification of a zoomed view a policy file may hold."""
+
 _OBSERVATION_RULE = (f"the observation the networks read, {OBSERVATION_SPEC.to_dict()}, with joints an integer "
-                     f"count of joint inputs in [1, {MAX_JOINT_INPUTS}] or absent")
+                     f"count of joint inputs in [1, {MAX_JOINT_INPUTS}] or absent, and zoom a magnification in "
+                     f"(1, {MAX_ZOOM:g}] or absent")
 
 
 def _observation_problem(value: Any) -> str | None:
     """Why `value` is not an observation spec the networks read (None: it is one)."""
     if not isinstance(value, ObservationSpec):
         return _OBSERVATION_RULE
-    if value.pixels_only != OBSERVATION_SPEC:
+    if replace(value, joints=None, zoom=None) != OBSERVATION_SPEC:
         differ = [k for k, v in OBSERVATION_SPEC.to_dict().items() if value.to_dict().get(k) != v]
         return f"{_OBSERVATION_RULE} (differs in {', '.join(differ)})"
-    if value.joint_count > MAX_JOINT_INPUTS:
+    if value.joint_count > MAX_JOINT_INPUTS or (value.zoom is not None and value.zoom > MAX_ZOOM):
         return _OBSERVATION_RULE
     return None
 

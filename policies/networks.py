@@ -111,7 +111,7 @@ class QNetwork(nn.Module):
 
 def _drl1(n_actions: int, spec: ObservationSpec = OBSERVATION_SPEC) -> QNetwork:
     """Table 1, smaller network: conv 8x8/4 32 -> conv 4x4/2 64 -> fc 256 -> n_actions."""
-    channels = spec.frames
+    channels = spec.frames * spec.views
     trunk = nn.Sequential(
         nn.Conv2d(channels, 32, kernel_size=8, stride=4), nn.ReLU(),  # 20x20x32
         nn.Conv2d(32, 64, kernel_size=4, stride=2), nn.ReLU(),  # 9x9x64
@@ -121,7 +121,7 @@ def _drl1(n_actions: int, spec: ObservationSpec = OBSERVATION_SPEC) -> QNetwork:
 
 def _drl2(n_actions: int, spec: ObservationSpec = OBSERVATION_SPEC) -> QNetwork:
     """Table 1, larger network: conv 8x8/4 32 -> 4x4/2 64 -> 3x3/1 64 -> fc 512 -> n_actions."""
-    channels = spec.frames
+    channels = spec.frames * spec.views
     trunk = nn.Sequential(
         nn.Conv2d(channels, 32, kernel_size=8, stride=4), nn.ReLU(),  # 20x20x32
         nn.Conv2d(32, 64, kernel_size=4, stride=2), nn.ReLU(),  # 9x9x64

@@ -1,12 +1,14 @@
 """What a policy observes, typed: `ObservationSpec`, `Observation`, `ObservationBatch`, and the frame pipeline.
 
 An `ObservationSpec` says what a policy reads: a stack of `frames` grayscale uint8 frames of
-`height` x `width` pixels and, with proprioception, `joints` measured joint angles normalised to [-1, 1]
-over their limits (None: pixels only). It is built once, by the env that produces observations
-(`reach_stack.env.ReachEnv.observation_spec`) or from a policy file (`CheckpointMetadata.observation`), and
+`height` x `width` pixels, with `zoom` a second view beside each (the part of the camera's view around the
+target, magnified `zoom` times: `hal.camera.ImageWindow`), and, with proprioception, `joints` measured joint
+angles normalised to [-1, 1] over their limits (None: pixels only). It is built once, by the env that produces
+observations (`reach_stack.env.ReachEnv.observation_spec`) or from a policy file (`CheckpointMetadata.observation`), and
 every consumer (network, agent, replay buffer, policies) takes it or the network that holds it.
 
-An `Observation` is one step's `pixels` `(frames, H, W)` uint8 and `joints` `(n,)` float32 (or None); an
+An `Observation` is one step's `pixels` `(frames * views, H, W)` uint8 (the views of each frame side by side in
+the channel axis: wide, zoomed; oldest frame first) and `joints` `(n,)` float32 (or None); an
 `ObservationBatch` is B of them stacked, as the replay buffer and the networks read them.
 `ObservationSpec.batch` checks either against the spec and raises ObservationError saying what differs.
 
@@ -55,8 +57,13 @@ class ObservationSpec:
     dtype: str = "uint8"
     color: str = "gray"
     joints: int | None = None
+    zoom: float | None = None
 
     def __post_init__(self) -> None:
+        if self.zoom is not None and not (isinstance(self.zoom, int | float) and not isinstance(self.zoom, bool)
+                                          and np.isfinite(self.zoom) and self.zoom > 1.0):
+            raise ObservationError(f"zoom is the second view's magnification, a number above 1 (e.g. 4), or None "
+                                   f"for one view; got {self.zoom!r}")
         sizes = (self.frames, self.height, self.width)
         if not all(_is_count(v) for v in sizes):
             raise ObservationError(f"frames, height and width must be integers >= 1, got {sizes}")
@@ -68,9 +75,24 @@ class ObservationSpec:
                                    f"{self.color}")
 
     @property
+    def views(self) -> int:
+        """Views per frame: 1 (the camera's), or 2 with `zoom` (the camera's and the zoomed window)."""
+        return 1 if self.zoom is None else 2
+
+    @property
     def shape(self) -> tuple[int, int, int]:
-        """The pixels' shape `(frames, height, width)`."""
-        return (self.frames, self.height, self.width)
+        """The pixels' shape `(frames * views, height, width)`."""
+        return (self.frames * self.views, self.height, self.width)
+
+    @property
+    def slot_shape(self) -> tuple[int, ...]:
+        """One time step's pixels, as the replay buffer stores them: `(height, width)`, or `(views, height,
+        width)` with a zoomed view."""
+        return self.frame_shape if self.views == 1 else (self.views, *self.frame_shape)
+
+    def newest(self, pixels: np.ndarray) -> np.ndarray:
+        """The newest time step of a `(frames * views, H, W)` stack, in `slot_shape`."""
+        return pixels[-1] if self.views == 1 else pixels[-self.views:]
 
     @property
     def frame_shape(self) -> tuple[int, int]:
@@ -88,11 +110,12 @@ class ObservationSpec:
         return replace(self, joints=None)
 
     def to_dict(self) -> dict[str, object]:
-        """Plain-python form (checkpoint metadata, replay settings); `joints` only where it is a count, so a
-        pixel-only spec's table is frames, height, width, dtype, color."""
+        """Plain-python form (checkpoint metadata, replay settings); `joints` and `zoom` only where they are
+        set, so a one-view, pixel-only spec's table is frames, height, width, dtype, color."""
         data = asdict(self)
-        if self.joints is None:
-            del data["joints"]
+        for optional in ("joints", "zoom"):
+            if data[optional] is None:
+                del data[optional]
         return data
 
     @classmethod
@@ -269,34 +292,48 @@ def preprocess_frame(frame: np.ndarray, spec: ObservationSpec = OBSERVATION_SPEC
 
 
 class FrameStack:
-    """The last `spec.frames` preprocessed frames as an observation's `(frames, height, width)` uint8 pixels."""
+    """The last `spec.frames` preprocessed time steps as an observation's `(frames * views, height, width)` uint8
+    pixels: each step's camera frame and, for a spec with `zoom`, its zoomed window beside it (a window not
+    known yet, e.g. a target not found, is a black frame)."""
 
     def __init__(self, spec: ObservationSpec = OBSERVATION_SPEC) -> None:
         self.spec = spec
         self._frames: deque[np.ndarray] = deque(maxlen=spec.frames)
 
-    def reset(self, first_frame: np.ndarray) -> np.ndarray:
-        """Start an episode: the stack is `first_frame` repeated; returns the observation."""
-        gray = preprocess_frame(first_frame, self.spec)
+    def reset(self, first_frame: np.ndarray, window: np.ndarray | None = None) -> np.ndarray:
+        """Start an episode: the stack is the first step (`first_frame`, its `window`) repeated; returns the
+        observation. Raises ObservationError as `preprocess_frame`, or for a window given to a one-view spec."""
+        step = self._step(first_frame, window)
         self._frames.clear()
-        self._frames.extend([gray] * self.spec.frames)
+        self._frames.extend([step] * self.spec.frames)
         return self.observation()
 
-    def push(self, frame: np.ndarray) -> np.ndarray:
-        """Append the newest frame (dropping the oldest); returns the observation.
+    def push(self, frame: np.ndarray, window: np.ndarray | None = None) -> np.ndarray:
+        """Append the newest step (dropping the oldest); returns the observation.
 
-        Raises ObservationError if `reset` has not been called yet.
+        Raises ObservationError if `reset` has not been called yet, and as `reset`.
         """
         if not self._frames:
             raise ObservationError("FrameStack.push before reset(first_frame); call reset at episode start")
-        self._frames.append(preprocess_frame(frame, self.spec))
+        self._frames.append(self._step(frame, window))
         return self.observation()
 
+    def _step(self, frame: np.ndarray, window: np.ndarray | None) -> np.ndarray:
+        """One step's views, `(views, height, width)`."""
+        gray = preprocess_frame(frame, self.spec)
+        if self.spec.views == 1:
+            if window is not None:
+                raise ObservationError("this observation has one view: a zoomed window is read only for a spec "
+                                       "with zoom")
+            return gray[None]
+        zoomed = np.zeros_like(gray) if window is None else preprocess_frame(window, self.spec)
+        return np.stack([gray, zoomed])
+
     def observation(self) -> np.ndarray:
-        """A fresh `(frames, height, width)` uint8 array, oldest frame first."""
+        """A fresh `(frames * views, height, width)` uint8 array, oldest step first."""
         if not self._frames:
             raise ObservationError("FrameStack is empty; call reset(first_frame) first")
-        return np.stack(self._frames)
+        return np.concatenate(self._frames)
 
 
 def check_observation_batch(obs: np.ndarray, spec: ObservationSpec = OBSERVATION_SPEC) -> np.ndarray:

@@ -110,7 +110,7 @@ class ReplayBuffer:
         self.num_envs = num_envs
         self.slots = slots
         self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-        self.frames = np.zeros((num_envs, slots, *spec.frame_shape), dtype=np.uint8)
+        self.frames = np.zeros((num_envs, slots, *spec.slot_shape), dtype=np.uint8)
         self.aux_dim = aux_dim
         self.aux = np.zeros((num_envs, slots, aux_dim), dtype=np.float32)
         self.joints = np.zeros((num_envs, slots, spec.joint_count), dtype=np.float32)
@@ -159,15 +159,16 @@ class ReplayBuffer:
         stop_obs, stop_next = self._checked_stop(stop_obs), self._checked_stop(stop_next)
         e = env_index
         if not self._in_episode[e]:
-            if not (obs == obs[-1]).all():
+            steps = obs.reshape(self.spec.frames, *self.spec.slot_shape)
+            if not (steps == steps[-1]).all():
                 raise ReplayError(
                     "an episode's first observation must be its first frame repeated (FrameStack.reset); "
                     "if this env's previous episode was cut short, call end_episode(env_index) first"
                 )
-            self._write_frame(e, obs[-1], pos=0, aux=aux_obs, joints=joints_obs, stop=stop_obs)
+            self._write_frame(e, self.spec.newest(obs), pos=0, aux=aux_obs, joints=joints_obs, stop=stop_obs)
             self._in_episode[e] = True
         prev = (self._cursor[e] - 1) % self.slots
-        if not np.array_equal(self.frames[e, prev], obs[-1]):
+        if not np.array_equal(self.frames[e, prev], self.spec.newest(obs)):
             raise ReplayError(
                 f"obs does not continue stream {e}: its newest frame differs from the previous next_obs; "
                 "pass each env's transitions in order with its env_index, or call end_episode first"
@@ -179,13 +180,13 @@ class ReplayBuffer:
         slot["terminated"][e, prev] = terminated
         slot["truncated"][e, prev] = truncated
         self._stored += 1
-        self._write_frame(e, next_obs[-1], pos=int(slot["pos"][e, prev]) + 1, aux=aux_next, joints=joints_next,
-                          stop=stop_next)
+        self._write_frame(e, self.spec.newest(next_obs), pos=int(slot["pos"][e, prev]) + 1, aux=aux_next,
+                          joints=joints_next, stop=stop_next)
         if terminated or truncated:
             self._in_episode[e] = False
 
     def _split(self, obs: Observation) -> tuple[np.ndarray, np.ndarray | None]:
-        """An observation as checked (pixels (4, 84, 84), joints (spec.joints,) or None). Raises ObservationError."""
+        """An observation as checked (pixels spec.shape, joints (spec.joints,) or None). Raises ObservationError."""
         checked = self.spec.batch(obs)
         return checked.pixels[0], None if checked.joints is None else checked.joints[0]
 
@@ -319,10 +320,10 @@ class ReplayBuffer:
         next_slots, _ = self._stack_ok(env, next_idx)
         e2 = env[:, None]
         return Batch(
-            obs=torch.from_numpy(self.frames[e2, obs_slots]),
+            obs=torch.from_numpy(self._stacks(e2, obs_slots)),
             actions=torch.from_numpy(self._slot["action"][env, idx].astype(np.int64)),
             returns=torch.from_numpy(returns.astype(np.float32)),
-            next_obs=torch.from_numpy(self.frames[e2, next_slots]),
+            next_obs=torch.from_numpy(self._stacks(e2, next_slots)),
             discounts=torch.from_numpy(discounts.astype(np.float32)),
             aux=torch.from_numpy(self.aux[env, idx]) if self.aux_dim else None,
             joints=torch.from_numpy(self.joints[env, idx]) if self.spec.joints else None,
@@ -330,12 +331,17 @@ class ReplayBuffer:
             stop_values=torch.from_numpy(self.stop_values[env, idx]) if self.keeps_stop_values else None,
         )
 
+    def _stacks(self, env: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """The stacked pixels `(B, *spec.shape)` of the slot rows `slots` `(B, frames)` of streams `env`."""
+        stacked = self.frames[env, slots]
+        return stacked.reshape(len(stacked), *self.spec.shape) if self.spec.views > 1 else stacked
+
     # -- memory and persistence ---------------------------------------------------------------
 
     def memory_report(self, episode_steps: int = 75) -> dict[str, float]:
         """Bytes per transition here vs naive `obs`+`next_obs` stacks, for episodes of `episode_steps`."""
         fields_bytes = sum(np.dtype(t).itemsize for t in _SLOT_FIELDS.values())
-        per_slot = (int(np.prod(self.spec.frame_shape)) + fields_bytes
+        per_slot = (int(np.prod(self.spec.slot_shape)) + fields_bytes
                     + 4 * (self.aux_dim + self.spec.joint_count + int(self.keeps_stop_values)))
         here = per_slot * (episode_steps + 1) / episode_steps
         # naive: obs + next_obs stacks, int64 action, float32 reward, two bool flags

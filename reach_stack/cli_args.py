@@ -57,6 +57,14 @@ def positive_float(text: str) -> float:
     return value
 
 
+def magnification(text: str) -> float:
+    """A finite float > 1 (a zoomed view's magnification)."""
+    value = finite_float(text)
+    if value <= 1:
+        raise argparse.ArgumentTypeError(f"must be a magnification above 1 (e.g. 4), got {text}")
+    return value
+
+
 def nonneg_float(text: str) -> float:
     """A finite float >= 0 (noise levels)."""
     value = finite_float(text)

@@ -1,9 +1,10 @@
 """`ReachEnv`: the reaching task as a gymnasium environment over any arm (`hal.arm.ArmFront`).
 
 Observation: 4 stacked 84x84 grayscale uint8 frames from the arm's camera (the
-`policies.observation` pipeline, the same for sim and hardware frames), and with `joint_input` the arm's
-joint angles; `ReachEnv.observation_spec` says which (module docstring below). Actions: a
-discrete set of joint-angle changes of the policy joints (`reach_stack.actions`).
+`policies.observation` pipeline, the same for sim and hardware frames), with `zoom` the camera's window around
+the target beside each (found by the target's colour in the camera's own frame: `reach_stack.target_window`),
+and with `joint_input` the arm's joint angles; `ReachEnv.observation_spec` says which (module docstring below).
+Actions: a discrete set of joint-angle changes of the policy joints (`reach_stack.actions`).
 Reward: `reach_stack.rewards` by name. Episodes last at most 75 steps (the paper).
 
 How an episode ends before the step limit:
@@ -60,6 +61,7 @@ import gymnasium as gym
 import numpy as np
 
 from hal.arm import ArmFront
+from hal.camera import ImageWindow
 from hal.open_arm import ArmSpec, OpenedArm, open_arm
 from hal.types import ArmStatus
 from policies.command import Command
@@ -69,6 +71,7 @@ from reach_stack.errors import ReachError
 from reach_stack.randomisation import EpisodeDraw, Randomisation, SceneRandomiser, episode_rng
 from reach_stack.rewards import get_reward
 from reach_stack.scene_objects import DEFAULT_RIG, rig_looks
+from reach_stack.target_window import target_window, window_detector
 from reach_stack.targets import TargetConfig, get_target_sampler
 from reach_stack.world import SimWorld, World, world_for
 from robots.description import RobotDescription
@@ -104,6 +107,7 @@ class ReachConfig:
     frame_stack: int = 4
     rig: str = DEFAULT_RIG  # how target and tool marker look (reach_stack.scene_objects.RIGS)
     joint_input: bool = False  # observations also hold the policy joints' angles (module docstring)
+    zoom: float | None = None  # a second view, the window around the target magnified this much (module docstring)
     randomisation: Randomisation = field(default_factory=Randomisation)  # per episode (module docstring)
 
     def __post_init__(self) -> None:
@@ -167,7 +171,10 @@ class ReachEnv(gym.Env):
         self._sample_target = get_target_sampler(self.config.targets)
         n_policy = len(self.description.policy_joints)
         self.observation_spec = ObservationSpec(frames=self.config.frame_stack,
-                                                joints=n_policy if self.config.joint_input else None)
+                                                joints=n_policy if self.config.joint_input else None,
+                                                zoom=self.config.zoom)
+        self._window_detector = window_detector(rig_looks(self.config.rig))
+        self._window: ImageWindow | None = None  # where the zoomed view looks this episode (None: not found yet)
         self._stack = FrameStack(self.observation_spec)
         self.render_mode = render_mode
         self.action_space = gym.spaces.Discrete(self.action_set.n_actions)
@@ -196,7 +203,8 @@ class ReachEnv(gym.Env):
         self.world.reset_pose(self.description.home)
         self._steps = 0
         self._distance = self._measure_distance()
-        obs = self._observation(self._stack.reset(self._frame()))
+        self._window = None
+        obs = self._observation(self._stack.reset(*self._frames()))
         return obs.to_gym(), self._info(applied=np.zeros(len(self.description.policy_joints)))
 
     def step(self, action):
@@ -268,7 +276,7 @@ class ReachEnv(gym.Env):
         """Read the camera and push the frame: the next observation, in gymnasium's form (module docstring;
         `Observation.from_gym` reads it). Raises hal CameraError.
         """
-        return self._observation(self._stack.push(self._frame())).to_gym()
+        return self._observation(self._stack.push(*self._frames())).to_gym()
 
     def normalised_joints(self) -> np.ndarray:
         """The policy joints' measured angles mapped from [lower, upper] to [-1, 1], float32 (n_policy,)."""
@@ -347,8 +355,24 @@ class ReachEnv(gym.Env):
         joints read at this step)."""
         return Observation(pixels, self.observed_joints() if self.observation_spec.joints else None)
 
-    def _frame(self) -> np.ndarray:
-        return self.arm.camera.read().image
+    def _frames(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """The camera's frame and, for a zoomed view, its window around the target (None while the target is not
+        found: the window is looked for in each frame until it is, then kept, since the target stands still)."""
+        zoom = self.observation_spec.zoom
+        if zoom is None:
+            return self.arm.camera.read().image, None
+        if self._window is None:
+            frame = self.arm.camera.read().image
+            self._window = target_window(frame, self._window_detector, zoom)
+            if self._window is None:
+                return frame, None
+        frame, zoomed = self.arm.camera.read_window(self._window)
+        return frame.image, zoomed
+
+    @property
+    def zoom_window(self) -> ImageWindow | None:
+        """Where this episode's zoomed view looks (None: no zoomed view, or the target not found yet)."""
+        return self._window
 
     def _measure_distance(self) -> float:
         return self.world.distance().metres

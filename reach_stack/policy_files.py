@@ -48,7 +48,7 @@ def load_policy(spec: str, robot: str) -> Checkpoint:
 
 
 def policy_env_config(metadata: CheckpointMetadata, targets: str, oracle_stop: bool = False) -> ReachConfig:
-    """The task settings a policy acts in: its action set, observation (joint input or not), its rig and the
+    """The task settings a policy acts in: its action set, observation (joint input, zoomed view), its rig and the
     success threshold it was trained to (the env's default for files without one), with `targets`.
 
     Episodes end on the policy's own stop (or at the step limit), never on a distance; `oracle_stop` ends them
@@ -65,7 +65,8 @@ def policy_env_config(metadata: CheckpointMetadata, targets: str, oracle_stop: b
             "(episodes end, as successes, when the simulator's true distance falls below the threshold: a signal a "
             "real arm does not have), or train a policy with a stop (`reach-stack train`, the default)")
     return ReachConfig(action_set=metadata.action_set, targets=targets,
-                       joint_input=metadata.observation.joints is not None, terminate_on_success=oracle_stop,
+                       joint_input=metadata.observation.joints is not None, zoom=metadata.observation.zoom,
+                       terminate_on_success=oracle_stop,
                        rig=str(metadata.extra.get("rig", DEFAULT_RIG)), **threshold)
 
 

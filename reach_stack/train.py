@@ -121,6 +121,7 @@ class TrainConfig:
     stop_bonus: float = ReachConfig.stop_bonus
     false_stop_penalty: float = ReachConfig.false_stop_penalty
     joint_input: bool = False  # the policy also reads its joint angles (ReachConfig.joint_input)
+    zoom: float | None = None  # a second view around the target, magnified this much (ReachConfig.zoom)
     rig: str = ReachConfig.rig  # how target and tool marker look (reach_stack.scene_objects.RIGS)
     steps: int = 30_000
     seed: int = 0
@@ -203,7 +204,7 @@ def reach_config(config: TrainConfig) -> ReachConfig:
                        success_bonus=config.success_bonus, success_threshold_m=config.success_threshold_m,
                        terminate_on_success=config.terminate_on_success, stop_bonus=config.stop_bonus,
                        false_stop_penalty=config.false_stop_penalty, joint_input=config.joint_input,
-                       rig=config.rig, randomisation=get_randomisation(str(config.randomise)))
+                       zoom=config.zoom, rig=config.rig, randomisation=get_randomisation(str(config.randomise)))
 
 
 def resolve_agent_config(config: TrainConfig, overrides: Mapping[str, Any] | None = None) -> AgentConfig:

@@ -13,7 +13,7 @@ from typing import Protocol, TypeVar
 
 import numpy as np
 
-from hal.camera import SimCamera
+from hal.camera import ImageWindow, SimCamera
 from hal.can.errors import CanError
 
 
@@ -22,7 +22,8 @@ class Plant(Protocol):
 
     def set_joint_positions(self, q_rad: np.ndarray) -> None: ...
 
-    def render(self) -> np.ndarray: ...
+    def render(self, width_px: int | None = None, height_px: int | None = None,
+               window: ImageWindow | None = None) -> np.ndarray: ...
 
 
 _M = TypeVar("_M", bound="PlantMock")
@@ -39,6 +40,7 @@ class PlantMock:
     plant: Plant | None
     _plant_lock: threading.Lock
     _camera: SimCamera | None
+    _rendered_q: np.ndarray | None = None  # the pose of the last render [rad]
 
     def start(self: _M) -> _M:
         raise NotImplementedError
@@ -60,7 +62,7 @@ class PlantMock:
     def camera(self) -> SimCamera | None:
         """A SimCamera rendering the plant at the actual joint positions (None without a plant)."""
         if self.plant is not None and self._camera is None:
-            self._camera = SimCamera(self.render, name=self.camera_name)
+            self._camera = SimCamera(self.render, name=self.camera_name, render_window=self.render_window)
         return self._camera
 
     def render(self) -> np.ndarray:
@@ -73,7 +75,18 @@ class PlantMock:
         q = self.joint_positions()
         with self._plant_lock:
             self.plant.set_joint_positions(q)
+            self._rendered_q = q
             return self.plant.render()
+
+    def render_window(self, window: ImageWindow) -> np.ndarray:
+        """`window` of the plant's camera view at the pose of the last `render` (the same capture: the motors
+        may have moved since), rendered at the frame's size. Raises CanError without a plant."""
+        if self.plant is None:
+            raise CanError(f"this {type(self).__name__} has no plant; pass plant=... to render a camera")
+        with self._plant_lock:
+            q = self._rendered_q
+            self.plant.set_joint_positions(self.joint_positions() if q is None else q)
+            return self.plant.render(window=window)
 
 
 class _OwnedMock(Protocol):

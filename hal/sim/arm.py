@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from hal.arm import Arm, ArmConfig
-from hal.camera import SimCamera
+from hal.camera import ImageWindow, SimCamera
 from hal.errors import NotConnectedError
 from hal.monitor import Tracking
 from hal.sim.scene import SceneConfig, SimScene
@@ -38,7 +38,8 @@ class SimArm(Arm):
         self._scene_config = scene_config or SceneConfig()
         self._scene: SimScene | None = None
         self._sim_time_s = 0.0
-        super().__init__(description, config, camera=SimCamera(self._render, clock=self._clock))
+        super().__init__(description, config, camera=SimCamera(self._render, clock=self._clock,
+                                                                    render_window=self._render_window))
 
     # ------------------------------------------------------------------ sim-only access
     @property
@@ -68,6 +69,9 @@ class SimArm(Arm):
 
     def _render(self) -> np.ndarray:
         return self.scene.render()
+
+    def _render_window(self, window: ImageWindow) -> np.ndarray:
+        return self.scene.render(window=window)
 
     def _driver_connect(self) -> None:
         self._scene = SimScene(self.description, self._scene_config)

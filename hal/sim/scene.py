@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hal.camera import ImageWindow
 from hal.errors import HalError
 from hal.sim.backdrop import FloorBackdrop, camera_image
 from hal.sim.lighting import LightConfig, Vec3
@@ -149,6 +150,20 @@ def project_point(view: list[float], projection: list[float], point_m: np.ndarra
     if clip[3] <= 0:
         return None
     return clip[:3] / clip[3]
+
+
+def window_projection(projection: list[float], window: ImageWindow) -> list[float]:
+    """The projection matrix (pybullet's column-major 16 floats) that shows only `window` of `projection`'s
+    view: normalised device coordinates shifted by the window's centre and scaled by 1 / half, i.e. an
+    off-centre, narrower frustum from the same eye, the same picture as cropping that window of a larger
+    render."""
+    window = window.clamped()
+    scale = 1.0 / window.half
+    zoom = np.array([[scale, 0.0, 0.0, -window.centre_x * scale],
+                     [0.0, scale, 0.0, -window.centre_y * scale],
+                     [0.0, 0.0, 1.0, 0.0],
+                     [0.0, 0.0, 0.0, 1.0]])
+    return list((zoom @ np.reshape(projection, (4, 4)).T).T.reshape(-1))
 
 
 def camera_view_problem(camera: CameraConfig, eye_m: Vec3, look_at_m: Vec3, point_m: np.ndarray) -> str | None:
@@ -438,8 +453,10 @@ class SimScene:
         """Replace the light used by the next renders."""
         self.config = replace(self.config, light=light)
 
-    def render(self, width_px: int | None = None, height_px: int | None = None) -> np.ndarray:
-        """What the camera sees: H x W x 3 uint8 RGB (TinyRenderer, no shadow, no mask)."""
+    def render(self, width_px: int | None = None, height_px: int | None = None,
+               window: ImageWindow | None = None) -> np.ndarray:
+        """What the camera sees: H x W x 3 uint8 RGB (TinyRenderer, no shadow, no mask). With `window`, that
+        part of the (square) camera's view, rendered at the same size (`window_projection`)."""
         cam = self.camera
         w, h = width_px or cam.width_px, height_px or cam.height_px
         projection = self._projection
@@ -447,6 +464,8 @@ class SimScene:
             projection = p.computeProjectionMatrixFOV(
                 cam.fov_deg, w / h, cam.near_m, cam.far_m, physicsClientId=self._client
             )
+        if window is not None:
+            projection = window_projection(projection, window)
         if self._ee_followers:
             ee = self.ee_position()
             for body in self._ee_followers:

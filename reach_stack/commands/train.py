@@ -10,6 +10,7 @@ from pathlib import Path
 from reach_stack.cli_args import (
     add_update_variant_options,
     fraction,
+    magnification,
     nonneg_int,
     parse_agent_overrides,
     positive_float,
@@ -38,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
                          stop_bonus=args.stop_bonus, false_stop_penalty=args.false_stop_penalty,
                          heldout_episodes=args.heldout_episodes, rig=args.rig, randomise=args.randomise,
                          success_threshold_m=args.success_threshold_cm / 100, joint_input=args.joint_input,
+                         zoom=args.zoom,
                          success_threshold_final_m=None if args.threshold_curriculum_cm is None
                          else args.threshold_curriculum_cm / 100)
     _validate_names(config)
@@ -158,6 +160,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--joint-input", action="store_true",
                         help="the policy also reads the arm's joint angles beside the pixels (fed into the "
                              "hidden fc layer; not in the paper). eval and deploy read it from the policy file")
+    parser.add_argument("--zoom", type=magnification, default=None, metavar="X",
+                        help="a second view beside each frame: the camera's window around the target ball (found "
+                             "by its colour in the camera's frame), magnified X times, e.g. 4, so the last "
+                             "centimetres show (docs/tuning.md). eval and deploy read it from the policy file")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override an agent hyper-parameter of the preset, e.g. --set train_freq=8 (repeatable)")
     parser.add_argument("--threads", type=positive_int, default=None,
