@@ -152,3 +152,22 @@ def test_the_window_is_found_around_the_target_in_the_cameras_own_frame():
 def test_no_window_in_a_frame_without_the_target_ball():
     grey = np.full((84, 84, 3), 120, np.uint8)
     assert target_window(grey, window_detector(rig_looks("stand-v1")), 4.0) is None
+
+
+def test_the_mock_can_arm_shows_the_zoomed_view_the_simulator_shows():
+    """Same pose, same target: the plant camera's window (rendered by the mock) is the sim arm's."""
+    from hal.open_arm import ArmSpec, open_arm
+
+    target = np.array([0.55, -0.15, 0.35])
+    views = []
+    for spec in (ArmSpec(backend="sim", motion="direct"), ArmSpec(backend="can", mock=True)):
+        env = ReachEnv(arm=open_arm(get_robot("puma560"), spec), rig="stand-v1", terminate_on_success=False,
+                       zoom=4.0, action_set="fine+stop")
+        try:
+            obs, _ = env.reset(options={"target_m": target})
+            assert env.zoom_window is not None
+            views.append(Observation.from_gym(obs).pixels.astype(float))
+        finally:
+            env.close()
+    sim, mock = views
+    assert np.abs(sim[1] - mock[1]).mean() < 2.0 and sim[1].std() > 5  # the window, and it shows something

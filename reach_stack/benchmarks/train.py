@@ -23,11 +23,13 @@ from pathlib import Path
 
 from reach_stack.cli_args import (
     add_update_variant_options,
+    magnification,
     nonneg_int,
     parse_agent_overrides,
     positive_int,
     runtime_config,
 )
+from reach_stack.scene_objects import RIGS
 
 TASKS = {
     "fixed": {"targets": "fixed", "goal": 1.0, "steps": 30_000, "eval_every": 1000, "eval_episodes": 1},
@@ -51,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
                                  seed=seed, preset=args.preset, eval_every_steps=task["eval_every"],
                                  eval_episodes=task["eval_episodes"], checkpoint_every_steps=10_000,
                                  stop_at_success=task["goal"], goal_policy=args.goal_policy,
-                                 success_bonus=args.success_bonus, joint_input=args.joint_input,
+                                 success_bonus=args.success_bonus, joint_input=args.joint_input, zoom=args.zoom,
                                  terminate_on_success=args.oracle_stop, rig=args.rig,
                                  heldout_episodes=args.heldout_episodes)
             trainer = Trainer(config, out, agent_overrides=overrides, runtime=runtime_config(args),
@@ -119,13 +121,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--success-bonus", type=float, default=0.0)
     parser.add_argument("--joint-input", action="store_true",
                         help="the policy also reads its joint angles (the shipped policies' recipe)")
+    parser.add_argument("--zoom", type=magnification, default=None, metavar="X",
+                        help="a zoomed view of the target beside each frame, magnified X times (train --zoom)")
     parser.add_argument("--goal-policy", choices=["greedy", "guarded"], default="greedy",
                         help="the evaluation the goal is judged on: the plain greedy policy (default) or the same "
                              "behind the revisit guard, as `reach-stack eval` runs it (both are in eval.csv)")
     parser.add_argument("--oracle-stop", action="store_true",
                         help="episodes end, as successes, on the simulator's true distance (the paper's protocol) "
                              "instead of the policy's stop")
-    parser.add_argument("--rig", default="classic-v1", help="how target and tool marker look (classic-v1, marker-v1)")
+    parser.add_argument("--rig", default="classic-v1", choices=sorted(RIGS),
+                        help="how target and tool marker look (default classic-v1; docs/rig.md)")
     parser.add_argument("--heldout-episodes", type=nonneg_int, default=100,
                         help="episodes of the held-out evaluation after training (default 100)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="agent overrides")
