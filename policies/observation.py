@@ -104,11 +104,6 @@ class ObservationSpec:
         """The joint angles read beside the pixels (0 for pixels only)."""
         return self.joints or 0
 
-    @property
-    def pixels_only(self) -> ObservationSpec:
-        """This spec without proprioception (what the frame pipeline and the conv trunk see)."""
-        return replace(self, joints=None)
-
     def to_dict(self) -> dict[str, object]:
         """Plain-python form (checkpoint metadata, replay settings); `joints` and `zoom` only where they are
         set, so a one-view, pixel-only spec's table is frames, height, width, dtype, color."""
