@@ -17,6 +17,21 @@ def _run(capsys, *argv: str) -> tuple[int, str, str]:
     return code, out.out, out.err
 
 
+def test_render_with_zoom_adds_the_window_around_the_target_between_them(capsys, tmp_path):
+    path = tmp_path / "zoomed.png"
+    code, out, _ = _run(capsys, "render", "--rig", "stand-v1", "--zoom", "4", "--seed", "3", "-o", str(path))
+    assert code == 0 and "4x window" in out
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR).astype(int)
+    side = bgr.shape[0]
+    assert bgr.shape[1] == 3 * side
+    wide, window = bgr[:, :side, 0], bgr[:, side:2 * side, 0]
+    assert window.std() > 5
+    def ball(view):  # the stand-v1 ball and post render light grey (the sky behind the floor is 255)
+        return np.count_nonzero((view > 190) & (view < 250))
+
+    assert ball(window) > 8 * ball(wide) > 0  # it fills far more of the window than of the frame
+
+
 @pytest.mark.parametrize("robot", ["puma560", "rv6sl"])
 def test_render_writes_a_png_of_the_policy_input_and_a_colour_view(capsys, tmp_path, robot):
     path = tmp_path / "sub" / "view.png"

@@ -1,5 +1,6 @@
 """`reach-stack render`: save what the camera sees, so a user can check the scene at a glance; with
-`--randomise NAME`, a grid of randomised episodes' first frames (what a policy trained under it sees)."""
+`--randomise NAME`, a grid of randomised episodes' first frames (what a policy trained under it sees); with
+`--zoom X`, the zoomed view around the target beside it (what a policy trained with `train --zoom X` sees)."""
 
 from __future__ import annotations
 
@@ -10,8 +11,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from policies.observation import preprocess_frame
-from reach_stack.cli_args import nonneg_int, positive_int
+from policies.observation import Observation
+from reach_stack.cli_args import magnification, nonneg_int, positive_int
 from reach_stack.scene_objects import DEFAULT_RIG, RIGS
 
 if TYPE_CHECKING:
@@ -33,13 +34,13 @@ def run(args: argparse.Namespace) -> int:
     randomisation = get_randomisation(args.randomise or "none")
     episodes = args.episodes if args.randomise else 1
     env = gymnasium.make(ENV_ID, robot=args.robot, targets=args.targets, rig=args.rig, randomisation=randomisation,
-                         render_mode="rgb_array")
+                         zoom=args.zoom, render_mode="rgb_array")
     size = CELL_PX if args.randomise else None
     try:
         cells = []
         for i in tqdm(range(episodes), desc="render", unit="episode", disable=None if episodes > 1 else True):
-            env.reset(seed=args.seed + i)
-            cells.append(_cell(env.unwrapped, size))
+            obs, _ = env.reset(seed=args.seed + i)
+            cells.append(_cell(env.unwrapped, Observation.from_gym(obs), size))
     finally:
         env.close()
     picture = cells[0] if len(cells) == 1 else _grid(cells, GRID_COLUMNS)
@@ -51,19 +52,21 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {out}: {episodes} episodes randomised by {args.randomise} (seeds {args.seed}.."
               f"{args.seed + episodes - 1}), each the 84x84 grayscale policy input (enlarged) beside a colour view")
     else:
-        print(f"wrote {out}: left the 84x84 grayscale policy input (enlarged), right a {picture.shape[0]}px "
-              "colour view")
+        zoomed = "" if args.zoom is None else f", then its {args.zoom:g}x window around the target"
+        print(f"wrote {out}: left the 84x84 grayscale policy input (enlarged){zoomed}, right a "
+              f"{picture.shape[0]}px colour view")
     return 0
 
 
-def _cell(env: ReachEnv, size_px: int | None) -> np.ndarray:
-    """The env's current policy input (grayscale, enlarged) beside its colour view, `size_px` square each
-    (None: the env's render size)."""
+def _cell(env: ReachEnv, obs: Observation, size_px: int | None) -> np.ndarray:
+    """The newest step of the policy input `obs` (each view grayscale, enlarged) beside the env's colour view,
+    `size_px` square each (None: the env's render size)."""
     big = env.render() if size_px is None else env.world.record(size_px, size_px)
-    gray = preprocess_frame(env.arm.camera.read().image)
     side = big.shape[0]
-    gray_big = cv2.resize(gray, (side, side), interpolation=cv2.INTER_NEAREST)
-    return np.concatenate([np.repeat(gray_big[:, :, None], 3, axis=2), big], axis=1)
+    views = obs.pixels[-env.observation_spec.views:]
+    enlarged = [np.repeat(cv2.resize(v, (side, side), interpolation=cv2.INTER_NEAREST)[:, :, None], 3, axis=2)
+                for v in views]
+    return np.concatenate([*enlarged, big], axis=1)
 
 
 def _grid(cells: list[np.ndarray], columns: int) -> np.ndarray:
@@ -88,6 +91,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "grid of --episodes first frames, seeds --seed, --seed + 1, ...")
     parser.add_argument("--episodes", type=positive_int, default=8,
                         help="episodes in the --randomise grid (default 8)")
+    parser.add_argument("--zoom", type=magnification, default=None, metavar="X",
+                        help="also the zoomed view: the window around the target magnified X times (train --zoom)")
     parser.add_argument("--seed", type=nonneg_int, default=0, help="episode seed (the first, with --randomise)")
     parser.add_argument("-o", "--output", default="view.png", help="PNG file to write (default view.png)")
     parser.set_defaults(func=run)
