@@ -37,8 +37,9 @@ from reach_stack.camera_target import (
 )
 from reach_stack.env import ReachEnv
 from reach_stack.errors import ReachError, unknown
-from reach_stack.policy_files import checkpoint_policy, policy_env_config, revisit_guarded
+from reach_stack.policy_files import checkpoint_policy, policy_env_config, policy_rig, revisit_guarded
 from reach_stack.rollout import STEP_LIMIT, STOP, Episode, rollout
+from reach_stack.scene_objects import DEFAULT_RIG, rig_looks
 from reach_stack.seeds import Purpose, SeedStream
 from reach_stack.stand_in import StandInTruth
 from reach_stack.targets import fixed_target
@@ -68,17 +69,20 @@ def stand_in_truth(spec: ArmSpec, run: DeployRun) -> StandInTruth | None:
     return truth
 
 
-def open_backend(model: RobotDescription, spec: ArmSpec, truth: GroundTruth | None = None) -> tuple[OpenedArm, World]:
+def open_backend(model: RobotDescription, spec: ArmSpec, truth: GroundTruth | None = None,
+                 rig: str = DEFAULT_RIG) -> tuple[OpenedArm, World]:
     """A connected arm (`hal.open_arm`) and the world the reaching env reads (`world_for`: the simulated one
-    where there is one, posed from the mock motors before each read, else the real arm's, without ground
-    truth, or with `truth`: a stand-in arm's, for scoring). Raises ArmSpecError for a spec that misses what its
-    backend needs, HalError when the arm does not come up, ReachError for a truth beside a plant."""
+    where there is one, drawing the target bodies of `rig` (the policy's: `policy_env_config(...).rig`) and posed
+    from the mock motors before each read, else the real arm's, without ground truth, or with `truth`: a
+    stand-in arm's, for scoring). Raises ArmSpecError for a spec that misses what its backend needs, HalError
+    when the arm does not come up, ReachError for a truth beside a plant or an unknown rig."""
+    looks = rig_looks(rig)
     if truth is not None and not spec.is_real:
         raise ReachError("a stand-in's truth (--score-truth) scores a CAN arm opened as a real one (--backend can "
                          "without --mock); sim and --mock have their own simulator: drop it")
     opened = open_arm(model, spec)
     try:
-        return opened, world_for(opened, truth=truth)
+        return opened, world_for(opened, looks=looks, truth=truth)
     except BaseException:
         opened.close()
         raise
@@ -342,8 +346,9 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: 
     """
     policy = checkpoint_policy(checkpoint)
     policy_env_config(checkpoint.metadata, run.targets, run.oracle_stop)  # refused before the arm comes up
+    rig = policy_rig(checkpoint.metadata)
     truth = stand_in_truth(spec, run)
-    opened, world = open_backend(model, spec, truth)
+    opened, world = open_backend(model, spec, truth, rig)
     arm = opened.arm
     episodes: list[Episode] = []
     drifts: list[float] = []
@@ -351,7 +356,6 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: 
     camera = None
     try:
         if run.camera_target is not None:  # checked against the arm before the env enables it: nothing moves
-            rig = policy_env_config(checkpoint.metadata, run.targets, run.oracle_stop).rig
             camera = open_camera_target(opened, world, run.camera_target, rig)
             if run.target_m is not None:
                 check_target_visible(camera.calibration, run.target_m, camera.looks.radius_m)

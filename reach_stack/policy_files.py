@@ -67,7 +67,13 @@ def policy_env_config(metadata: CheckpointMetadata, targets: str, oracle_stop: b
     return ReachConfig(action_set=metadata.action_set, targets=targets,
                        joint_input=metadata.observation.joints is not None, zoom=metadata.observation.zoom,
                        terminate_on_success=oracle_stop,
-                       rig=str(metadata.extra.get("rig", DEFAULT_RIG)), **threshold)
+                       rig=policy_rig(metadata), **threshold)
+
+
+def policy_rig(metadata: CheckpointMetadata) -> str:
+    """The rig a policy was trained in (its file's record; files without one: the default rig), which eval and
+    deploy draw."""
+    return str(metadata.extra.get("rig", DEFAULT_RIG))
 
 
 def training_seed_overlap(metadata: CheckpointMetadata, seeds: list[int]) -> str | None:

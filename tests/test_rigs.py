@@ -170,3 +170,37 @@ def test_marker_v1_frames_are_unchanged(robot):
     for (r, name), digest in MARKER_V1.items():
         if r == robot:
             assert hashlib.sha256(np.ascontiguousarray(frames[name]).tobytes()).hexdigest() == digest, name
+
+
+def test_deploy_draws_the_rig_the_policy_was_trained_in(monkeypatch, tmp_path, capsys):
+    """A stand-v1 policy deployed sees the stand-v1 ball on its post, not the default rig's: deploy opens the
+    backend with the file's rig, and the opened world draws it (sim and the mock CAN arm's plant alike)."""
+    from policies.checkpoint import CheckpointMetadata, save_checkpoint
+    from policies.networks import get_network
+    from policies.observation import ObservationSpec
+    from reach_stack import deploy as deploy_module
+    from reach_stack.actions import make_action_set
+
+    asked = []
+
+    def opened_no_arm(model, spec, truth=None, rig=None):
+        asked.append(rig)
+        raise ReachError("the test stops here, before an arm comes up")
+
+    monkeypatch.setattr(deploy_module, "open_backend", opened_no_arm)
+    n_actions = make_action_set("fine+stop", 3).n_actions
+    spec = ObservationSpec(joints=3)
+    path = save_checkpoint(tmp_path / "stand.pt", get_network("drl1", n_actions, spec).state_dict(),
+                           CheckpointMetadata(robot="puma560", action_set="fine+stop", n_actions=n_actions,
+                                              network="drl1", observation=spec,
+                                              extra={"rig": "stand-v1", "success_threshold_m": 0.02}))
+    assert main(["deploy", "--policy", str(path), "--robot", "puma560", "--backend", "sim", "--episodes", "1",
+                 "--json", "--out", str(tmp_path / "out")]) == 1
+    assert asked == ["stand-v1"] and "the test stops here" in capsys.readouterr().err
+    monkeypatch.undo()
+    for arm_spec in (ArmSpec(backend="sim", motion="direct"), ArmSpec(backend="can", mock=True)):
+        opened, world = deploy_module.open_backend(PUMA, arm_spec, rig="stand-v1")
+        try:
+            assert world.bodies.looks == rig_looks("stand-v1")
+        finally:
+            opened.close()

@@ -43,7 +43,7 @@ from reach_stack.experiments.sensitivity import (
     target_of,
 )
 from reach_stack.experiments.training import TRAIN_DIR, run_is_current, train_and_measure
-from reach_stack.policy_files import checkpoint_policy
+from reach_stack.policy_files import checkpoint_policy, policy_rig
 from reach_stack.train import TrainConfig
 from robots.description import RobotDescription, scaled
 from robots.files import atomic_write_text
@@ -170,7 +170,7 @@ def _try_open(open_env: Callable[[], ReachEnv]) -> tuple[ReachEnv | None, str]:
 def _mock_can_env(model: RobotDescription, level: float, metadata: CheckpointMetadata) -> ReachEnv:
     """A freshly opened mock CAN arm with links `level` x nominal, in the env the policy file asks for.
     Raises HalError when the arm does not come up (the arm is closed again if the env cannot be built)."""
-    opened, scene = open_backend(model, ArmSpec(backend="can", mock=True, link_scale=level))
+    opened, scene = open_backend(model, ArmSpec(backend="can", mock=True, link_scale=level), rig=policy_rig(metadata))
     try:
         return deploy_env(opened, scene, metadata, "fixed", oracle_stop=EXPERIMENT_ORACLE_STOP)
     except BaseException:
