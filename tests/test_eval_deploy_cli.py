@@ -270,8 +270,22 @@ def test_deploy_refuses_a_link_scale_for_a_real_can_arm_before_connecting(tiny_r
     assert "--link-scale sets the links of a simulated arm" in capsys.readouterr().err
 
 
-def test_eval_refuses_a_policy_without_a_stop_and_says_how_to_evaluate_it(tmp_path, capsys):
-    assert main(["eval", "--policy", "pretrained", "--episodes", "1", "--out", str(tmp_path)]) == 1
+@pytest.fixture
+def legacy_policy(tmp_path):
+    """A policy file as they were before the stop action: the `fine` set, no stop, no seed stream (its episodes
+    were `seed + episode`)."""
+    from policies.checkpoint import CheckpointMetadata, save_checkpoint
+    from policies.networks import get_network
+    from policies.observation import ObservationSpec
+
+    spec = ObservationSpec(joints=3)
+    return save_checkpoint(tmp_path / "legacy.pt", get_network("drl1", 12, spec).state_dict(), CheckpointMetadata(
+        robot="puma560", action_set="fine", n_actions=12, network="drl1", observation=spec, env_steps=5000,
+        extra={"seed": 0, "success_threshold_m": 0.02, "targets": "random"}))
+
+
+def test_eval_refuses_a_policy_without_a_stop_and_says_how_to_evaluate_it(legacy_policy, tmp_path, capsys):
+    assert main(["eval", "--policy", str(legacy_policy), "--episodes", "1", "--out", str(tmp_path)]) == 1
     err = capsys.readouterr().err
     assert "has no stop action" in err and "--oracle-stop" in err
 
@@ -286,8 +300,8 @@ def test_eval_reports_stops_first_passage_and_the_seed_stream_it_drew_from(tiny_
     assert "no episode ends on it" in summary["distance_source"]
 
 
-def test_eval_warns_when_explicit_seeds_may_be_the_policys_training_episodes(tmp_path, capsys):
-    assert main(["eval", "--policy", "pretrained", "--oracle-stop", "--episodes", "1", "--seed", "3", "--record", "0",
-                 "--out", str(tmp_path), "--json"]) == 0
+def test_eval_warns_when_explicit_seeds_may_be_the_policys_training_episodes(legacy_policy, tmp_path, capsys):
+    assert main(["eval", "--policy", str(legacy_policy), "--oracle-stop", "--episodes", "1", "--seed", "3",
+                 "--record", "0", "--out", str(tmp_path / "out"), "--json"]) == 0
     err = capsys.readouterr().err
     assert "may be training episodes of this policy" in err and "seed + episode" in err

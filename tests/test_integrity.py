@@ -54,7 +54,12 @@ META = CheckpointMetadata(robot="puma560", action_set="fine", n_actions=12, netw
                           env_steps=5000, extra={"seed": 0, "success_threshold_m": 0.02, "targets": "random"})
 TINY = AgentConfig(replay_capacity=300, learning_starts=16, batch_size=8)
 THRESHOLD = b"G" + struct.pack(">d", 0.02)  # a pickled float: BINFLOAT opcode, 8 bytes big-endian
-FINE = b"X\x04\x00\x00\x00fine"  # a pickled str: BINUNICODE opcode, 4-byte length, bytes
+
+
+def _pickled_str(text: str) -> bytes:
+    """`text` as pickle writes a str: the BINUNICODE opcode, its 4-byte little-endian length, its bytes."""
+    data = text.encode()
+    return b"X" + struct.pack("<I", len(data)) + data
 
 
 def _flip(path: Path, needle: bytes, offset: int, bit: int) -> None:
@@ -100,8 +105,9 @@ def test_a_bit_flip_in_the_shipped_success_threshold_is_refused_as_altered(tmp_p
 def test_a_bit_flip_in_the_shipped_action_set_name_is_refused_as_altered(tmp_path: Path) -> None:
     path = tmp_path / "puma560.pt"
     shutil.copy(pretrained_path("puma560"), path)
-    _flip(path, FINE, offset=7, bit=0)  # 'n' -> 'o'
-    assert _raw(path)["metadata"]["action_set"] == "fioe"
+    name = _raw(path)["metadata"]["action_set"]
+    _flip(path, _pickled_str(name), offset=5, bit=1)  # the name's first letter: 'f' (0x66) -> 'd' (0x64)
+    assert _raw(path)["metadata"]["action_set"] == chr(ord(name[0]) ^ 2) + name[1:]
     with pytest.raises(CheckpointError, match=r"puma560\.pt was altered"):
         load_checkpoint(path)
 
