@@ -24,11 +24,11 @@ def puma560() -> RobotDescription:
 
 @pytest.fixture(scope="session")
 def quick_target() -> tuple[str, str, str]:
-    """`--target X Y Z` for puma560 that the shipped policy reaches in 4 coarse steps, in sim and on the mock CAN
-    arms alike: the tool at home with the policy joints moved by (10, 5, 5) deg, 14 cm away, on the 5-degree
-    lattice (14.2, 12.1, 7.1, 5.6, 0.0 cm: no step but the last ends near the 2 cm threshold). A mock CAN
-    episode runs in real control periods (about 90 for each 5-degree step): deploys that check no behaviour
-    of the policy's own fixed target go here."""
+    """`--target X Y Z` for puma560 that the puma560 test policy (tests/policies) reaches in 4 coarse steps,
+    in sim and on the mock CAN arms alike: the tool at home with the policy joints moved by (10, 5, 5) deg,
+    14 cm away, on the 5-degree lattice (14.2, 12.1, 7.1, 5.6, 0.0 cm: no step but the last ends near the
+    2 cm threshold). A mock CAN episode runs in real control periods (about 90 for each 5-degree step):
+    deploys that check no behaviour of the policy's own fixed target go here."""
     from reach_stack.targets import TargetConfig, fixed_target
 
     target = fixed_target(get_robot("puma560"), TargetConfig(fixed_offset_deg=(10.0, 5.0, 5.0)), None)
@@ -36,7 +36,7 @@ def quick_target() -> tuple[str, str, str]:
 
 
 # -- tiny training runs (tests/test_train_*.py, test_eval_deploy_cli.py, test_hil_deploy.py) -------------
-# A test that needs a policy that reaches uses a shipped file (reach_stack.policy_files.pretrained_path).
+# A test that needs a policy that reaches uses a test policy (tests/policies/README.md).
 
 TINY_AGENT = {"learning_starts": 50, "batch_size": 8, "replay_capacity": 2000, "epsilon_decay_steps": 200}
 """AgentConfig overrides that make a run of a few hundred steps learn (and update) at all."""

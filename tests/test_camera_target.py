@@ -6,6 +6,7 @@ import contextlib
 import io
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -44,6 +45,8 @@ from robots.catalogue import get_robot
 from robots.description import scaled
 from robots.kinematics import Kinematics
 from robots.workspace import ee_positions, sample_joint_configurations
+
+ORACLE_PUMA = str(Path(__file__).parent / "policies" / "puma560-oracle.pt")  # tests/policies/README.md
 
 PUMA = get_robot("puma560")
 LOOKS = rig_looks("classic-v1")
@@ -280,7 +283,7 @@ def _deploy(argv: list[str]) -> tuple[int, dict, str]:
     longer than the default 0.5 s)."""
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main(["deploy", "--feedback-timeout", "2", *argv])
+        code = main(["deploy", "--policy", ORACLE_PUMA, "--feedback-timeout", "2", *argv])
     lines = out.getvalue().strip().splitlines()
     return code, json.loads(lines[-1]) if lines else {}, err.getvalue()
 

@@ -4,6 +4,7 @@ go over the mock's virtual FD bus, bad combinations are refused before anything 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import can
 import pytest
@@ -13,6 +14,8 @@ from hal.errors import ArmSpecError
 from hal.open_arm import ArmSpec, open_arm
 from reach_stack.cli import main
 from robots.catalogue import get_robot
+
+ORACLE_PUMA = str(Path(__file__).parent / "policies" / "puma560-oracle.pt")  # tests/policies/README.md
 
 PUMA = get_robot("puma560")
 
@@ -62,7 +65,7 @@ def test_bad_fd_settings_are_refused(kwargs, says: str) -> None:
 
 def test_deploy_reaches_through_the_mock_arm_on_an_fd_bus(tmp_path, capsys, quick_target) -> None:
     rc = main(["deploy", "--backend", "can", "--mock", "--fd", "--bitrate", "1000000", "--data-bitrate", "5000000",
-               "--policy", "pretrained", "--oracle-stop", "--target", *quick_target, "--episodes",
+               "--policy", ORACLE_PUMA, "--oracle-stop", "--target", *quick_target, "--episodes",
                "1", "--record", "0", "--hold-after-stop", "0.05", "--json", "--out", str(tmp_path)])
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rc == 0 and summary["backend"] == "can+mock" and not summary["faulted"]
@@ -77,7 +80,7 @@ def test_deploy_reaches_through_the_mock_arm_on_an_fd_bus(tmp_path, capsys, quic
     (["--fd", "--protocol", "cia402"], "MIT motors only"),
 ])
 def test_deploy_refuses_a_bad_fd_combination_before_connecting(tmp_path, capsys, no_backend, extra, says) -> None:
-    rc = main(["deploy", "--backend", "can", "--mock", *extra, "--policy", "pretrained", "--oracle-stop",
+    rc = main(["deploy", "--backend", "can", "--mock", *extra, "--policy", ORACLE_PUMA, "--oracle-stop",
                "--episodes", "1", "--out", str(tmp_path)])
     assert rc == 1 and says in capsys.readouterr().err
 

@@ -6,6 +6,7 @@ import contextlib
 import io
 import json
 import time
+from pathlib import Path
 
 import can
 import canopen
@@ -23,6 +24,8 @@ from hal.can.cia402.mock import (
 from hal.sim.scene import CameraConfig, SceneConfig, SimScene
 from reach_stack.cli import main
 from robots.catalogue import get_robot
+
+ORACLE_PUMA = str(Path(__file__).parent / "policies" / "puma560-oracle.pt")  # tests/policies/README.md
 
 PUMA = get_robot("puma560")
 
@@ -141,7 +144,7 @@ def test_the_mock_renders_its_plant_at_the_drives_positions():
 def test_deploy_drives_the_shipped_policy_through_cia402_mock_drives(tmp_path, quick_target):
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = main(["deploy", "--policy", "pretrained", "--robot", "puma560", "--backend", "can", "--mock",
+        code = main(["deploy", "--policy", ORACLE_PUMA, "--robot", "puma560", "--backend", "can", "--mock",
                      "--protocol", "cia402", "--oracle-stop", "--episodes", "1", "--record", "0",
                      "--target", *quick_target, "--json", "--out", str(tmp_path)])
     summary = json.loads(out.getvalue().strip().splitlines()[-1])

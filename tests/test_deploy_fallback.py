@@ -7,11 +7,11 @@ ending the episode (`--oracle-stop`), so a cut after 3 steps leaves the rest of 
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 from reach_stack.cli import main
-from reach_stack.policy_files import pretrained_path
 
-PUMA_POLICY = str(pretrained_path("puma560"))
+PUMA_POLICY = str(Path(__file__).parent / "policies" / "puma560-oracle.pt")  # tests/policies/README.md
 
 
 def _run_cli(argv: list[str]) -> tuple[int, dict]:

@@ -1,6 +1,6 @@
 """Hardware-in-the-loop: a trained policy through `CanArm` to the mock arm on a virtual bus, vs the sim backend.
 
-The policy is the shipped puma560 file (`--policy pretrained`): on the fixed target it reaches in 13 steps,
+The policy is the puma560 test policy (`tests/policies/puma560-oracle.pt`): on the fixed target it reaches in 13 steps,
 greedy, with the simulator oracle ending the episode (it has no stop action: `--oracle-stop`). The sim-vs-CAN
 comparison deploys it to the `quick_target` (tests/conftest.py), which it reaches in 4 steps: a deploy on the
 mock CAN arm runs in real control periods, about 90 of them for each 5-degree step.
@@ -29,13 +29,13 @@ from hal.types import ArmStatus
 from policies.checkpoint import load_checkpoint
 from reach_stack.cli import main
 from reach_stack.deploy import deploy_env, open_backend, run_episode
-from reach_stack.policy_files import checkpoint_policy, pretrained_path
+from reach_stack.policy_files import checkpoint_policy
 from robots.catalogue import get_robot
 
 pytestmark = pytest.mark.slow
 
 PUMA = get_robot("puma560")
-PUMA_POLICY = pretrained_path("puma560")  # the shipped file: it reaches the fixed target (module docstring)
+PUMA_POLICY = Path(__file__).parent / "policies" / "puma560-oracle.pt"  # it reaches the fixed target (module docstring)
 SUCCESS_TOLERANCE = 0.05  # the issue's "within 5 points" of the sim backend
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -207,10 +208,11 @@ measured 0.015)."""
 @pytest.fixture(scope="module")
 def shipped_frames():
     """The shipped puma560 policy and 128 observations of it: 8 random-target episodes of random actions."""
+    from policies.checkpoint import load_checkpoint
     from reach_stack.env import ReachEnv
-    from reach_stack.policy_files import load_policy, policy_env_config
+    from reach_stack.policy_files import policy_env_config
 
-    checkpoint = load_policy("pretrained", "puma560")
+    checkpoint = load_checkpoint(Path(__file__).parent / "policies" / "puma560-oracle.pt")
     env = ReachEnv(robot="puma560", config=policy_env_config(checkpoint.metadata, "random", oracle_stop=True))
     rng = np.random.default_rng(1)
     pixels, joints = [], []

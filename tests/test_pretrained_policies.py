@@ -1,5 +1,7 @@
 """The policies shipped in the package: the right metadata, small files, and better than chance on fresh seeds."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -41,21 +43,22 @@ def test_a_shipped_policy_is_refused_for_the_other_robot():
         load_checkpoint(pretrained_path("puma560"), expect={"robot": "rv6sl"})
 
 
-# Random-target episode 600641: the shipped puma560 policy, greedy, ends 4.1 cm away in a loop; with
-# the revisit guard it reaches the target (found by scanning 600613..600652; docs/tuning.md, "The revisit
+# Random-target episode 600641: the puma560 test policy (tests/policies), greedy, ends 4.1 cm away in a loop;
+# with the revisit guard it reaches the target (found by scanning 600613..600652; docs/tuning.md, "The revisit
 # guard on by default")
 LOOPING_EPISODE = 600641
+ORACLE_PUMA = str(Path(__file__).parent / "policies" / "puma560-oracle.pt")
 
 
 def _eval_cli(tmp_path, *flags: str) -> None:
     from reach_stack.cli import main
 
-    args = ["eval", "--robot", "puma560", "--episodes", "1", "--seed", str(LOOPING_EPISODE), "--record", "0",
-            "--out", str(tmp_path), "--json", "--oracle-stop", *flags]
+    args = ["eval", "--policy", ORACLE_PUMA, "--robot", "puma560", "--episodes", "1", "--seed", str(LOOPING_EPISODE),
+            "--record", "0", "--out", str(tmp_path), "--json", "--oracle-stop", *flags]
     assert main(args) == 0
 
 
-def test_the_revisit_guard_gets_the_shipped_policy_out_of_a_loop_and_eval_applies_it_by_default(tmp_path, capsys):
+def test_the_revisit_guard_gets_a_looping_policy_out_of_its_loop_and_eval_applies_it_by_default(tmp_path, capsys):
     import json
 
     _eval_cli(tmp_path, "--no-revisit-guard")

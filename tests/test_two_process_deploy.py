@@ -35,6 +35,8 @@ from hal.can.udp import EchoFreeUdpMulticastBus, parse_channel
 from hal.open_arm import MOCK_FEEDBACK_TIMEOUT_S
 from robots.catalogue import get_robot
 
+ORACLE_PUMA = str(Path(__file__).parent / "policies" / "puma560-oracle.pt")  # tests/policies/README.md
+
 PUMA = get_robot("puma560")
 TARGET = ("0.6761", "0.0864", "0.568")  # the shipped puma560 policy's fixed target [m]
 SUCCESS_TOLERANCE = 0.05  # the issue's "within 5 points" of the in-process mock
@@ -209,7 +211,7 @@ def _real_arm_deploy(arm: StandIn, protocol: str, out: Path, *extra: str,
                      target: tuple[str, ...] | None = TARGET) -> list[str]:
     """The command line of a deploy to a real arm, pointed at the stand-in (as mock-arm prints it); `target`
     None: deploy is not told where the target is."""
-    return _cli("deploy", "--robot", "puma560", "--backend", "can", "--protocol", protocol,
+    return _cli("deploy", "--policy", ORACLE_PUMA, "--robot", "puma560", "--backend", "can", "--protocol", protocol,
                 "--interface", "udp_multicast", "--channel", arm.channel, "--joint-map", str(arm.joint_map),
                 "--camera", arm.stream_url, *(("--target", *target) if target else ()), "--oracle-stop",
                 "--feedback-timeout", str(MOCK_FEEDBACK_TIMEOUT_S), "--record", "0", "--json", "--out", str(out),
@@ -234,9 +236,9 @@ def test_a_two_process_deploy_reaches_as_the_in_process_mock_does(tmp_path: Path
         final_truth = arm.truth()
     # the in-process mock (motors and controller in one process) runs in this test's process: the comparison
     # needs its result, not a process of its own
-    argv = ["deploy", "--robot", "puma560", "--backend", "can", "--mock", "--protocol", protocol,
-            "--target", *quick_target, "--oracle-stop", "--episodes", "1", "--record", "0", "--json",
-            "--out", str(tmp_path / "one")]
+    argv = ["deploy", "--policy", ORACLE_PUMA, "--robot", "puma560", "--backend", "can", "--mock",
+            "--protocol", protocol, "--target", *quick_target, "--oracle-stop", "--episodes", "1", "--record", "0",
+            "--json", "--out", str(tmp_path / "one")]
     code = main(argv)
     printed = capsys.readouterr()
     one = subprocess.CompletedProcess(argv, code, printed.out, printed.err)
@@ -370,7 +372,7 @@ def no_backend(monkeypatch):
 def _scored_deploy(tmp_path: Path, *extra: str) -> int:
     from reach_stack.cli import main
 
-    return main(["deploy", "--policy", "pretrained", "--robot", "puma560", "--backend", "can", "--oracle-stop",
+    return main(["deploy", "--policy", ORACLE_PUMA, "--robot", "puma560", "--backend", "can", "--oracle-stop",
                  "--episodes", "1", "--record", "0", "--out", str(tmp_path), *extra])
 
 
