@@ -5,7 +5,7 @@ noisy Q-value errors near the goal (two-action cycles 2-3 cm from the target, do
 mean of their weights (a "model soup" of one run, as in stochastic weight averaging) smooths those
 errors: on puma560 and rv6sl the mean of a run's best and last checkpoints reached the target more
 often than the best checkpoint alone on 9 of 10 fresh seed sets, as often on the tenth
-(docs/results/pretrained.md).
+(docs/results/oracle-policies.md).
 """
 
 from __future__ import annotations

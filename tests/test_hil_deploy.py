@@ -112,7 +112,7 @@ def test_can_log_replays_with_python_can_and_holds_command_frames(sim_and_can):
 
 
 def test_deploy_to_a_mock_arm_with_longer_links_runs_and_reports_its_distance(tmp_path):
-    # random target, episode seed 98771 (in a held-out set of docs/results/pretrained.md): on the x1.1 arm seen
+    # random target, episode seed 98771 (in a held-out set of docs/results/oracle-policies.md): on the x1.1 arm seen
     # by the nominal camera the shipped policy reaches it in 6 steps (1.6 cm in sim, 1.9 cm on the mock arm),
     # where most targets run to the 75-step limit
     code, summary = _cli_json(_deploy_argv(tmp_path, "can", "--episodes", "1", "--link-scale", "1.1", "--seed",

@@ -311,5 +311,6 @@ def test_the_shipped_policies_give_their_spec_from_the_observation_table_they_st
     path = pretrained_path(robot)
     stored = torch.load(path, map_location="cpu", weights_only=True)["metadata"]["observation"]
     checkpoint = load_checkpoint(path)
-    assert checkpoint.metadata.observation == ObservationSpec.from_dict(stored) == SPEC
-    assert checkpoint.build_network().spec == SPEC
+    shipped = ObservationSpec(joints=3, zoom=4.0)  # the shipped files read their joints beside a zoomed view
+    assert checkpoint.metadata.observation == ObservationSpec.from_dict(stored) == shipped
+    assert checkpoint.build_network().spec == shipped

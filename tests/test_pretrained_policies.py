@@ -1,4 +1,5 @@
-"""The policies shipped in the package: the right metadata, small files, and better than chance on fresh seeds."""
+"""The policies shipped in the package: the right metadata, small files, a stop of their own, and better than
+chance on fresh seeds."""
 
 from pathlib import Path
 
@@ -6,6 +7,7 @@ import numpy as np
 import pytest
 
 from policies.checkpoint import load_checkpoint
+from policies.observation import ObservationSpec
 from reach_stack.env import ReachEnv
 from reach_stack.evaluate import evaluate
 from reach_stack.policy_files import checkpoint_policy, load_policy, policy_env_config, pretrained_path
@@ -18,21 +20,24 @@ def test_a_shipped_policy_exists_for_each_catalogue_robot_with_its_metadata(robo
     path = pretrained_path(robot)
     assert path.stat().st_size < 8 * 2**20  # "a few MB"
     meta = load_checkpoint(path, expect={"robot": robot}).metadata
-    assert (meta.action_set, meta.n_actions, meta.network, meta.link_scale) == ("fine", 12, "drl1", 1.0)
-    assert meta.extra["targets"] == "random" and meta.env_steps > 0
+    assert (meta.action_set, meta.n_actions, meta.network, meta.link_scale) == ("fine+stop", 13, "drl1", 1.0)
+    assert meta.observation == ObservationSpec(joints=3, zoom=4.0) and meta.extra["rig"] == "stand-v1"
+    assert meta.extra["targets"] == "random" and meta.env_steps > 0 and not meta.extra["oracle_stop"]
+    assert meta.extra["seed_stream"] == "train:0"  # its episodes: nothing eval or deploy draws by default
 
 
 @pytest.mark.parametrize("robot", ROBOTS)
-def test_a_shipped_policy_ends_far_closer_to_random_targets_than_chance(robot):
+def test_a_shipped_policy_stops_by_itself_near_random_targets_and_far_closer_than_chance(robot):
     checkpoint = load_policy("pretrained", robot)
-    env = ReachEnv(robot=robot, config=policy_env_config(checkpoint.metadata, "random",
-                                                                 oracle_stop=True))  # its observation kind
+    env = ReachEnv(robot=robot, config=policy_env_config(checkpoint.metadata, "random"))  # its stop ends episodes
     rng = np.random.default_rng(0)
     try:
         trained = evaluate(checkpoint_policy(checkpoint), env, episodes=10, seed=424242)
         chance = evaluate(lambda obs: int(rng.integers(env.action_space.n)), env, episodes=10, seed=424242)
     finally:
         env.close()
+    assert trained.ended_by.count("stop") >= 8  # it declares its arrival (the step limit ends the others)
+    assert trained.success_rate >= 0.7  # within 2 cm of the simulator's truth where it stopped
     assert trained.final_distances_m.mean() < 0.5 * chance.final_distances_m.mean()
 
 

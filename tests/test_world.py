@@ -272,9 +272,9 @@ def test_the_shadow_disc_is_visible_and_can_be_switched_off():
 
 
 # ---------------------------------------------------------------------- the catalogue frames
-# sha256 of frames the catalogue policies were trained on, taken with the target, shadow and marker drawn
-# by the sim scene itself; the task layer's bodies must give the same bytes. A scaled arm's are those of its
-# training scene (train --link-scale: the camera framed from the scaled arm's reach).
+# sha256 of frames of the classic-v1 rig (the test policies', tests/policies), taken with the target, shadow and
+# marker drawn by the sim scene itself; the task layer's bodies must give the same bytes. A scaled arm's are those
+# of its training scene (train --link-scale: the camera framed from the scaled arm's reach).
 PINNED = {
     ("puma560", 1.0, "home_obs"): "694ec81e5489fdec775e5d3a0e1c88667bc52c25c4b87e6db1ec2733d4ceafd4",
     ("puma560", 1.0, "moved_320"): "c7fce50297d8bc6c502f232f3f1c92a862a78759adaaf5ec273291ba96b20f08",
