@@ -1,7 +1,7 @@
 """The reaching task's bodies in a simulated scene: target balls, their floor "shadows" or stands, the tool marker.
 
 hal.sim draws generic visual-only shapes; this module gives them their meaning in the task. The bodies are
-added in the order the catalogue policies were trained with (targets, marker, shadows), stands last, so the
+added in the order the classic-v1 policies were trained with (targets, marker, shadows), stands last, so the
 frames of the rigs without stands stay those of training. What a user builds for each rig: docs/rig.md.
 Lengths in metres.
 """
@@ -49,9 +49,9 @@ class TargetLooks:
 RIGS: dict[str, TargetLooks] = {
     # Visibility figures: `reach-stack bench rig --rig NAME` (24 poses per robot, seed 1900; the share of cases
     # in which the body shows at least one pixel of the 84x84 policy frame, puma560 / rv6sl).
-    # The looks the catalogue policies were trained with. The tool marker vanishes inside the target ball
-    # within 3 cm of its centre: at 3 cm it shows in 17 / 29 %, at 2 and 1 cm in 0 %, so the last centimetres
-    # of a reach are invisible in the pixels. The shadow disc exists in no real setup.
+    # The looks of the oracle-protocol policies (docs/results/oracle-policies.md). The tool marker vanishes
+    # inside the target ball within 3 cm of its centre: at 3 cm it shows in 17 / 29 %, at 2 and 1 cm in 0 %, so
+    # the last centimetres of a reach are invisible in the pixels. The shadow disc exists in no real setup.
     "classic-v1": TargetLooks(),
     # A smaller target and a dark tool marker. On rv6sl (tool point on the flange) the marker shows in 83 % at
     # 2 cm and 21 % at 1 cm; on puma560 (tool point at the wrist centre, inside joint housings of 4.6 cm

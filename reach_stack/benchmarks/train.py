@@ -120,7 +120,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--steps", type=positive_int, default=None, help="step budget (default: the task's)")
     parser.add_argument("--success-bonus", type=float, default=0.0)
     parser.add_argument("--joint-input", action="store_true",
-                        help="the policy also reads its joint angles (the shipped policies' recipe)")
+                        help="the policy also reads its joint angles (as the shipped policies do)")
     parser.add_argument("--zoom", type=magnification, default=None, metavar="X",
                         help="a zoomed view of the target beside each frame, magnified X times (train --zoom)")
     parser.add_argument("--goal-policy", choices=["greedy", "guarded"], default="greedy",

@@ -154,8 +154,8 @@ def _print_deploy_hint(args: argparse.Namespace, channel: str | None, server: Mj
     command = (f"reach-stack deploy --robot {args.robot} --backend can --protocol {args.protocol} --interface "
                f"{args.interface} --channel {channel} --joint-map {joint_map} --camera {server.url}")
     print(f"deploy to it: {command}{where} --feedback-timeout 0.5{truth} --policy POLICY (a policy that declares "
-          "its own stop; add --oracle-stop for one without, e.g. the shipped files: the model's distance then ends "
-          "the episodes)")
+          "its own stop, as the shipped files do; add --oracle-stop for one without: the model's distance then ends "
+          "the episodes; start this stand-in with the policy's --rig)")
     if args.camera_size is not None:
         print(f"or let its camera find the target (calibration files of sim:{robot_name} at "
               f"{args.camera_size[0]}x{args.camera_size[1]}: `reach-stack calibrate camera|extrinsics --sim`, "
@@ -204,7 +204,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "--target); needs --camera-port")
     parser.add_argument("--rig", default=DEFAULT_RIG, choices=sorted(RIGS),
                         help="looks of the target and tool marker, those the policy was trained with (default "
-                             f"{DEFAULT_RIG}, the shipped policies'; docs/rig.md)")
+                             f"{DEFAULT_RIG}; the shipped policies': stand-v1; docs/rig.md)")
     parser.add_argument("--serve-truth", action="store_true",
                         help="also serve the simulator's truth (tool, target, distance) as JSON at /truth, for "
                              "deploy --score-truth URL (scoring only; a real arm has none)")

@@ -84,8 +84,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="catalogue robot name or a user robot config .toml/.json (default: puma560)")
     parser.add_argument("--targets", default="random", help="target mode for the shown target")
     parser.add_argument("--rig", default=DEFAULT_RIG, choices=sorted(RIGS),
-                        help=f"the rig drawn: target ball, what holds it, tool marker (default {DEFAULT_RIG}, the "
-                             "shipped policies'; stand-v1 is one a user can build; docs/rig.md)")
+                        help=f"the rig drawn: target ball, what holds it, tool marker (default {DEFAULT_RIG}; "
+                             "stand-v1, the shipped policies', is one a user can build; docs/rig.md)")
     parser.add_argument("--randomise", default=None, metavar="NAME",
                         help="show episodes under this domain randomisation (robust-v1, as `train --randomise`): a "
                              "grid of --episodes first frames, seeds --seed, --seed + 1, ...")
