@@ -53,6 +53,7 @@ a hold) through the same arm front and scoring, without reading the camera; `obs
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
@@ -77,6 +78,7 @@ from reach_stack.world import SimWorld, World, world_for
 from robots.description import RobotDescription
 from robots.user_robot import resolve_robot
 
+log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class StepOutcome:
@@ -175,6 +177,7 @@ class ReachEnv(gym.Env):
                                                 zoom=self.config.zoom)
         self._window_detector = window_detector(rig_looks(self.config.rig))
         self._window: ImageWindow | None = None  # where the zoomed view looks this episode (None: not found yet)
+        self._warned_small_window = False
         self._stack = FrameStack(self.observation_spec)
         self.render_mode = render_mode
         self.action_space = gym.spaces.Discrete(self.action_set.n_actions)
@@ -367,6 +370,13 @@ class ReachEnv(gym.Env):
             if self._window is None:
                 return frame, None
         frame, zoomed = self.arm.camera.read_window(self._window)
+        if not self._warned_small_window and min(zoomed.shape[:2]) < self.observation_spec.height:
+            self._warned_small_window = True
+            log.warning("camera %s: the %gx window around the target is %d px of its %dx%d frame, fewer than the "
+                        "%d px the policy's view has, so it is upsampled and blurrier than in training; give the "
+                        "camera frames with a square of at least %d px (e.g. 640x480)", self.arm.camera.name, zoom,
+                        min(zoomed.shape[:2]), frame.image.shape[1], frame.image.shape[0],
+                        self.observation_spec.height, int(np.ceil(self.observation_spec.height * zoom)))
         return frame.image, zoomed
 
     @property

@@ -171,3 +171,22 @@ def test_the_mock_can_arm_shows_the_zoomed_view_the_simulator_shows():
             env.close()
     sim, mock = views
     assert np.abs(sim[1] - mock[1]).mean() < 2.0 and sim[1].std() > 5  # the window, and it shows something
+
+
+def test_a_window_cropped_from_frames_too_small_for_it_is_said_once(caplog):
+    """A camera whose frames give the window fewer pixels than the policy's view (an 84x84 stream cropped 4x)
+    gets a warning naming the size it needs; a simulated camera that renders the window does not."""
+    import logging
+
+    env = ReachEnv(robot="puma560", rig="stand-v1", terminate_on_success=False, zoom=4.0, action_set="fine+stop")
+    try:
+        with caplog.at_level(logging.WARNING, logger="reach_stack.env"):
+            env.reset(seed=5001)
+            assert env.zoom_window is not None and not caplog.records  # rendered: as sharp as in training
+            env.arm.camera = SimCamera(env.world.scene.render).open()  # no window renderer: it crops its 84x84 frames
+            env.reset(seed=5001)
+            env.step(0)
+        warned = [r.getMessage() for r in caplog.records]
+        assert len(warned) == 1 and "336 px" in warned[0] and "21 px of its 84x84 frame" in warned[0]
+    finally:
+        env.close()
