@@ -19,8 +19,10 @@ from reach_stack.scene_objects import TargetLooks
 
 
 def window_detector(looks: TargetLooks) -> BlobDetectorConfig:
-    """The colour threshold of the target ball of `looks` (a ball mostly hidden is not a fix: its centroid
-    would be off by pixels)."""
+    """The colour threshold of the target ball of `looks`. A ball less than half visible is not a fix (its
+    centroid would be off by pixels); the fill bound is lower than the localiser's 0.8 because a ball 6-8 px
+    across at 84x84 fills less of its enclosing circle: with 0.8, 44 of 60 puma560 episodes found the window at
+    their first frame, with 0.5, 57 (stand-v1, seeds 5000-5059)."""
     return BlobDetectorConfig(rgb=looks.rgba[:3], min_area_px=4.0, min_fill_ratio=0.5)
 
 
