@@ -165,8 +165,9 @@ class SimCamera(Camera):
     """Frames from a render callable (e.g. pybullet's TinyRenderer), stamped with `clock()`.
 
     `render()` must return an H x W x 3 uint8 RGB array. `render_window(window)`, where given, renders an
-    `ImageWindow` of the same view directly at the frame's size (a narrower frustum: more detail than a crop
-    of a small render); without it a window is cropped from the frame.
+    `ImageWindow` of the same view (clamped into it, as `ImageWindow.crop` does) directly at the frame's size
+    (a narrower frustum: more detail than a crop of a small render); without it a window is cropped from the
+    frame.
     """
 
     def __init__(
@@ -184,7 +185,7 @@ class SimCamera(Camera):
     def _window_image(self, frame: Frame, window: ImageWindow) -> np.ndarray:
         if self._render_window is None:
             return super()._window_image(frame, window)
-        return np.asarray(self._render_window(window.clamped()))
+        return np.asarray(self._render_window(window))
 
     def _open_device(self) -> None:
         pass

@@ -72,7 +72,7 @@ def stand_in_truth(spec: ArmSpec, run: DeployRun) -> StandInTruth | None:
 def open_backend(model: RobotDescription, spec: ArmSpec, truth: GroundTruth | None = None,
                  rig: str = DEFAULT_RIG) -> tuple[OpenedArm, World]:
     """A connected arm (`hal.open_arm`) and the world the reaching env reads (`world_for`: the simulated one
-    where there is one, drawing the target bodies of `rig` (the policy's: `policy_env_config(...).rig`) and posed
+    where there is one, drawing the target bodies of `rig` (the policy's: `policy_rig(metadata)`) and posed
     from the mock motors before each read, else the real arm's, without ground truth, or with `truth`: a
     stand-in arm's, for scoring). Raises ArmSpecError for a spec that misses what its backend needs, HalError
     when the arm does not come up, ReachError for a truth beside a plant or an unknown rig."""

@@ -80,6 +80,7 @@ from robots.user_robot import resolve_robot
 
 log = logging.getLogger(__name__)
 
+
 @dataclass(frozen=True)
 class StepOutcome:
     """One applied command scored (`ReachEnv.apply`): the reward, whether the episode ended (terminated: the

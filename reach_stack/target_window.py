@@ -2,9 +2,9 @@
 
 A policy with a zoomed view (`policies.observation.ObservationSpec.zoom`) sees, beside each camera frame, the
 part of the view around the target magnified `zoom` times, so the last centimetres of a reach, which span a
-pixel or two of the 84x84 frame, span several (measured: a CNN reading the tool-to-target offset from one
-frame was off by a median 1.96 cm within 4 cm of the target from the 84x84 view and 0.61 cm from a 4x
-window; puma560, stand-v1, 3200 training frames; docs/tuning.md). The window is found in the camera's own
+pixel or two of the 84x84 frame, span several (`reach-stack bench views`: a CNN reading the tool-to-target
+offset from one frame is off by a median 1.79 cm within 4 cm of the target from the 84x84 view, 0.83 cm from
+a 4x window and 0.70 cm from both; puma560, stand-v1; docs/tuning.md). The window is found in the camera's own
 frame, by the target ball's colour (`calibration.localisation.detect_blob`), so a real arm finds it the same
 way the simulator does: nothing here reads where the target truly is.
 """

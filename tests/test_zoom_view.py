@@ -190,3 +190,18 @@ def test_a_window_cropped_from_frames_too_small_for_it_is_said_once(caplog):
         assert len(warned) == 1 and "336 px" in warned[0] and "21 px of its 84x84 frame" in warned[0]
     finally:
         env.close()
+
+
+def test_bench_views_scenes_place_the_target_near_the_tool_and_the_window_shows_it_larger():
+    from reach_stack.benchmarks.views import MAX_OFFSET_M, fit_offsets, render_scenes
+
+    wide, zoomed, offsets = render_scenes("puma560", "stand-v1", 4.0, 12, seed=3, progress=False)
+    assert wide.shape == zoomed.shape == (12, 84, 84) and offsets.shape == (12, 3)
+    assert (np.linalg.norm(offsets, axis=1) <= MAX_OFFSET_M + 1e-9).all()
+
+    def ball(view):  # the stand-v1 ball renders light grey, the sky 255
+        return np.count_nonzero((view > 190) & (view < 250))
+
+    assert ball(zoomed) > 4 * ball(wide) > 0
+    fit = fit_offsets(wide[:, None], offsets, epochs=1, seed=0)
+    assert fit["judged"] == 3 and np.isfinite(fit["offset_error_cm_median"])

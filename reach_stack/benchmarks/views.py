@@ -6,11 +6,12 @@ taking only within the success threshold, so a policy must tell 1 cm from 3 cm i
 scenes per robot (the policy joints offset from home over the target region's span, the target ball placed up
 to 10 cm from the tool point in a random direction, denser near it), one 84x84 frame of the camera and its
 window magnified `--zoom` times, found by the ball's colour in that frame, are rendered; scenes where the
-window is not found are skipped. A CNN (the drl1 trunk, a linear head) is fitted to the offset [m] on 80 % of
-the scenes for `--epochs` epochs and judged on the other 20 %, once per input: the wide frame, the window, and
-both as two channels. Reported per input: the offset error's median and p90 [cm], its median within 4 cm of the
-target, the error of the distance, and how often "within 2 cm" is told right. Scenes and fits come from
-`--seed` (default 2100); torch runs on one thread, so the figures do not depend on the CPU's core count.
+window is not found are skipped. A CNN (the drl1 network of `policies.networks` with 3 outputs) is fitted to
+the offset [m] on 80 % of the scenes for `--epochs` epochs and judged on the other 20 %, once per input: the
+wide frame, the window, and both as two channels. Reported per input: the offset error's median and p90 [cm],
+its median within 4 cm of the target, the error of the distance, and how often "within 2 cm" is told right.
+Scenes and fits come from `--seed` (default 2100); torch runs on one thread, so the figures do not depend on
+the CPU's core count.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from policies.networks import get_network
 from policies.observation import ObservationSpec, preprocess_frame
 from reach_stack.env import ReachEnv
 from reach_stack.scene_objects import rig_looks
@@ -75,18 +77,13 @@ def render_scenes(robot: str, rig: str, zoom: float, n_frames: int, seed: int, p
     return np.array(wide), np.array(zoomed), np.array(offsets, dtype=np.float32)
 
 
-def _regressor(channels: int) -> nn.Module:
-    return nn.Sequential(nn.Conv2d(channels, 32, 8, 4), nn.ReLU(), nn.Conv2d(32, 64, 4, 2), nn.ReLU(),
-                         nn.Flatten(), nn.Linear(9 * 9 * 64, 256), nn.ReLU(), nn.Linear(256, 3))
-
-
 def fit_offsets(pixels: np.ndarray, offsets: np.ndarray, epochs: int, seed: int) -> dict[str, float]:
     """Fit a CNN to `offsets` from `pixels` (N, C, 84, 84) on the first 80 %; the errors on the rest [cm]."""
     torch.manual_seed(seed)
-    x = torch.from_numpy(pixels).float() / 255.0
+    x = torch.from_numpy(np.ascontiguousarray(pixels))  # uint8: the network scales it by 1/255
     y = torch.from_numpy(offsets) * OFFSET_SCALE
     n_fit = int(0.8 * len(x))
-    model = _regressor(x.shape[1])
+    model = get_network("drl1", 3, ObservationSpec(frames=int(x.shape[1])))
     optimiser = torch.optim.Adam(model.parameters(), lr=3e-4)
     generator = torch.Generator().manual_seed(seed)
     for _ in range(epochs):
@@ -117,8 +114,8 @@ def bench_views(robot: str, rig: str, zoom: float, n_frames: int, epochs: int, s
     torch.set_num_threads(1)
     start = time.perf_counter()
     wide, zoomed, offsets = render_scenes(robot, rig, zoom, n_frames, seed, progress)
-    inputs = {"wide": wide[:, None], "zoom": zoomed[:, None], "wide+zoom": np.stack([wide, zoomed], axis=1)}
-    fits = {name: fit_offsets(pixels, offsets, epochs, seed) for name, pixels in inputs.items()}
+    pixels = {"wide": wide[:, None], "zoom": zoomed[:, None], "wide+zoom": np.stack([wide, zoomed], axis=1)}
+    fits = {name: fit_offsets(pixels[name], offsets, epochs, seed) for name in INPUTS}
     return {"robot": robot, "rig": rig, "zoom": zoom, "frames": n_frames, "epochs": epochs, "seed": seed,
             "fits": fits, "wall_s": round(time.perf_counter() - start, 1)}
 
