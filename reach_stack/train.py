@@ -54,6 +54,7 @@ from reach_stack.training.best import BestBar
 from reach_stack.training.clock import RunClock
 from reach_stack.training.curriculum import CURRICULUM_FACTOR, CURRICULUM_PROMOTE, ThresholdCurriculum, next_threshold_m
 from reach_stack.training.evaluation import evaluate_during_training, greedy_and_guarded
+from reach_stack.training.warm_start import FINE_TUNE_EPSILON_START, warm_start
 from robots.description import RobotDescription, scaled
 from robots.user_robot import resolve_robot
 
@@ -135,6 +136,7 @@ class TrainConfig:
     save_replay: bool = True
     heldout_episodes: int = 100  # the final evaluation on the HELDOUT stream, after training (0: none)
     randomise: str | None = None  # a randomisation name (reach_stack.randomisation.RANDOMISATIONS); None: the preset's
+    init_from: str | None = None  # start from this policy's weights ('pretrained' or a path): a fine-tune
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "preset", resolve_preset_name(self.preset))
@@ -208,7 +210,8 @@ def reach_config(config: TrainConfig) -> ReachConfig:
 
 
 def resolve_agent_config(config: TrainConfig, overrides: Mapping[str, Any] | None = None) -> AgentConfig:
-    """The run's agent settings: its preset with its network and `overrides` (AgentConfig fields) applied.
+    """The run's agent settings: its preset with its network and `overrides` (AgentConfig fields) applied; a
+    fine-tune (`init_from`) explores from FINE_TUNE_EPSILON_START unless `overrides` set `epsilon_start`.
 
     Raises PolicyError for an unknown preset, ReachError for a `network` override (the run's `arch` names
     it), or TypeError for an override AgentConfig lacks.
@@ -216,6 +219,8 @@ def resolve_agent_config(config: TrainConfig, overrides: Mapping[str, Any] | Non
     overrides = dict(overrides or {})
     if "network" in overrides:
         raise ReachError(f"choose the network with --arch (TrainConfig.arch), not --set network={overrides['network']}")
+    if config.init_from is not None:
+        overrides.setdefault("epsilon_start", FINE_TUNE_EPSILON_START)
     return dataclasses.replace(get_preset(config.preset), network=config.arch, **overrides)
 
 
@@ -303,8 +308,8 @@ class Trainer:
         if not resume:  # a bad setting is refused before the run folder exists
             agent_config = resolve_agent_config(config, agent_overrides)
             robot_description(config)
-        self.run = RunFolder.create(out, resume)
         if resume:
+            self.run = RunFolder.create(out, resume)
             # refused before any write
             stored = self.run.read_config({"train": TrainConfig, "agent": AgentConfig}, upgrade=stored_run_config)
             stored_config = stored_train_config(stored["train"], stored["agent"])
@@ -321,8 +326,6 @@ class Trainer:
                               aux_dim=AUX_DIM if agent_config.aux_weight > 0 else 0,
                               observation=self.env.observation_spec,
                               stop_action=self.env.action_set.stop_index, runtime=runtime)
-        self.metrics = CsvLog(self.run.path / "metrics.csv", EPOCH_FIELDS)
-        self.evals = CsvLog(self.run.path / "eval.csv", EVAL_FIELDS)
         self.best = BestBar()
         self.curriculum = ThresholdCurriculum(config.success_threshold_m, config.success_threshold_final_m)
         self._train_seeds = config.stream(Purpose.TRAIN)
@@ -330,6 +333,15 @@ class Trainer:
         self.train_wall_offset_s = 0.0
         self._state_replay: str | None = None  # the replay file the training state on disk names
         self._saved_at: int | None = None  # the env step this trainer last saved at (None: not yet)
+        self._init_record: dict[str, Any] | None = None  # the policy a fine-tune started from (WarmStart.record)
+        if not resume:
+            try:
+                self._start_new(out)
+            except BaseException:
+                self.close()
+                raise
+        self.metrics = CsvLog(self.run.path / "metrics.csv", EPOCH_FIELDS)
+        self.evals = CsvLog(self.run.path / "eval.csv", EVAL_FIELDS)
         if resume:
             self._restore()
             self._store_new_total(stored)
@@ -371,9 +383,18 @@ class Trainer:
                    "best_success": self.best_success, "success_threshold_m": self.threshold_m,
                    "ema_decay": self.agent_config.ema_decay,
                    "randomisation": randomisation_record(str(self.config.randomise), self.env.config.randomisation),
-                   "wall_s": self.wall_offset_s,
+                   "init_from": self._init_record, "wall_s": self.wall_offset_s,
                    "train_wall_s": self.train_wall_offset_s},
         )
+
+    def _start_new(self, out: str | Path) -> None:
+        """Load the weights a fine-tune starts from (refused before the run folder exists when they do not fit),
+        then create the run folder. Raises ReachError / PolicyError."""
+        if self.config.init_from is not None:
+            start = warm_start(self.config.init_from, self._metadata())
+            self.agent.load_weights(start.weights)
+            self._init_record = start.record()
+        self.run = RunFolder.create(out, resume=False)
 
     def _restore(self) -> None:
         if not self.run.training_state.is_file():
@@ -393,6 +414,7 @@ class Trainer:
         self._set_threshold(float(meta.extra.get("success_threshold_m", self.config.success_threshold_m)))
         newer_bar, kept_above_m = self._newer_best()
         self.best = BestBar(max(float(meta.extra.get("best_success", -1.0)), newer_bar), kept_above_m)
+        self._init_record = meta.extra.get("init_from")
         self.wall_offset_s = float(meta.extra.get("wall_s", 0.0))
         self.train_wall_offset_s = float(meta.extra.get("train_wall_s", 0.0))
         self.metrics.truncate_after(self.agent.env_steps)

@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
                          stop_bonus=args.stop_bonus, false_stop_penalty=args.false_stop_penalty,
                          heldout_episodes=args.heldout_episodes, rig=args.rig, randomise=args.randomise,
                          success_threshold_m=args.success_threshold_cm / 100, joint_input=args.joint_input,
-                         zoom=args.zoom,
+                         zoom=args.zoom, init_from=args.init_from,
                          success_threshold_final_m=None if args.threshold_curriculum_cm is None
                          else args.threshold_curriculum_cm / 100)
     _validate_names(config)
@@ -164,6 +164,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="a second view beside each frame: the camera's window around the target ball (found "
                              "by its colour in the camera's frame), magnified X times, e.g. 4, so the last "
                              "centimetres show (docs/tuning.md). eval and deploy read it from the policy file")
+    parser.add_argument("--init-from", default=None, metavar="POLICY",
+                        help="start from this policy's weights (pretrained, a policy file or a run folder) instead "
+                             "of a random network: a fine-tune, e.g. of the shipped policy under --randomise. The "
+                             "policy must fit the run (robot, action set, network, observation); exploration starts "
+                             "at 0.2 unless --set epsilon_start=... The checkpoints record it")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override an agent hyper-parameter of the preset, e.g. --set train_freq=8 (repeatable)")
     parser.add_argument("--threads", type=positive_int, default=None,
