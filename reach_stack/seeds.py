@@ -31,6 +31,7 @@ class Purpose(enum.IntEnum):
     TRAIN_EVAL = 2  # evaluations during training (best.pt, the goal, the curves)
     HELDOUT = 3  # the final evaluation a training run reports, after training stops
     CLI = 4  # the defaults of `eval`, `deploy` and `demo` when no --seed is given
+    TRANSFER = 5  # the transfer experiment's deployed episodes (reach_stack.experiments.transfer)
 
 
 @dataclass(frozen=True)

@@ -67,7 +67,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "experiment's, e.g. both catalogue arms); jobs and tables are named by the arm's name")
     parser.add_argument("--seeds", type=positive_int, default=None, help="seeds per cell (default 3; 1 with --quick)")
     parser.add_argument("--levels", type=float, nargs="+", default=None, metavar="SCALE",
-                        help="link-scale levels (sensitivity, sim-to-real), e.g. --levels 1.1 1.2")
+                        help="link-scale levels (sensitivity, sim-to-real, transfer), e.g. --levels 1.1 1.2")
     parser.add_argument("--quick", action="store_true",
                         help="tiny budgets: proves the pipeline in minutes; DRL numbers are not results")
     parser.add_argument("--jobs", type=positive_int, default=1, help="parallel worker processes (default 1)")

@@ -21,6 +21,7 @@ EXPERIMENT_MODULES: dict[str, str] = {
     "networks": "reach_stack.experiments.networks",
     "robots": "reach_stack.experiments.robots",
     "sim-to-real": "reach_stack.experiments.sim_to_real",
+    "transfer": "reach_stack.experiments.transfer",
 }
 
 

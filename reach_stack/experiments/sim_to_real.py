@@ -15,7 +15,7 @@ end within REACHED_CM.
 from __future__ import annotations
 
 import shutil
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -118,8 +118,13 @@ def nominal_checkpoint(jobs_root: Path, params: Mapping[str, Any]) -> Path:
 
 
 def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: int, seed: int,
-                   retries: int = FAULT_RETRIES) -> dict[str, Any]:
+                   retries: int = FAULT_RETRIES, targets: Sequence[np.ndarray] | None = None,
+                   oracle_stop: bool = EXPERIMENT_ORACLE_STOP, seeds: Sequence[int] | None = None
+                   ) -> dict[str, Any]:
     """Episodes of a policy on a mock CAN arm whose links are `level` x nominal; errors [cm] per episode.
+    Episode i starts from seed `seed + i` (`seeds[i]` when given) at `targets[i]` [m] (None: every episode at
+    the nominal arm's fixed target); `oracle_stop` also ends it, as a success, when the plant's true distance
+    falls below the threshold (else only the policy's stop or the step limit do).
 
     A fault stops the arm and ends its episode (`deploy.run_episode`); such an episode measures the fault,
     not the policy's reach, so it is run again on a freshly opened arm, at most `retries` times. Each fault,
@@ -129,7 +134,7 @@ def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: in
     checkpoint = load_checkpoint(checkpoint_path, expect={"robot": robot_label(robot)})
     policy = checkpoint_policy(checkpoint, threads=1)
     model = load_arm(robot)
-    open_env = partial(_mock_can_env, model, level, checkpoint.metadata)
+    open_env = partial(_mock_can_env, model, level, checkpoint.metadata, oracle_stop=oracle_stop)
     env: ReachEnv | None = None
     reports, faults = [], []
     try:
@@ -138,7 +143,9 @@ def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: in
                 if env is None:
                     env, reason = _try_open(open_env)
                 if env is not None:
-                    report = run_episode(env, policy, seed=seed + ep, target_m=target_of(model))
+                    target = target_of(model) if targets is None else np.asarray(targets[ep], dtype=float)
+                    episode_seed = seed + ep if seeds is None else int(seeds[ep])
+                    report = run_episode(env, policy, seed=episode_seed, target_m=target)
                     if not report.ended_by.startswith("fault"):
                         reports.append(report)
                         break
@@ -167,12 +174,14 @@ def _try_open(open_env: Callable[[], ReachEnv]) -> tuple[ReachEnv | None, str]:
         return None, f"fault: the mock arm did not come up: {exc}"
 
 
-def _mock_can_env(model: RobotDescription, level: float, metadata: CheckpointMetadata) -> ReachEnv:
-    """A freshly opened mock CAN arm with links `level` x nominal, in the env the policy file asks for.
-    Raises HalError when the arm does not come up (the arm is closed again if the env cannot be built)."""
+def _mock_can_env(model: RobotDescription, level: float, metadata: CheckpointMetadata,
+                  oracle_stop: bool = EXPERIMENT_ORACLE_STOP) -> ReachEnv:
+    """A freshly opened mock CAN arm with links `level` x nominal, in the env the policy file asks for
+    (`oracle_stop`: as `deploy_on_mock`). Raises HalError when the arm does not come up (the arm is closed
+    again if the env cannot be built)."""
     opened, scene = open_backend(model, ArmSpec(backend="can", mock=True, link_scale=level), rig=policy_rig(metadata))
     try:
-        return deploy_env(opened, scene, metadata, "fixed", oracle_stop=EXPERIMENT_ORACLE_STOP)
+        return deploy_env(opened, scene, metadata, "fixed", oracle_stop=oracle_stop)
     except BaseException:
         opened.close()
         raise

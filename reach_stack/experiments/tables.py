@@ -58,7 +58,8 @@ def figure_block(path: Path, caption: str, command: str) -> str:
     return f"![{caption}](figures/{link})\n\n*{caption}.* Regenerate: `{command}`\n"
 
 
-def _save(fig: Any, path: Path) -> Path:
+def save_figure(fig: Any, path: Path) -> Path:
+    """Write `fig` as a PNG at `path` (its folder made) and close it."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.set_layout_engine("tight")  # laid out in savefig's draw: fig.tight_layout() would draw it once more
     fig.savefig(path, dpi=100)
@@ -165,7 +166,7 @@ def _plot_sensitivity(rows: list[dict[str, Any]], variants: list[str], path: Pat
     ax.set_title(f"Sensitivity to link lengths: {robot}")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 # -- reward curves (networks, robots) --------------------------------------------------------------
@@ -205,7 +206,7 @@ def _plot_curves(groups: list[dict[str, Any]], path: Path, title: str) -> Path:
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 # -- sim to real -----------------------------------------------------------------------------------

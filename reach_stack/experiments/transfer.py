@@ -1,0 +1,209 @@
+"""Closed-loop transfer: shipped policies deployed through the CAN backend to mock arms whose links differ
+from the model, on random targets, beside IK/FK on the nominal and on a calibrated model.
+
+Per robot, link-scale level and seed, one job deploys one policy file (`POLICIES`: the shipped robust policy,
+trained under domain randomisation, and the nominal policy of the same recipe trained without it) for
+`episodes` episodes to a mock CAN arm with links x level (mock motors on a virtual bus, pybullet plant seen by
+the nominal arm's camera: `hal.open_arm.plant_description`). Episodes end on the policy's own stop or at the
+step limit, never on a distance; the plant's true distance only scores them. Episode i of seed s starts from
+`SeedStream(Purpose.TRANSFER, s).seed(i)` at a random target drawn from that seed in the nominal model's
+workspace (a real user places targets where the model says the arm reaches); no training stream shares one.
+The same targets score the open-loop baselines: IK on the nominal model, FK of the scaled arm; and IK on the
+model a kinematic calibration identified from 20 noisy poses of the scaled arm (`sensitivity.calibrate`).
+
+Statistics are per seed (each seed an independent target stream): success rate and median final error per
+seed, then mean and spread over seeds; repeated identical episodes are never counted as n. The job
+parameters hold each policy file's SHA-256, so a new file makes its jobs run again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from reach_stack.experiments import tables
+from reach_stack.experiments.arms import load_arm, robot_label
+from reach_stack.experiments.grid import Experiment, Job, SweepOptions
+from reach_stack.experiments.sensitivity import PAPER_TABLE2_CM, KinematicSettings, calibrate, ik_fk_error_m
+from reach_stack.experiments.sim_to_real import deploy_on_mock
+from reach_stack.policy_files import PRETRAINED_DIR
+from reach_stack.seeds import Purpose, SeedStream
+from reach_stack.targets import TargetConfig, random_target
+from reach_stack.train import TrainConfig
+from robots.description import scaled
+
+LEVELS: tuple[float, ...] = (0.90, 1.00, 1.10, 1.20)
+QUICK_LEVELS: tuple[float, ...] = (1.10,)
+EPISODES = {"full": 5, "quick": 1}  # per seed and cell
+NOMINAL_DIR = PRETRAINED_DIR / "nominal"
+POLICIES: dict[str, str] = {
+    "robust": "the shipped policy (reach_stack/pretrained/ROBOT.pt), trained under domain randomisation",
+    "nominal": "the same recipe without randomisation (reach_stack/pretrained/nominal/ROBOT.pt)",
+}
+REACHED_CM = 100 * TrainConfig().success_threshold_m
+CALIBRATION_SEED = 4_400  # the calibration poses' noise: one fixed draw per level, never a target seed
+GOAL_SUCCESS = 0.9  # the closed-loop issue's goal at every level
+
+
+def policy_file(policy: str, robot: str) -> Path:
+    """The file of `policy` (a POLICIES key) for catalogue `robot`. Raises KeyError for another key."""
+    if policy not in POLICIES:
+        raise KeyError(f"unknown transfer policy {policy!r}; known: {', '.join(POLICIES)}")
+    return (PRETRAINED_DIR if policy == "robust" else NOMINAL_DIR) / f"{robot}.pt"
+
+
+def episode_seeds(seed: int, episodes: int) -> list[int]:
+    """The episode seeds of seed `seed`'s target stream (Purpose.TRANSFER)."""
+    stream = SeedStream(Purpose.TRANSFER, seed)
+    return [stream.seed(i) for i in range(episodes)]
+
+
+def episode_targets(robot: str, seeds: list[int]) -> list[np.ndarray]:
+    """One random target [m] per episode seed, in the nominal model's workspace (the env's sampler)."""
+    model = load_arm(robot)
+    return [random_target(model, TargetConfig(), np.random.default_rng(s)) for s in seeds]
+
+
+def baselines_cm(robot: str, level: float, targets: list[np.ndarray]) -> dict[str, list[float]]:
+    """Open-loop final errors [cm] on the arm with links x `level`: IK on the nominal model, and IK on the
+    model calibrated from noisy poses of the scaled arm."""
+    nominal = load_arm(robot)
+    true_arm = scaled(nominal, level)
+    calibrated, _ = calibrate(nominal, true_arm, np.random.default_rng(CALIBRATION_SEED), KinematicSettings())
+    return {"ik_nominal": [100 * ik_fk_error_m(nominal, true_arm, t) for t in targets],
+            "ik_calibrated": [100 * ik_fk_error_m(calibrated, true_arm, t) for t in targets]}
+
+
+def transfer_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
+    """Deploy one policy on the scaled mock arm for the seed's episodes; the baselines on the same targets."""
+    robot, level = params["robot"], float(params["level"])
+    seeds = episode_seeds(int(params["seed"]), int(params["episodes"]))
+    targets = episode_targets(robot, seeds)
+    deployed = deploy_on_mock(policy_file(params["policy"], robot_label(robot)), robot, level, len(seeds),
+                              seed=0, targets=targets, oracle_stop=False, seeds=seeds)
+    return {"policy": deployed, "targets_m": [t.tolist() for t in targets], "episode_seeds": seeds,
+            **baselines_cm(robot, level, targets)}
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else ""
+
+
+def stages(options: SweepOptions) -> list[list[Job]]:
+    """One stage: robot x policy x level x seed, for the policies whose files are there."""
+    levels = options.levels or (QUICK_LEVELS if options.quick else LEVELS)
+    episodes = EPISODES["quick" if options.quick else "full"]
+    jobs = []
+    for robot in options.robots:
+        label = robot_label(robot)
+        for policy in POLICIES:
+            digest = _sha256(policy_file(policy, label))
+            if not digest:
+                continue
+            jobs += [Job(f"{label}/{policy}/x{level:.2f}/s{seed}", transfer_job,
+                         {"robot": robot, "policy": policy, "policy_sha256": digest, "level": level, "seed": seed,
+                          "episodes": episodes})
+                     for level in levels for seed in range(options.seeds)]
+    return [jobs]
+
+
+def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per robot and level, per controller (each policy, IK nominal, IK calibrated): the success rate
+    (< REACHED_CM at the end) and the median final error [cm] per seed, as mean ± std over seeds."""
+    cells: dict[tuple[str, float], dict[str, dict[int, list[float]]]] = {}
+    faults: dict[tuple[str, float], int] = {}
+    for payload in results:
+        p, r = payload["params"], payload["result"]
+        key = (robot_label(p["robot"]), float(p["level"]))
+        cell = cells.setdefault(key, {})
+        cell.setdefault(f"policy:{p['policy']}", {})[p["seed"]] = r["policy"]["final_distance_cm"]
+        for baseline in ("ik_nominal", "ik_calibrated"):  # the same targets in every policy's job
+            cell.setdefault(baseline, {})[p["seed"]] = r[baseline]
+        faults[key] = faults.get(key, 0) + len(r["policy"].get("faults", []))
+    rows = []
+    for (robot, level), cell in sorted(cells.items()):
+        controllers = {}
+        for name, per_seed in sorted(cell.items()):
+            seeds = sorted(per_seed)
+            controllers[name] = {
+                "seeds": len(seeds), "episodes": sum(len(per_seed[s]) for s in seeds),
+                "success": tables.mean_std([float(np.mean(np.asarray(per_seed[s]) < REACHED_CM)) for s in seeds]),
+                "median_cm": tables.mean_std([float(np.median(per_seed[s])) for s in seeds])}
+        rows.append({"robot": robot, "level": level, "controllers": controllers,
+                     "faults_rerun": faults[(robot, level)]})
+    return {"rows": rows, "reached_cm": REACHED_CM, "goal_success": GOAL_SUCCESS, "policies": POLICIES}
+
+
+CONTROLLER_LABELS = {"policy:robust": "robust policy (shipped)", "policy:nominal": "nominal-trained policy",
+                     "ik_nominal": "IK/FK, nominal model", "ik_calibrated": "IK/FK, calibrated model"}
+
+
+def render(summary: dict[str, Any], figures: Path, command: str) -> str:
+    """The transfer tables and figures per robot."""
+    parts = [f"Deployed through the CAN backend to mock arms whose links are the level x nominal (mock motors on a "
+             f"virtual bus, pybullet plant seen by the nominal arm's camera), random targets placed in the nominal "
+             f"model's workspace. Policy episodes end on the policy's own stop or at the step limit; the plant's "
+             f"true distance only scores them. IK/FK rows: open loop on the same targets. Success: final error < "
+             f"{summary['reached_cm']:g} cm; each cell is mean ± std over seeds of the per-seed rate or median "
+             f"(each seed its own target stream). Policies: "
+             + "; ".join(f"{k}: {v}" for k, v in summary["policies"].items()) + ".\n"]
+    for robot in sorted({r["robot"] for r in summary["rows"]}):
+        rows = [r for r in summary["rows"] if r["robot"] == robot]
+        names = [n for n in CONTROLLER_LABELS if any(n in r["controllers"] for r in rows)]
+        header = ["link scale"] + [f"{CONTROLLER_LABELS[n]}: success / median cm" for n in names] + \
+                 ["seeds x episodes", "fault reruns"]
+        body = []
+        for r in rows:
+            cells = [f"{tables.fmt(r['controllers'][n]['success'])} / {tables.fmt(r['controllers'][n]['median_cm'])}"
+                     if n in r["controllers"] else "-" for n in names]
+            any_policy = next((r["controllers"][n] for n in names if n.startswith("policy:") and n in r["controllers"]),
+                              r["controllers"][names[0]])
+            body.append([f"{r['level']:.2f}", *cells, f"{any_policy['seeds']} x "
+                         f"{any_policy['episodes'] // max(any_policy['seeds'], 1)}", str(r["faults_rerun"])])
+        success_png = _plot(rows, names, "success", figures / f"transfer_success_{robot}.png", robot, summary)
+        error_png = _plot(rows, names, "median_cm", figures / f"transfer_error_{robot}.png", robot, summary)
+        parts += [f"### {robot}\n", tables.markdown_table(header, body) + "\n",
+                  tables.figure_block(success_png, f"{robot}: share of random targets reached per link scale",
+                                      command),
+                  tables.figure_block(error_png, f"{robot}: median final error per link scale (log scale)", command)]
+    return "\n".join(parts) + f"\nRegenerate: `{command}`\n"
+
+
+def _plot(rows: list[dict[str, Any]], names: list[str], key: str, path: Path, robot: str,
+          summary: dict[str, Any]) -> Path:
+    """Success rate or median error [cm] against link scale, one line per controller (error bars: std over
+    seeds), the goal (success) or the threshold and the paper's IK/FK errors (error) as references; the legend
+    outside the axes."""
+    plt = tables.plt
+    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    levels = [r["level"] for r in rows]
+    for name in names:
+        pts = [(r["level"], r["controllers"][name][key]) for r in rows if name in r["controllers"]]
+        ax.errorbar([p[0] for p in pts], [p[1]["mean"] for p in pts], yerr=[p[1]["std"] for p in pts],
+                    marker="o", capsize=3, label=CONTROLLER_LABELS[name])
+    if key == "success":
+        ax.axhline(summary["goal_success"], color="grey", ls="--", lw=1, label=f"goal {summary['goal_success']:.0%}")
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_ylabel(f"share < {summary['reached_cm']:g} cm")
+    else:
+        ax.set_yscale("log")
+        ax.axhline(summary["reached_cm"], color="grey", ls="--", lw=1, label=f"threshold {summary['reached_cm']:g} cm")
+        if robot == "puma560":
+            paper = sorted(PAPER_TABLE2_CM.items())
+            ax.plot([s for s, _ in paper], [v[1] for _, v in paper], "kx", ls="none",
+                    label="paper Table 2: IK/FK (fixed target)")
+        ax.set_ylabel("median final error [cm]")
+    ax.set_xlabel("link scale of the arm (model: x1.00)")
+    ax.set_xticks(levels)
+    ax.set_title(robot)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, frameon=False)
+    return tables.save_figure(fig, path)
+
+
+EXPERIMENT = Experiment(name="transfer", title="Closed-loop transfer: shipped policies on mock CAN arms with other "
+                                               "links, random targets, declared stops",
+                        default_robots=("puma560", "rv6sl"), stages=stages, summarise=summarise, render=render)

@@ -1,0 +1,80 @@
+"""The transfer experiment: shipped policies on scaled mock CAN arms, random targets, declared stops, IK/FK on
+the same targets; statistics per seed."""
+
+import json
+
+import numpy as np
+import pytest
+
+from reach_stack.cli import main
+from reach_stack.experiments import transfer
+from reach_stack.experiments.sensitivity import ik_fk_error_m
+from reach_stack.seeds import Purpose, stream_of
+from robots.catalogue import get_robot
+from robots.description import scaled
+
+
+@pytest.fixture
+def recorded(monkeypatch):
+    """deploy_on_mock replaced by a recorder: per call its arguments; each episode ends 1 cm away, but those of
+    the nominal policy at x1.10, which end 5 cm away."""
+    calls = []
+
+    def fake_deploy(path, robot, level, episodes, seed, targets, oracle_stop, seeds):
+        calls.append({"path": path, "level": level, "episodes": episodes, "targets": targets,
+                      "oracle_stop": oracle_stop, "seeds": seeds})
+        far = "nominal" in str(path) and level == 1.10
+        return {"final_distance_cm": [5.0 if far else 1.0] * episodes, "success": [not far] * episodes,
+                "ended_by": ["stop"] * episodes, "faults": []}
+
+    monkeypatch.setattr(transfer, "deploy_on_mock", fake_deploy)
+    return calls
+
+
+def test_a_sweep_deploys_each_policy_on_its_seeds_targets_with_the_policys_own_stop(recorded, tmp_path, capsys):
+    assert main(["experiment", "transfer", "--quick", "--robot", "puma560", "--seeds", "2", "--levels", "1.0", "1.1",
+                 "--out", str(tmp_path / "t"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["jobs"] == {"done": 8, "skipped": 0, "failed": 0}  # 2 policies x 2 levels x 2 seeds
+    assert {c["path"].name for c in recorded} == {"puma560.pt"}
+    assert {c["path"].parent.name for c in recorded} == {"pretrained", "nominal"}
+    assert not any(c["oracle_stop"] for c in recorded)  # only the policy's stop or the step limit end episodes
+    for call in recorded:
+        assert all(stream_of(s)[0] is Purpose.TRANSFER for s in call["seeds"])
+        assert np.allclose(call["targets"], transfer.episode_targets("puma560", call["seeds"]))
+    seeds_by_stream = {tuple(c["seeds"]) for c in recorded}
+    assert len(seeds_by_stream) == 2  # one stream per seed, the same for every policy and level
+    rows = {r["level"]: r["controllers"] for r in out["summary"]["rows"]}
+    assert rows[1.1]["policy:nominal"]["success"] == {"mean": 0.0, "std": 0.0, "n": 2}
+    assert rows[1.1]["policy:robust"]["median_cm"]["mean"] == 1.0
+    assert rows[1.0]["ik_nominal"]["median_cm"]["mean"] < 0.1  # exact model: IK/FK lands on the target
+
+
+def test_the_baselines_are_ik_fk_on_the_jobs_own_targets():
+    targets = transfer.episode_targets("puma560", transfer.episode_seeds(0, 3))
+    got = transfer.baselines_cm("puma560", 1.2, targets)
+    nominal = get_robot("puma560")
+    assert got["ik_nominal"] == pytest.approx([100 * ik_fk_error_m(nominal, scaled(nominal, 1.2), t) for t in targets])
+    assert min(got["ik_nominal"]) > 2.0  # 20 % longer links: the nominal model misses by centimetres
+    assert max(got["ik_calibrated"]) < 0.5  # the calibrated model finds the scale
+
+
+def test_target_streams_differ_per_seed_and_never_meet_a_training_stream():
+    a, b = transfer.episode_seeds(0, 5), transfer.episode_seeds(1, 5)
+    assert not set(a) & set(b)
+    assert all(stream_of(s)[0] is Purpose.TRANSFER for s in a + b)
+
+
+def test_the_report_section_has_a_table_per_robot_and_two_figures(recorded, tmp_path, capsys):
+    assert main(["experiment", "transfer", "--quick", "--robot", "puma560", "--out", str(tmp_path / "t"),
+                 "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)["summary"]
+    text = transfer.render(summary, tmp_path / "figures", "reach-stack experiment transfer")
+    assert "| link scale | robust policy (shipped): success / median cm" in text
+    assert (tmp_path / "figures" / "transfer_success_puma560.png").stat().st_size > 1000
+    assert (tmp_path / "figures" / "transfer_error_puma560.png").stat().st_size > 1000
+
+
+def test_an_unknown_policy_name_is_refused_naming_the_known_ones():
+    with pytest.raises(KeyError, match="known: robust, nominal"):
+        transfer.policy_file("best", "puma560")
