@@ -38,6 +38,7 @@ from reach_stack.camera_target import (
 from reach_stack.env import ReachEnv
 from reach_stack.errors import ReachError, unknown
 from reach_stack.policy_files import checkpoint_policy, policy_env_config, policy_rig, revisit_guarded
+from reach_stack.randomisation import trained_randomisation
 from reach_stack.rollout import STEP_LIMIT, STOP, Episode, rollout
 from reach_stack.scene_objects import DEFAULT_RIG, rig_looks
 from reach_stack.seeds import Purpose, SeedStream
@@ -214,12 +215,19 @@ def check_deploy_target(model: RobotDescription, spec: ArmSpec, metadata: Checkp
 
 
 def link_scale_note(metadata: CheckpointMetadata, arm_link_scale: float) -> str | None:
-    """A note when the arm's links differ from those the policy was trained on (None when they match)."""
+    """A note when the arm's links differ from those the policy was trained on (None when they match): within
+    the link lengths its domain randomisation drew, what was measured there; outside, expect centimetres."""
     if abs(metadata.link_scale - arm_link_scale) < 1e-9:
         return None
+    low, high = (metadata.link_scale * f for f in trained_randomisation(metadata.extra).link_scale)
+    if low - 1e-9 <= arm_link_scale <= high + 1e-9 and high > low:
+        return (f"the arm has links x{arm_link_scale:.2f}; the policy was trained on links drawn from x{low:.2f}-"
+                f"x{high:.2f} per link (domain randomisation): docs/results/transfer/report.md has what it reaches "
+                "there")
     return (f"the policy was trained on links x{metadata.link_scale:.2f}, the arm has x{arm_link_scale:.2f}: expect "
-            "centimetres of error (docs/results/report.md, sim-to-real); fine-tune it on the arm's links with "
-            "`reach-stack train --link-scale`")
+            "centimetres of error (docs/results/transfer/report.md); train a policy under domain randomisation "
+            "(`reach-stack train --randomise robust-v1 --init-from POLICY`) or on the arm's links "
+            "(`reach-stack train --link-scale`)")
 
 
 @dataclass(frozen=True)

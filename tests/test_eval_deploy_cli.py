@@ -264,6 +264,19 @@ def test_a_link_scale_other_than_the_policys_gets_a_note(tiny_run):
     assert "trained on links x1.00, the arm has x1.10" in link_scale_note(metadata, 1.1)
 
 
+def test_a_link_scale_inside_the_policys_randomisation_is_said_to_be_trained_on(tiny_run):
+    import dataclasses
+
+    from reach_stack.deploy import link_scale_note
+    from reach_stack.randomisation import get_randomisation, randomisation_record
+
+    metadata = _policy_metadata(tiny_run[0])
+    robust = dataclasses.replace(metadata, extra={**metadata.extra, "randomisation": randomisation_record(
+        "robust-v1", get_randomisation("robust-v1"))})
+    assert "trained on links drawn from x0.90-x1.25" in link_scale_note(robust, 1.1)
+    assert "expect centimetres of error" in link_scale_note(robust, 1.3)
+
+
 def test_deploy_refuses_a_link_scale_for_a_real_can_arm_before_connecting(tiny_run, tmp_path, capsys, no_backend):
     run_dir, _, _ = tiny_run
     assert _deploy(run_dir, tmp_path, "--backend", "can", "--link-scale", "1.1") == 1
