@@ -9,7 +9,7 @@ there is one (sim and mock), so the task layer can place and score its targets t
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -23,7 +23,7 @@ from hal.can.cia402.arm import Cia402ArmConfig
 from hal.can.counters import Counters
 from hal.errors import ArmSpecError
 from hal.process_arm import ProcessArm
-from hal.sim.scene import SimScene, default_camera_pose
+from hal.sim.scene import CameraConfig, SimScene, default_camera_pose, turned_camera
 from robots.description import CameraPose, RobotDescription, scaled
 
 if TYPE_CHECKING:
@@ -33,6 +33,8 @@ if TYPE_CHECKING:
 BACKENDS = ("can", "sim")
 PROTOCOLS = ("mit", "cia402")
 """The protocols a CAN arm speaks: the MIT actuator protocol, or CiA 402 servo drives over CANopen."""
+MAX_CAMERA_SHIFT_M = 0.25  # a simulated plant camera's offset from the setup: beyond it the arm leaves the frame
+MAX_CAMERA_TURN_DEG = 15.0
 MOCK_FEEDBACK_TIMEOUT_S = 0.5
 """The mock motors share the CPU with the renderer and the policy: a loaded machine can stall their threads
 for a tenth of a second, so a simulated CAN arm watches its feedback with this looser timeout [s]."""
@@ -49,7 +51,9 @@ class ArmSpec:
     drives over CANopen; units from their EDS). joint_map: the calibration file (motor or node ids,
     directions, gear ratios, zero offsets; for cia402 a hal.can.cia402 joint map); needed on a real arm.
     link_scale: the simulated arm's links x this (sim and mock; the model and the camera stay nominal:
-    `plant_description`). camera: a real
+    `plant_description`). camera_shift_m [m] (x, y, z) and camera_turn_deg [deg] (yaw, pitch): the simulated
+    plant's camera moved and turned from where the model's setup puts it (sim and mock; a camera knocked off
+    its calibration). camera: a real
     arm's OpenCV source (index, file or URL).
     control_process: run a real CAN arm's control loop (front, driver threads) in a process of its own
     (hal.process_arm.ProcessArm), so that inference, rendering and the camera in this process cannot hold
@@ -72,6 +76,8 @@ class ArmSpec:
     protocol: str = "mit"
     joint_map: str | Path | None = None
     link_scale: float = 1.0
+    camera_shift_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    camera_turn_deg: tuple[float, float] = (0.0, 0.0)
     camera: str | None = None
     control_rate_hz: float = 250.0
     feedback_timeout_s: float | None = None
@@ -106,6 +112,7 @@ class ArmSpec:
         if self.is_real and self.link_scale != 1.0:
             raise ArmSpecError("link_scale sets the links of a simulated arm (backend 'sim', or a mock CAN arm); a "
                                "real arm has its own: drop it (calibrate them with `reach-stack calibrate kinematics`)")
+        self._check_camera_offset()
         if not (np.isfinite(self.control_rate_hz) and self.control_rate_hz > 0):
             raise ArmSpecError(f"control_rate_hz must be positive, got {self.control_rate_hz}")
         if self.motion not in MOTION_MODES:
@@ -126,6 +133,26 @@ class ArmSpec:
         if self.realtime_priority is not None and not (self.backend == "can" and 1 <= self.realtime_priority <= 99):
             raise ArmSpecError(f"realtime_priority is a SCHED_FIFO priority 1..99 for a CAN arm's control loop, got "
                                f"{self.realtime_priority} (backend {self.backend!r})")
+
+    def _check_camera_offset(self) -> None:
+        """Raises ArmSpecError for a plant camera offset that is not finite, too large, or set on a real arm."""
+        for name, values, size, most in (("camera_shift_m", self.camera_shift_m, 3, MAX_CAMERA_SHIFT_M),
+                                         ("camera_turn_deg", self.camera_turn_deg, 2, MAX_CAMERA_TURN_DEG)):
+            try:
+                numbers = tuple(float(v) for v in values)
+            except (TypeError, ValueError):
+                raise ArmSpecError(f"{name} must be {size} numbers, got {values!r}") from None
+            if len(numbers) != size or not all(np.isfinite(numbers)) or max(map(abs, numbers)) > most:
+                raise ArmSpecError(f"{name} must be {size} finite numbers within +-{most:g}, got {values!r}")
+            object.__setattr__(self, name, numbers)
+        if self.is_real and self.has_camera_offset:
+            raise ArmSpecError("camera_shift_m / camera_turn_deg move a simulated plant's camera (backend 'sim', or "
+                               "a mock CAN arm); a real arm's camera is where it is: drop them")
+
+    @property
+    def has_camera_offset(self) -> bool:
+        """Whether the simulated plant's camera is moved from the model's setup."""
+        return any(self.camera_shift_m) or any(self.camera_turn_deg)
 
     @property
     def is_real(self) -> bool:
@@ -176,21 +203,35 @@ def _arm_config(spec: ArmSpec) -> ArmConfig:
     return ArmConfig(control_rate_hz=spec.control_rate_hz, motion=spec.motion)
 
 
-def plant_description(model: RobotDescription, link_scale: float) -> RobotDescription:
+def plant_description(model: RobotDescription, link_scale: float,
+                      camera_shift_m: Sequence[float] = (0.0, 0.0, 0.0),
+                      camera_turn_deg: Sequence[float] = (0.0, 0.0)) -> RobotDescription:
     """The arm a simulated plant of `model` is: its links x `link_scale`, seen by the camera `model` has (its own,
     or the one framed from its reach), given explicitly: a real camera stays where it is when the arm differs
-    from its model. (Training scenes frame a scaled arm from its own reach instead: reach_stack.train.)
-    Raises RobotConfigError for a URDF robot with link_scale != 1."""
-    if link_scale == 1.0:
+    from its model. (Training scenes frame a scaled arm from its own reach instead: reach_stack.train.) That
+    camera moved by `camera_shift_m` [m] along the world axes and turned by (yaw, pitch) `camera_turn_deg`
+    [deg] (`hal.sim.scene.turned_camera`). Raises RobotConfigError for a URDF robot with link_scale != 1."""
+    offset = any(camera_shift_m) or any(camera_turn_deg)
+    if link_scale == 1.0 and not offset:
         return model
     eye_m, look_at_m = default_camera_pose(model)
-    return replace(scaled(model, link_scale), camera=CameraPose(eye_m, look_at_m))
+    if offset:
+        yaw, pitch = np.radians(np.asarray(camera_turn_deg, dtype=float))
+        moved = turned_camera(CameraConfig(eye_m=eye_m, look_at_m=look_at_m), camera_shift_m, (yaw, pitch, 0.0))
+        eye_m, look_at_m = moved.eye_m, moved.look_at_m
+    arm = model if link_scale == 1.0 else scaled(model, link_scale)
+    return replace(arm, camera=CameraPose(eye_m, look_at_m))
+
+
+def spec_plant(model: RobotDescription, spec: ArmSpec) -> RobotDescription:
+    """The plant of a simulated or mock arm opened by `spec` (`plant_description`)."""
+    return plant_description(model, spec.link_scale, spec.camera_shift_m, spec.camera_turn_deg)
 
 
 def _open_sim(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
     from hal.sim.arm import SimArm
 
-    arm = SimArm(plant_description(model, spec.link_scale), _arm_config(spec))
+    arm = SimArm(spec_plant(model, spec), _arm_config(spec))
     _connect(arm)
     return OpenedArm(arm, plant=arm.scene, teleport=arm.teleport)
 
@@ -198,7 +239,7 @@ def _open_sim(model: RobotDescription, spec: ArmSpec) -> OpenedArm:
 def _open_with_plant(model: RobotDescription, spec: ArmSpec,
                      make_arm: Callable[[SimScene], MockCanArm | MockCia402CanArm]) -> OpenedArm:
     """Connect `make_arm(plant)`, an arm that owns a new plant of `model`; the plant is closed if that raises."""
-    plant = SimScene(plant_description(model, spec.link_scale))
+    plant = SimScene(spec_plant(model, spec))
     try:
         arm = make_arm(plant)
         _connect(arm)

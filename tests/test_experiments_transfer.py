@@ -20,9 +20,9 @@ def recorded(monkeypatch):
     the nominal policy at x1.10, which end 5 cm away."""
     calls = []
 
-    def fake_deploy(path, robot, level, episodes, seed, targets, oracle_stop, seeds):
+    def fake_deploy(path, robot, level, episodes, seed, targets, oracle_stop, seeds, camera):
         calls.append({"path": path, "level": level, "episodes": episodes, "targets": targets,
-                      "oracle_stop": oracle_stop, "seeds": seeds})
+                      "oracle_stop": oracle_stop, "seeds": seeds, "camera": camera})
         far = "nominal" in str(path) and level == 1.10
         return {"final_distance_cm": [5.0 if far else 1.0] * episodes, "success": [not far] * episodes,
                 "ended_by": ["stop"] * episodes, "faults": []}
@@ -44,6 +44,10 @@ def test_a_sweep_deploys_each_policy_on_its_seeds_targets_with_the_policys_own_s
         assert np.allclose(call["targets"], transfer.episode_targets("puma560", call["seeds"]))
     seeds_by_stream = {tuple(c["seeds"]) for c in recorded}
     assert len(seeds_by_stream) == 2  # one stream per seed, the same for every policy and level
+    cameras = {c["seeds"][0]: c["camera"] for c in recorded}
+    assert len(set(cameras.values())) == 2  # one camera offset per seed, the same for every policy and level
+    for shift, turn in cameras.values():
+        assert 0 < max(map(abs, shift)) <= transfer.CAMERA_SHIFT_M and 0 < max(map(abs, turn)) <= 2.0
     rows = {r["level"]: r["controllers"] for r in out["summary"]["rows"]}
     assert rows[1.1]["policy:nominal"]["success"] == {"mean": 0.0, "std": 0.0, "n": 2}
     assert rows[1.1]["policy:robust"]["median_cm"]["mean"] == 1.0

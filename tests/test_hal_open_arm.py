@@ -82,3 +82,29 @@ def test_the_application_names_no_backend_class() -> None:
             if isinstance(node, ast.ImportFrom) and any(a.name in backend_classes for a in node.names):
                 offenders.append(f"{rel}:{node.lineno}")
     assert offenders == []
+
+
+def test_a_plant_camera_offset_moves_the_camera_from_the_setups_pose_and_nothing_else(puma560) -> None:
+    from hal.open_arm import spec_plant
+    from hal.sim.scene import default_camera_pose
+
+    eye, look = (np.asarray(p) for p in default_camera_pose(puma560))
+    moved = spec_plant(puma560, ArmSpec(camera_shift_m=(0.02, 0.0, -0.01), camera_turn_deg=(2.0, 0.0)))
+    assert np.allclose(moved.camera.eye_m, eye + [0.02, 0.0, -0.01])
+    view, new_view = look - eye, np.asarray(moved.camera.look_at_m) - moved.camera.eye_m
+    azimuth = np.degrees(np.arctan2(new_view[1], new_view[0]) - np.arctan2(view[1], view[0]))
+    assert azimuth == pytest.approx(2.0, abs=1e-6)  # yaw about the world z axis: the view's heading turns 2 deg
+    assert new_view[2] / np.linalg.norm(new_view) == pytest.approx(view[2] / np.linalg.norm(view))  # no pitch
+    assert moved.dh == puma560.dh  # the links stay the model's
+    assert spec_plant(puma560, ArmSpec()) is puma560
+
+
+@pytest.mark.parametrize("spec, message", [
+    ({"camera_turn_deg": (20.0, 0.0)}, r"camera_turn_deg must be 2 finite numbers within \+-15"),
+    ({"camera_shift_m": (0.0, float("nan"), 0.0)}, "camera_shift_m must be 3 finite numbers"),
+    ({"camera_shift_m": (0.1, 0.0)}, "camera_shift_m must be 3 finite numbers"),
+    ({"backend": "can", "camera_shift_m": (0.01, 0.0, 0.0)}, "a real arm's camera is where it is"),
+])
+def test_a_plant_camera_offset_that_is_too_large_or_on_a_real_arm_is_refused(spec, message) -> None:
+    with pytest.raises(ArmSpecError, match=message):
+        ArmSpec(**spec)

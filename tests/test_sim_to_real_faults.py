@@ -33,7 +33,7 @@ def deploy(monkeypatch):
     def run(ended_by: list[str], episodes: int = 2, retries: int = 2) -> dict:
         script = list(ended_by)
 
-        def fake_open(model, level, metadata, oracle_stop):
+        def fake_open(model, level, metadata, oracle_stop, camera):
             if script and script[0] == NO_ARM:
                 script.pop(0)
                 raise HalError("motor id(s) [1] did not answer within 0.5 s")

@@ -39,7 +39,8 @@ def run(args: argparse.Namespace) -> int:
                    bitrate=args.bitrate, joint_map=args.joint_map, link_scale=args.link_scale, camera=args.camera,
                    feedback_timeout_s=args.feedback_timeout, protocol=args.protocol, fd=args.fd,
                    data_bitrate=args.data_bitrate, control_process=args.control_process,
-                   realtime_priority=args.rt_priority)
+                   realtime_priority=args.rt_priority, camera_shift_m=tuple(args.camera_shift),
+                   camera_turn_deg=tuple(args.camera_turn))
     notes = [check_deploy_target(model, spec, checkpoint.metadata, target) if target is not None else None,
              link_scale_note(checkpoint.metadata, spec.link_scale)]
     for note in filter(None, notes):
@@ -69,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
     frames = result.frames
     summary = {
         "backend": args.backend + ("+mock" if args.backend == "can" and args.mock else ""),
-        "robot": args.robot, "link_scale": args.link_scale, "episodes": len(result.episodes),
+        "robot": args.robot, "link_scale": args.link_scale, "camera_shift_m": list(spec.camera_shift_m),
+        "camera_turn_deg": list(spec.camera_turn_deg), "episodes": len(result.episodes),
         "success_rate": result.success_rate,
         "stops": stop_counts(e.ended_by for e in result.episodes),
         "first_passage_rate": float(np.mean([e.first_passage for e in result.episodes])) if result.episodes else None,
@@ -256,6 +258,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "where the calibration projects it (a camera that moved; default 12, at 640x480)")
     parser.add_argument("--link-scale", type=positive_float, default=1.0,
                         help="the simulated/mock arm's link-length factor (the model stays nominal)")
+    parser.add_argument("--camera-shift", type=float, nargs=3, default=[0.0, 0.0, 0.0], metavar=("DX", "DY", "DZ"),
+                        help="the simulated/mock plant's camera moved this far [m] along the world axes from where "
+                             "the setup (and its calibration) puts it, e.g. 0.02 0 -0.01; at most 0.25")
+    parser.add_argument("--camera-turn", type=float, nargs=2, default=[0.0, 0.0], metavar=("YAW", "PITCH"),
+                        help="the simulated/mock plant's camera turned by YAW and PITCH [deg] from the setup's; at "
+                             "most 15")
     parser.add_argument("--target", nargs="+", default=["random"],
                         help="X Y Z in metres, or a target mode: random (default), fixed, lattice")
     parser.add_argument("--fallback", choices=["ik", "none"], default="none",

@@ -49,6 +49,9 @@ from robots.description import RobotDescription, scaled
 from robots.files import atomic_write_text
 
 ACTION_SET = "fine"
+CameraOffset = tuple[tuple[float, float, float], tuple[float, float]]
+"""A mock plant camera's (shift [m] along x, y, z; (yaw, pitch) turn [deg]) from the setup's pose."""
+NO_CAMERA_OFFSET: CameraOffset = ((0.0, 0.0, 0.0), (0.0, 0.0))
 LEVELS: tuple[float, ...] = (1.0, 1.05, 1.10, 1.15, 1.20)  # at 1.0 the only gap is the CAN backend
 QUICK_LEVELS: tuple[float, ...] = (1.10,)
 FULL = {"nominal": TrainBudget(steps=40_000),
@@ -119,12 +122,13 @@ def nominal_checkpoint(jobs_root: Path, params: Mapping[str, Any]) -> Path:
 
 def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: int, seed: int,
                    retries: int = FAULT_RETRIES, targets: Sequence[np.ndarray] | None = None,
-                   oracle_stop: bool = EXPERIMENT_ORACLE_STOP, seeds: Sequence[int] | None = None
-                   ) -> dict[str, Any]:
+                   oracle_stop: bool = EXPERIMENT_ORACLE_STOP, seeds: Sequence[int] | None = None,
+                   camera: CameraOffset = NO_CAMERA_OFFSET) -> dict[str, Any]:
     """Episodes of a policy on a mock CAN arm whose links are `level` x nominal; errors [cm] per episode.
     Episode i starts from seed `seed + i` (`seeds[i]` when given) at `targets[i]` [m] (None: every episode at
     the nominal arm's fixed target); `oracle_stop` also ends it, as a success, when the plant's true distance
-    falls below the threshold (else only the policy's stop or the step limit do).
+    falls below the threshold (else only the policy's stop or the step limit do). `camera`: the plant camera's
+    (shift [m], (yaw, pitch) [deg]) from the setup's pose.
 
     A fault stops the arm and ends its episode (`deploy.run_episode`); such an episode measures the fault,
     not the policy's reach, so it is run again on a freshly opened arm, at most `retries` times. Each fault,
@@ -134,7 +138,7 @@ def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: in
     checkpoint = load_checkpoint(checkpoint_path, expect={"robot": robot_label(robot)})
     policy = checkpoint_policy(checkpoint, threads=1)
     model = load_arm(robot)
-    open_env = partial(_mock_can_env, model, level, checkpoint.metadata, oracle_stop=oracle_stop)
+    open_env = partial(_mock_can_env, model, level, checkpoint.metadata, oracle_stop=oracle_stop, camera=camera)
     env: ReachEnv | None = None
     reports, faults = [], []
     try:
@@ -175,11 +179,12 @@ def _try_open(open_env: Callable[[], ReachEnv]) -> tuple[ReachEnv | None, str]:
 
 
 def _mock_can_env(model: RobotDescription, level: float, metadata: CheckpointMetadata,
-                  oracle_stop: bool = EXPERIMENT_ORACLE_STOP) -> ReachEnv:
+                  oracle_stop: bool = EXPERIMENT_ORACLE_STOP, camera: CameraOffset = NO_CAMERA_OFFSET) -> ReachEnv:
     """A freshly opened mock CAN arm with links `level` x nominal, in the env the policy file asks for
-    (`oracle_stop`: as `deploy_on_mock`). Raises HalError when the arm does not come up (the arm is closed
-    again if the env cannot be built)."""
-    opened, scene = open_backend(model, ArmSpec(backend="can", mock=True, link_scale=level), rig=policy_rig(metadata))
+    (`oracle_stop`, `camera`: as `deploy_on_mock`). Raises HalError when the arm does not come up (the arm is
+    closed again if the env cannot be built)."""
+    spec = ArmSpec(backend="can", mock=True, link_scale=level, camera_shift_m=camera[0], camera_turn_deg=camera[1])
+    opened, scene = open_backend(model, spec, rig=policy_rig(metadata))
     try:
         return deploy_env(opened, scene, metadata, "fixed", oracle_stop=oracle_stop)
     except BaseException:

@@ -4,7 +4,8 @@ from the model, on random targets, beside IK/FK on the nominal and on a calibrat
 Per robot, link-scale level and seed, one job deploys one policy file (`POLICIES`: the shipped robust policy,
 trained under domain randomisation, and the nominal policy of the same recipe trained without it) for
 `episodes` episodes to a mock CAN arm with links x level (mock motors on a virtual bus, pybullet plant seen by
-the nominal arm's camera: `hal.open_arm.plant_description`). Episodes end on the policy's own stop or at the
+the nominal arm's camera, moved and turned per seed from its calibrated pose by up to CAMERA_SHIFT_M and
+CAMERA_TURN_DEG: `hal.open_arm.plant_description`). Episodes end on the policy's own stop or at the
 step limit, never on a distance; the plant's true distance only scores them. Episode i of seed s starts from
 `SeedStream(Purpose.TRANSFER, s).seed(i)` at a random target drawn from that seed in the nominal model's
 workspace (a real user places targets where the model says the arm reaches); no training stream shares one.
@@ -38,7 +39,7 @@ from robots.description import scaled
 
 LEVELS: tuple[float, ...] = (0.90, 1.00, 1.10, 1.20)
 QUICK_LEVELS: tuple[float, ...] = (1.10,)
-EPISODES = {"full": 5, "quick": 1}  # per seed and cell
+EPISODES = {"full": 10, "quick": 1}  # per seed and cell
 NOMINAL_DIR = PRETRAINED_DIR / "nominal"
 POLICIES: dict[str, str] = {
     "robust": "the shipped policy (reach_stack/pretrained/ROBOT.pt), trained under domain randomisation",
@@ -46,6 +47,9 @@ POLICIES: dict[str, str] = {
 }
 REACHED_CM = 100 * TrainConfig().success_threshold_m
 CALIBRATION_SEED = 4_400  # the calibration poses' noise: one fixed draw per level, never a target seed
+CAMERA_SEED = 5_500  # the plant camera's offset per seed: its own draw, never a target seed
+CAMERA_SHIFT_M = 0.02  # the plant camera moves up to this along each axis from its calibrated pose [m]
+CAMERA_TURN_DEG = 2.0  # and turns up to this in yaw and pitch [deg]
 GOAL_SUCCESS = 0.9  # the closed-loop issue's goal at every level
 
 
@@ -60,6 +64,15 @@ def episode_seeds(seed: int, episodes: int) -> list[int]:
     """The episode seeds of seed `seed`'s target stream (Purpose.TRANSFER)."""
     stream = SeedStream(Purpose.TRANSFER, seed)
     return [stream.seed(i) for i in range(episodes)]
+
+
+def camera_offset(seed: int) -> dict[str, list[float]]:
+    """The plant camera's offset from its calibrated pose for seed `seed` (one draw per seed, the same at every
+    level and for every controller): shift [m] per axis within CAMERA_SHIFT_M, yaw and pitch [deg] within
+    CAMERA_TURN_DEG."""
+    rng = np.random.default_rng([CAMERA_SEED, seed])
+    return {"shift_m": [round(float(v), 4) for v in rng.uniform(-CAMERA_SHIFT_M, CAMERA_SHIFT_M, 3)],
+            "turn_deg": [round(float(v), 3) for v in rng.uniform(-CAMERA_TURN_DEG, CAMERA_TURN_DEG, 2)]}
 
 
 def episode_targets(robot: str, seeds: list[int]) -> list[np.ndarray]:
@@ -83,8 +96,10 @@ def transfer_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> d
     robot, level = params["robot"], float(params["level"])
     seeds = episode_seeds(int(params["seed"]), int(params["episodes"]))
     targets = episode_targets(robot, seeds)
+    camera = params["camera"]
     deployed = deploy_on_mock(policy_file(params["policy"], robot_label(robot)), robot, level, len(seeds),
-                              seed=0, targets=targets, oracle_stop=False, seeds=seeds)
+                              seed=0, targets=targets, oracle_stop=False, seeds=seeds,
+                              camera=(tuple(camera["shift_m"]), tuple(camera["turn_deg"])))
     return {"policy": deployed, "targets_m": [t.tolist() for t in targets], "episode_seeds": seeds,
             **baselines_cm(robot, level, targets)}
 
@@ -106,7 +121,7 @@ def stages(options: SweepOptions) -> list[list[Job]]:
                 continue
             jobs += [Job(f"{label}/{policy}/x{level:.2f}/s{seed}", transfer_job,
                          {"robot": robot, "policy": policy, "policy_sha256": digest, "level": level, "seed": seed,
-                          "episodes": episodes})
+                          "episodes": episodes, "camera": camera_offset(seed)})
                      for level in levels for seed in range(options.seeds)]
     return [jobs]
 
@@ -145,7 +160,9 @@ CONTROLLER_LABELS = {"policy:robust": "robust policy (shipped)", "policy:nominal
 def render(summary: dict[str, Any], figures: Path, command: str) -> str:
     """The transfer tables and figures per robot."""
     parts = [f"Deployed through the CAN backend to mock arms whose links are the level x nominal (mock motors on a "
-             f"virtual bus, pybullet plant seen by the nominal arm's camera), random targets placed in the nominal "
+             f"virtual bus, pybullet plant seen by the nominal arm's camera, moved per seed by up to "
+             f"{100 * CAMERA_SHIFT_M:g} cm per axis and turned by up to {CAMERA_TURN_DEG:g} deg in yaw and pitch from "
+             f"its calibrated pose), random targets placed in the nominal "
              f"model's workspace. Policy episodes end on the policy's own stop or at the step limit; the plant's "
              f"true distance only scores them. IK/FK rows: open loop on the same targets. Success: final error < "
              f"{summary['reached_cm']:g} cm; each cell is mean ± std over seeds of the per-seed rate or median "
