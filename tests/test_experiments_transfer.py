@@ -82,3 +82,24 @@ def test_the_report_section_has_a_table_per_robot_and_two_figures(recorded, tmp_
 def test_an_unknown_policy_name_is_refused_naming_the_known_ones():
     with pytest.raises(KeyError, match="known: robust, nominal"):
         transfer.policy_file("best", "puma560")
+
+
+def test_a_target_the_camera_did_not_see_counts_as_missed_and_stays_out_of_the_medians():
+    def payload(seed, camera):
+        return {"params": {"robot": "puma560", "level": 1.1, "seed": seed, "policy": "robust"},
+                "result": {"policy": {"final_distance_cm": [1.0, 1.0], "faults": []}, "ik_nominal": [8.0, 9.0],
+                           "ik_calibrated": [0.1, 0.1], "ik_camera": camera, "localisation_cm": [0.5, None]}}
+
+    row = transfer.summarise([payload(0, [1.5, None]), payload(1, [3.0, None])])["rows"][0]
+    assert row["controllers"]["ik_camera"]["success"]["mean"] == 0.25  # 1 of 2, then 0 of 2
+    assert row["controllers"]["ik_camera"]["median_cm"]["mean"] == 2.25  # 1.5 and 3.0, the unseen left out
+    assert row["localisation"] == {"targets": 4, "seen_rate": 0.5, "median_cm": 0.5, "p90_cm": 0.5}
+
+
+def test_the_camera_localised_baseline_sees_the_moved_cameras_error():
+    targets = transfer.episode_targets("puma560", transfer.episode_seeds(0, 4))
+    still = transfer.baselines_cm("puma560", 1.0, targets)
+    moved = transfer.baselines_cm("puma560", 1.0, targets, {"shift_m": [0.02, 0.0, 0.0], "turn_deg": [0.0, 2.0]})
+    assert np.median(still["localisation_cm"]) < 1.0  # the calibrated camera where it was calibrated
+    assert np.median(moved["localisation_cm"]) > np.median(still["localisation_cm"]) + 1.0
+    assert moved["ik_camera"] == pytest.approx(moved["localisation_cm"], abs=0.05)  # exact model: IK hits the estimate

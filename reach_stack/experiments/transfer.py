@@ -26,16 +26,23 @@ from typing import Any
 
 import numpy as np
 
+from calibration.sim_capture import TINY_RENDERER_SPHERE_SILHOUETTE
+from hal.open_arm import ArmSpec, spec_plant
+from hal.sim.scene import SimScene
+from reach_stack.benchmarks.localisation import truth_calibration
+from reach_stack.camera_target import LOCALISATION_SIZE_PX, target_localiser
 from reach_stack.experiments import tables
 from reach_stack.experiments.arms import load_arm, robot_label
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
 from reach_stack.experiments.sensitivity import PAPER_TABLE2_CM, KinematicSettings, calibrate, ik_fk_error_m
 from reach_stack.experiments.sim_to_real import deploy_on_mock
 from reach_stack.policy_files import PRETRAINED_DIR
+from reach_stack.scene_objects import TargetBodies, rig_looks
 from reach_stack.seeds import Purpose, SeedStream
 from reach_stack.targets import TargetConfig, random_target
 from reach_stack.train import TrainConfig
-from robots.description import scaled
+from robots.description import RobotDescription, scaled
+from robots.kinematics import Kinematics
 
 LEVELS: tuple[float, ...] = (0.90, 1.00, 1.10, 1.20)
 QUICK_LEVELS: tuple[float, ...] = (1.10,)
@@ -51,6 +58,8 @@ CAMERA_SEED = 5_500  # the plant camera's offset per seed: its own draw, never a
 CAMERA_SHIFT_M = 0.02  # the plant camera moves up to this along each axis from its calibrated pose [m]
 CAMERA_TURN_DEG = 2.0  # and turns up to this in yaw and pitch [deg]
 GOAL_SUCCESS = 0.9  # the closed-loop issue's goal at every level
+BASELINES = ("ik_nominal", "ik_calibrated", "ik_camera")  # open-loop controllers scored on each job's targets
+RIG = "stand-v1"  # the shipped policies' rig: the target the camera localises for the IK baseline
 
 
 def policy_file(policy: str, robot: str) -> Path:
@@ -81,14 +90,49 @@ def episode_targets(robot: str, seeds: list[int]) -> list[np.ndarray]:
     return [random_target(model, TargetConfig(), np.random.default_rng(s)) for s in seeds]
 
 
-def baselines_cm(robot: str, level: float, targets: list[np.ndarray]) -> dict[str, list[float]]:
-    """Open-loop final errors [cm] on the arm with links x `level`: IK on the nominal model, and IK on the
-    model calibrated from noisy poses of the scaled arm."""
+def baselines_cm(robot: str, level: float, targets: list[np.ndarray],
+                 camera: Mapping[str, list[float]] | None = None) -> dict[str, list[float | None]]:
+    """Open-loop final errors [cm] on the arm with links x `level`: IK on the nominal model at the true target,
+    IK on the model calibrated from noisy poses of the scaled arm, and IK on the nominal model at the target the
+    plant's camera (moved by `camera` from its calibrated pose) localises (`camera_localised_cm`)."""
     nominal = load_arm(robot)
     true_arm = scaled(nominal, level)
     calibrated, _ = calibrate(nominal, true_arm, np.random.default_rng(CALIBRATION_SEED), KinematicSettings())
     return {"ik_nominal": [100 * ik_fk_error_m(nominal, true_arm, t) for t in targets],
-            "ik_calibrated": [100 * ik_fk_error_m(calibrated, true_arm, t) for t in targets]}
+            "ik_calibrated": [100 * ik_fk_error_m(calibrated, true_arm, t) for t in targets],
+            **camera_localised_cm(nominal, level, targets, camera or {"shift_m": [0.0] * 3, "turn_deg": [0.0] * 2})}
+
+
+def camera_localised_cm(nominal: RobotDescription, level: float, targets: list[np.ndarray],
+                        camera: Mapping[str, list[float]]) -> dict[str, list[float | None]]:
+    """Per target, as deploy's `--calibration` finds it: the ball of RIG rendered at 640x480 by the plant's
+    camera (links x `level`, the camera moved by `camera`, the arm at home), localised with the calibration of
+    the camera where the setup puts it (`bench localisation`'s truth calibration). "localisation_cm": the
+    estimate's error; "ik_camera": IK on the nominal model at the estimate, FK of the scaled arm, against the
+    true target. None for a target the camera does not see (deploy would hold the arm)."""
+    looks = rig_looks(RIG)
+    plant = spec_plant(nominal, ArmSpec(link_scale=level, camera_shift_m=tuple(camera["shift_m"]),
+                                        camera_turn_deg=tuple(camera["turn_deg"])))
+    localiser = target_localiser(truth_calibration(nominal), looks, TINY_RENDERER_SPHERE_SILHOUETTE)
+    true_arm = scaled(nominal, level)
+    located, reached = [], []
+    scene = SimScene(plant)
+    try:
+        bodies = TargetBodies(scene, looks)
+        for target in targets:
+            bodies.place(np.asarray(target)[None])
+            found = localiser.locate(scene.render(*LOCALISATION_SIZE_PX))
+            if found is None:
+                located.append(None)
+                reached.append(None)
+                continue
+            estimate = np.asarray(found.position_m)
+            located.append(100 * float(np.linalg.norm(estimate - target)))
+            solution = Kinematics(nominal).ik(estimate, joints=list(nominal.policy_joints))
+            reached.append(100 * float(np.linalg.norm(Kinematics(true_arm).fk_position(solution.q) - target)))
+    finally:
+        scene.close()
+    return {"localisation_cm": located, "ik_camera": reached}
 
 
 def transfer_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
@@ -101,7 +145,7 @@ def transfer_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> d
                               seed=0, targets=targets, oracle_stop=False, seeds=seeds,
                               camera=(tuple(camera["shift_m"]), tuple(camera["turn_deg"])))
     return {"policy": deployed, "targets_m": [t.tolist() for t in targets], "episode_seeds": seeds,
-            **baselines_cm(robot, level, targets)}
+            **baselines_cm(robot, level, targets, camera)}
 
 
 def _sha256(path: Path) -> str:
@@ -127,34 +171,55 @@ def stages(options: SweepOptions) -> list[list[Job]]:
 
 
 def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
-    """Per robot and level, per controller (each policy, IK nominal, IK calibrated): the success rate
-    (< REACHED_CM at the end) and the median final error [cm] per seed, as mean ± std over seeds."""
+    """Per robot and level, per controller (each policy and BASELINES): the success rate (< REACHED_CM at the
+    end; a target the camera did not see counts as missed) and the median final error [cm] of the episodes
+    that ran, per seed, as mean ± std over seeds; the camera's target error (`_localisation`)."""
     cells: dict[tuple[str, float], dict[str, dict[int, list[float]]]] = {}
+    located: dict[tuple[str, float], dict[int, list[float | None]]] = {}
     faults: dict[tuple[str, float], int] = {}
     for payload in results:
         p, r = payload["params"], payload["result"]
         key = (robot_label(p["robot"]), float(p["level"]))
         cell = cells.setdefault(key, {})
         cell.setdefault(f"policy:{p['policy']}", {})[p["seed"]] = r["policy"]["final_distance_cm"]
-        for baseline in ("ik_nominal", "ik_calibrated"):  # the same targets in every policy's job
+        for baseline in BASELINES:  # the same targets in every policy's job
             cell.setdefault(baseline, {})[p["seed"]] = r[baseline]
+        located.setdefault(key, {})[p["seed"]] = r["localisation_cm"]
         faults[key] = faults.get(key, 0) + len(r["policy"].get("faults", []))
     rows = []
     for (robot, level), cell in sorted(cells.items()):
         controllers = {}
         for name, per_seed in sorted(cell.items()):
             seeds = sorted(per_seed)
+            medians = [float(np.median(got)) for s in seeds if (got := [v for v in per_seed[s] if v is not None])]
             controllers[name] = {
                 "seeds": len(seeds), "episodes": sum(len(per_seed[s]) for s in seeds),
-                "success": tables.mean_std([float(np.mean(np.asarray(per_seed[s]) < REACHED_CM)) for s in seeds]),
-                "median_cm": tables.mean_std([float(np.median(per_seed[s])) for s in seeds])}
+                "success": tables.mean_std([_reached(per_seed[s]) for s in seeds]),
+                "median_cm": tables.mean_std(medians) if medians else None}
         rows.append({"robot": robot, "level": level, "controllers": controllers,
-                     "faults_rerun": faults[(robot, level)]})
+                     "localisation": _localisation(located[(robot, level)]), "faults_rerun": faults[(robot, level)]})
     return {"rows": rows, "reached_cm": REACHED_CM, "goal_success": GOAL_SUCCESS, "policies": POLICIES}
 
 
+def _reached(final_cm: list[float | None]) -> float:
+    """The share of episodes that ended within REACHED_CM (None: the target was not seen, so not reached)."""
+    return float(np.mean([v is not None and v < REACHED_CM for v in final_cm]))
+
+
+def _localisation(per_seed: Mapping[int, list[float | None]]) -> dict[str, Any]:
+    """The camera's target error [cm] over the targets it saw (each target once: one job per seed is enough,
+    the others repeat it) and the share it saw."""
+    values = [v for s in sorted(per_seed) for v in per_seed[s]]
+    seen = np.asarray([v for v in values if v is not None], dtype=float)
+    return {"targets": len(values), "seen_rate": len(seen) / max(len(values), 1),
+            "median_cm": float(np.median(seen)) if seen.size else None,
+            "p90_cm": float(np.percentile(seen, 90)) if seen.size else None}
+
+
 CONTROLLER_LABELS = {"policy:robust": "robust policy (shipped)", "policy:nominal": "nominal-trained policy",
-                     "ik_nominal": "IK/FK, nominal model", "ik_calibrated": "IK/FK, calibrated model"}
+                     "ik_nominal": "IK/FK, nominal model, true target",
+                     "ik_calibrated": "IK/FK, calibrated model, true target",
+                     "ik_camera": "IK/FK, nominal model, camera-localised target"}
 
 
 def render(summary: dict[str, Any], figures: Path, command: str) -> str:
@@ -172,14 +237,17 @@ def render(summary: dict[str, Any], figures: Path, command: str) -> str:
         rows = [r for r in summary["rows"] if r["robot"] == robot]
         names = [n for n in CONTROLLER_LABELS if any(n in r["controllers"] for r in rows)]
         header = ["link scale"] + [f"{CONTROLLER_LABELS[n]}: success / median cm" for n in names] + \
-                 ["seeds x episodes", "fault reruns"]
+                 ["camera's target error: median / p90 cm (seen)", "seeds x episodes", "fault reruns"]
         body = []
         for r in rows:
             cells = [f"{tables.fmt(r['controllers'][n]['success'])} / {tables.fmt(r['controllers'][n]['median_cm'])}"
                      if n in r["controllers"] else "-" for n in names]
             any_policy = next((r["controllers"][n] for n in names if n.startswith("policy:") and n in r["controllers"]),
                               r["controllers"][names[0]])
-            body.append([f"{r['level']:.2f}", *cells, f"{any_policy['seeds']} x "
+            loc = r["localisation"]
+            body.append([f"{r['level']:.2f}", *cells,
+                         f"{tables.fmt(loc['median_cm'])} / {tables.fmt(loc['p90_cm'])} ({loc['seen_rate']:.0%})",
+                         f"{any_policy['seeds']} x "
                          f"{any_policy['episodes'] // max(any_policy['seeds'], 1)}", str(r["faults_rerun"])])
         success_png = _plot(rows, names, "success", figures / f"transfer_success_{robot}.png", robot, summary)
         error_png = _plot(rows, names, "median_cm", figures / f"transfer_error_{robot}.png", robot, summary)
@@ -199,7 +267,8 @@ def _plot(rows: list[dict[str, Any]], names: list[str], key: str, path: Path, ro
     fig, ax = plt.subplots(figsize=(7.5, 3.6))
     levels = [r["level"] for r in rows]
     for name in names:
-        pts = [(r["level"], r["controllers"][name][key]) for r in rows if name in r["controllers"]]
+        pts = [(r["level"], r["controllers"][name][key]) for r in rows
+               if name in r["controllers"] and r["controllers"][name][key] is not None]
         ax.errorbar([p[0] for p in pts], [p[1]["mean"] for p in pts], yerr=[p[1]["std"] for p in pts],
                     marker="o", capsize=3, label=CONTROLLER_LABELS[name])
     if key == "success":
