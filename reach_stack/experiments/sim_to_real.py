@@ -45,6 +45,7 @@ from reach_stack.experiments.sensitivity import (
 from reach_stack.experiments.training import TRAIN_DIR, run_is_current, train_and_measure
 from reach_stack.policy_files import checkpoint_policy, policy_rig
 from reach_stack.train import TrainConfig
+from reach_stack.training.warm_start import FINE_TUNE_EPSILON_START
 from robots.description import RobotDescription, scaled
 from robots.files import atomic_write_text
 
@@ -59,7 +60,7 @@ FULL = {"nominal": TrainBudget(steps=40_000),
 QUICK = {"nominal": quick_budget(300), "finetune": quick_budget(100), "episodes": 1}
 NOMINAL_STAMP = "nominal.sha256"  # in a transfer job's folder: the nominal weights it started from
 FAULT_RETRIES = 2  # reruns of a deployed episode that a fault ended (then the job fails)
-FINETUNE_EPSILON_START = 0.2  # the fine-tune starts from a policy that reaches: explore a little, not from 1.0
+FINETUNE_EPSILON_START = FINE_TUNE_EPSILON_START  # a policy that reaches explores a little, not from 1.0
 REACHED_CM = 100 * TrainConfig().success_threshold_m  # a deployed episode ending this close counts as reached
 PLANT_CAMERA = "nominal"
 """Where the mock plant's camera is, a transfer job's parameter: the nominal arm's camera. Results whose
