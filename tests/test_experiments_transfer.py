@@ -74,7 +74,7 @@ def test_the_report_section_has_a_table_per_robot_and_two_figures(recorded, tmp_
                  "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)["summary"]
     text = transfer.render(summary, tmp_path / "figures", "reach-stack experiment transfer")
-    assert "| link scale | robust policy (shipped): success / median cm" in text
+    assert "| link scale | robust policy (shipped): reached / median cm" in text
     assert (tmp_path / "figures" / "transfer_success_puma560.png").stat().st_size > 1000
     assert (tmp_path / "figures" / "transfer_error_puma560.png").stat().st_size > 1000
 

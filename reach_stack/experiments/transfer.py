@@ -59,6 +59,7 @@ CAMERA_SHIFT_M = 0.02  # the plant camera moves up to this along each axis from 
 CAMERA_TURN_DEG = 2.0  # and turns up to this in yaw and pitch [deg]
 GOAL_SUCCESS = 0.9  # the closed-loop issue's goal at every level
 BASELINES = ("ik_nominal", "ik_calibrated", "ik_camera")  # open-loop controllers scored on each job's targets
+ERROR_FLOOR_CM = 0.05  # the error figure's floor: half a millimetre is a hit at any scale the table shows
 RIG = "stand-v1"  # the shipped policies' rig: the target the camera localises for the IK baseline
 
 
@@ -236,11 +237,11 @@ def render(summary: dict[str, Any], figures: Path, command: str) -> str:
     for robot in sorted({r["robot"] for r in summary["rows"]}):
         rows = [r for r in summary["rows"] if r["robot"] == robot]
         names = [n for n in CONTROLLER_LABELS if any(n in r["controllers"] for r in rows)]
-        header = ["link scale"] + [f"{CONTROLLER_LABELS[n]}: success / median cm" for n in names] + \
+        header = ["link scale"] + [f"{CONTROLLER_LABELS[n]}: reached / median cm" for n in names] + \
                  ["camera's target error: median / p90 cm (seen)", "seeds x episodes", "fault reruns"]
         body = []
         for r in rows:
-            cells = [f"{tables.fmt(r['controllers'][n]['success'])} / {tables.fmt(r['controllers'][n]['median_cm'])}"
+            cells = [f"{_percent(r['controllers'][n]['success'])} / {tables.fmt(r['controllers'][n]['median_cm'])}"
                      if n in r["controllers"] else "-" for n in names]
             any_policy = next((r["controllers"][n] for n in names if n.startswith("policy:") and n in r["controllers"]),
                               r["controllers"][names[0]])
@@ -258,6 +259,11 @@ def render(summary: dict[str, Any], figures: Path, command: str) -> str:
     return "\n".join(parts) + f"\nRegenerate: `{command}`\n"
 
 
+def _percent(stat: Mapping[str, Any]) -> str:
+    """A success rate's mean ± std over seeds in percent."""
+    return f"{100 * stat['mean']:.0f} ± {100 * stat['std']:.0f} %" if stat["n"] > 1 else f"{100 * stat['mean']:.0f} %"
+
+
 def _plot(rows: list[dict[str, Any]], names: list[str], key: str, path: Path, robot: str,
           summary: dict[str, Any]) -> Path:
     """Success rate or median error [cm] against link scale, one line per controller (error bars: std over
@@ -269,8 +275,12 @@ def _plot(rows: list[dict[str, Any]], names: list[str], key: str, path: Path, ro
     for name in names:
         pts = [(r["level"], r["controllers"][name][key]) for r in rows
                if name in r["controllers"] and r["controllers"][name][key] is not None]
-        ax.errorbar([p[0] for p in pts], [p[1]["mean"] for p in pts], yerr=[p[1]["std"] for p in pts],
-                    marker="o", capsize=3, label=CONTROLLER_LABELS[name])
+        means = np.asarray([p[1]["mean"] for p in pts], dtype=float)
+        spread = np.asarray([p[1]["std"] for p in pts], dtype=float)
+        if key == "median_cm":  # an exact model's sub-millimetre errors sit on the axis floor, not decades below
+            spread = np.where(means < ERROR_FLOOR_CM, 0.0, spread)
+            means = np.maximum(means, ERROR_FLOOR_CM)
+        ax.errorbar([p[0] for p in pts], means, yerr=spread, marker="o", capsize=3, label=CONTROLLER_LABELS[name])
     if key == "success":
         ax.axhline(summary["goal_success"], color="grey", ls="--", lw=1, label=f"goal {summary['goal_success']:.0%}")
         ax.set_ylim(-0.03, 1.03)
@@ -282,7 +292,8 @@ def _plot(rows: list[dict[str, Any]], names: list[str], key: str, path: Path, ro
             paper = sorted(PAPER_TABLE2_CM.items())
             ax.plot([s for s, _ in paper], [v[1] for _, v in paper], "kx", ls="none",
                     label="paper Table 2: IK/FK (fixed target)")
-        ax.set_ylabel("median final error [cm]")
+        ax.set_ylim(bottom=0.8 * ERROR_FLOOR_CM)
+        ax.set_ylabel(f"median final error [cm]\n(below {ERROR_FLOOR_CM:g} cm: drawn at {ERROR_FLOOR_CM:g})")
     ax.set_xlabel("link scale of the arm (model: x1.00)")
     ax.set_xticks(levels)
     ax.set_title(robot)
