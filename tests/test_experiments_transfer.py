@@ -103,3 +103,13 @@ def test_the_camera_localised_baseline_sees_the_moved_cameras_error():
     assert np.median(still["localisation_cm"]) < 1.0  # the calibrated camera where it was calibrated
     assert np.median(moved["localisation_cm"]) > np.median(still["localisation_cm"]) + 1.0
     assert moved["ik_camera"] == pytest.approx(moved["localisation_cm"], abs=0.05)  # exact model: IK hits the estimate
+
+
+def test_a_robot_without_shipped_policies_is_refused_naming_the_files_it_looked_for(monkeypatch, tmp_path):
+    from reach_stack.experiments.errors import ExperimentError
+    from reach_stack.experiments.grid import SweepOptions
+
+    monkeypatch.setattr(transfer, "NOMINAL_DIR", tmp_path)
+    monkeypatch.setattr(transfer, "PRETRAINED_DIR", tmp_path)
+    with pytest.raises(ExperimentError, match=r"no policy to transfer for robot 'puma560'.*puma560.pt"):
+        transfer.stages(SweepOptions(robots=("puma560",)))

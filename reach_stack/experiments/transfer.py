@@ -33,6 +33,7 @@ from reach_stack.benchmarks.localisation import truth_calibration
 from reach_stack.camera_target import LOCALISATION_SIZE_PX, target_localiser
 from reach_stack.experiments import tables
 from reach_stack.experiments.arms import load_arm, robot_label
+from reach_stack.experiments.errors import ExperimentError
 from reach_stack.experiments.grid import Experiment, Job, SweepOptions
 from reach_stack.experiments.sensitivity import PAPER_TABLE2_CM, KinematicSettings, calibrate, ik_fk_error_m
 from reach_stack.experiments.sim_to_real import deploy_on_mock
@@ -160,8 +161,13 @@ def stages(options: SweepOptions) -> list[list[Job]]:
     jobs = []
     for robot in options.robots:
         label = robot_label(robot)
-        for policy in POLICIES:
-            digest = _sha256(policy_file(policy, label))
+        files = {policy: policy_file(policy, label) for policy in POLICIES}
+        if not any(path.is_file() for path in files.values()):
+            listed = ", ".join(map(str, files.values()))
+            raise ExperimentError(f"no policy to transfer for robot '{label}': none of {listed} exists; the "
+                                  "experiment deploys the shipped policies of the catalogue arms")
+        for policy, path in files.items():
+            digest = _sha256(path)
             if not digest:
                 continue
             jobs += [Job(f"{label}/{policy}/x{level:.2f}/s{seed}", transfer_job,
