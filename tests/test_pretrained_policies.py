@@ -27,6 +27,19 @@ def test_a_shipped_policy_exists_for_each_catalogue_robot_with_its_metadata(robo
 
 
 @pytest.mark.parametrize("robot", ROBOTS)
+def test_a_shipped_policy_was_fine_tuned_under_domain_randomisation_from_the_nominal_file_shipped_beside_it(robot):
+    import hashlib
+
+    from reach_stack.randomisation import get_randomisation, trained_randomisation
+
+    meta = load_checkpoint(pretrained_path(robot)).metadata
+    assert meta.preset == "robust-v1" and trained_randomisation(meta.extra) == get_randomisation("robust-v1")
+    nominal = pretrained_path(robot).parent / "nominal" / f"{robot}.pt"
+    assert meta.extra["init_from"]["sha256"] == hashlib.sha256(nominal.read_bytes()).hexdigest()
+    assert trained_randomisation(load_checkpoint(nominal).metadata.extra).is_none
+
+
+@pytest.mark.parametrize("robot", ROBOTS)
 def test_a_shipped_policy_stops_by_itself_near_random_targets_and_far_closer_than_chance(robot):
     checkpoint = load_policy("pretrained", robot)
     env = ReachEnv(robot=robot, config=policy_env_config(checkpoint.metadata, "random"))  # its stop ends episodes
