@@ -20,9 +20,9 @@ def recorded(monkeypatch):
     the nominal policy at x1.10, which end 5 cm away."""
     calls = []
 
-    def fake_deploy(path, robot, level, episodes, seed, targets, oracle_stop, seeds, camera):
+    def fake_deploy(path, robot, level, episodes, seed, targets, oracle_stop, seeds, camera, revisit_guard):
         calls.append({"path": path, "level": level, "episodes": episodes, "targets": targets,
-                      "oracle_stop": oracle_stop, "seeds": seeds, "camera": camera})
+                      "oracle_stop": oracle_stop, "seeds": seeds, "camera": camera, "guard": revisit_guard})
         far = "nominal" in str(path) and level == 1.10
         return {"final_distance_cm": [5.0 if far else 1.0] * episodes, "success": [not far] * episodes,
                 "ended_by": ["stop"] * episodes, "faults": []}
@@ -39,6 +39,7 @@ def test_a_sweep_deploys_each_policy_on_its_seeds_targets_with_the_policys_own_s
     assert {c["path"].name for c in recorded} == {"puma560.pt"}
     assert {c["path"].parent.name for c in recorded} == {"pretrained", "nominal"}
     assert not any(c["oracle_stop"] for c in recorded)  # only the policy's stop or the step limit end episodes
+    assert all(c["guard"] for c in recorded)  # as deploy runs a policy by default
     for call in recorded:
         assert all(stream_of(s)[0] is Purpose.TRANSFER for s in call["seeds"])
         assert np.allclose(call["targets"], transfer.episode_targets("puma560", call["seeds"]))

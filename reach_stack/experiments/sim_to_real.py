@@ -43,7 +43,7 @@ from reach_stack.experiments.sensitivity import (
     target_of,
 )
 from reach_stack.experiments.training import TRAIN_DIR, run_is_current, train_and_measure
-from reach_stack.policy_files import checkpoint_policy, policy_rig
+from reach_stack.policy_files import checkpoint_policy, policy_rig, revisit_guarded
 from reach_stack.train import TrainConfig
 from reach_stack.training.warm_start import FINE_TUNE_EPSILON_START
 from robots.description import RobotDescription, scaled
@@ -124,12 +124,13 @@ def nominal_checkpoint(jobs_root: Path, params: Mapping[str, Any]) -> Path:
 def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: int, seed: int,
                    retries: int = FAULT_RETRIES, targets: Sequence[np.ndarray] | None = None,
                    oracle_stop: bool = EXPERIMENT_ORACLE_STOP, seeds: Sequence[int] | None = None,
-                   camera: CameraOffset = NO_CAMERA_OFFSET) -> dict[str, Any]:
+                   camera: CameraOffset = NO_CAMERA_OFFSET, revisit_guard: bool = False) -> dict[str, Any]:
     """Episodes of a policy on a mock CAN arm whose links are `level` x nominal; errors [cm] per episode.
     Episode i starts from seed `seed + i` (`seeds[i]` when given) at `targets[i]` [m] (None: every episode at
     the nominal arm's fixed target); `oracle_stop` also ends it, as a success, when the plant's true distance
     falls below the threshold (else only the policy's stop or the step limit do). `camera`: the plant camera's
-    (shift [m], (yaw, pitch) [deg]) from the setup's pose.
+    (shift [m], (yaw, pitch) [deg]) from the setup's pose. `revisit_guard`: the policy acts behind the revisit
+    guard, as `deploy` runs it by default (`policy_files.revisit_guarded`); else plain greedy.
 
     A fault stops the arm and ends its episode (`deploy.run_episode`); such an episode measures the fault,
     not the policy's reach, so it is run again on a freshly opened arm, at most `retries` times. Each fault,
@@ -150,7 +151,8 @@ def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: in
                 if env is not None:
                     target = target_of(model) if targets is None else np.asarray(targets[ep], dtype=float)
                     episode_seed = seed + ep if seeds is None else int(seeds[ep])
-                    report = run_episode(env, policy, seed=episode_seed, target_m=target)
+                    acting = revisit_guarded(policy, env) if revisit_guard else policy
+                    report = run_episode(env, acting, seed=episode_seed, target_m=target)
                     if not report.ended_by.startswith("fault"):
                         reports.append(report)
                         break

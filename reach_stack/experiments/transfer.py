@@ -5,12 +5,13 @@ Per robot, link-scale level and seed, one job deploys one policy file (`POLICIES
 trained under domain randomisation, and the nominal policy of the same recipe trained without it) for
 `episodes` episodes to a mock CAN arm with links x level (mock motors on a virtual bus, pybullet plant seen by
 the nominal arm's camera, moved and turned per seed from its calibrated pose by up to CAMERA_SHIFT_M and
-CAMERA_TURN_DEG: `hal.open_arm.plant_description`). Episodes end on the policy's own stop or at the
-step limit, never on a distance; the plant's true distance only scores them. Episode i of seed s starts from
-`SeedStream(Purpose.TRANSFER, s).seed(i)` at a random target drawn from that seed in the nominal model's
-workspace (a real user places targets where the model says the arm reaches); no training stream shares one.
-The same targets score the open-loop baselines: IK on the nominal model, FK of the scaled arm; and IK on the
-model a kinematic calibration identified from 20 noisy poses of the scaled arm (`sensitivity.calibrate`).
+CAMERA_TURN_DEG: `hal.open_arm.plant_description`), behind the revisit guard as `deploy` runs it. Episodes
+end on the policy's own stop or at the step limit, never on a distance; the plant's true distance only scores
+them. Episode i of seed s starts from `SeedStream(Purpose.TRANSFER, s).seed(i)` at a random target drawn from
+that seed in the nominal model's workspace (a real user places targets where the model says the arm
+reaches); no training stream shares one. The same targets score the open-loop baselines: IK on the nominal
+model, FK of the scaled arm; IK on the model a kinematic calibration identified from 20 noisy poses of the
+scaled arm (`sensitivity.calibrate`); and IK on the nominal model at the target the moved camera localises.
 
 Statistics are per seed (each seed an independent target stream): success rate and median final error per
 seed, then mean and spread over seeds; repeated identical episodes are never counted as n. The job
@@ -61,6 +62,7 @@ CAMERA_TURN_DEG = 2.0  # and turns up to this in yaw and pitch [deg]
 GOAL_SUCCESS = 0.9  # the closed-loop issue's goal at every level
 BASELINES = ("ik_nominal", "ik_calibrated", "ik_camera")  # open-loop controllers scored on each job's targets
 ERROR_FLOOR_CM = 0.05  # the error figure's floor: half a millimetre is a hit at any scale the table shows
+REVISIT_GUARD = True  # the policies act as `deploy` runs them by default: behind the revisit guard
 RIG = "stand-v1"  # the shipped policies' rig: the target the camera localises for the IK baseline
 
 
@@ -145,7 +147,8 @@ def transfer_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> d
     camera = params["camera"]
     deployed = deploy_on_mock(policy_file(params["policy"], robot_label(robot)), robot, level, len(seeds),
                               seed=0, targets=targets, oracle_stop=False, seeds=seeds,
-                              camera=(tuple(camera["shift_m"]), tuple(camera["turn_deg"])))
+                              camera=(tuple(camera["shift_m"]), tuple(camera["turn_deg"])),
+                              revisit_guard=bool(params["revisit_guard"]))
     return {"policy": deployed, "targets_m": [t.tolist() for t in targets], "episode_seeds": seeds,
             **baselines_cm(robot, level, targets, camera)}
 
@@ -172,7 +175,7 @@ def stages(options: SweepOptions) -> list[list[Job]]:
                 continue
             jobs += [Job(f"{label}/{policy}/x{level:.2f}/s{seed}", transfer_job,
                          {"robot": robot, "policy": policy, "policy_sha256": digest, "level": level, "seed": seed,
-                          "episodes": episodes, "camera": camera_offset(seed)})
+                          "episodes": episodes, "camera": camera_offset(seed), "revisit_guard": REVISIT_GUARD})
                      for level in levels for seed in range(options.seeds)]
     return [jobs]
 
@@ -235,7 +238,8 @@ def render(summary: dict[str, Any], figures: Path, command: str) -> str:
              f"virtual bus, pybullet plant seen by the nominal arm's camera, moved per seed by up to "
              f"{100 * CAMERA_SHIFT_M:g} cm per axis and turned by up to {CAMERA_TURN_DEG:g} deg in yaw and pitch from "
              f"its calibrated pose), random targets placed in the nominal "
-             f"model's workspace. Policy episodes end on the policy's own stop or at the step limit; the plant's "
+             f"model's workspace. The policies act behind the revisit guard (deploy's default); their episodes end on "
+             f"the policy's own stop or at the step limit; the plant's "
              f"true distance only scores them. IK/FK rows: open loop on the same targets. Success: final error < "
              f"{summary['reached_cm']:g} cm; each cell is mean ± std over seeds of the per-seed rate or median "
              f"(each seed its own target stream). Policies: "
