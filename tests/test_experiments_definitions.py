@@ -21,6 +21,7 @@ from reach_stack.experiments.training import (
     stored_definition,
     train_and_measure,
 )
+from reach_stack.experiments.transfer import EXPERIMENT as TRANSFER
 from reach_stack.runs import RunFolder
 
 BUDGET = quick_budget(150)
@@ -101,7 +102,11 @@ def test_an_experiment_run_is_defined_by_fast_v1_whatever_fast_is_now():
     assert set(BUDGET.agent_overrides) & {"aux_weight", "ema_decay"} == set()  # the version carries them
 
 
-@pytest.mark.parametrize("name", list_experiments())
+TRAINING_EXPERIMENTS = [name for name in list_experiments() if name != TRANSFER.name]
+"""The experiments whose jobs train (transfer deploys the shipped policy files and trains nothing)."""
+
+
+@pytest.mark.parametrize("name", TRAINING_EXPERIMENTS)
 def test_every_training_job_of_every_experiment_names_fast_v1(name):
     experiment = get_experiment(name)
     for quick in (True, False):
@@ -192,7 +197,7 @@ def test_every_committed_result_reads_as_its_job_now(raw):
         assert read == as_json(job.params), payload["job"]
 
 
-@pytest.mark.parametrize("name", list_experiments())
+@pytest.mark.parametrize("name", TRAINING_EXPERIMENTS)
 def test_every_training_job_of_every_experiment_checks_its_settings(name):
     experiment = get_experiment(name)
     jobs = [job for stage in experiment.stages(SweepOptions(experiment.default_robots, seeds=1, quick=True))
