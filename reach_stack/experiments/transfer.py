@@ -260,7 +260,9 @@ def render(summary: dict[str, Any], figures: Path, command: str) -> str:
                          f"{tables.fmt(loc['median_cm'])} / {tables.fmt(loc['p90_cm'])} ({loc['seen_rate']:.0%})",
                          f"{any_policy['seeds']} x "
                          f"{any_policy['episodes'] // max(any_policy['seeds'], 1)}", str(r["faults_rerun"])])
-        success_png = _plot(rows, names, "success", figures / f"transfer_success_{robot}.png", robot, summary)
+        # the share figure leaves out IK/FK at the true target on the nominal model: 0 % or 100 %, the table has it
+        reached = [n for n in names if n != "ik_nominal"]
+        success_png = _plot(rows, reached, "success", figures / f"transfer_success_{robot}.png", robot, summary)
         error_png = _plot(rows, names, "median_cm", figures / f"transfer_error_{robot}.png", robot, summary)
         parts += [f"### {robot}\n", tables.markdown_table(header, body) + "\n",
                   tables.figure_block(success_png, f"{robot}: share of random targets reached per link scale",
