@@ -283,6 +283,34 @@ def test_deploy_refuses_a_link_scale_for_a_real_can_arm_before_connecting(tiny_r
     assert "--link-scale sets the links of a simulated arm" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("flags, message", [
+    (["--camera-turn", "30", "0"], r"camera_turn_deg must be 2 finite numbers within \+-15"),
+    (["--backend", "can", "--camera-shift", "0.01", "0", "0"], "a real arm's camera is where it is"),
+])
+def test_deploy_refuses_a_bad_or_real_arm_camera_offset_before_connecting(tiny_run, tmp_path, capsys, no_backend,
+                                                                          flags, message):
+    import re
+
+    assert _deploy(tiny_run[0], tmp_path, *flags) == 1
+    assert re.search(message, capsys.readouterr().err)
+
+
+def test_deploy_hands_the_camera_offset_to_the_plant_it_opens(tiny_run, tmp_path, monkeypatch):
+    import reach_stack.deploy as deploy_module
+
+    class Opened(Exception):
+        pass
+
+    def spy(model, spec, *args, **kwargs):
+        raise Opened(spec)
+
+    monkeypatch.setattr(deploy_module, "open_backend", spy)
+    with pytest.raises(Opened) as opened:
+        _deploy(tiny_run[0], tmp_path, "--camera-shift", "0.02", "0", "-0.01", "--camera-turn", "2", "-1")
+    spec = opened.value.args[0]
+    assert (spec.camera_shift_m, spec.camera_turn_deg) == ((0.02, 0.0, -0.01), (2.0, -1.0))
+
+
 @pytest.fixture
 def legacy_policy(tmp_path):
     """A policy file as they were before the stop action: the `fine` set, no stop, no seed stream (its episodes

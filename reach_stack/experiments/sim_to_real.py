@@ -60,7 +60,6 @@ FULL = {"nominal": TrainBudget(steps=40_000),
 QUICK = {"nominal": quick_budget(300), "finetune": quick_budget(100), "episodes": 1}
 NOMINAL_STAMP = "nominal.sha256"  # in a transfer job's folder: the nominal weights it started from
 FAULT_RETRIES = 2  # reruns of a deployed episode that a fault ended (then the job fails)
-FINETUNE_EPSILON_START = FINE_TUNE_EPSILON_START  # a policy that reaches explores a little, not from 1.0
 REACHED_CM = 100 * TrainConfig().success_threshold_m  # a deployed episode ending this close counts as reached
 PLANT_CAMERA = "nominal"
 """Where the mock plant's camera is, a transfer job's parameter: the nominal arm's camera. Results whose
@@ -70,7 +69,7 @@ RECIPE_NOTE = (f"Both policies train like the sensitivity study's `{PRECISE_REWA
                f"success only within {1000 * PRECISE_MARGIN_M:g} mm of the fine set's floor on that arm, training "
                "that stops at its first greedy success (in full runs the nominal at most "
                f"{FULL['nominal'].steps} env steps, the fine-tune at most {FULL['finetune'].steps}, "
-               f"from the nominal weights with epsilon from {FINETUNE_EPSILON_START}, evaluated every "
+               f"from the nominal weights with epsilon from {FINE_TUNE_EPSILON_START}, evaluated every "
                f"{FULL['finetune'].eval_every_steps} steps, so that is the fewest it can report). Deployed "
                f"episodes end at the threshold the policy was trained to, or after {ReachConfig().max_steps} steps.")
 
@@ -94,7 +93,7 @@ def finetune_run(params: Mapping[str, Any]) -> tuple[TrainConfig, Mapping[str, A
     budget = TrainBudget.from_dict(params["budget"])
     config = budget.train_config(robot=params["robot"], targets=NOMINAL_FIXED, action_set=ACTION_SET,
                                  seed=params["seed"], link_scale=params["level"], **_recipe(params))
-    return config, {**budget.agent_overrides, "epsilon_start": FINETUNE_EPSILON_START}, budget.runtime
+    return config, {**budget.agent_overrides, "epsilon_start": FINE_TUNE_EPSILON_START}, budget.runtime
 
 
 def _recipe(params: Mapping[str, Any]) -> dict[str, Any]:
