@@ -1,8 +1,11 @@
-"""Real-time scheduling of a thread (Linux SCHED_FIFO), where the OS permits it."""
+"""What keeps a control thread on time: real-time scheduling (Linux SCHED_FIFO) where the OS permits it,
+and a heap the garbage collector does not scan in full while the arm runs."""
 
 from __future__ import annotations
 
+import gc
 import os
+import threading
 
 
 def request_fifo(priority: int, native_id: int = 0) -> str:
@@ -14,3 +17,35 @@ def request_fifo(priority: int, native_id: int = 0) -> str:
     except (AttributeError, OSError) as exc:
         return f"refused: {exc}"
     return f"SCHED_FIFO {priority}"
+
+
+_holders = 0  # connections that hold the heap frozen
+_holders_lock = threading.Lock()
+
+
+def freeze_heap() -> int:
+    """Collect garbage once, then move every object the garbage collector tracks into its permanent
+    generation (`gc.freeze`); returns how many objects are frozen. Pair each call with `thaw_heap()`.
+
+    A full collection stops every thread of the process while it scans all tracked objects: with torch,
+    pybullet and the CAN stack loaded (~180k objects) that is 90-190 ms (AMD EPYC, 2 cores), which a
+    250 Hz control thread meets as a stall of 20-45 periods. While frozen, a full collection scans only
+    what was made since (well under 1 ms), and nothing frozen is collected: a backend freezes at connect,
+    once the process has loaded what it keeps, and thaws at close. Never raises.
+    """
+    global _holders
+    with _holders_lock:
+        _holders += 1
+        gc.collect()
+        gc.freeze()
+        return gc.get_freeze_count()
+
+
+def thaw_heap() -> None:
+    """End one `freeze_heap()`; the last one returns the frozen objects to the collector (`gc.unfreeze`), so
+    they are collected again (and freed at exit). Never raises."""
+    global _holders
+    with _holders_lock:
+        _holders = max(_holders - 1, 0)
+        if _holders == 0:
+            gc.unfreeze()

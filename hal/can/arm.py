@@ -72,7 +72,7 @@ from hal.can.errors import CanBusError, CanConfigError, CanError, FrameError, Mo
 from hal.can.joint_map import JointMap
 from hal.can.scan import check_modes
 from hal.monitor import Tracking
-from hal.realtime import request_fifo
+from hal.realtime import freeze_heap, request_fifo, thaw_heap
 from hal.types import ArmState, ArmStatus
 from robots.description import RobotDescription
 
@@ -117,6 +117,9 @@ class CanArmConfig:
         control stacks use (Linux; needs CAP_SYS_NICE or an rtprio limit). None: normal scheduling.
         If the OS refuses, a WARNING is logged and the threads run normally; `CanArm.realtime_status`
         says what each thread got.
+    freeze_heap: at connect, freeze the heap (`hal.realtime.freeze_heap`): the garbage collector's full
+        collections, which stop every thread of the process for 90-190 ms with torch loaded, then scan
+        only objects made after the connect. False leaves the collector as it is.
     fd: open the bus as CAN FD and send FD frames. data_bitrate: the data phase's rate [bit/s] (FD
         only; at least `bitrate`). bitrate_switch: FD frames switch to the data bitrate (FD only;
         None: True with fd).
@@ -144,6 +147,7 @@ class CanArmConfig:
     max_bus_errors: int = 20
     recv_poll_s: float = 0.02
     realtime_priority: int | None = None
+    freeze_heap: bool = True
     fd: bool = False
     data_bitrate: int | None = None
     bitrate_switch: bool | None = None
@@ -255,6 +259,7 @@ class CanArm(BusDriver, Arm):
         self._pending_fault: str | None = None
         self._bus: can.BusABC | None = None
         self._threads: list[threading.Thread] = []
+        self._heap_frozen = False  # this connection holds a freeze_heap()
         self._stopping = threading.Event()  # replaced by each connection: its threads keep their own
         self._wake = threading.Event()
         self._command_ids = frozenset(self.joint_map.motor_ids)
@@ -312,6 +317,9 @@ class CanArm(BusDriver, Arm):
         self._bus_error_run = 0
         self._stopping = stopping = threading.Event()
         self._wake.clear()
+        if cfg.freeze_heap and not self._heap_frozen:
+            freeze_heap()
+            self._heap_frozen = True
         self._start_thread(lambda: self._receive_loop(self._bus, stopping), "can-arm-rx")
         try:
             self._send_special(Special.ENABLE)
@@ -422,6 +430,9 @@ class CanArm(BusDriver, Arm):
                 self._send_special(Special.DISABLE, quiet=True)
             self._bus.shutdown()
             self._bus = None
+        if self._heap_frozen:
+            thaw_heap()
+            self._heap_frozen = False
 
     def _wait_first_feedback(self, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
@@ -819,6 +830,8 @@ def _validate_config(cfg: CanArmConfig) -> None:
         raise CanConfigError(f"tracking_lag_s must be a non-negative number of seconds, got {cfg.tracking_lag_s!r}")
     if cfg.realtime_priority is not None and not 1 <= cfg.realtime_priority <= 99:
         raise CanConfigError(f"realtime_priority must be in 1..99 (SCHED_FIFO) or None, got {cfg.realtime_priority}")
+    if not isinstance(cfg.freeze_heap, bool):
+        raise CanConfigError(f"freeze_heap must be True or False, got {cfg.freeze_heap!r}")
     if cfg.mode_check not in _MODE_CHECKS:
         raise CanConfigError(f"mode_check {cfg.mode_check!r} is not valid; choose one of {list(_MODE_CHECKS)}")
     if not (math.isfinite(cfg.mode_probe_timeout_s) and cfg.mode_probe_timeout_s > 0):

@@ -54,6 +54,7 @@ from hal.can.cia402.joint_map import Cia402JointMap
 from hal.can.counters import Counters
 from hal.can.errors import CanBusError, CanConfigError, MotorNotAnsweringError
 from hal.monitor import Tracking
+from hal.realtime import freeze_heap, thaw_heap
 from hal.types import ArmState, ArmStatus
 from robots.description import RobotDescription
 
@@ -91,6 +92,8 @@ class Cia402ArmConfig:
     stop_mode: "disable" (controlword disable voltage: power stage off), "quick_stop" (the drive's quick
         stop) or "hold" (stay in operation enabled, the target held at the pose where the stop found it).
     tracking_lag_s: how long the drives may trail a setpoint (SYNC pipeline + position loop) [s].
+    freeze_heap: at connect, freeze the heap (`hal.realtime.freeze_heap`), so the garbage collector's full
+        collections do not stall the control thread; False leaves the collector as it is.
     """
 
     interface: str | None = None
@@ -107,6 +110,7 @@ class Cia402ArmConfig:
     enable_timeout_s: float = 0.5
     stop_mode: str = "disable"
     tracking_lag_s: float = 0.05
+    freeze_heap: bool = True
 
     def __post_init__(self) -> None:
         if self.stop_mode not in STOP_MODES:
@@ -126,6 +130,8 @@ class Cia402ArmConfig:
                                  f"({self.heartbeat_period_s} s): the consumer must allow for one beat")
         if not (math.isfinite(self.tracking_lag_s) and self.tracking_lag_s >= 0):
             raise CanConfigError(f"tracking_lag_s must be a non-negative number of seconds, got {self.tracking_lag_s}")
+        if not isinstance(self.freeze_heap, bool):
+            raise CanConfigError(f"freeze_heap must be True or False, got {self.freeze_heap!r}")
 
 
 @dataclass
@@ -216,6 +222,7 @@ class Cia402Arm(BusDriver, Arm):
         self._configured = False
         self._send_failure_run = 0
         self._thread: threading.Thread | None = None
+        self._heap_frozen = False  # this connection holds a freeze_heap()
         self._stopping = threading.Event()
         super().__init__(description, config, camera)
         self._period_s = 1.0 / self.config.control_rate_hz
@@ -267,6 +274,9 @@ class Cia402Arm(BusDriver, Arm):
                 node.nmt.state = "OPERATIONAL"
             self._wait_operational(cfg.connect_timeout_s)
             self._stopping = stopping = threading.Event()
+            if cfg.freeze_heap and not self._heap_frozen:
+                freeze_heap()
+                self._heap_frozen = True
             self._thread = threading.Thread(target=self._control_loop, args=(stopping,), name="cia402-control",
                                             daemon=True)
             self._thread.start()
@@ -411,6 +421,9 @@ class Cia402Arm(BusDriver, Arm):
             self._thread.join(timeout=_JOIN_TIMEOUT_S)
             if self._thread.is_alive():
                 log.warning("CiA 402 control thread did not stop within %s s", _JOIN_TIMEOUT_S)
+        if self._heap_frozen:
+            thaw_heap()
+            self._heap_frozen = False
         network, self._network = self._network, None
         if network is None:
             return
