@@ -253,3 +253,12 @@ def test_an_experiment_sweeps_a_user_arm_named_by_its_name(arm_config, tmp_path,
     with pytest.raises(RobotConfigError):
         resolve_robots(str(write_arm(tmp_path / "bad", CONFIG.replace('ee_link = "tool"', 'ee_link = "nope"'))),
                        ("puma560",))
+
+
+@pytest.mark.parametrize("bench", [["kinematics", "--n", "5"], ["rig", "--poses", "2", "--distances-cm", "5"],
+                                   ["localisation", "--n", "2"]], ids=lambda b: b[0])
+def test_the_benchmarks_take_a_user_arm_config(bench, arm_config, capsys):
+    assert main(["bench", *bench, "--robots", str(arm_config), "--json"]) == 0
+    assert "desk_arm" in capsys.readouterr().out
+    assert main(["bench", bench[0], "--robots", "my_arm", "--json"]) == 1
+    assert "unknown robot 'my_arm'" in capsys.readouterr().err

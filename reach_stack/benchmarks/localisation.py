@@ -28,8 +28,9 @@ from hal.sim.scene import CameraConfig, SceneConfig, SimScene
 from reach_stack.camera_target import LOCALISATION_SIZE_PX, CameraCalibration, load_camera_calibration, target_localiser
 from reach_stack.scene_objects import DEFAULT_RIG, RIGS, TargetBodies, rig_looks
 from reach_stack.targets import TargetConfig, random_target
-from robots.catalogue import get_robot, list_robots
+from robots.catalogue import list_robots
 from robots.description import RobotDescription
+from robots.user_robot import resolve_robot
 
 GOAL_MEDIAN_CM, GOAL_P90_CM = 1.0, 2.0
 
@@ -92,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the benchmark for each robot and print the figures."""
     results = []
     for name in args.robots:
-        desc = plant_description(get_robot(name), args.link_scale)
+        desc = plant_description(resolve_robot(name), args.link_scale)
         calibration = (truth_calibration(desc) if args.calibration is None
                        else load_camera_calibration(args.calibration, desc, _camera(desc)))
         results.append(bench_localisation(desc, calibration, args.rig, args.n, args.seed, progress=not args.json))
@@ -115,8 +116,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=200, help="random targets per robot (default 200)")
     p.add_argument("--seed", type=int, default=19000, help="seed of the random targets (default 19000)")
-    p.add_argument("--robots", nargs="+", default=list_robots(), choices=list_robots(), metavar="NAME",
-                   help=f"robots to measure (default: all of {', '.join(list_robots())})")
+    p.add_argument("--robots", nargs="+", default=list_robots(), metavar="ROBOT",
+                   help="catalogue robot names or user robot configs .toml/.json "
+                        f"(default: all of {', '.join(list_robots())})")
     p.add_argument("--rig", default=DEFAULT_RIG, choices=sorted(RIGS), help=f"target looks (default {DEFAULT_RIG})")
     p.add_argument("--link-scale", type=float, default=1.0,
                    help="the plant's link-length factor (its camera stays the nominal arm's; default 1)")

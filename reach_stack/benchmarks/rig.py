@@ -25,8 +25,9 @@ from hal.sim.scene import RGBA, SimScene, camera_matrices, camera_view_problem, 
 from reach_stack.camera_target import LOCALISATION_SIZE_PX
 from reach_stack.scene_objects import DEFAULT_RIG, RIGS, TargetBodies, TargetLooks, rig_looks
 from reach_stack.targets import TargetConfig
-from robots.catalogue import get_robot, list_robots
+from robots.catalogue import list_robots
 from robots.description import RobotDescription
+from robots.user_robot import resolve_robot
 
 DISTANCES_CM = (10.0, 5.0, 3.0, 2.0, 1.0)
 POLICY_SIZE_PX = (84, 84)
@@ -154,7 +155,7 @@ def _text(r: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark for each robot and print the figures."""
-    results = [bench_rig(get_robot(name), args.rig, args.poses, tuple(args.distances_cm), args.seed,
+    results = [bench_rig(resolve_robot(name), args.rig, args.poses, tuple(args.distances_cm), args.seed,
                          progress=not args.json) for name in args.robots]
     print(json.dumps(results) if args.json else "\n".join(_text(r) for r in results))
     return 0
@@ -168,8 +169,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                           "the target", description=__doc__.splitlines()[0])
     p.add_argument("--rig", default=DEFAULT_RIG, choices=sorted(RIGS),
                    help=f"the rig to measure (default {DEFAULT_RIG})")
-    p.add_argument("--robots", nargs="+", default=list_robots(), choices=list_robots(), metavar="NAME",
-                   help=f"robots to measure (default: all of {', '.join(list_robots())})")
+    p.add_argument("--robots", nargs="+", default=list_robots(), metavar="ROBOT",
+                   help="catalogue robot names or user robot configs .toml/.json "
+                        f"(default: all of {', '.join(list_robots())})")
     p.add_argument("--poses", type=positive_int, default=24, help="arm poses per robot (default 24)")
     p.add_argument("--distances-cm", nargs="+", type=positive_float, default=list(DISTANCES_CM), metavar="CM",
                    help="tool-to-target distances [cm] (default 10 5 3 2 1)")

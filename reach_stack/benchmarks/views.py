@@ -32,7 +32,7 @@ from reach_stack.env import ReachEnv
 from reach_stack.scene_objects import rig_looks
 from reach_stack.target_window import target_window, window_detector
 from reach_stack.targets import TargetConfig
-from robots.catalogue import get_robot, list_robots
+from robots.user_robot import resolve_robot
 
 INPUTS = ("wide", "zoom", "wide+zoom")
 OFFSET_SCALE = 20.0  # the fit reads offsets in units of 5 cm
@@ -42,7 +42,7 @@ MAX_OFFSET_M = 0.10
 def render_scenes(robot: str, rig: str, zoom: float, n_frames: int, seed: int, progress: bool = True
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(wide frames, windows, offsets [m]) of `n_frames` scenes: uint8 (N, 84, 84) twice and float32 (N, 3)."""
-    env = ReachEnv(robot=get_robot(robot), rig=rig, terminate_on_success=False, zoom=zoom, action_set="fine+stop")
+    env = ReachEnv(robot=resolve_robot(robot), rig=rig, terminate_on_success=False, zoom=zoom, action_set="fine+stop")
     rng = np.random.default_rng(seed)
     spec = ObservationSpec(frames=1)
     detector = window_detector(rig_looks(rig))
@@ -147,8 +147,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("views", help="how precisely a CNN reads the tool-to-target offset from the wide and "
                                             "the zoomed view", description=__doc__.splitlines()[0])
     p.add_argument("--rig", default="stand-v1", choices=sorted(RIGS), help="the rig drawn (default stand-v1)")
-    p.add_argument("--robots", nargs="+", default=["puma560"], choices=list_robots(), metavar="NAME",
-                   help="robots to measure (default puma560)")
+    p.add_argument("--robots", nargs="+", default=["puma560"], metavar="ROBOT",
+                   help="catalogue robot names or user robot configs .toml/.json (default puma560)")
     p.add_argument("--zoom", type=magnification, default=4.0, help="the window's magnification (default 4)")
     p.add_argument("--frames", type=positive_int, default=4000, help="scenes per robot (default 4000)")
     p.add_argument("--epochs", type=positive_int, default=25, help="epochs of each fit (default 25)")
