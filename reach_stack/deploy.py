@@ -240,7 +240,8 @@ class DeployRun:
     ends them on the world's distance (the simulator's truth, or on a real arm the nominal model's FK).
     After a stop the arm holds for `hold_after_stop_s` and the drift is measured. `cut_camera_after`: fault
     injection. `score_truth`: the truth URL of a stand-in arm (`mock-arm --serve-truth`), read after each
-    episode to score it, never during one; a real arm has none."""
+    episode to score it, never during one; a real arm has none. `episode_seeds` / `episode_targets_m`: one seed
+    and one target [m] per episode (an experiment's own draws), in place of `seed` and `target_m`."""
 
     episodes: int = 3
     seed: int | None = None
@@ -255,13 +256,29 @@ class DeployRun:
     hold_after_stop_s: float = 0.0
     camera_target: CameraTargetSpec | None = None  # the target from the camera (reach_stack.camera_target)
     score_truth: str | None = None
+    episode_seeds: tuple[int, ...] | None = None
+    episode_targets_m: tuple[np.ndarray, ...] | None = None
 
     @property
     def stream(self) -> SeedStream:
-        """The episodes' seeds."""
+        """The episodes' seeds (without `episode_seeds`)."""
         return SeedStream(Purpose.CLI, 0) if self.seed is None else SeedStream.explicit(self.seed)
 
+    def episode_seed(self, episode: int) -> int:
+        """Episode `episode`'s seed: `episode_seeds`'s entry, else the stream's."""
+        return self.episode_seeds[episode] if self.episode_seeds is not None else self.stream.seed(episode)
+
+    def episode_target_m(self, episode: int) -> np.ndarray | None:
+        """Episode `episode`'s target [m]: `episode_targets_m`'s entry, else `target_m` (None: the env draws it)."""
+        return self.episode_targets_m[episode] if self.episode_targets_m is not None else self.target_m
+
     def __post_init__(self) -> None:
+        for name in ("episode_seeds", "episode_targets_m"):
+            given = getattr(self, name)
+            if given is not None and len(given) < self.episodes:
+                raise ReachError(f"{name} has {len(given)} entries for {self.episodes} episodes: give one per episode")
+        if self.episode_seeds is not None and self.seed is not None:
+            raise ReachError("give the episodes' seeds either as a first seed or one per episode, not both")
         if not 0.0 <= self.hold_after_stop_s <= 60.0:
             raise ReachError(f"the hold after a stop is 0..60 s, got {self.hold_after_stop_s}")
         if self.fallback not in ("none", "ik"):
@@ -345,14 +362,15 @@ EpisodeDone = Callable[[int, Episode], None]
 
 def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: DeployRun,
            status: Callable[[int], Callable[[str], None] | None] | None = None,
-           episode_done: EpisodeDone | None = None) -> DeployResult:
+           episode_done: EpisodeDone | None = None, threads: int | None = None) -> DeployResult:
     """Open the backend, run `run`'s episodes of the checkpoint's policy on it, close it.
 
-    The one deployment path of `reach-stack deploy`, the demo and the sim-to-real experiment. `status(ep)`
-    gives a per-step status line callback for episode `ep` (or None). Raises HalError when the arm does
-    not come up, ReachError for a bad setup; a fault during an episode ends it and the run instead.
+    The one deployment path of `reach-stack deploy`, the demo and the sim-to-real and transfer experiments.
+    `status(ep)` gives a per-step status line callback for episode `ep` (or None); `threads`: torch's thread
+    count for the policy (None: as it is). Raises HalError when the arm does not come up, ReachError for a bad
+    setup; a fault during an episode ends it and the run instead.
     """
-    policy = checkpoint_policy(checkpoint)
+    policy = checkpoint_policy(checkpoint, threads=threads)
     policy_env_config(checkpoint.metadata, run.targets, run.oracle_stop)  # refused before the arm comes up
     rig = policy_rig(checkpoint.metadata)
     truth = stand_in_truth(spec, run)
@@ -377,11 +395,11 @@ def deploy(model: RobotDescription, checkpoint: Checkpoint, spec: ArmSpec, run: 
             for ep in range(run.episodes):
                 line = status(ep) if status is not None else None
                 record = ep < run.record
-                seed = run.stream.seed(ep)
+                seed = run.episode_seed(ep)
                 decider = supervisor if supervisor is not None else guard or policy
                 if camera is not None:
                     decider = TargetGate(decider, camera)
-                episode = run_episode(env, decider, seed=seed, target_m=run.target_m,
+                episode = run_episode(env, decider, seed=seed, target_m=run.episode_target_m(ep),
                                       record=record, status=line, driver=_driver_of(supervisor))
                 episodes.append(episode)
                 if truth is not None:

@@ -128,14 +128,16 @@ def test_sim_to_real_deploys_nominal_and_finetuned_policies_on_a_scaled_mock_can
 
     # the pipeline, not the policies, is under test: a smaller nominal budget, shorter deployed episodes
     monkeypatch.setitem(sim_to_real.QUICK, "nominal", SMALL_BUDGET)
-    deploy_env = sim_to_real.deploy_env
+    import reach_stack.deploy as deploy_module
+
+    deploy_env = deploy_module.deploy_env
 
     def deploy_env_of_few_steps(*args, **kwargs):
         env = deploy_env(*args, **kwargs)
         env.config = dataclasses.replace(env.config, max_steps=DEPLOY_STEPS)
         return env
 
-    monkeypatch.setattr(sim_to_real, "deploy_env", deploy_env_of_few_steps)
+    monkeypatch.setattr(deploy_module, "deploy_env", deploy_env_of_few_steps)  # the deployment path deploy() takes
     assert _run("sim-to-real", tmp_path, "--robot", "puma560") == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["jobs"]["done"] == 2  # the nominal run, then one level's transfer

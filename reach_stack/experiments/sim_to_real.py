@@ -15,7 +15,7 @@ end within REACHED_CM.
 from __future__ import annotations
 
 import shutil
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -24,10 +24,10 @@ import numpy as np
 
 from hal.errors import HalError
 from hal.open_arm import ArmSpec
-from policies.checkpoint import CheckpointMetadata, checksum, load_checkpoint
+from policies.checkpoint import checksum, load_checkpoint
 from policies.runtime import RuntimeConfig
-from reach_stack.deploy import deploy_env, open_backend, run_episode
-from reach_stack.env import ReachConfig, ReachEnv
+from reach_stack.deploy import DeployRun, deploy
+from reach_stack.env import ReachConfig
 from reach_stack.experiments import tables
 from reach_stack.experiments.arms import load_arm, robot_label
 from reach_stack.experiments.budgets import EXPERIMENT_ORACLE_STOP, TrainBudget, quick_budget, stored_params
@@ -43,10 +43,10 @@ from reach_stack.experiments.sensitivity import (
     target_of,
 )
 from reach_stack.experiments.training import TRAIN_DIR, run_is_current, train_and_measure
-from reach_stack.policy_files import checkpoint_policy, policy_rig, revisit_guarded
+from reach_stack.rollout import Episode
 from reach_stack.train import TrainConfig
 from reach_stack.training.warm_start import FINE_TUNE_EPSILON_START
-from robots.description import RobotDescription, scaled
+from robots.description import scaled
 from robots.files import atomic_write_text
 
 ACTION_SET = "fine"
@@ -124,74 +124,50 @@ def deploy_on_mock(checkpoint_path: Path, robot: str, level: float, episodes: in
                    retries: int = FAULT_RETRIES, targets: Sequence[np.ndarray] | None = None,
                    oracle_stop: bool = EXPERIMENT_ORACLE_STOP, seeds: Sequence[int] | None = None,
                    camera: CameraOffset = NO_CAMERA_OFFSET, revisit_guard: bool = False) -> dict[str, Any]:
-    """Episodes of a policy on a mock CAN arm whose links are `level` x nominal; errors [cm] per episode.
-    Episode i starts from seed `seed + i` (`seeds[i]` when given) at `targets[i]` [m] (None: every episode at
-    the nominal arm's fixed target); `oracle_stop` also ends it, as a success, when the plant's true distance
-    falls below the threshold (else only the policy's stop or the step limit do). `camera`: the plant camera's
-    (shift [m], (yaw, pitch) [deg]) from the setup's pose. `revisit_guard`: the policy acts behind the revisit
-    guard, as `deploy` runs it by default (`policy_files.revisit_guarded`); else plain greedy.
+    """Episodes of a policy on a mock CAN arm whose links are `level` x nominal, through `deploy` (the one
+    deployment path); errors [cm] per episode. Episode i starts from seed `seed + i` (`seeds[i]` when given)
+    at `targets[i]` [m] (None: every episode at the nominal arm's fixed target); `oracle_stop` also ends it, as
+    a success, when the plant's true distance falls below the threshold (else only the policy's stop or the
+    step limit do). `camera`: the plant camera's (shift [m], (yaw, pitch) [deg]) from the setup's pose.
+    `revisit_guard`: the policy acts behind the revisit guard, as `deploy` runs it by default; else plain
+    greedy.
 
-    A fault stops the arm and ends its episode (`deploy.run_episode`); such an episode measures the fault,
-    not the policy's reach, so it is run again on a freshly opened arm, at most `retries` times. Each fault,
-    and each arm that did not come up, is kept under "faults". Raises DeploymentFaultError when an
-    episode still faults after that.
+    A fault stops the arm and ends its episode and the deployment; such an episode measures the fault, not the
+    policy's reach, so it and the episodes after it are deployed again on a freshly opened arm, each episode at
+    most `retries` times more. Each fault, and each arm that did not come up, is kept under "faults". Raises
+    DeploymentFaultError when an episode still faults after that.
     """
     checkpoint = load_checkpoint(checkpoint_path, expect={"robot": robot_label(robot)})
-    policy = checkpoint_policy(checkpoint, threads=1)
     model = load_arm(robot)
-    open_env = partial(_mock_can_env, model, level, checkpoint.metadata, oracle_stop=oracle_stop, camera=camera)
-    env: ReachEnv | None = None
-    reports, faults = [], []
-    try:
-        for ep in range(episodes):
-            for _ in range(retries + 1):
-                if env is None:
-                    env, reason = _try_open(open_env)
-                if env is not None:
-                    target = target_of(model) if targets is None else np.asarray(targets[ep], dtype=float)
-                    episode_seed = seed + ep if seeds is None else int(seeds[ep])
-                    acting = revisit_guarded(policy, env) if revisit_guard else policy
-                    report = run_episode(env, acting, seed=episode_seed, target_m=target)
-                    if not report.ended_by.startswith("fault"):
-                        reports.append(report)
-                        break
-                    reason = report.ended_by
-                    env.close()  # a faulted arm: the next attempt opens a fresh one
-                    env = None
-                faults.append({"episode": ep, "ended_by": reason})
-            else:
-                raise DeploymentFaultError(
-                    f"episode {ep} on the x{level:.2f} mock arm faulted {retries + 1} times, last: {reason}; "
-                    "a loaded or paused machine starves the mock motors' feedback: rerun the sweep on a "
-                    "quieter machine (finished jobs are kept)")
-    finally:
-        if env is not None:
-            env.close()
-    return {"final_distance_cm": [100 * r.final_distance_m for r in reports],
-            "success": [r.success for r in reports], "ended_by": [r.ended_by for r in reports], "faults": faults}
-
-
-def _try_open(open_env: Callable[[], ReachEnv]) -> tuple[ReachEnv | None, str]:
-    """(a freshly opened env, "") or (None, why it did not open): the load that faulted the last arm can
-    keep a new one from answering in time."""
-    try:
-        return open_env(), ""
-    except HalError as exc:
-        return None, f"fault: the mock arm did not come up: {exc}"
-
-
-def _mock_can_env(model: RobotDescription, level: float, metadata: CheckpointMetadata,
-                  oracle_stop: bool = EXPERIMENT_ORACLE_STOP, camera: CameraOffset = NO_CAMERA_OFFSET) -> ReachEnv:
-    """A freshly opened mock CAN arm with links `level` x nominal, in the env the policy file asks for
-    (`oracle_stop`, `camera`: as `deploy_on_mock`). Raises HalError when the arm does not come up (the arm is
-    closed again if the env cannot be built)."""
     spec = ArmSpec(backend="can", mock=True, link_scale=level, camera_shift_m=camera[0], camera_turn_deg=camera[1])
-    opened, scene = open_backend(model, spec, rig=policy_rig(metadata))
-    try:
-        return deploy_env(opened, scene, metadata, "fixed", oracle_stop=oracle_stop)
-    except BaseException:
-        opened.close()
-        raise
+    seed_of = [seed + i for i in range(episodes)] if seeds is None else [int(s) for s in seeds[:episodes]]
+    target_of_ep = ([target_of(model)] * episodes if targets is None
+                    else [np.asarray(t, dtype=float) for t in targets[:episodes]])
+    done: list[Episode] = []
+    faults: list[dict[str, Any]] = []
+    while len(done) < episodes:
+        first = len(done)
+        run = DeployRun(episodes=episodes - first, episode_seeds=tuple(seed_of[first:]),
+                        episode_targets_m=tuple(target_of_ep[first:]), targets="fixed",
+                        revisit_guard=revisit_guard, oracle_stop=oracle_stop, record=0)
+        try:
+            deployed = deploy(model, checkpoint, spec, run, threads=1).episodes
+        except HalError as exc:  # the load that faulted the last arm can keep a new one from answering in time
+            deployed = []
+            faults.append({"episode": first, "ended_by": f"fault: the mock arm did not come up: {exc}"})
+        for episode in deployed:
+            if episode.faulted:
+                faults.append({"episode": len(done), "ended_by": episode.ended_by})
+            else:
+                done.append(episode)
+        attempts = sum(f["episode"] == len(done) for f in faults)
+        if len(done) < episodes and attempts > retries:
+            raise DeploymentFaultError(
+                f"episode {len(done)} on the x{level:.2f} mock arm faulted {attempts} times, last: "
+                f"{faults[-1]['ended_by']}; a loaded or paused machine starves the mock motors' feedback: rerun "
+                "the sweep on a quieter machine (finished jobs are kept)")
+    return {"final_distance_cm": [100 * e.final_distance_m for e in done],
+            "success": [e.success for e in done], "ended_by": [e.ended_by for e in done], "faults": faults}
 
 
 def transfer_job(params: Mapping[str, Any], run_dir: Path, jobs_root: Path) -> dict[str, Any]:
