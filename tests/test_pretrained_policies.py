@@ -26,16 +26,20 @@ def test_a_shipped_policy_exists_for_each_catalogue_robot_with_its_metadata(robo
     assert meta.extra["seed_stream"] == "train:0"  # its episodes: nothing eval or deploy draws by default
 
 
-@pytest.mark.parametrize("robot", ROBOTS)
-def test_a_shipped_policy_was_fine_tuned_under_domain_randomisation_from_the_nominal_file_shipped_beside_it(robot):
-    import hashlib
+FINE_TUNE_1_SHA256 = {"puma560": "6b3d91ea7f91ce9a", "rv6sl": "9524ac3cc79d52d2"}
+"""The first robust fine-tunes of the nominal files (the shipped files at commit 8575a48), which the shipped files'
+fine-tunes started from (docs/results/pretrained.md)."""
 
+
+@pytest.mark.parametrize("robot", ROBOTS)
+def test_a_shipped_policy_was_fine_tuned_under_domain_randomisation_and_averaged_as_documented(robot):
     from reach_stack.randomisation import get_randomisation, trained_randomisation
 
     meta = load_checkpoint(pretrained_path(robot)).metadata
     assert meta.preset == "robust-v1" and trained_randomisation(meta.extra) == get_randomisation("robust-v1")
+    assert meta.extra["init_from"]["sha256"].startswith(FINE_TUNE_1_SHA256[robot])
+    assert len(meta.extra["averaged_from"]) == 2  # the mean of two checkpoints (reach-stack average)
     nominal = pretrained_path(robot).parent / "nominal" / f"{robot}.pt"
-    assert meta.extra["init_from"]["sha256"] == hashlib.sha256(nominal.read_bytes()).hexdigest()
     assert trained_randomisation(load_checkpoint(nominal).metadata.extra).is_none
 
 

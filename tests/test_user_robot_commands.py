@@ -162,13 +162,15 @@ def test_the_derived_camera_sees_the_user_arm_where_the_projection_says(arm_conf
 
 
 def test_catalogue_framing_is_unchanged():
-    """The catalogue arms keep the framing their shipped policies were trained on, to the last bit."""
-    assert default_camera_pose(get_robot("puma560")) == (
-        (1.4685861591116334, -0.9411623314005598, 1.5085780637424726),
-        (0.44722736143096176, -0.09003000000000001, 0.657445732341913))
-    assert default_camera_pose(get_robot("rv6sl")) == (
-        (1.625009877990745, -0.875004300869331, 1.3856964946858616),
-        (0.5750047169475477, 1.2833360602793093e-17, 0.5106921938165306))
+    """The catalogue arms keep the framing their shipped policies were trained on, within 1 nm: the last bits
+    differ between CPUs (AVX2 and AVX-512 machines disagree by ~3e-14 m), a changed framing would not."""
+    for robot, (eye, look_at) in {
+            "puma560": ((1.4685861591116334, -0.9411623314005598, 1.5085780637424726),
+                        (0.44722736143096176, -0.09003000000000001, 0.657445732341913)),
+            "rv6sl": ((1.625009877990745, -0.875004300869331, 1.3856964946858616),
+                      (0.5750047169475477, 1.2833360602793093e-17, 0.5106921938165306))}.items():
+        got_eye, got_look_at = default_camera_pose(get_robot(robot))
+        assert np.allclose(got_eye, eye, rtol=0, atol=1e-9) and np.allclose(got_look_at, look_at, rtol=0, atol=1e-9)
 
 
 def test_an_own_camera_in_the_config_is_used_and_one_that_misses_the_tool_is_refused(tmp_path, capsys):
