@@ -78,3 +78,15 @@ def test_freeze_heap_must_be_a_bool(config) -> None:
             MockCanArm(PUMA, ArmConfig(), CanArmConfig(freeze_heap="yes"))  # type: ignore[arg-type]
         else:
             Cia402ArmConfig(freeze_heap="yes")  # type: ignore[arg-type]
+
+
+def test_a_connect_that_fails_leaves_the_heap_thawed():
+    from hal.can.errors import MotorNotAnsweringError
+
+    arm = MockCanArm(PUMA, ArmConfig(), CanArmConfig(feedback_timeout_s=0.5, connect_timeout_s=0.2))
+    arm.mock.bus.set_silent(arm.joint_map.joints[0].motor_id)  # one motor never answers the enable frame
+    holders = realtime._holders
+    with pytest.raises(MotorNotAnsweringError):
+        arm.connect()
+    assert realtime._holders == holders
+    arm.close()

@@ -320,8 +320,8 @@ class CanArm(BusDriver, Arm):
         if cfg.freeze_heap and not self._heap_frozen:
             freeze_heap()
             self._heap_frozen = True
-        self._start_thread(lambda: self._receive_loop(self._bus, stopping), "can-arm-rx")
         try:
+            self._start_thread(lambda: self._receive_loop(self._bus, stopping), "can-arm-rx")
             self._send_special(Special.ENABLE)
             self._wait_first_feedback(cfg.connect_timeout_s)
         except BaseException:
@@ -425,14 +425,16 @@ class CanArm(BusDriver, Arm):
                                 "refuses until it returns)", thread.name, _JOIN_TIMEOUT_S)
         # a thread still alive stays listed: connect() refuses while it lives
         self._threads = [t for t in self._threads if t.is_alive() and t is not current]
-        if self._bus is not None:
-            if send_disable:
-                self._send_special(Special.DISABLE, quiet=True)
-            self._bus.shutdown()
-            self._bus = None
-        if self._heap_frozen:
-            thaw_heap()
-            self._heap_frozen = False
+        try:
+            if self._bus is not None:
+                if send_disable:
+                    self._send_special(Special.DISABLE, quiet=True)
+                self._bus.shutdown()
+                self._bus = None
+        finally:  # a bus that fails to shut down must not leave the heap frozen
+            if self._heap_frozen:
+                thaw_heap()
+                self._heap_frozen = False
 
     def _wait_first_feedback(self, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
