@@ -24,19 +24,20 @@ _holders_lock = threading.Lock()
 
 
 def freeze_heap() -> int:
-    """Collect garbage once, then move every object the garbage collector tracks into its permanent
-    generation (`gc.freeze`); returns how many objects are frozen. Pair each call with `thaw_heap()`.
+    """Move every object the garbage collector tracks into its permanent generation (`gc.freeze`, a constant-time
+    list splice: no pause); returns how many objects are frozen. Pair each call with `thaw_heap()`.
 
     A full collection stops every thread of the process while it scans all tracked objects: with torch,
     pybullet and the CAN stack loaded (~180k objects) that is 90-190 ms (AMD EPYC, 2 cores), which a
-    250 Hz control thread meets as a stall of 20-45 periods. While frozen, a full collection scans only
-    what was made since (well under 1 ms), and nothing frozen is collected: a backend freezes at connect,
-    once the process has loaded what it keeps, and thaws at close. Never raises.
+    250 Hz control thread meets as a stall of 20-45 periods, and which stalls in-process heartbeat and
+    feedback threads past their supervision times. While frozen, a full collection scans only what was made
+    since (well under 1 ms). Nothing frozen is collected until the last thaw, garbage included, so no
+    collection runs here either (it would be the very pause this avoids). A backend freezes at connect and
+    thaws at close. Never raises.
     """
     global _holders
     with _holders_lock:
         _holders += 1
-        gc.collect()
         gc.freeze()
         return gc.get_freeze_count()
 
