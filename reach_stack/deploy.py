@@ -279,6 +279,8 @@ class DeployRun:
                 raise ReachError(f"{name} has {len(given)} entries for {self.episodes} episodes: give one per episode")
         if self.episode_seeds is not None and self.seed is not None:
             raise ReachError("give the episodes' seeds either as a first seed or one per episode, not both")
+        if self.episode_targets_m is not None and self.target_m is not None:
+            raise ReachError("give the target either once for every episode or one per episode, not both")
         if not 0.0 <= self.hold_after_stop_s <= 60.0:
             raise ReachError(f"the hold after a stop is 0..60 s, got {self.hold_after_stop_s}")
         if self.fallback not in ("none", "ik"):

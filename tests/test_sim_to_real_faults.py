@@ -104,3 +104,5 @@ def test_a_deploy_run_wants_one_seed_and_one_target_per_episode():
         DeployRun(episodes=2, episode_seeds=(7,))
     with pytest.raises(ReachError, match="either as a first seed or one per episode"):
         DeployRun(episodes=1, seed=3, episode_seeds=(7,))
+    with pytest.raises(ReachError, match="either once for every episode or one per episode"):
+        DeployRun(episodes=1, target_m=np.zeros(3), episode_targets_m=(np.ones(3),))
