@@ -72,7 +72,7 @@ from hal.can.errors import CanBusError, CanConfigError, CanError, FrameError, Mo
 from hal.can.joint_map import JointMap
 from hal.can.scan import check_modes
 from hal.monitor import Tracking
-from hal.realtime import freeze_heap, request_fifo, thaw_heap
+from hal.realtime import request_fifo
 from hal.types import ArmState, ArmStatus
 from robots.description import RobotDescription
 
@@ -259,7 +259,6 @@ class CanArm(BusDriver, Arm):
         self._pending_fault: str | None = None
         self._bus: can.BusABC | None = None
         self._threads: list[threading.Thread] = []
-        self._heap_frozen = False  # this connection holds a freeze_heap()
         self._stopping = threading.Event()  # replaced by each connection: its threads keep their own
         self._wake = threading.Event()
         self._command_ids = frozenset(self.joint_map.motor_ids)
@@ -317,9 +316,8 @@ class CanArm(BusDriver, Arm):
         self._bus_error_run = 0
         self._stopping = stopping = threading.Event()
         self._wake.clear()
-        if cfg.freeze_heap and not self._heap_frozen:
-            freeze_heap()
-            self._heap_frozen = True
+        if cfg.freeze_heap:
+            self._hold_frozen_heap()
         try:
             self._start_thread(lambda: self._receive_loop(self._bus, stopping), "can-arm-rx")
             self._send_special(Special.ENABLE)
@@ -432,9 +430,7 @@ class CanArm(BusDriver, Arm):
                 self._bus.shutdown()
                 self._bus = None
         finally:  # a bus that fails to shut down must not leave the heap frozen
-            if self._heap_frozen:
-                thaw_heap()
-                self._heap_frozen = False
+            self._release_heap()
 
     def _wait_first_feedback(self, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s

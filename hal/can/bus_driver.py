@@ -16,6 +16,7 @@ from typing import Protocol
 import numpy as np
 
 from hal.can.counters import Counters
+from hal.realtime import freeze_heap, thaw_heap
 from hal.types import ArmState
 
 
@@ -33,6 +34,20 @@ class BusDriver:
     _pending_fault: str | None
     stats: Counters  # with an `overruns` counter
     tick_times_s: collections.deque[float]  # when each control period started [s, time.perf_counter()]
+
+    _heap_frozen: bool = False  # this connection holds a hal.realtime.freeze_heap()
+
+    def _hold_frozen_heap(self) -> None:
+        """Freeze the heap for this connection (once, however often it is called before `_release_heap`)."""
+        if not self._heap_frozen:
+            freeze_heap()
+            self._heap_frozen = True
+
+    def _release_heap(self) -> None:
+        """End this connection's freeze, if it holds one (the last holder's thaw unfreezes the heap)."""
+        if self._heap_frozen:
+            thaw_heap()
+            self._heap_frozen = False
 
     def _monitor_now_s(self) -> float:
         return time.time()  # the clock of the bus timestamps

@@ -54,7 +54,6 @@ from hal.can.cia402.joint_map import Cia402JointMap
 from hal.can.counters import Counters
 from hal.can.errors import CanBusError, CanConfigError, MotorNotAnsweringError
 from hal.monitor import Tracking
-from hal.realtime import freeze_heap, thaw_heap
 from hal.types import ArmState, ArmStatus
 from robots.description import RobotDescription
 
@@ -222,7 +221,6 @@ class Cia402Arm(BusDriver, Arm):
         self._configured = False
         self._send_failure_run = 0
         self._thread: threading.Thread | None = None
-        self._heap_frozen = False  # this connection holds a freeze_heap()
         self._stopping = threading.Event()
         super().__init__(description, config, camera)
         self._period_s = 1.0 / self.config.control_rate_hz
@@ -274,9 +272,8 @@ class Cia402Arm(BusDriver, Arm):
                 node.nmt.state = "OPERATIONAL"
             self._wait_operational(cfg.connect_timeout_s)
             self._stopping = stopping = threading.Event()
-            if cfg.freeze_heap and not self._heap_frozen:
-                freeze_heap()
-                self._heap_frozen = True
+            if cfg.freeze_heap:
+                self._hold_frozen_heap()
             self._thread = threading.Thread(target=self._control_loop, args=(stopping,), name="cia402-control",
                                             daemon=True)
             self._thread.start()
@@ -421,9 +418,7 @@ class Cia402Arm(BusDriver, Arm):
             self._thread.join(timeout=_JOIN_TIMEOUT_S)
             if self._thread.is_alive():
                 log.warning("CiA 402 control thread did not stop within %s s", _JOIN_TIMEOUT_S)
-        if self._heap_frozen:
-            thaw_heap()
-            self._heap_frozen = False
+        self._release_heap()
         network, self._network = self._network, None
         if network is None:
             return
